@@ -1,0 +1,160 @@
+#!/usr/bin/env python
+"""torchclf's main job.
+
+Until the planners land, the default run is the kernel timing (``--kernel``):
+one forward + backward pass of the belief tree's expected cost on the tunnel
+walker, over a grid of horizons N, branch counts L and root batches B, timed
+against a per-node Python loop over single-node UKF steps (forward only) in
+the same run. Results go to ``--out`` (default ``results/<timestamp>``) as
+``kernel.json`` and ``kernel.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import logging
+import statistics
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+
+import torchclf as tc  # noqa: E402
+from torchclf.results import environment, write_json_atomic  # noqa: E402
+
+MAX_NODES = 10**6          # skip trees with more nodes (all roots, all depths)
+NAIVE_EXPANSIONS = 1500    # node expansions the per-node loop times before extrapolating
+
+log = logging.getLogger("benchmark")
+
+
+def rule_for(branches: int) -> tc.MeasurementRule:
+    """L = 1: the paper's expected measurement; otherwise Gauss-Hermite with L points (p = 1)."""
+    return tc.Expected() if branches == 1 else tc.GaussHermite(branches)
+
+
+def time_call(function, min_seconds: float = 0.3, min_repeats: int = 3) -> float:
+    """Median wall time (s) of ``function()`` after one warm-up call."""
+    function()
+    times = []
+    start = time.perf_counter()
+    while len(times) < min_repeats or time.perf_counter() - start < min_seconds:
+        tick = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - tick)
+    return statistics.median(times)
+
+
+def naive_forward(ukf: tc.UKF, rule: tc.MeasurementRule, root: tc.Gaussian, controls: torch.Tensor,
+                  horizon: int, budget: int) -> tuple[float, int]:
+    """Per-node Python loop over single-node UKF steps; stops after ``budget`` expansions.
+
+    Returns (seconds, expansions done). Node (root b, depth d, index i) uses
+    the per-node control ``controls[b, offset_d + i]`` like the kernel.
+    """
+    branches = rule.branches(ukf.system.measurement_dim)
+    offsets = [sum(branches**e for e in range(d)) for d in range(horizon)]
+    expansions, total = 0, 0.0
+    start = time.perf_counter()
+    with torch.no_grad():
+        stack = [(root[b], b, 0, 0, 1.0) for b in range(root.batch_shape[0])]
+        while stack and expansions < budget:
+            belief, b, depth, index, weight = stack.pop()
+            if depth == horizon:
+                total += weight * float(ukf.expected_terminal_cost(belief))
+                continue
+            u = controls[b, offsets[depth] + index]
+            total += weight * float(ukf.expected_stage_cost(belief, u, depth))
+            predicted = ukf.predict(belief, u, depth)
+            if rule.updates:
+                prediction = ukf.predict_measurement(predicted, depth + 1)
+                ys, weights = rule.points(ukf, predicted, prediction, depth + 1)
+                for j in range(branches):
+                    child = ukf.correct(predicted, prediction, ys[j])
+                    stack.append((child, b, depth + 1, index * branches + j, weight * float(weights[j])))
+            else:
+                stack.append((predicted, b, depth + 1, index, weight))
+            expansions += 1
+    return time.perf_counter() - start, expansions
+
+
+def kernel_timing(horizons, branch_counts, batches, dtype=torch.float64) -> list[dict]:
+    system = tc.systems.tunnel(dtype=dtype)
+    ukf = tc.UKF(system)
+    rows = []
+    for horizon, branches, batch in itertools.product(horizons, branch_counts, batches):
+        nodes_per_root = sum(tc.tree_nodes(horizon, branches))
+        if nodes_per_root * batch > MAX_NODES:
+            log.info("skip N=%d L=%d B=%d: %d nodes > %d", horizon, branches, batch, nodes_per_root * batch, MAX_NODES)
+            continue
+        rule = rule_for(branches)
+        generator = torch.Generator().manual_seed(0)
+        means = system.initial_mean + torch.randn(batch, 2, generator=generator, dtype=dtype)
+        root = tc.Gaussian(means, system.initial_cov.expand(batch, 2, 2))
+        controls = 0.2 * torch.rand(batch, tc.tree_control_count(horizon, branches), 1, generator=generator, dtype=dtype) - 0.1
+        controls.requires_grad_(True)
+
+        def forward_backward():
+            controls.grad = None
+            tree = tc.expand_tree(ukf, rule, root, horizon, controls=controls)
+            tree.expected_cost.sum().backward()
+
+        kernel_s = time_call(forward_backward)
+        expansions_total = batch * tc.tree_control_count(horizon, branches)
+        naive_s, done = naive_forward(ukf, rule, root, controls.detach(), horizon, NAIVE_EXPANSIONS)
+        naive_total_s = naive_s * expansions_total / done
+        rows.append({"horizon": horizon, "branches": branches, "batch": batch, "nodes": nodes_per_root * batch,
+                     "kernel_fwd_bwd_ms": 1e3 * kernel_s, "naive_fwd_ms": 1e3 * naive_total_s,
+                     "naive_extrapolated": done < expansions_total, "naive_expansions_timed": done,
+                     "speedup_vs_naive_fwd": naive_total_s / kernel_s})
+        log.info("N=%d L=%d B=%-3d nodes=%-7d kernel fwd+bwd %8.2f ms   naive fwd %10.1f ms   x%.0f",
+                 horizon, branches, batch, nodes_per_root * batch, 1e3 * kernel_s, 1e3 * naive_total_s,
+                 naive_total_s / kernel_s)
+    return rows
+
+
+def kernel_table(rows: list[dict]) -> str:
+    lines = ["| N | L | B | nodes | kernel fwd+bwd (ms) | per-node loop fwd (ms) | speed-up |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        star = "*" if r["naive_extrapolated"] else ""
+        lines.append(f"| {r['horizon']} | {r['branches']} | {r['batch']} | {r['nodes']} | {r['kernel_fwd_bwd_ms']:.2f} "
+                     f"| {r['naive_fwd_ms']:.1f}{star} | {r['speedup_vs_naive_fwd']:.0f}x |")
+    lines.append("")
+    lines.append(f"\\* extrapolated linearly from the first {NAIVE_EXPANSIONS} node expansions of the per-node loop.")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--kernel", action="store_true", help="time the rollout kernel (the default for now)")
+    parser.add_argument("--horizons", type=int, nargs="+", default=[3, 5, 7])
+    parser.add_argument("--branches", type=int, nargs="+", default=[1, 3, 5])
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 50])
+    parser.add_argument("--dtype", choices=["float64", "float32"], default="float64")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1 on shared machines)")
+    parser.add_argument("--out", type=Path, default=None, help="output folder (default results/<timestamp>)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    torch.set_num_threads(args.threads)
+    out = args.out or Path("results") / datetime.now().strftime("%Y%m%d-%H%M%S")
+
+    started = time.perf_counter()
+    rows = kernel_timing(args.horizons, args.branches, args.batches, getattr(torch, args.dtype))
+    table = kernel_table(rows)
+    result = {"job": "kernel", "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+              "seed": 0, "environment": environment(), "wall_time_s": time.perf_counter() - started, "rows": rows}
+    write_json_atomic(out / "kernel.json", result)
+    (out / "kernel.md").write_text(table)
+    print(table)
+    print(f"wrote {out / 'kernel.json'} and {out / 'kernel.md'} in {result['wall_time_s']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,202 @@
+"""The belief-tree kernel against deliberately naive per-node references."""
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter, unscented_transform
+
+import torchclf as tc
+from reference_systems import ALL
+
+GH3_NODES = np.array([-np.sqrt(3.0), 0.0, np.sqrt(3.0)])
+GH3_WEIGHTS = np.array([1.0, 4.0, 1.0]) / 6.0
+
+
+def roots(system, means):
+    means = torch.as_tensor(means, dtype=system.dtype)
+    n = system.state_dim
+    return tc.Gaussian(means, system.initial_cov.expand(means.shape[0], n, n))
+
+
+# ----------------------------------------------------------------- naive reference
+class NaiveTree:
+    """One filterpy UKF per node, recursing over the tree (tunnel, 3-point Gauss-Hermite)."""
+
+    def __init__(self, ref, horizon, aggregation="mean"):
+        self.ref, self.horizon, self.aggregation = ref, horizon, aggregation
+        s = ref.system
+        self.Q, self.R = s.cost.state_weight.numpy(), s.cost.input_weight.numpy()
+        self.QN = s.cost.terminal_weight.numpy()
+
+    def filter(self, mean, cov):
+        s = self.ref.system
+        n = s.state_dim
+        ukf = UnscentedKalmanFilter(dim_x=n, dim_z=1, dt=1.0, points=MerweScaledSigmaPoints(n, 0.5, 2.0, 3.0 - n),
+                                    fx=lambda x, dt, u, k: self.ref.f_np(x, u, k), hx=lambda x, k: self.ref.h_np(x, k))
+        ukf.x, ukf.P = mean.copy(), cov.copy()
+        ukf.Q, ukf.R = s.process_noise.numpy(), s.measurement_noise.numpy()
+        return ukf
+
+    def value(self, mean, cov, depth, index, control_of):
+        if depth == self.horizon:
+            return mean @ self.QN @ mean + np.trace(self.QN @ cov)
+        u = control_of(depth, index)
+        stage = mean @ self.Q @ mean + np.trace(self.Q @ cov) + u @ self.R @ u
+        ukf = self.filter(mean, cov)
+        ukf.predict(u=u, k=depth)
+        sigmas_h = np.array([self.ref.h_np(s, depth + 1) for s in ukf.sigmas_f])
+        y_mean, S = unscented_transform(sigmas_h, ukf.Wm, ukf.Wc, ukf.R)
+        children = []
+        for j, node in enumerate(GH3_NODES):
+            branch = copy.deepcopy(ukf)
+            branch.update(y_mean + np.sqrt(S[0, 0]) * node, k=depth + 1)
+            children.append(self.value(branch.x, branch.P, depth + 1, index * 3 + j, control_of))
+        children = np.array(children)
+        return stage + (children @ GH3_WEIGHTS if self.aggregation == "mean" else children.max())
+
+
+def per_node_controls(rng, batch, horizon, branches):
+    return torch.as_tensor(rng.uniform(-0.2, 0.2, (batch, tc.tree_control_count(horizon, branches), 1)))
+
+
+# ----------------------------------------------------------------------- tests
+@pytest.mark.parametrize("aggregation", ["mean", "worst"])
+def test_expected_cost_equals_naive_recursion(aggregation, rng):
+    ref = ALL["tunnel"]()
+    horizon, means = 3, [[2.0, 0.05], [-4.0, 0.1]]
+    controls = per_node_controls(rng, 2, horizon, 3)
+    tree = tc.expand_tree(tc.UKF(ref.system), tc.GaussHermite(3), roots(ref.system, means), horizon,
+                          controls=controls, aggregation=aggregation)
+    naive = NaiveTree(ref, horizon, aggregation)
+    offsets = np.cumsum([0] + [3**d for d in range(horizon)])
+    for b, mean in enumerate(means):
+        value = naive.value(np.array(mean), ref.system.initial_cov.numpy(), 0, 0,
+                            lambda depth, i: controls[b, offsets[depth] + i].numpy())
+        assert abs(tree.expected_cost[b].item() - value) <= 1e-10
+
+
+def test_mean_aggregation_is_the_path_weighted_sum(rng):
+    system = ALL["tunnel"]().system
+    tree = tc.expand_tree(tc.UKF(system), tc.SigmaPoints(), roots(system, [[1.0, 0.0]]), 3,
+                          controls=per_node_controls(rng, 1, 3, 3))
+    total = sum((cost[..., 0] * w).sum(-1) for cost, w in zip(tree.stage_costs, tree.path_weights))
+    total = total + (tree.terminal_costs * tree.path_weights[-1]).sum(-1)
+    torch.testing.assert_close(total, tree.expected_cost, rtol=1e-13, atol=0)
+
+
+@pytest.mark.parametrize("rule", [tc.Expected(), tc.SigmaPoints(), tc.GaussHermite(2), tc.NoMeasurement()])
+def test_path_weights_sum_to_one_and_shapes(rule, rng):
+    system = ALL["unicycle"]().system
+    branches = rule.branches(system.measurement_dim)
+    horizon = 2
+    controls = torch.full((3, tc.tree_control_count(horizon, branches), 2), 0.1, dtype=torch.float64)
+    tree = tc.expand_tree(tc.UKF(system), rule, roots(system, system.initial_mean.expand(3, 3)), horizon,
+                          controls=controls)
+    for depth, (belief, weights) in enumerate(zip(tree.beliefs, tree.path_weights)):
+        assert belief.batch_shape == (3, branches**depth) and weights.shape == (branches**depth,)
+        torch.testing.assert_close(weights.sum(), torch.tensor(1.0, dtype=torch.float64))
+    assert tree.expected_cost.shape == (3,) and tree.valid.all()
+
+
+def test_expected_rule_equals_sequential_ukf_rollout(rng):
+    system = ALL["pendulum"]().system
+    ukf, horizon = tc.UKF(system), 6
+    controls = torch.as_tensor(rng.uniform(-1, 1, (2, horizon, 1)))
+    root = roots(system, [[0.8, 0.0], [-0.3, 0.5]])
+    tree = tc.expand_tree(ukf, tc.Expected(), root, horizon, controls=controls)
+    belief, total = root, 0.0
+    for k in range(horizon):
+        total = total + ukf.expected_stage_cost(belief, controls[:, k], k)
+        belief = ukf.predict(belief, controls[:, k], k)
+        belief = ukf.update(belief, system.measure(belief.mean, k + 1), k + 1)
+        torch.testing.assert_close(tree.beliefs[k + 1].mean[:, 0], belief.mean, rtol=0, atol=1e-12)
+        torch.testing.assert_close(tree.beliefs[k + 1].cov[:, 0], belief.cov, rtol=0, atol=1e-12)
+    total = total + ukf.expected_terminal_cost(belief)
+    torch.testing.assert_close(tree.expected_cost, total, rtol=0, atol=1e-12)
+
+
+def test_sequence_controls_equal_per_node_controls_repeated(rng):
+    system = ALL["tunnel"]().system
+    horizon = 3
+    sequence = torch.as_tensor(rng.uniform(-0.2, 0.2, (2, horizon, 1)))
+    per_node = torch.cat([sequence[:, d:d + 1].expand(-1, 3**d, -1) for d in range(horizon)], dim=1)
+    ukf, root = tc.UKF(system), roots(system, [[1.0, 0.0], [3.0, 0.1]])
+    a = tc.expand_tree(ukf, tc.GaussHermite(3), root, horizon, controls=sequence)
+    b = tc.expand_tree(ukf, tc.GaussHermite(3), root, horizon, controls=per_node)
+    torch.testing.assert_close(a.expected_cost, b.expected_cost, rtol=1e-14, atol=0)
+
+
+def test_input_set_tree_equals_brute_force_min():
+    """(M*L)**d nodes per depth, and V = min_u [g + sum_j w_j V(child)] by explicit enumeration."""
+    system = ALL["tunnel"]().system
+    ukf, rule, horizon = tc.UKF(system), tc.GaussHermite(3), 2
+    input_set = torch.tensor([[-0.2], [0.0], [0.2]], dtype=torch.float64)
+    root = roots(system, [[2.0, 0.0]])
+    tree = tc.expand_tree(ukf, rule, root, horizon, input_set=input_set)
+    assert [b.batch_shape[1] for b in tree.beliefs] == [1, 9, 81]
+
+    def value(belief, depth):
+        if depth == horizon:
+            return ukf.expected_terminal_cost(belief)
+        best = None
+        for u in input_set:
+            q = ukf.expected_stage_cost(belief, u, depth)
+            predicted = ukf.predict(belief, u, depth)
+            prediction = ukf.predict_measurement(predicted, depth + 1)
+            ys, weights = rule.points(ukf, predicted, prediction, depth + 1)
+            for j in range(3):
+                q = q + weights[j] * value(ukf.correct(predicted, prediction, ys[..., j, :]), depth + 1)
+            best = q if best is None else torch.minimum(best, q)
+        return best
+
+    torch.testing.assert_close(tree.expected_cost, value(root, 0), rtol=0, atol=1e-12)
+    assert tree.root_values.shape == (1, 3)
+    torch.testing.assert_close(tree.root_values.amin(-1), tree.expected_cost)
+
+
+def test_gradcheck_small_tree(rng):
+    system = ALL["tunnel"]().system
+    ukf, root = tc.UKF(system), roots(system, [[2.0, 0.05], [-3.0, 0.0]])
+    controls = per_node_controls(rng, 2, 2, 3).requires_grad_(True)
+    cost = lambda u: tc.expand_tree(ukf, tc.GaussHermite(3), root, 2, controls=u).expected_cost  # noqa: E731
+    assert torch.autograd.gradcheck(cost, (controls,), eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def test_gradients_of_batched_roots_equal_single_root_gradients(rng):
+    system = ALL["tunnel"]().system
+    ukf, horizon = tc.UKF(system), 3
+    means = [[2.0, 0.05], [-3.0, 0.0], [0.5, -0.1], [6.0, 0.2]]
+    controls = per_node_controls(rng, 4, horizon, 3).requires_grad_(True)
+    tc.expand_tree(ukf, tc.GaussHermite(3), roots(system, means), horizon, controls=controls).expected_cost.sum().backward()
+    for b, mean in enumerate(means):
+        single = controls[b:b + 1].detach().clone().requires_grad_(True)
+        tc.expand_tree(ukf, tc.GaussHermite(3), roots(system, [mean]), horizon, controls=single).expected_cost.sum().backward()
+        torch.testing.assert_close(controls.grad[b], single.grad[0], rtol=1e-12, atol=1e-14)
+
+
+def test_float32_stays_close_to_float64(rng):
+    horizon = 5
+    controls = per_node_controls(rng, 3, horizon, 3)
+    costs = {}
+    for dtype in (torch.float64, torch.float32):
+        system = tc.systems.tunnel(dtype=dtype)
+        root = roots(system, [[5.0, 0.0], [1.0, 0.1], [-2.0, -0.05]])
+        tree = tc.expand_tree(tc.UKF(system), tc.GaussHermite(3), root, horizon, controls=controls.to(dtype))
+        assert tree.expected_cost.dtype == dtype and tree.beliefs[-1].cov.dtype == dtype
+        costs[dtype] = tree.expected_cost.double()
+    torch.testing.assert_close(costs[torch.float32], costs[torch.float64], rtol=1e-4, atol=0)
+
+
+def test_bad_controls_are_rejected_with_the_expected_shapes():
+    system = tc.systems.tunnel()
+    ukf, root = tc.UKF(system), roots(system, [[1.0, 0.0]])
+    with pytest.raises(ValueError, match=r"T=13"):
+        tc.expand_tree(ukf, tc.GaussHermite(3), root, 3, controls=torch.zeros(1, 5, 1, dtype=torch.float64))
+    with pytest.raises(ValueError, match="exactly one"):
+        tc.expand_tree(ukf, tc.Expected(), root, 3)
+    with pytest.raises(ValueError, match="horizon"):
+        tc.expand_tree(ukf, tc.Expected(), root, 0, controls=torch.zeros(1, 0, 1, dtype=torch.float64))
+    with pytest.raises(ValueError, match="batch shape"):
+        tc.expand_tree(ukf, tc.Expected(), root[0], 1, controls=torch.zeros(1, 1, 1, dtype=torch.float64))

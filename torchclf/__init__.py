@@ -1,0 +1,21 @@
+"""torchclf: dual, approximately closed-loop MPC with batched UKF belief trees.
+
+The data flow is ``System -> Gaussian -> UKF -> expand_tree -> planners ->
+simulate``; see the README and DESIGN.md.
+"""
+
+from .cost import Cost, QuadraticCost
+from .gaussian import Gaussian, robust_cholesky
+from .measurements import Expected, GaussHermite, MeasurementRule, NoMeasurement, SigmaPoints, aggregate
+from .system import System
+from .tree import BeliefTree, expand_tree, tree_control_count, tree_nodes
+from .ukf import UKF, MeasurementPrediction, MerweSigmaPoints
+from . import systems
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BeliefTree", "Cost", "Expected", "Gaussian", "GaussHermite", "MeasurementPrediction",
+    "MeasurementRule", "MerweSigmaPoints", "NoMeasurement", "QuadraticCost", "SigmaPoints", "System",
+    "UKF", "aggregate", "expand_tree", "robust_cholesky", "systems", "tree_control_count", "tree_nodes",
+]

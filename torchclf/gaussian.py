@@ -1,0 +1,180 @@
+"""Batched Gaussian beliefs and a Cholesky factorisation that never returns NaN."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ._validate import check_finite, check_spd
+
+# Relative jitter tried, in order, when a Cholesky factorisation fails. It is
+# bounded: a covariance that needs more than the last value is reported, not fixed.
+JITTER = (1e-10, 1e-8, 1e-6)
+
+
+def symmetrize(matrix: Tensor) -> Tensor:
+    """(A + A') / 2 for [..., n, n]."""
+    return 0.5 * (matrix + matrix.mT)
+
+
+# Up to this size the factorisation is unrolled into elementwise tensor ops:
+# batched LAPACK calls on thousands of 2x2 matrices cost far more per matrix,
+# and so does their backward (triangular solves).
+UNROLLED_MAX_DIM = 4
+
+
+def cholesky_ex(matrix: Tensor) -> tuple[Tensor, Tensor]:
+    """Cholesky factor [..., n, n] of a symmetric ``matrix`` and a success mask [...].
+
+    Like ``torch.linalg.cholesky_ex`` (failed entries hold garbage), but
+    elementwise, and therefore much faster on large batches of small matrices.
+    """
+    n = matrix.shape[-1]
+    if n > UNROLLED_MAX_DIM:
+        factor, info = torch.linalg.cholesky_ex(matrix)
+        return factor, info == 0
+    tiny = torch.finfo(matrix.dtype).tiny
+    columns: list[list[Tensor]] = []  # columns[j][i - j] = L[i, j]
+    ok = None
+    for j in range(n):
+        pivot = matrix[..., j, j]
+        for k in range(j):
+            pivot = pivot - columns[k][j - k] ** 2
+        ok = pivot > 0 if ok is None else ok & (pivot > 0)
+        diagonal = pivot.clamp_min(tiny).sqrt()
+        column = [diagonal]
+        for i in range(j + 1, n):
+            entry = matrix[..., i, j]
+            for k in range(j):
+                entry = entry - columns[k][i - k] * columns[k][j - k]
+            column.append(entry / diagonal)
+        columns.append(column)
+    zero = torch.zeros_like(columns[0][0])
+    rows = [torch.stack([columns[j][i - j] if j <= i else zero for j in range(n)], dim=-1) for i in range(n)]
+    return torch.stack(rows, dim=-2), ok
+
+
+def robust_cholesky(cov: Tensor) -> tuple[Tensor, Tensor]:
+    """Lower Cholesky factor of the symmetrised ``cov`` [..., n, n].
+
+    On failure, jitter ``eps * mean(diag)`` (eps from ``JITTER``) is added to
+    the failing matrices only. Matrices that still fail get the square root
+    of their clamped diagonal as a finite stand-in.
+
+    Returns:
+        factor: [..., n, n] lower triangular, always finite for finite input.
+        ok: [...] bool, False where the matrix was not positive definite even
+            with the largest jitter.
+    """
+    cov = symmetrize(cov)
+    factor, ok = cholesky_ex(cov)
+    if bool(ok.all()):  # fast path: one host check, no extra ops
+        return factor, ok
+    n = cov.shape[-1]
+    eye = torch.eye(n, dtype=cov.dtype, device=cov.device)
+    scale = cov.diagonal(dim1=-2, dim2=-1).abs().mean(-1).clamp_min(torch.finfo(cov.dtype).tiny)
+    failed = ~ok
+    repaired = cov
+    for eps in JITTER:
+        trial = cov + (eps * scale)[..., None, None] * eye
+        newly_fixed = failed & cholesky_ex(trial)[1]
+        repaired = torch.where(newly_fixed[..., None, None], trial, repaired)
+        failed = failed & ~newly_fixed
+        if not bool(failed.any()):
+            break
+    # Factor once more from matrices that are all positive definite, so that
+    # neither the values nor the gradients of the failed branches are NaN.
+    diagonal = cov.diagonal(dim1=-2, dim2=-1).clamp_min(torch.finfo(cov.dtype).tiny)
+    stand_in = torch.diag_embed(diagonal)
+    factor, _ = cholesky_ex(torch.where(failed[..., None, None], stand_in, repaired))
+    return factor, ~failed
+
+
+@dataclass(frozen=True, eq=False)
+class Gaussian:
+    """A batch of Gaussian beliefs N(mean, cov).
+
+    Construction checks shapes only (it is on the hot path); call ``check()``
+    to also verify finiteness and positive definiteness of user input.
+    """
+
+    mean: Tensor
+    """[..., n]"""
+    cov: Tensor
+    """[..., n, n]"""
+    valid: Tensor | None = None
+    """[...] bool: False marks a branch whose covariance lost positive definiteness."""
+
+    def __post_init__(self) -> None:
+        mean, cov = self.mean, self.cov
+        if not isinstance(mean, Tensor) or not isinstance(cov, Tensor):
+            raise ValueError("Gaussian: mean and cov must be tensors")
+        if mean.ndim < 1 or cov.shape[-2:] != (mean.shape[-1], mean.shape[-1]):
+            raise ValueError(f"Gaussian: mean [..., n] and cov [..., n, n] do not match: "
+                             f"{tuple(mean.shape)} vs {tuple(cov.shape)}")
+        if mean.dtype != cov.dtype or mean.device != cov.device:
+            raise ValueError(f"Gaussian: mean and cov differ in dtype/device: "
+                             f"{mean.dtype}/{mean.device} vs {cov.dtype}/{cov.device}")
+        batch = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
+        if mean.shape[:-1] != batch:
+            object.__setattr__(self, "mean", mean.expand(*batch, mean.shape[-1]))
+        if cov.shape[:-2] != batch:
+            object.__setattr__(self, "cov", cov.expand(*batch, *cov.shape[-2:]))
+        valid = self.valid
+        if valid is None:
+            valid = torch.ones(batch, dtype=torch.bool, device=mean.device)
+        elif valid.shape != batch:
+            valid = valid.expand(batch)
+        object.__setattr__(self, "valid", valid)
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return self.mean.shape[:-1]
+
+    @property
+    def dim(self) -> int:
+        return self.mean.shape[-1]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.mean.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.mean.device
+
+    def check(self, name: str = "Gaussian") -> "Gaussian":
+        """Raise ValueError unless mean is finite and every cov is symmetric positive definite."""
+        check_finite(self.mean, f"{name}.mean")
+        check_spd(self.cov, f"{name}.cov")
+        return self
+
+    def cholesky(self) -> tuple[Tensor, Tensor]:
+        """``robust_cholesky(cov)``: factor [..., n, n] and ok mask [...]."""
+        return robust_cholesky(self.cov)
+
+    def unsqueeze(self, dim: int) -> "Gaussian":
+        """Insert a batch dimension of size 1 (``dim`` counts batch dims only)."""
+        if dim < 0:
+            dim += len(self.batch_shape) + 1
+        return Gaussian(self.mean.unsqueeze(dim), self.cov.unsqueeze(dim), self.valid.unsqueeze(dim))
+
+    def reshape(self, *batch_shape: int) -> "Gaussian":
+        """Reshape the batch dimensions."""
+        n = self.dim
+        return Gaussian(self.mean.reshape(*batch_shape, n), self.cov.reshape(*batch_shape, n, n),
+                        self.valid.reshape(batch_shape))
+
+    def __getitem__(self, index) -> "Gaussian":
+        """Index the batch dimensions, e.g. ``belief[2]`` or ``belief[:, 0]``."""
+        index = index if isinstance(index, tuple) else (index,)
+        return Gaussian(self.mean[index], self.cov[index], self.valid[index])
+
+    def to(self, dtype: torch.dtype | None = None, device=None) -> "Gaussian":
+        return Gaussian(self.mean.to(dtype=dtype, device=device), self.cov.to(dtype=dtype, device=device),
+                        self.valid.to(device=device))
+
+    def detach(self) -> "Gaussian":
+        return Gaussian(self.mean.detach(), self.cov.detach(), self.valid)

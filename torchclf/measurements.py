@@ -1,0 +1,148 @@
+"""Representative measurements: L points standing in for the measurement density.
+
+Given a predicted belief and its predicted measurement density N(y_hat, S), a
+rule returns points [..., L, p] and weights [L] (summing to 1). The belief
+tree branches on them (paper, Sec. III-A). ``aggregate`` combines the values
+of the L branches: the weighted mean (the expectation) by default, or the
+worst case (max), the paper's "worst measurement realization".
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .gaussian import Gaussian, robust_cholesky
+from .ukf import UKF, MeasurementPrediction
+
+Aggregation = Literal["mean", "worst"]
+AGGREGATIONS = ("mean", "worst")
+
+
+class MeasurementRule:
+    """Interface: maps a predicted measurement density to representative points."""
+
+    updates: bool = True
+    """False for a rule that anticipates no measurement at all (OLF)."""
+
+    def branches(self, measurement_dim: int) -> int:
+        """L, the number of points for a p-dimensional measurement."""
+        raise NotImplementedError
+
+    def points(self, ukf: UKF, prior: Gaussian, prediction: MeasurementPrediction, k: int
+               ) -> tuple[Tensor, Tensor]:
+        """prior: predicted belief [...] -> points [..., L, p] and weights [L]."""
+        raise NotImplementedError
+
+
+@lru_cache(maxsize=None)
+def _unit_rule(kind: str, parameter: float, p: int) -> tuple[np.ndarray, np.ndarray]:
+    """Standard-normal points [L, p] and weights [L] (cached per rule and dimension)."""
+    if kind == "sigma":
+        kappa = parameter
+        spread = np.sqrt(p + kappa)
+        eye = np.eye(p)
+        nodes = np.concatenate([np.zeros((1, p)), spread * eye, -spread * eye])
+        weights = np.array([kappa / (p + kappa)] + [0.5 / (p + kappa)] * (2 * p))
+        return nodes, weights
+    one_dim, one_weights = np.polynomial.hermite_e.hermegauss(int(parameter))
+    one_weights = one_weights / one_weights.sum()  # probabilists' weights sum to sqrt(2 pi)
+    nodes = np.array(list(itertools.product(one_dim, repeat=p)))
+    weights = np.array([np.prod(w) for w in itertools.product(one_weights, repeat=p)])
+    return nodes, weights
+
+
+@lru_cache(maxsize=None)
+def _unit_rule_tensors(kind: str, parameter: float, p: int, dtype: torch.dtype, device: torch.device):
+    nodes, weights = _unit_rule(kind, parameter, p)
+    return torch.as_tensor(nodes, dtype=dtype, device=device), torch.as_tensor(weights, dtype=dtype, device=device)
+
+
+def _scaled_points(kind: str, parameter: float, prediction: MeasurementPrediction) -> tuple[Tensor, Tensor]:
+    """y_hat + sqrt(S) z for the standard-normal points z of a rule."""
+    mean = prediction.mean
+    nodes, weights = _unit_rule_tensors(kind, parameter, mean.shape[-1], mean.dtype, mean.device)
+    factor, _ = robust_cholesky(prediction.cov)
+    return mean.unsqueeze(-2) + nodes @ factor.mT, weights
+
+
+@dataclass(frozen=True)
+class Expected(MeasurementRule):
+    """L = 1: the paper's expected measurement y_hat = h(E{x}) at the predicted mean."""
+
+    def branches(self, measurement_dim: int) -> int:
+        return 1
+
+    def points(self, ukf, prior, prediction, k):
+        y = ukf.system.measure(prior.mean, k).unsqueeze(-2)
+        return y, torch.ones(1, dtype=y.dtype, device=y.device)
+
+
+@dataclass(frozen=True)
+class SigmaPoints(MeasurementRule):
+    """L = 2p + 1 symmetric sigma points of N(y_hat, S).
+
+    Points y_hat and y_hat +- sqrt(p + kappa) * columns of chol(S), weights
+    kappa / (p + kappa) and 1 / (2 (p + kappa)). ``kappa=None`` means
+    max(3 - p, 0), which for p = 1 is the 3-point Gauss-Hermite rule.
+    """
+
+    kappa: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.kappa is not None and not self.kappa >= 0:
+            raise ValueError(f"SigmaPoints.kappa: must be >= 0 so that all weights are probabilities, got {self.kappa}")
+
+    def branches(self, measurement_dim: int) -> int:
+        return 2 * measurement_dim + 1
+
+    def points(self, ukf, prior, prediction, k):
+        p = prediction.mean.shape[-1]
+        kappa = max(3.0 - p, 0.0) if self.kappa is None else float(self.kappa)
+        return _scaled_points("sigma", kappa, prediction)
+
+
+@dataclass(frozen=True)
+class GaussHermite(MeasurementRule):
+    """Tensor-product Gauss-Hermite rule of N(y_hat, S): L = points**p."""
+
+    points_per_dim: int = 3
+    """Nodes per measurement dimension."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.points_per_dim, int) or self.points_per_dim < 1:
+            raise ValueError(f"GaussHermite.points_per_dim: must be an integer >= 1, got {self.points_per_dim!r}")
+
+    def branches(self, measurement_dim: int) -> int:
+        return self.points_per_dim**measurement_dim
+
+    def points(self, ukf, prior, prediction, k):
+        return _scaled_points("hermite", self.points_per_dim, prediction)
+
+
+@dataclass(frozen=True)
+class NoMeasurement(MeasurementRule):
+    """L = 1 and no update at all: the planner anticipates no measurement (OLF)."""
+
+    updates = False
+
+    def branches(self, measurement_dim: int) -> int:
+        return 1
+
+    def points(self, ukf, prior, prediction, k):
+        raise RuntimeError("NoMeasurement has no measurement points; the tree skips the update")
+
+
+def aggregate(values: Tensor, weights: Tensor, aggregation: Aggregation = "mean") -> Tensor:
+    """Combine branch values [..., L] with weights [L] -> [...]: weighted mean or worst case (max)."""
+    if aggregation == "mean":
+        return values @ weights
+    if aggregation == "worst":
+        return values.amax(-1)
+    raise ValueError(f"aggregation: expected one of {AGGREGATIONS}, got {aggregation!r}")

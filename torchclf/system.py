@@ -1,0 +1,177 @@
+"""The system model x_{k+1} = f(x_k, u_k, k) + w_k,  y_k = h(x_k, k) + v_k."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Callable, Union
+
+import torch
+from torch import Tensor
+
+from ._validate import as_tensor, check_finite, check_shape, check_spd
+from .cost import Cost
+
+Dynamics = Callable[[Tensor, Tensor, int], Tensor]     # (x [..., n], u [..., m], k) -> [..., n]
+Measurement = Callable[[Tensor, int], Tensor]          # (x [..., n], k) -> [..., p]
+NoiseModel = Callable[[Tensor, int], Tensor]           # (mean [..., n], k) -> cov [..., d, d]
+Noise = Union[Tensor, NoiseModel]
+
+
+@dataclass(frozen=True, eq=False)
+class System:
+    """A stochastic nonlinear system with additive Gaussian noise.
+
+    User functions are batched over leading dimensions and never loop over
+    them. They must create any tensor on the device/dtype of their input.
+
+    Validation runs at construction: shapes (``f`` and ``h`` are probed at the
+    initial mean, unbatched and batched), symmetric positive definite noise
+    and initial covariances, finite values, ``input_lower <= input_upper``.
+    """
+
+    dynamics: Dynamics
+    """f(x [..., n], u [..., m], k) -> [..., n]; broadcasts x against u."""
+    measure: Measurement
+    """h(x [..., n], k) -> [..., p]."""
+    process_noise: Noise
+    """Q: covariance [n, n], or a callable (predicted mean [..., n], k) -> [..., n, n]."""
+    measurement_noise: Noise
+    """R: covariance [p, p] (a number for p = 1), or a callable (prior mean [..., n], k) -> [..., p, p]."""
+    input_lower: Tensor
+    """Lower input bounds [m]; -inf for none."""
+    input_upper: Tensor
+    """Upper input bounds [m]; +inf for none."""
+    cost: Cost
+    """Stage and terminal cost."""
+    initial_mean: Tensor
+    """Mean of the known initial density f_0 [n]; its dtype is the system's dtype."""
+    initial_cov: Tensor
+    """Covariance of f_0 [n, n]."""
+    is_safe: Callable[[Tensor], Tensor] | None = None
+    """Optional safety predicate on true states: x [..., n] -> bool [...]."""
+    name: str = "system"
+    """Label used in results."""
+
+    state_dim: int = field(init=False)
+    input_dim: int = field(init=False)
+    measurement_dim: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        mean = self.initial_mean
+        dtype = mean.dtype if isinstance(mean, Tensor) and mean.is_floating_point() else torch.float64
+        device = mean.device if isinstance(mean, Tensor) else None
+        convert = lambda value, name: as_tensor(value, f"System.{name}", dtype, device)  # noqa: E731
+        set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
+
+        mean = convert(self.initial_mean, "initial_mean")
+        if mean.ndim != 1:
+            raise ValueError(f"System.initial_mean: expected shape [n], got {tuple(mean.shape)}")
+        n = mean.shape[0]
+        cov = convert(self.initial_cov, "initial_cov")
+        check_finite(mean, "System.initial_mean")
+        check_shape(cov, (n, n), "System.initial_cov")
+        check_spd(cov, "System.initial_cov")
+
+        lower = convert(self.input_lower, "input_lower").reshape(-1)
+        upper = convert(self.input_upper, "input_upper").reshape(-1)
+        m = lower.shape[0]
+        check_shape(upper, (m,), "System.input_upper")
+        check_finite(lower, "System.input_lower", allow_inf=True)
+        check_finite(upper, "System.input_upper", allow_inf=True)
+        if (lower > upper).any():
+            raise ValueError(f"System.input_lower > System.input_upper: {lower.tolist()} > {upper.tolist()}")
+
+        for name, value in [("initial_mean", mean), ("initial_cov", cov), ("input_lower", lower),
+                            ("input_upper", upper), ("state_dim", n), ("input_dim", m)]:
+            set_(name, value)
+        u0 = torch.zeros(m, dtype=dtype, device=device).clamp(lower, upper).nan_to_num(0.0)
+        p = self._probe_functions(mean, u0)
+        set_("measurement_dim", p)
+        set_("process_noise", self._noise(self.process_noise, "process_noise", n, mean, convert))
+        set_("measurement_noise", self._noise(self.measurement_noise, "measurement_noise", p, mean, convert))
+        if not isinstance(self.cost, Cost):
+            raise ValueError(f"System.cost: expected a torchclf.Cost, got {type(self.cost).__name__}")
+        self.cost.check_dimensions(n, m)
+        if self.is_safe is not None:
+            with torch.no_grad():
+                safe = torch.as_tensor(self.is_safe(mean.expand(3, n)))
+            if safe.shape != (3,) or safe.dtype != torch.bool:
+                raise ValueError(f"System.is_safe: expected bool [...] for states [..., n], got "
+                                 f"{safe.dtype} {tuple(safe.shape)} for [3, {n}]")
+
+    def _probe_functions(self, x0: Tensor, u0: Tensor) -> int:
+        """Evaluate f and h once unbatched and once batched; return p."""
+        n = x0.shape[0]
+        with torch.no_grad():
+            x1 = self.dynamics(x0, u0, 0)
+            xb = self.dynamics(x0.expand(3, n), u0.expand(3, -1), 0)
+            y = self.measure(x0, 0)
+            yb = self.measure(x0.expand(3, n), 0)
+        for name, value, shape in [("dynamics", x1, (n,)), ("dynamics (batched)", xb, (3, n))]:
+            if not isinstance(value, Tensor) or tuple(value.shape) != shape:
+                got = tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
+                raise ValueError(f"System.{name}: f(x, u, k) must return shape {shape} for x of shape "
+                                 f"{(n,) if len(shape) == 1 else (3, n)}, got {got}")
+        if not isinstance(y, Tensor) or y.ndim != 1:
+            raise ValueError(f"System.measure: h(x, k) must return shape [p] for x of shape [{n}], got "
+                             f"{tuple(y.shape) if isinstance(y, Tensor) else type(y).__name__}")
+        p = y.shape[0]
+        if not isinstance(yb, Tensor) or tuple(yb.shape) != (3, p):
+            raise ValueError(f"System.measure (batched): expected shape (3, {p}) for x of shape (3, {n}), "
+                             f"got {tuple(yb.shape) if isinstance(yb, Tensor) else type(yb).__name__}")
+        check_finite(x1, "System.dynamics at the initial mean")
+        check_finite(y, "System.measure at the initial mean")
+        return p
+
+    @staticmethod
+    def _noise(value, name: str, dim: int, mean: Tensor, convert) -> Noise:
+        if callable(value) and not isinstance(value, Tensor):
+            with torch.no_grad():
+                probe = value(mean.expand(3, mean.shape[0]), 0)
+            check_shape(probe, (3, dim, dim), f"System.{name}(mean [3, n], k)")
+            check_spd(probe, f"System.{name}(mean, k)")
+            return value
+        cov = convert(value, name)
+        if cov.ndim == 0:
+            cov = cov.reshape(1, 1)
+        check_shape(cov, (dim, dim), f"System.{name}")
+        check_spd(cov, f"System.{name}")
+        return cov
+
+    # ----------------------------------------------------------------- helpers
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.initial_mean.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.initial_mean.device
+
+    def process_cov(self, mean: Tensor, k: int) -> Tensor:
+        """Q at the predicted mean [..., n] -> [..., n, n] (or [n, n] if constant)."""
+        noise = self.process_noise
+        return noise if isinstance(noise, Tensor) else noise(mean, k)
+
+    def measurement_cov(self, mean: Tensor, k: int) -> Tensor:
+        """R at the prior mean [..., n] -> [..., p, p] (or [p, p] if constant)."""
+        noise = self.measurement_noise
+        return noise if isinstance(noise, Tensor) else noise(mean, k)
+
+    def clip_input(self, u: Tensor) -> Tensor:
+        """Project u [..., m] onto the input bounds."""
+        return torch.maximum(torch.minimum(u, self.input_upper), self.input_lower)
+
+    def replace(self, **changes) -> "System":
+        """A validated copy with some fields changed (``dataclasses.replace``)."""
+        return dataclasses.replace(self, **changes)
+
+    def to(self, dtype: torch.dtype | None = None, device=None) -> "System":
+        """A copy with all stored tensors (and the cost) on ``dtype``/``device``."""
+        dtype = dtype or self.dtype
+        move = lambda t: t.to(dtype=dtype, device=device) if isinstance(t, Tensor) else t  # noqa: E731
+        return dataclasses.replace(
+            self, process_noise=move(self.process_noise), measurement_noise=move(self.measurement_noise),
+            input_lower=move(self.input_lower), input_upper=move(self.input_upper),
+            cost=self.cost.to(dtype=dtype, device=device), initial_mean=move(self.initial_mean),
+            initial_cov=move(self.initial_cov))

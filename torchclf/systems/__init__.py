@@ -1,0 +1,5 @@
+"""Concrete models."""
+
+from .tunnel import tunnel
+
+__all__ = ["tunnel"]

@@ -1,0 +1,58 @@
+"""The paper's miniature walking robot in a tunnel (Chlebek & Hanebeck, Sec. II and IV).
+
+State [x cm, phi rad]: lateral offset from the path and relative heading. The
+robot walks at constant speed and steers by u (rad):
+
+    x_{k+1}   = x_k + sin(phi_k + u_k) + w^x
+    phi_{k+1} = phi_k + u_k + w^phi
+
+A distance sensor measures the distance to the closest wall, y = 17 - |x| + v,
+with walls at +-17 cm. At the centre both walls are equally far away, so the
+sensor cannot tell which side the robot is on: |x| is observable, sign(x) only
+through motion. That is what makes the problem dual.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ..cost import QuadraticCost
+from ..system import System
+
+
+def tunnel(*, wall: float = 17.0, crash_limit: float = 12.0, input_bound: float = 0.2,
+           process_noise=((0.3, 0.0), (0.0, 0.001)), measurement_noise: float = 0.5,
+           initial_mean=(5.0, 0.0), initial_cov=((0.1, 0.0), (0.0, 0.03)),
+           state_weight=((0.1, 0.0), (0.0, 1.0)), input_weight: float = 1.0,
+           dtype: torch.dtype = torch.float64, device=None) -> System:
+    """The tunnel walker with every constant as in the paper; any can be overridden.
+
+    Args:
+        wall: wall distance from the path centre (cm); walls at +-wall.
+        crash_limit: |x| beyond which the run makes a safety stop (cm).
+        input_bound: |u| <= input_bound (rad).
+        process_noise: C_w [2, 2].  measurement_noise: C_v (a number).
+        initial_mean, initial_cov: the initial belief N(x_0, C_0).
+        state_weight, input_weight: the quadratic cost x'Qx + u'Ru.
+    """
+    if not crash_limit < wall:
+        raise ValueError(f"tunnel: crash_limit ({crash_limit}) must be smaller than wall ({wall})")
+
+    def dynamics(x: Tensor, u: Tensor, k: int) -> Tensor:
+        heading = x[..., 1] + u[..., 0]
+        return torch.stack([x[..., 0] + torch.sin(heading), heading], dim=-1)
+
+    def measure(x: Tensor, k: int) -> Tensor:
+        return (wall - x[..., 0].abs()).unsqueeze(-1)
+
+    def is_safe(x: Tensor) -> Tensor:
+        return x[..., 0].abs() <= crash_limit
+
+    mean = torch.as_tensor(initial_mean, dtype=dtype, device=device)
+    return System(
+        dynamics=dynamics, measure=measure,
+        process_noise=process_noise, measurement_noise=measurement_noise,
+        input_lower=[-input_bound], input_upper=[input_bound],
+        cost=QuadraticCost(state_weight, input_weight, dtype=dtype, device=device),
+        initial_mean=mean, initial_cov=initial_cov, is_safe=is_safe, name="tunnel")

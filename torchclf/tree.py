@@ -1,0 +1,161 @@
+"""The batched belief-tree rollout kernel (paper, Sec. III).
+
+Starting from root beliefs [B], each depth d of the tree is one tensor of
+``nodes_d`` beliefs per root. One depth step is
+
+    for every node and each of its C controls:  UKF predict
+    for each of the L representative measurements:  UKF update
+
+so depth d + 1 holds ``nodes_d * C * L`` nodes, ordered (node, control,
+branch): the children of node i under control c are ``(i*C + c)*L + j``.
+
+Three ways to give the controls:
+
+* per-node tree controls ``[B, T, m]`` with ``T = sum_{d<N} L**d``: depth d
+  reads its ``L**d`` controls from a contiguous slice (C = 1);
+* a shared sequence ``[B, N, m]``: every node at depth d applies ``u[:, d]``;
+* an enumerated ``input_set`` ``[M, m]`` tried at every node (C = M), so depth
+  d holds ``(M*L)**d`` nodes: the discrete-input tree search.
+
+The value is computed backwards, V_N = E g_N and
+``V_d(node) = min_c [E g_d(node, c) + aggregate_j V_{d+1}(child_{c,j})]``;
+with the mean aggregation and C = 1 this equals the sum of all stage and
+terminal costs weighted by their path probabilities. The cost is
+differentiable in the controls, so one backward pass gives every gradient.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .gaussian import Gaussian
+from .measurements import Aggregation, MeasurementRule, aggregate
+from .ukf import UKF, MeasurementPrediction
+
+
+def tree_control_count(horizon: int, branches: int) -> int:
+    """T = sum_{d<N} L**d, the number of per-node controls of one root."""
+    return sum(branches**d for d in range(horizon))
+
+
+def tree_nodes(horizon: int, branches: int, controls_per_node: int = 1) -> list[int]:
+    """Nodes per root at depths 0..N: ``(C*L)**d``."""
+    return [(controls_per_node * branches) ** d for d in range(horizon + 1)]
+
+
+@dataclass(frozen=True, eq=False)
+class BeliefTree:
+    """A rolled-out belief tree; B roots, depths 0..N, C controls per node."""
+
+    beliefs: list[Gaussian]
+    """Depth d: beliefs with batch [B, nodes_d] (depth 0 is the root)."""
+    path_weights: list[Tensor]
+    """Depth d: [nodes_d], product of the branch weights along each path.
+    Sums to 1 per depth for C = 1 (to C**d with an input set: 1 per input choice)."""
+    branch_weights: list[Tensor]
+    """Depth d < N: [L] weights of the representative measurements at that step."""
+    stage_costs: list[Tensor]
+    """Depth d < N: [B, nodes_d, C] expected stage cost of each node under each of its controls."""
+    terminal_costs: Tensor
+    """[B, nodes_N] expected terminal cost of each leaf."""
+    node_values: list[Tensor]
+    """Depth d: [B, nodes_d] cost-to-go V_d of each node (after the min over controls)."""
+    root_values: Tensor
+    """[B, C] cost of each root control (C = 1 unless an input set was enumerated)."""
+    expected_cost: Tensor
+    """[B] V_0: the total expected cost of each root."""
+    valid: Tensor
+    """[B] bool: False if any belief of that root's tree lost positive definiteness."""
+
+    @property
+    def horizon(self) -> int:
+        return len(self.stage_costs)
+
+
+def _controls_per_depth(controls: Tensor, batch: int, horizon: int, branches: int, m: int) -> list[Tensor]:
+    """Split [B, N, m] or [B, T, m] controls into per-depth tensors [B, nodes_d or 1, 1, m]."""
+    per_node = tree_control_count(horizon, branches)
+    if controls.ndim != 3 or controls.shape[0] != batch or controls.shape[2] != m \
+            or controls.shape[1] not in (horizon, per_node):
+        raise ValueError(f"controls: expected [B={batch}, N={horizon}, m={m}] (a sequence) or "
+                         f"[B={batch}, T={per_node}, m={m}] (per-node tree controls), got {tuple(controls.shape)}")
+    if controls.shape[1] == horizon:  # a sequence (also the per-node layout when L = 1)
+        return [u[:, None, None, :] for u in controls.unbind(1)]
+    sizes = [branches**d for d in range(horizon)]
+    return [u.unsqueeze(-2) for u in controls.split(sizes, dim=1)]
+
+
+def _unsqueeze_prediction(prediction: MeasurementPrediction) -> MeasurementPrediction:
+    """Add a trailing batch dimension so one prediction serves all L branches."""
+    return MeasurementPrediction(prediction.mean.unsqueeze(-2), prediction.cov.unsqueeze(-3),
+                                 prediction.cross.unsqueeze(-3), prediction.valid.unsqueeze(-1))
+
+
+def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian, horizon: int, *,
+                controls: Tensor | None = None, input_set: Tensor | None = None,
+                start_step: int = 0, aggregation: Aggregation = "mean") -> BeliefTree:
+    """Roll out the belief tree of ``horizon`` steps from ``root`` (batch [B]).
+
+    Args:
+        ukf: the filter (and through it the system) used at every node.
+        rule: representative-measurement rule; ``NoMeasurement()`` never updates.
+        root: beliefs with batch shape [B].
+        horizon: N >= 1.
+        controls: [B, N, m] sequence or [B, T, m] per-node controls (module docstring).
+        input_set: [M, m] finite inputs enumerated at every node (instead of controls).
+        start_step: time index k of the root; depth d is at time k + d.
+        aggregation: "mean" (expectation over branches) or "worst" (max over branches).
+    """
+    system = ukf.system
+    m, p = system.input_dim, system.measurement_dim
+    if len(root.batch_shape) != 1:
+        raise ValueError(f"root: expected beliefs with batch shape [B], got {tuple(root.batch_shape)}")
+    if not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"horizon: must be an integer >= 1, got {horizon!r}")
+    if (controls is None) == (input_set is None):
+        raise ValueError("expand_tree: pass exactly one of controls and input_set")
+    batch, branches = root.batch_shape[0], rule.branches(p)
+    if controls is not None:
+        per_depth = _controls_per_depth(controls, batch, horizon, branches, m)
+        controls_per_node = 1
+    else:
+        if input_set.ndim != 2 or input_set.shape[1] != m:
+            raise ValueError(f"input_set: expected [M, m={m}], got {tuple(input_set.shape)}")
+        per_depth = [input_set[None, None]] * horizon
+        controls_per_node = input_set.shape[0]
+
+    belief = root.unsqueeze(-1)  # [B, 1]
+    one = torch.ones(1, dtype=root.dtype, device=root.device)
+    beliefs, path_weights, branch_weights, stage_costs = [belief], [one], [], []
+    for depth, u in enumerate(per_depth):
+        k = start_step + depth
+        node = belief.unsqueeze(-1)  # [B, nodes, 1]: broadcasts against the C controls
+        stage_costs.append(ukf.expected_stage_cost(node, u, k).expand(batch, -1, controls_per_node))
+        predicted = ukf.predict(node, u, k)  # [B, nodes, C]
+        if rule.updates:
+            prediction = ukf.predict_measurement(predicted, k + 1)
+            ys, weights = rule.points(ukf, predicted, prediction, k + 1)  # [B, nodes, C, L, p], [L]
+            posterior = ukf.correct(predicted.unsqueeze(-1), _unsqueeze_prediction(prediction), ys)
+        else:
+            posterior, weights = predicted.unsqueeze(-1), one
+        belief = posterior.reshape(batch, -1)
+        beliefs.append(belief)
+        branch_weights.append(weights)
+        parent = path_weights[-1][:, None, None]
+        path_weights.append((parent * weights).expand(-1, controls_per_node, -1).reshape(-1))
+
+    value = ukf.expected_terminal_cost(belief)  # [B, nodes_N]
+    terminal_costs, node_values = value, [value]
+    for stage, weights in zip(reversed(stage_costs), reversed(branch_weights)):
+        children = value.reshape(*stage.shape, weights.shape[0])  # [B, nodes, C, L]
+        choices = stage + aggregate(children, weights, aggregation)  # [B, nodes, C]
+        value = choices[..., 0] if controls_per_node == 1 else choices.amin(-1)
+        node_values.append(value)
+    node_values.reverse()
+    return BeliefTree(beliefs=beliefs, path_weights=path_weights, branch_weights=branch_weights,
+                      stage_costs=stage_costs, terminal_costs=terminal_costs, node_values=node_values,
+                      root_values=choices[:, 0], expected_cost=value[:, 0],
+                      valid=belief.valid.reshape(batch, -1).all(-1))
