@@ -43,8 +43,17 @@ class Cost:
 
 
 def _quadratic_form(d: Tensor, weight: Tensor) -> Tensor:
-    """d' W d for d: [..., n] -> [...]."""
-    return ((d @ weight) * d).sum(-1)
+    """d' W d for d: [..., n] -> [...].
+
+    The reduction is a matrix-vector product: eager torch is slow at
+    ``.sum(-1)`` over a tiny trailing dimension of a large batch.
+    """
+    return ((d @ weight) * d) @ weight.new_ones(weight.shape[-1])
+
+
+def _trace_product(weight: Tensor, cov: Tensor) -> Tensor:
+    """tr(W P) for symmetric W [n, n] and P [..., n, n] -> [...]."""
+    return cov.flatten(-2) @ weight.flatten()
 
 
 class QuadraticCost(Cost):
@@ -78,20 +87,23 @@ class QuadraticCost(Cost):
         check_shape(t, (n,), "QuadraticCost.target")
         check_finite(t, "QuadraticCost.target")
         self.state_weight, self.input_weight, self.terminal_weight, self.target = Q, R, QN, t
+        self._zero_target = not bool(t.any())  # skip a subtraction per call in the hot path
+
+    def _offset(self, x: Tensor) -> Tensor:
+        return x if self._zero_target else x - self.target
 
     def stage(self, x: Tensor, u: Tensor, k: int) -> Tensor:
-        return _quadratic_form(x - self.target, self.state_weight) + _quadratic_form(u, self.input_weight)
+        return _quadratic_form(self._offset(x), self.state_weight) + _quadratic_form(u, self.input_weight)
 
     def terminal(self, x: Tensor) -> Tensor:
-        return _quadratic_form(x - self.target, self.terminal_weight)
+        return _quadratic_form(self._offset(x), self.terminal_weight)
 
     def expected_stage(self, mean: Tensor, cov: Tensor, u: Tensor, k: int) -> Tensor:
         # E{(x-t)'Q(x-t)} = (m-t)'Q(m-t) + tr(QP); Q symmetric, so tr(QP) = sum(Q * P).
-        trace = (self.state_weight * cov).sum((-2, -1))
-        return self.stage(mean, u, k) + trace
+        return self.stage(mean, u, k) + _trace_product(self.state_weight, cov)
 
     def expected_terminal(self, mean: Tensor, cov: Tensor) -> Tensor:
-        return self.terminal(mean) + (self.terminal_weight * cov).sum((-2, -1))
+        return self.terminal(mean) + _trace_product(self.terminal_weight, cov)
 
     def check_dimensions(self, state_dim: int, input_dim: int) -> None:
         if self.state_weight.shape[-1] != state_dim:

@@ -36,28 +36,32 @@ def cholesky_ex(matrix: Tensor) -> tuple[Tensor, Tensor]:
         factor, info = torch.linalg.cholesky_ex(matrix)
         return factor, info == 0
     tiny = torch.finfo(matrix.dtype).tiny
-    columns: list[list[Tensor]] = []  # columns[j][i - j] = L[i, j]
+    if n == 1:  # a scalar variance (e.g. the innovation of a 1-D sensor)
+        return matrix.clamp_min(tiny).sqrt(), matrix[..., 0, 0] > 0
+    entries = matrix.flatten(-2).unbind(-1)  # entries[i*n + j] = A[i, j]; only i >= j is read
+    factor: dict[tuple[int, int], Tensor] = {}
     ok = None
     for j in range(n):
-        pivot = matrix[..., j, j]
+        pivot = entries[j * n + j]
         for k in range(j):
-            pivot = pivot - columns[k][j - k] ** 2
+            pivot = pivot - factor[j, k] ** 2
         ok = pivot > 0 if ok is None else ok & (pivot > 0)
-        diagonal = pivot.clamp_min(tiny).sqrt()
-        column = [diagonal]
+        factor[j, j] = pivot.clamp_min(tiny).sqrt()
         for i in range(j + 1, n):
-            entry = matrix[..., i, j]
+            entry = entries[i * n + j]
             for k in range(j):
-                entry = entry - columns[k][i - k] * columns[k][j - k]
-            column.append(entry / diagonal)
-        columns.append(column)
-    zero = torch.zeros_like(columns[0][0])
-    rows = [torch.stack([columns[j][i - j] if j <= i else zero for j in range(n)], dim=-1) for i in range(n)]
-    return torch.stack(rows, dim=-2), ok
+                entry = entry - factor[i, k] * factor[j, k]
+            factor[i, j] = entry / factor[j, j]
+    zero = torch.zeros_like(factor[0, 0])
+    flat = torch.stack([factor.get((i, j), zero) for i in range(n) for j in range(n)], dim=-1)
+    return flat.unflatten(-1, (n, n)), ok
 
 
 def robust_cholesky(cov: Tensor) -> tuple[Tensor, Tensor]:
-    """Lower Cholesky factor of the symmetrised ``cov`` [..., n, n].
+    """Lower Cholesky factor of ``cov`` [..., n, n], read from its lower triangle.
+
+    Reading one triangle is what symmetrising (A + A')/2 would achieve, up to
+    rounding, without the extra ops on the hot path.
 
     On failure, jitter ``eps * mean(diag)`` (eps from ``JITTER``) is added to
     the failing matrices only. Matrices that still fail get the square root
@@ -68,10 +72,10 @@ def robust_cholesky(cov: Tensor) -> tuple[Tensor, Tensor]:
         ok: [...] bool, False where the matrix was not positive definite even
             with the largest jitter.
     """
-    cov = symmetrize(cov)
     factor, ok = cholesky_ex(cov)
     if bool(ok.all()):  # fast path: one host check, no extra ops
         return factor, ok
+    cov = symmetrize(cov)  # slow path only: jitter a genuinely symmetric matrix
     n = cov.shape[-1]
     eye = torch.eye(n, dtype=cov.dtype, device=cov.device)
     scale = cov.diagonal(dim1=-2, dim2=-1).abs().mean(-1).clamp_min(torch.finfo(cov.dtype).tiny)

@@ -152,7 +152,7 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian, horizon: int, *
     for stage, weights in zip(reversed(stage_costs), reversed(branch_weights)):
         children = value.reshape(*stage.shape, weights.shape[0])  # [B, nodes, C, L]
         choices = stage + aggregate(children, weights, aggregation)  # [B, nodes, C]
-        value = choices[..., 0] if controls_per_node == 1 else choices.amin(-1)
+        value = choices.squeeze(-1) if controls_per_node == 1 else choices.amin(-1)
         node_values.append(value)
     node_values.reverse()
     return BeliefTree(beliefs=beliefs, path_weights=path_weights, branch_weights=branch_weights,

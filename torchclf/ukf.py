@@ -68,6 +68,45 @@ def kalman_gain(cross: Tensor, innovation_cov: Tensor) -> Tensor:
     return torch.linalg.solve(innovation_cov, cross.mT).mT
 
 
+class _UnscentedMaps:
+    """Constant matrices that turn the unscented transform into large matrix products.
+
+    Eager torch is slow on elementwise ops and reductions over tiny trailing
+    dimensions (a [..., 5, 2] broadcast runs ~10x slower per element than a
+    same-shape op). So sigma points, weighted means and weighted deviations are
+    written as ``[batch, k] @ [k, l]`` products with the batch folded into rows:
+    one BLAS call each, forward and backward.
+    """
+
+    def __init__(self, sigma_points: MerweSigmaPoints, n: int, dtype: torch.dtype, device: torch.device):
+        wm, wc, spread = sigma_points.parameters(n)
+        S = 2 * n + 1
+        self.count = S
+        # sigma s, coordinate i: mean_i + sign_s * spread * L[i, column_s]
+        self.replicate_mean = torch.zeros(n, S * n, dtype=dtype, device=device)
+        self.offsets = torch.zeros(n * n, S * n, dtype=dtype, device=device)
+        for s in range(S):
+            for i in range(n):
+                self.replicate_mean[i, s * n + i] = 1.0
+                if s > 0:
+                    column, sign = (s - 1, 1.0) if s <= n else (s - n - 1, -1.0)
+                    self.offsets[i * n + column, s * n + i] = sign * spread
+        self._wm, self._wc = wm, wc
+        self._per_dim: dict[int, tuple[Tensor, Tensor, Tensor]] = {}
+        self.dtype, self.device = dtype, device
+
+    def output_maps(self, d: int) -> tuple[Tensor, Tensor, Tensor]:
+        """For outputs [..., S, d] flattened to [..., S*d]: weighted mean [S*d, d],
+        replicate [d, S*d] and covariance weighting diag(Wc (x) 1_d) [S*d, S*d]."""
+        if d not in self._per_dim:
+            eye = torch.eye(d, dtype=self.dtype, device=self.device)
+            wm = torch.tensor(self._wm, dtype=self.dtype, device=self.device)
+            wc = torch.tensor(self._wc, dtype=self.dtype, device=self.device)
+            self._per_dim[d] = (torch.kron(wm[:, None], eye), torch.kron(torch.ones(1, self.count, dtype=self.dtype,
+                                device=self.device), eye), torch.diag(wc.repeat_interleave(d)))
+        return self._per_dim[d]
+
+
 class UKF:
     """Unscented Kalman filter for a ``System``.
 
@@ -79,49 +118,55 @@ class UKF:
     def __init__(self, system: System, alpha: float = 0.5, beta: float = 2.0, kappa: float | None = None):
         self.system = system
         self.sigma_points = MerweSigmaPoints(alpha, beta, kappa)
-        self._weight_list = self.sigma_points.parameters(system.state_dim)
-        self._weights: dict = {}
+        self.sigma_points.parameters(system.state_dim)  # validates n + lambda > 0 now
+        self._maps: dict = {}
 
-    def weights(self, like: Tensor) -> tuple[Tensor, Tensor, float]:
-        """(Wm [2n+1], Wc [2n+1], spread) on ``like``'s dtype and device (cached)."""
+    def maps(self, like: Tensor) -> _UnscentedMaps:
+        """The constant matrices on ``like``'s dtype and device (cached)."""
         key = (like.dtype, like.device)
-        if key not in self._weights:
-            wm, wc, spread = self._weight_list
-            self._weights[key] = (torch.tensor(wm, dtype=like.dtype, device=like.device),
-                                  torch.tensor(wc, dtype=like.dtype, device=like.device), spread)
-        return self._weights[key]
+        if key not in self._maps:
+            self._maps[key] = _UnscentedMaps(self.sigma_points, self.system.state_dim, like.dtype, like.device)
+        return self._maps[key]
 
-    def points(self, belief: Gaussian) -> tuple[Tensor, Tensor]:
-        """Sigma points [..., 2n+1, n] (mean, mean + columns, mean - columns) and ok mask [...]."""
+    def points(self, belief: Gaussian) -> tuple[Tensor, Tensor, Tensor]:
+        """Sigma points [..., 2n+1, n] (mean, mean + columns, mean - columns of the scaled
+        Cholesky factor), their deviations from the mean [..., 2n+1, n] and the ok mask [...]."""
         factor, ok = robust_cholesky(belief.cov)
-        spread = self.weights(belief.mean)[2]
-        offsets = spread * factor.mT  # row i = i-th column of the factor
-        mean = belief.mean.unsqueeze(-2)
-        return torch.cat([mean, mean + offsets, mean - offsets], dim=-2), ok
+        maps = self.maps(belief.mean)
+        n = belief.dim
+        deviation = factor.flatten(-2) @ maps.offsets
+        sigmas = belief.mean @ maps.replicate_mean + deviation
+        shape = (*sigmas.shape[:-1], maps.count, n)
+        return sigmas.view(shape), deviation.view(shape), ok
 
     def _moments(self, samples: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Weighted mean [..., d], deviations [..., 2n+1, d] and Wc of transformed points."""
-        wm, wc, _ = self.weights(samples)
-        mean = wm @ samples
-        return mean, samples - mean.unsqueeze(-2), wc
+        """Transformed points [..., S, d] -> weighted mean [..., d], deviations and
+        Wc-weighted deviations, both [..., S, d]."""
+        maps = self.maps(samples)
+        S, d = samples.shape[-2:]
+        mean_map, replicate, weighting = maps.output_maps(d)
+        flat = samples.reshape(*samples.shape[:-2], S * d)
+        mean = flat @ mean_map
+        deviation = flat - mean @ replicate
+        weighted = deviation @ weighting
+        shape = (*flat.shape[:-1], S, d)
+        return mean, deviation.view(shape), weighted.view(shape)
 
     def predict(self, belief: Gaussian, u: Tensor, k: int) -> Gaussian:
         """Time update. belief: [...], u: [..., m] (broadcasts) -> predicted belief."""
-        sigmas, ok = self.points(belief)
+        sigmas, _, ok = self.points(belief)
         propagated = self.system.dynamics(sigmas, u.unsqueeze(-2), k)
-        mean, deviation, wc = self._moments(propagated)
-        cov = deviation.mT @ (wc.unsqueeze(-1) * deviation)
-        cov = cov + self.system.process_cov(mean, k)
+        mean, deviation, weighted = self._moments(propagated)
+        cov = deviation.mT @ weighted + self.system.process_cov(mean, k)
         return Gaussian(mean, cov, belief.valid & ok)
 
     def predict_measurement(self, belief: Gaussian, k: int) -> MeasurementPrediction:
         """Predicted measurement mean [..., p], covariance S [..., p, p] and cross covariance [..., n, p]."""
-        sigmas, ok = self.points(belief)
+        sigmas, state_deviation, ok = self.points(belief)
         measured = self.system.measure(sigmas, k)
-        mean, deviation, wc = self._moments(measured)
-        weighted = wc.unsqueeze(-1) * deviation
+        mean, deviation, weighted = self._moments(measured)
         cov = deviation.mT @ weighted + self.system.measurement_cov(belief.mean, k)
-        cross = (sigmas - belief.mean.unsqueeze(-2)).mT @ weighted
+        cross = state_deviation.mT @ weighted
         return MeasurementPrediction(mean, cov, cross, belief.valid & ok)
 
     def correct(self, belief: Gaussian, prediction: MeasurementPrediction, y: Tensor) -> Gaussian:
@@ -129,7 +174,7 @@ class UKF:
         gain = kalman_gain(prediction.cross, prediction.cov)
         innovation = y - prediction.mean
         if innovation.shape[-1] == 1:  # scalar measurement: the products are broadcasts
-            mean = belief.mean + gain[..., 0] * innovation
+            mean = belief.mean + gain.squeeze(-1) * innovation
             reduction = gain * prediction.cross.mT
         else:
             mean = belief.mean + (gain * innovation.unsqueeze(-2)).sum(-1)
@@ -147,8 +192,8 @@ class UKF:
         exact = cost.expected_stage(belief.mean, belief.cov, u, k)
         if exact is not None:
             return exact
-        sigmas, _ = self.points(belief)
-        return cost.stage(sigmas, u.unsqueeze(-2), k) @ self.weights(sigmas)[0]
+        sigmas, _, _ = self.points(belief)
+        return cost.stage(sigmas, u.unsqueeze(-2), k) @ self._mean_weights(sigmas)
 
     def expected_terminal_cost(self, belief: Gaussian) -> Tensor:
         """E{g_N(x)} [...] under the belief."""
@@ -156,5 +201,9 @@ class UKF:
         exact = cost.expected_terminal(belief.mean, belief.cov)
         if exact is not None:
             return exact
-        sigmas, _ = self.points(belief)
-        return cost.terminal(sigmas) @ self.weights(sigmas)[0]
+        sigmas, _, _ = self.points(belief)
+        return cost.terminal(sigmas) @ self._mean_weights(sigmas)
+
+    def _mean_weights(self, like: Tensor) -> Tensor:
+        """Wm [2n+1]: the first column of the weighted-mean map for d = 1."""
+        return self.maps(like).output_maps(1)[0][:, 0]

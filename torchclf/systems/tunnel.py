@@ -39,12 +39,15 @@ def tunnel(*, wall: float = 17.0, crash_limit: float = 12.0, input_bound: float 
     if not crash_limit < wall:
         raise ValueError(f"tunnel: crash_limit ({crash_limit}) must be smaller than wall ({wall})")
 
+    # unbind/squeeze instead of x[..., i]: their backward is one stack/view, not a zero-fill per index
     def dynamics(x: Tensor, u: Tensor, k: int) -> Tensor:
-        heading = x[..., 1] + u[..., 0]
-        return torch.stack([x[..., 0] + torch.sin(heading), heading], dim=-1)
+        position, heading = x.unbind(-1)
+        heading = heading + u.squeeze(-1)
+        return torch.stack([position + torch.sin(heading), heading], dim=-1)
 
     def measure(x: Tensor, k: int) -> Tensor:
-        return (wall - x[..., 0].abs()).unsqueeze(-1)
+        position, _ = x.unbind(-1)
+        return (wall - position.abs()).unsqueeze(-1)
 
     def is_safe(x: Tensor) -> Tensor:
         return x[..., 0].abs() <= crash_limit
