@@ -118,6 +118,33 @@ def kernel_timing(horizons, branch_counts, batches, dtype=torch.float64) -> list
     return rows
 
 
+def ops_per_ukf_step(dtype=torch.float64) -> dict:
+    """Tensor ops dispatched by one UKF predict, predict_measurement and update (tunnel, warm caches)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Counter(TorchDispatchMode):
+        count = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            Counter.count += 1
+            return func(*args, **(kwargs or {}))
+
+    system = tc.systems.tunnel(dtype=dtype)
+    ukf = tc.UKF(system)
+    belief = tc.Gaussian(system.initial_mean.expand(4, 2), system.initial_cov.expand(4, 2, 2))
+    u = torch.zeros(4, 1, dtype=dtype)
+    steps = {"predict": lambda b: ukf.predict(b, u, 0), "predict_measurement": lambda b: ukf.predict_measurement(b, 1),
+             "update": lambda b: ukf.update(b, system.measure(b.mean, 1), 1)}
+    counts = {}
+    for name, step in steps.items():
+        step(belief)  # fill the constant caches first
+        Counter.count = 0
+        with Counter():
+            step(belief)
+        counts[name] = Counter.count
+    return counts
+
+
 def kernel_table(rows: list[dict]) -> str:
     lines = ["| N | L | B | nodes | kernel fwd+bwd (ms) | per-node loop fwd (ms) | speed-up |",
              "|---|---|---|---|---|---|---|"]
@@ -146,9 +173,12 @@ def main(argv=None) -> int:
 
     started = time.perf_counter()
     rows = kernel_timing(args.horizons, args.branches, args.batches, getattr(torch, args.dtype))
-    table = kernel_table(rows)
+    ops = ops_per_ukf_step(getattr(torch, args.dtype))
+    table = kernel_table(rows) + "\nTensor ops per UKF call (forward): " + ", ".join(
+        f"{name} {count}" for name, count in ops.items()) + "\n"
     result = {"job": "kernel", "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-              "seed": 0, "environment": environment(), "wall_time_s": time.perf_counter() - started, "rows": rows}
+              "seed": 0, "environment": environment(), "wall_time_s": time.perf_counter() - started, "rows": rows,
+              "ops_per_ukf_call": ops}
     write_json_atomic(out / "kernel.json", result)
     (out / "kernel.md").write_text(table)
     print(table)

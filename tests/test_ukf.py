@@ -149,3 +149,17 @@ def test_ukf_marks_invalid_branch_and_keeps_others():
     assert torch.isfinite(predicted.mean).all() and torch.isfinite(predicted.cov).all()
     single = ukf.predict(belief[0], torch.zeros(1, dtype=torch.float64), 0)
     torch.testing.assert_close(predicted.mean[0], single.mean)
+
+
+def test_correct_branches_equals_one_update_per_branch():
+    system = ALL["unicycle"]().system
+    ukf = tc.UKF(system)
+    prior = tc.Gaussian(system.initial_mean.expand(3, 3), system.initial_cov.expand(3, 3, 3))
+    prediction = ukf.predict_measurement(prior, 0)
+    ys = prediction.mean.unsqueeze(-2) + torch.linspace(-1, 1, 8, dtype=torch.float64).view(8, 1) * 0.3
+    branches = ukf.correct_branches(prior, prediction, ys)
+    assert branches.batch_shape == (3, 8)
+    for j in range(8):
+        single = ukf.correct(prior, prediction, ys[:, j])
+        torch.testing.assert_close(branches.mean[:, j], single.mean, rtol=1e-13, atol=1e-13)
+        torch.testing.assert_close(branches.cov[:, j], single.cov, rtol=1e-13, atol=1e-13)

@@ -121,7 +121,9 @@ class Gaussian:
         if mean.dtype != cov.dtype or mean.device != cov.device:
             raise ValueError(f"Gaussian: mean and cov differ in dtype/device: "
                              f"{mean.dtype}/{mean.device} vs {cov.dtype}/{cov.device}")
-        batch = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
+        batch = mean.shape[:-1]
+        if cov.shape[:-2] != batch:  # torch.broadcast_shapes is slow; only call it when needed
+            batch = torch.broadcast_shapes(batch, cov.shape[:-2])
         if mean.shape[:-1] != batch:
             object.__setattr__(self, "mean", mean.expand(*batch, mean.shape[-1]))
         if cov.shape[:-2] != batch:

@@ -33,7 +33,7 @@ from torch import Tensor
 
 from .gaussian import Gaussian
 from .measurements import Aggregation, MeasurementRule, aggregate
-from .ukf import UKF, MeasurementPrediction
+from .ukf import UKF
 
 
 def tree_control_count(horizon: int, branches: int) -> int:
@@ -88,12 +88,6 @@ def _controls_per_depth(controls: Tensor, batch: int, horizon: int, branches: in
     return [u.unsqueeze(-2) for u in controls.split(sizes, dim=1)]
 
 
-def _unsqueeze_prediction(prediction: MeasurementPrediction) -> MeasurementPrediction:
-    """Add a trailing batch dimension so one prediction serves all L branches."""
-    return MeasurementPrediction(prediction.mean.unsqueeze(-2), prediction.cov.unsqueeze(-3),
-                                 prediction.cross.unsqueeze(-3), prediction.valid.unsqueeze(-1))
-
-
 def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian, horizon: int, *,
                 controls: Tensor | None = None, input_set: Tensor | None = None,
                 start_step: int = 0, aggregation: Aggregation = "mean") -> BeliefTree:
@@ -138,7 +132,7 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian, horizon: int, *
         if rule.updates:
             prediction = ukf.predict_measurement(predicted, k + 1)
             ys, weights = rule.points(ukf, predicted, prediction, k + 1)  # [B, nodes, C, L, p], [L]
-            posterior = ukf.correct(predicted.unsqueeze(-1), _unsqueeze_prediction(prediction), ys)
+            posterior = ukf.correct_branches(predicted, prediction, ys)  # [B, nodes, C, L]
         else:
             posterior, weights = predicted.unsqueeze(-1), one
         belief = posterior.reshape(batch, -1)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import NamedTuple
 
 import torch
@@ -59,6 +60,16 @@ class MeasurementPrediction(NamedTuple):
     """Cross covariance of state and measurement [..., n, p]."""
     valid: Tensor
     """[...] bool: the prior's Cholesky factorisation succeeded."""
+
+
+@lru_cache(maxsize=None)
+def _replicator(count: int, d: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    return torch.kron(torch.ones(1, count, dtype=dtype, device=device), torch.eye(d, dtype=dtype, device=device))
+
+
+def replicator(count: int, d: int, like: Tensor) -> Tensor:
+    """[d, count*d]: ``x @ replicator`` repeats x [..., d] count times along the last dim."""
+    return _replicator(count, d, like.dtype, like.device)
 
 
 def kalman_gain(cross: Tensor, innovation_cov: Tensor) -> Tensor:
@@ -169,18 +180,34 @@ class UKF:
         cross = state_deviation.mT @ weighted
         return MeasurementPrediction(mean, cov, cross, belief.valid & ok)
 
+    def _gain_and_posterior_cov(self, belief: Gaussian, prediction: MeasurementPrediction) -> tuple[Tensor, Tensor]:
+        """Kalman gain K [..., n, p] and posterior covariance P - K S K' = P - K C' [..., n, n]."""
+        gain = kalman_gain(prediction.cross, prediction.cov)
+        return gain, symmetrize(belief.cov - gain @ prediction.cross.mT)
+
     def correct(self, belief: Gaussian, prediction: MeasurementPrediction, y: Tensor) -> Gaussian:
         """Measurement update with a given prediction. y: [..., p], broadcasting against the belief."""
-        gain = kalman_gain(prediction.cross, prediction.cov)
-        innovation = y - prediction.mean
-        if innovation.shape[-1] == 1:  # scalar measurement: the products are broadcasts
-            mean = belief.mean + gain.squeeze(-1) * innovation
-            reduction = gain * prediction.cross.mT
-        else:
-            mean = belief.mean + (gain * innovation.unsqueeze(-2)).sum(-1)
-            reduction = (gain.unsqueeze(-2) * prediction.cross.unsqueeze(-3)).sum(-1)
-        cov = symmetrize(belief.cov - reduction)  # K S K^T = C S^-1 C^T = K C^T
+        gain, cov = self._gain_and_posterior_cov(belief, prediction)
+        mean = belief.mean + (gain @ (y - prediction.mean).unsqueeze(-1)).squeeze(-1)
         return Gaussian(mean, cov, prediction.valid)
+
+    def correct_branches(self, belief: Gaussian, prediction: MeasurementPrediction, ys: Tensor) -> Gaussian:
+        """One update per representative measurement. ys: [..., L, p] -> posteriors [..., L].
+
+        The L posteriors share the gain and the covariance. Replication across
+        branches is a matrix product, so that the backward pass sums over the
+        branches inside BLAS instead of in a slow small-dimension reduction.
+        """
+        gain, cov = self._gain_and_posterior_cov(belief, prediction)
+        branches, p = ys.shape[-2:]
+        n = belief.dim
+        innovations = ys.flatten(-2) - prediction.mean @ replicator(branches, p, ys)
+        steps = innovations.view(*innovations.shape[:-1], branches, p) @ gain.mT  # [..., L, n]
+        means = belief.mean @ replicator(branches, n, ys) + steps.flatten(-2)
+        covs = cov.flatten(-2) @ replicator(branches, n * n, ys)
+        batch = means.shape[:-1]
+        return Gaussian(means.view(*batch, branches, n), covs.view(*batch, branches, n, n),
+                        prediction.valid.unsqueeze(-1))
 
     def update(self, belief: Gaussian, y: Tensor, k: int) -> Gaussian:
         """Measurement update. belief: [...] prior, y: [..., p] -> posterior."""
