@@ -166,6 +166,21 @@ class System:
         """A validated copy with some fields changed (``dataclasses.replace``)."""
         return dataclasses.replace(self, **changes)
 
+    def with_functions(self, dynamics: Dynamics | None = None, measure: Measurement | None = None) -> "System":
+        """A copy with f and/or h swapped *without* re-validation.
+
+        For planners that wrap this validated model in a function tied to one
+        batch of roots (ApproxCLF's homotopy blend), which the construction
+        probe at the unbatched initial mean cannot call.
+        """
+        clone = object.__new__(System)
+        clone.__dict__.update(self.__dict__)
+        if dynamics is not None:
+            object.__setattr__(clone, "dynamics", dynamics)
+        if measure is not None:
+            object.__setattr__(clone, "measure", measure)
+        return clone
+
     def to(self, dtype: torch.dtype | None = None, device=None) -> "System":
         """A copy with all stored tensors (and the cost) on ``dtype``/``device``."""
         dtype = dtype or self.dtype

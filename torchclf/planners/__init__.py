@@ -1,0 +1,9 @@
+"""Planners behind one interface: ``plan(belief [B], k) -> PlanResult``."""
+
+from .approx_clf import OLF, ApproxCLF, ApproxCLFSettings
+from .base import Planner, PlanInfo, PlanResult, PlanStatus
+from .discrete_clf import DiscreteCLF, DiscreteCLFSettings
+from .lqg import LQG, LQGSettings
+
+__all__ = ["ApproxCLF", "ApproxCLFSettings", "DiscreteCLF", "DiscreteCLFSettings", "LQG", "LQGSettings", "OLF",
+           "PlanInfo", "PlanResult", "PlanStatus", "Planner"]

@@ -1,0 +1,350 @@
+"""ApproxCLF, the paper's method: a belief tree over representative measurements,
+optimized by homotopy continuation from a successive-linearization LQG start.
+
+One ``plan`` call, for B root beliefs and K multi-start candidates:
+
+1. Initial solution: roll the nominal trajectory from each mean, linearize
+   (A_k, B_k) along it, compute finite-horizon LQR gains, re-roll in closed
+   loop; repeat ``linearization_passes`` times.
+2. Candidates [B*K]: that LQG sequence, the warm start (previous solution
+   shifted by one step), its mirror -u, and two probes at +-half the input
+   range. Each is linearized along its own nominal trajectory.
+3. Continuation: f_gamma = gamma f + (1 - gamma) (f_0 + A dx + B du) and
+   h_gamma likewise, for gamma rising from 0 to 1. At each gamma, projected
+   gradient descent with a per-element Armijo step on all tree controls of all
+   candidates at once; one forward + backward pass of the kernel per iteration.
+4. Safeguard: a candidate whose optimized gamma = 1 cost is above its own
+   starting cost falls back to the start. The cheapest candidate wins.
+5. The root control is applied.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+from torch import Tensor
+
+from ..gaussian import Gaussian
+from ..measurements import AGGREGATIONS, Expected, MeasurementRule, NoMeasurement
+from ..system import System
+from ..tree import expand_tree, tree_control_count
+from ..ukf import UKF
+from .base import Planner, PlanResult, PlanStatus, check_belief_batch
+from .linearize import linearize_dynamics, linearize_measurement, riccati_gains
+from .lqg import require_quadratic_cost
+
+CANDIDATE_KINDS = ("lqg", "warm", "mirrored", "probe+", "probe-")
+
+
+@dataclass(frozen=True)
+class ApproxCLFSettings:
+    """Settings of ApproxCLF (and OLF)."""
+
+    horizon: int = 5
+    """Planning horizon N."""
+    measurement_rule: MeasurementRule = Expected()
+    """Representative measurements per step; ``Expected()`` is the paper's configuration."""
+    aggregation: str = "mean"
+    """"mean" over branches, or "worst" (max)."""
+    policy: str = "tree"
+    """"tree": a control per node; "sequence": one control per depth, shared by all nodes."""
+    continuation_steps: int = 4
+    """Gamma takes continuation_steps + 1 values 0, 1/s, ..., 1 (0 steps: gamma = 1 only)."""
+    gammas: tuple[float, ...] | None = None
+    """An explicit gamma schedule in [0, 1], overriding ``continuation_steps``."""
+    iterations: int = 10
+    """Gradient iterations per gamma."""
+    step_size: float = 0.05
+    """Initial step length of the projected gradient step (per element, adapted)."""
+    armijo: float = 1e-4
+    """Sufficient-decrease constant of the step acceptance test."""
+    tolerance: float = 1e-7
+    """Converged when the projected gradient step is shorter than this (input units)."""
+    candidates: int = 5
+    """Multi-start candidates, taken in the order of ``CANDIDATE_KINDS``."""
+    linearization_passes: int = 2
+    """Successive-linearization passes of the initial LQG solution."""
+
+    def __post_init__(self) -> None:
+        def positive_int(name, value, minimum=1):
+            if not isinstance(value, int) or value < minimum:
+                raise ValueError(f"ApproxCLFSettings.{name}: must be an integer >= {minimum}, got {value!r}")
+        positive_int("horizon", self.horizon)
+        positive_int("continuation_steps", self.continuation_steps, 0)
+        positive_int("iterations", self.iterations, 0)
+        positive_int("linearization_passes", self.linearization_passes)
+        if not isinstance(self.candidates, int) or not 1 <= self.candidates <= len(CANDIDATE_KINDS):
+            raise ValueError(f"ApproxCLFSettings.candidates: must be 1..{len(CANDIDATE_KINDS)}, got {self.candidates!r}")
+        if not isinstance(self.measurement_rule, MeasurementRule):
+            raise ValueError(f"ApproxCLFSettings.measurement_rule: expected a MeasurementRule, got {self.measurement_rule!r}")
+        if self.aggregation not in AGGREGATIONS:
+            raise ValueError(f"ApproxCLFSettings.aggregation: expected one of {AGGREGATIONS}, got {self.aggregation!r}")
+        if self.policy not in ("tree", "sequence"):
+            raise ValueError(f"ApproxCLFSettings.policy: expected 'tree' or 'sequence', got {self.policy!r}")
+        for name in ("step_size", "tolerance"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ApproxCLFSettings.{name}: must be > 0, got {getattr(self, name)!r}")
+        if not 0 <= self.armijo < 1:
+            raise ValueError(f"ApproxCLFSettings.armijo: must be in [0, 1), got {self.armijo!r}")
+        if self.gammas is not None:
+            if len(self.gammas) == 0 or any(not 0 <= g <= 1 for g in self.gammas) or list(self.gammas) != sorted(self.gammas):
+                raise ValueError(f"ApproxCLFSettings.gammas: must be a non-empty, non-decreasing schedule in [0, 1], "
+                                 f"got {self.gammas!r}")
+
+    def schedule(self) -> list[float]:
+        if self.gammas is not None:
+            return [float(g) for g in self.gammas]
+        steps = self.continuation_steps
+        return [1.0] if steps == 0 else [i / steps for i in range(steps + 1)]
+
+
+class _Homotopy:
+    """f_gamma and h_gamma for one batch of R roots, linearized along their nominal trajectories.
+
+    Tree tensors have the roots as their first dimension, so the per-root
+    linearization of depth d broadcasts over every node, branch and sigma point.
+    """
+
+    def __init__(self, system: System):
+        self.system, self.gamma = system, 1.0
+        self.start = 0
+        self.terms: dict[str, Tensor] = {}
+
+    def _blend(self, exact, linear):
+        if self.gamma == 1.0:
+            return exact()
+        if self.gamma == 0.0:
+            return linear()
+        return self.gamma * exact() + (1.0 - self.gamma) * linear()
+
+    def dynamics(self, x: Tensor, u: Tensor, k: int) -> Tensor:
+        def linear():
+            d = k - self.start
+            view = lambda t: t.reshape(t.shape[0], *([1] * (x.ndim - 2)), *t.shape[1:])  # noqa: E731
+            dx = (x - view(self.terms["x"][:, d])).unsqueeze(-1)
+            du = (u - view(self.terms["u"][:, d])).unsqueeze(-1)
+            return view(self.terms["f0"][:, d]) + (view(self.terms["A"][:, d]) @ dx + view(self.terms["B"][:, d]) @ du).squeeze(-1)
+        return self._blend(lambda: self.system.dynamics(x, u, k), linear)
+
+    def measure(self, x: Tensor, k: int) -> Tensor:
+        def linear():
+            d = k - self.start  # the state after d steps: nominal index d
+            view = lambda t: t.reshape(t.shape[0], *([1] * (x.ndim - 2)), *t.shape[1:])  # noqa: E731
+            dx = (x - view(self.terms["x"][:, d])).unsqueeze(-1)
+            return view(self.terms["h0"][:, d - 1]) + (view(self.terms["H"][:, d - 1]) @ dx).squeeze(-1)
+        return self._blend(lambda: self.system.measure(x, k), linear)
+
+
+def nominal_rollout(system: System, mean: Tensor, controls: Tensor, start: int) -> Tensor:
+    """Noise-free trajectory from mean [R, n] under controls [R, N, m] -> [R, N+1, n]."""
+    states = [mean]
+    with torch.no_grad():
+        for d in range(controls.shape[1]):
+            states.append(system.dynamics(states[-1], controls[:, d], start + d))
+    return torch.stack(states, dim=1)
+
+
+def linearize_along(system: System, states: Tensor, controls: Tensor, start: int) -> dict[str, Tensor]:
+    """A, B, f0 at (x_d, u_d) and H, h0 at x_{d+1}, d = 0..N-1, for states [R, N+1, n], controls [R, N, m]."""
+    terms: dict[str, list] = {"f0": [], "A": [], "B": [], "h0": [], "H": []}
+    for d in range(controls.shape[1]):
+        f0, A, B = linearize_dynamics(system, states[:, d], controls[:, d], start + d)
+        h0, H = linearize_measurement(system, states[:, d + 1], start + d + 1)
+        for name, value in zip(("f0", "A", "B", "h0", "H"), (f0, A, B, h0, H)):
+            terms[name].append(value)
+    stacked = {name: torch.stack(values, dim=1) for name, values in terms.items()}
+    return {"x": states, "u": controls, **stacked}
+
+
+def successive_lqg(system: System, mean: Tensor, controls: Tensor, start: int, passes: int) -> Tensor:
+    """The initial solution: linearize along the nominal, LQR gains, closed-loop re-roll; ``passes`` times.
+
+    mean: [B, n], controls: [B, N, m] (the first nominal) -> LQG input sequence [B, N, m].
+    """
+    cost = require_quadratic_cost(system, "ApproxCLF")
+    for _ in range(passes):
+        states = nominal_rollout(system, mean, controls, start)
+        terms = linearize_along(system, states, controls, start)
+        gains, _ = riccati_gains(terms["A"], terms["B"], cost.state_weight, cost.input_weight, cost.terminal_weight)
+        x, inputs = mean, []
+        with torch.no_grad():
+            for d in range(controls.shape[1]):
+                u = system.clip_input(-(gains[:, d] @ (x - cost.target).unsqueeze(-1)).squeeze(-1))
+                inputs.append(u)
+                x = system.dynamics(x, u, start + d)
+        controls = torch.stack(inputs, dim=1)
+    return controls
+
+
+def sequence_to_tree(sequence: Tensor, branches: int) -> Tensor:
+    """[R, N, m] -> per-node controls [R, T, m]: every node at depth d gets u_d."""
+    return torch.cat([sequence[:, d:d + 1].expand(-1, branches**d, -1) for d in range(sequence.shape[1])], dim=1)
+
+
+def tree_to_sequence(controls: Tensor, horizon: int, branches: int) -> Tensor:
+    """Per-node controls [R, T, m] -> [R, N, m], the mean control of each depth (the warm start)."""
+    if controls.shape[1] == horizon:
+        return controls
+    parts = controls.split([branches**d for d in range(horizon)], dim=1)
+    return torch.stack([part.mean(1) for part in parts], dim=1)
+
+
+class ApproxCLF(Planner):
+    """Approximate closed-loop feedback control (Chlebek & Hanebeck, Sec. III)."""
+
+    name = "ApproxCLF"
+
+    def __init__(self, system: System, settings: ApproxCLFSettings | None = None, estimator: UKF | None = None):
+        self.system = system
+        self.settings = settings or ApproxCLFSettings()
+        require_quadratic_cost(system, type(self).__name__)
+        reference = estimator or UKF(system)
+        self.homotopy = _Homotopy(system)
+        blended = system.with_functions(dynamics=self.homotopy.dynamics, measure=self.homotopy.measure)
+        sp = reference.sigma_points
+        self.ukf = UKF(blended, sp.alpha, sp.beta, sp.kappa)
+        self.branches = self.settings.measurement_rule.branches(system.measurement_dim)
+        self._warm: Tensor | None = None  # [B, N, m] previous solution as a sequence
+        self._node_weights: Tensor | None = None  # [T, 1] path probability of each control's node
+
+    def reset(self) -> None:
+        self._warm = None
+
+    @property
+    def warm_start(self) -> Tensor | None:
+        """[B, N, m] the previous solution shifted by one step (as a sequence), or None."""
+        return self._warm
+
+    # ------------------------------------------------------------------ pieces
+    def _controls_for(self, sequence: Tensor) -> Tensor:
+        if self.settings.policy == "sequence":
+            return sequence
+        return sequence_to_tree(sequence, self.branches)
+
+    def _candidates(self, mean: Tensor, k: int) -> Tensor:
+        """Candidate sequences [B, K, N, m]."""
+        s, system = self.settings, self.system
+        batch, horizon, m = mean.shape[0], s.horizon, system.input_dim
+        zeros = system.clip_input(torch.zeros(batch, horizon, m, dtype=mean.dtype, device=mean.device))
+        warm = self._warm if self._warm is not None and self._warm.shape[0] == batch else None
+        lqg = successive_lqg(system, mean, zeros if warm is None else warm, k, s.linearization_passes)
+        warm = lqg if warm is None else warm
+        half_range = 0.5 * (system.input_upper - system.input_lower).nan_to_num(posinf=1.0)
+        kinds = {"lqg": lqg, "warm": warm, "mirrored": system.clip_input(-warm),
+                 "probe+": system.clip_input(zeros + half_range), "probe-": system.clip_input(zeros - half_range)}
+        return torch.stack([kinds[name] for name in CANDIDATE_KINDS[:s.candidates]], dim=1)
+
+    def _evaluate(self, roots: Gaussian, controls: Tensor, k: int, gradient: bool):
+        """Expected cost [R], its gradient [R, T, m] (or None) and validity [R]."""
+        s = self.settings
+        with torch.enable_grad() if gradient else torch.no_grad():
+            leaf = controls.detach().requires_grad_(gradient)
+            tree = expand_tree(self.ukf, s.measurement_rule, roots, s.horizon, controls=leaf, start_step=k,
+                               aggregation=s.aggregation)
+            cost = tree.expected_cost
+            ok = tree.valid & torch.isfinite(cost)
+            grad = torch.autograd.grad(cost.sum(), leaf)[0] if gradient else None
+        if grad is not None:
+            ok = ok & torch.isfinite(grad).flatten(1).all(-1)
+            grad = torch.where(ok[:, None, None], grad, torch.zeros_like(grad))
+        if self._node_weights is None:
+            self._node_weights = self._control_weights(tree)
+        return cost.detach(), grad, ok
+
+    def _control_weights(self, tree) -> Tensor:
+        """[T, 1] path probability of the node each control belongs to (1 for a shared sequence).
+
+        A node's control only acts on its own subtree, so its gradient carries
+        the node's path probability as a factor. Dividing it out (a diagonal
+        preconditioner) gives every node's control the same scale and keeps
+        deep, unlikely branches from converging orders of magnitude slower.
+        """
+        if self.settings.policy == "sequence":
+            return torch.ones(self.settings.horizon, 1, dtype=tree.expected_cost.dtype)
+        return torch.cat(tree.path_weights[:-1]).unsqueeze(-1).clamp_min(1e-12)
+
+    def _descend(self, roots: Gaussian, controls: Tensor, k: int, history: list[Tensor]):
+        """Projected gradient descent at the current gamma. Returns controls, cost, ok, iterations, converged."""
+        s, system = self.settings, self.system
+        lower, upper = system.input_lower, system.input_upper
+        project = lambda u: torch.maximum(torch.minimum(u, upper), lower)  # noqa: E731
+        cost, grad, ok = self._evaluate(roots, controls, k, gradient=s.iterations > 0)
+        step = torch.full_like(cost, s.step_size)
+        active = ok.clone()
+        iterations = torch.zeros_like(cost, dtype=torch.int64)
+        for _ in range(s.iterations):
+            if not bool(active.any()):
+                break
+            trial = project(controls - step[:, None, None] * grad / self._node_weights)
+            trial_cost, trial_grad, trial_ok = self._evaluate(roots, trial, k, gradient=True)
+            predicted = (grad * (trial - controls)).flatten(1).sum(-1)  # <= 0 for a projected descent step
+            accept = active & trial_ok & (trial_cost <= cost + s.armijo * predicted)
+            controls = torch.where(accept[:, None, None], trial, controls)
+            cost = torch.where(accept, trial_cost, cost)
+            grad = torch.where(accept[:, None, None], trial_grad, grad)
+            step = torch.where(accept, 2.0 * step, 0.5 * step)
+            iterations = iterations + active.long()
+            projected_step = (controls - project(controls - grad / self._node_weights)).flatten(1).norm(dim=-1)
+            active = active & (projected_step > s.tolerance) & (step > s.tolerance)
+            history.append(torch.where(ok, cost, torch.full_like(cost, float("nan"))))
+        converged = ok & ~active
+        return controls, cost, ok, iterations, converged
+
+    # -------------------------------------------------------------------- plan
+    def plan(self, belief: Gaussian, k: int) -> PlanResult:
+        s, system = self.settings, self.system
+        batch = check_belief_batch(belief, system.state_dim)
+        belief = belief.detach()
+        K = s.candidates
+        sequences = self._candidates(belief.mean, k)  # [B, K, N, m]
+        rows = batch * K
+        flat_sequences = sequences.reshape(rows, s.horizon, system.input_dim)
+        roots = Gaussian(belief.mean.repeat_interleave(K, 0), belief.cov.repeat_interleave(K, 0))
+        states = nominal_rollout(system, roots.mean, flat_sequences, k)
+        self.homotopy.terms = linearize_along(system, states, flat_sequences, k)
+        self.homotopy.start = k
+
+        start = self._controls_for(flat_sequences)
+        self.homotopy.gamma = 1.0
+        start_cost, _, start_ok = self._evaluate(roots, start, k, gradient=False)
+
+        controls, history = start, []
+        total_iterations = torch.zeros(rows, dtype=torch.int64)
+        for gamma in s.schedule():
+            self.homotopy.gamma = gamma
+            controls, cost, ok, iterations, converged = self._descend(roots, controls, k, history)
+            total_iterations = total_iterations + iterations
+        final_cost, final_ok = cost, ok
+        if s.schedule()[-1] == 1.0:  # safeguard; with gamma < 1 the optimized model is a different one
+            keep_start = start_ok & (~final_ok | (start_cost < final_cost))
+            controls = torch.where(keep_start[:, None, None], start, controls)
+            final_cost = torch.where(keep_start, start_cost, final_cost)
+            final_ok = final_ok | start_ok
+
+        # the cheapest valid candidate of each root wins
+        ranked = torch.where(final_ok, final_cost, torch.full_like(final_cost, float("inf"))).view(batch, K)
+        best = ranked.argmin(-1)
+        pick = torch.arange(batch) * K + best
+        chosen = controls[pick]
+        failed = ~final_ok.view(batch, K).any(-1)
+        lqg_input = sequences[:, 0, 0]
+        u = torch.where(failed[:, None], lqg_input, chosen[:, 0])
+        sequence = tree_to_sequence(chosen, s.horizon, self.branches)
+        self._warm = torch.cat([sequence[:, 1:], sequence[:, -1:]], dim=1).detach()  # shifted by one step
+
+        status = torch.where(converged[pick], int(PlanStatus.CONVERGED), int(PlanStatus.MAX_ITERATIONS))
+        status = torch.where(failed, int(PlanStatus.NUMERICAL_FAILURE), status)
+        history_tensor = torch.stack(history, dim=1)[pick] if history else None
+        return PlanResult(input=system.clip_input(u), status=status, iterations=total_iterations[pick],
+                          expected_cost=final_cost[pick], history=history_tensor)
+
+
+class OLF(ApproxCLF):
+    """Open-loop feedback: ApproxCLF anticipating no future measurement (``NoMeasurement()``)."""
+
+    name = "OLF"
+
+    def __init__(self, system: System, settings: ApproxCLFSettings | None = None, estimator: UKF | None = None):
+        settings = replace(settings or ApproxCLFSettings(), measurement_rule=NoMeasurement(), policy="sequence")
+        super().__init__(system, settings, estimator)

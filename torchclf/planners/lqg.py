@@ -1,0 +1,69 @@
+"""Certainty-equivalent LQG: linearize at the estimate's mean and apply the LQR gain."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..cost import QuadraticCost
+from ..gaussian import Gaussian
+from ..system import System
+from .base import Planner, PlanResult, PlanStatus, check_belief_batch
+from .linearize import dare_gain, linearize_dynamics, riccati_gains
+
+
+@dataclass(frozen=True)
+class LQGSettings:
+    """Settings of the certainty-equivalent LQG planner."""
+
+    horizon: int | None = None
+    """Finite Riccati horizon N, or None for the infinite-horizon gain (DARE)."""
+
+    def __post_init__(self) -> None:
+        if self.horizon is not None and (not isinstance(self.horizon, int) or self.horizon < 1):
+            raise ValueError(f"LQGSettings.horizon: must be None or an integer >= 1, got {self.horizon!r}")
+
+
+def require_quadratic_cost(system: System, planner: str) -> QuadraticCost:
+    if not isinstance(system.cost, QuadraticCost):
+        raise ValueError(f"{planner}: needs a QuadraticCost (its LQR part is quadratic), got {type(system.cost).__name__}")
+    return system.cost
+
+
+class LQG(Planner):
+    """Linearize f at (E{x}, 0) and apply u = clip(-K (E{x} - target)).
+
+    This is certainty equivalence: the estimate is treated as the true state,
+    so the planner never acts to gain information (the paper's Linearized LQG).
+    """
+
+    name = "LQG"
+
+    def __init__(self, system: System, settings: LQGSettings | None = None):
+        self.system, self.settings = system, settings or LQGSettings()
+        self.cost = require_quadratic_cost(system, "LQG")
+
+    def gain(self, mean, k: int):
+        """Linearized LQR gain at the means [B, n]: K [B, m, n], cost-to-go P [B, n, n], ok [B]."""
+        system, cost = self.system, self.cost
+        u_lin = system.clip_input(torch.zeros(mean.shape[0], system.input_dim, dtype=mean.dtype, device=mean.device))
+        _, A, B = linearize_dynamics(system, mean, u_lin, k)
+        if self.settings.horizon is None:
+            return dare_gain(A, B, cost.state_weight, cost.input_weight)
+        horizon = self.settings.horizon
+        gains, P = riccati_gains(A.unsqueeze(1).expand(-1, horizon, -1, -1), B.unsqueeze(1).expand(-1, horizon, -1, -1),
+                                 cost.state_weight, cost.input_weight, cost.terminal_weight)
+        return gains[:, 0], P, torch.isfinite(gains[:, 0]).flatten(-2).all(-1)
+
+    def plan(self, belief: Gaussian, k: int) -> PlanResult:
+        batch = check_belief_batch(belief, self.system.state_dim)
+        mean = belief.mean.detach()
+        gain, P, ok = self.gain(mean, k)
+        offset = mean - self.cost.target
+        u = self.system.clip_input(-(gain @ offset.unsqueeze(-1)).squeeze(-1))
+        u = torch.where(ok.unsqueeze(-1), u, self.system.clip_input(torch.zeros_like(u)))
+        value = ((offset.unsqueeze(-2) @ P).squeeze(-2) * offset).sum(-1) + (P * belief.cov.detach()).sum((-2, -1))
+        status = torch.where(ok, int(PlanStatus.CONVERGED), int(PlanStatus.NUMERICAL_FAILURE))
+        return PlanResult(input=u, status=status, iterations=torch.zeros(batch, dtype=torch.int64),
+                          expected_cost=value)

@@ -1,0 +1,198 @@
+"""Closed-loop Monte Carlo: true system, noisy sensor, UKF estimator and planner, all runs batched.
+
+Common random numbers: the standard-normal draws (initial state, process and
+measurement noise) depend only on the seed, the number of runs and steps, and
+the dimensions, never on the planner. Every method therefore meets the same
+noise, and paired differences between methods have small variance.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from .gaussian import Gaussian, robust_cholesky
+from .planners.base import Planner
+from .system import System
+from .ukf import UKF
+
+log = logging.getLogger(__name__)
+Progress = Callable[[int, int, int], None]  # (steps done, steps, safety stops so far)
+
+
+@dataclass(frozen=True, eq=False)
+class SimulationResult:
+    """Records of a closed-loop simulation. After a run's safety stop its entries are NaN."""
+
+    method: str
+    seed: int
+    true_states: Tensor
+    """[runs, steps+1, n] x_0 .. x_T."""
+    means: Tensor
+    """[runs, steps+1, n] estimate means (index k: the estimate the planner saw at step k)."""
+    covs: Tensor
+    """[runs, steps+1, n, n] estimate covariances."""
+    inputs: Tensor
+    """[runs, steps, m] applied inputs."""
+    stage_costs: Tensor
+    """[runs, steps] realized g_k(x_k, u_k) on the true state."""
+    expected_costs: Tensor
+    """[runs, steps] the planner's own expected cost at each step."""
+    statuses: Tensor
+    """[runs, steps] PlanStatus codes (-1 after a stop)."""
+    planning_time: Tensor
+    """[steps] wall time (s) of the batched plan call at each step, for all runs together."""
+    stop_step: Tensor
+    """[runs] int64: the step k whose true state x_k crossed the safety limit, -1 if none."""
+    complete: bool
+    """False if the simulation was interrupted; the records then hold the steps completed."""
+
+    @property
+    def runs(self) -> int:
+        return self.stage_costs.shape[0]
+
+    @property
+    def steps(self) -> int:
+        return self.stage_costs.shape[1]
+
+    @property
+    def total_cost(self) -> Tensor:
+        """[runs] realized cost sum_k g_k(x_k, u_k) over the steps each run executed."""
+        return self.stage_costs.nan_to_num(0.0).sum(-1)
+
+    @property
+    def safety_stops(self) -> int:
+        return int((self.stop_step >= 0).sum())
+
+    def summary(self) -> dict:
+        """Across runs: total realized cost (mean, std, 95% CI), per-step costs, stops, det(cov), planning time.
+
+        The 95% CI is mean +- 1.96 std / sqrt(runs) (normal approximation).
+        Stopped runs contribute the cost of the steps they executed.
+        """
+        total = self.total_cost.double()
+        runs = total.shape[0]
+        std = float(total.std()) if runs > 1 else 0.0
+        half_width = 1.96 * std / math.sqrt(runs) if runs > 1 else float("nan")
+        det = torch.linalg.det(self.covs.double().nan_to_num(0.0))
+        det = torch.where(torch.isnan(self.covs.flatten(-2)).any(-1), torch.full_like(det, float("nan")), det)
+        return {
+            "method": self.method, "seed": self.seed, "runs": runs, "steps": self.steps, "complete": self.complete,
+            "total_cost_mean": float(total.mean()), "total_cost_std": std,
+            "total_cost_ci95": [float(total.mean()) - half_width, float(total.mean()) + half_width],
+            "mean_cost_per_step": float(total.mean()) / max(self.steps, 1),
+            "stage_cost_per_step": self.stage_costs.double().nanmean(0).tolist(),
+            "safety_stops": self.safety_stops,
+            "stop_steps": self.stop_step.tolist(),
+            "mean_det_cov_per_step": det.nanmean(0).tolist(),
+            "median_planning_time_s": float(self.planning_time.median()) if self.steps else float("nan"),
+        }
+
+
+def paired_difference(a: SimulationResult, b: SimulationResult) -> dict:
+    """Mean of total_cost(a) - total_cost(b) over paired runs, with its standard error and 95% CI."""
+    if a.runs != b.runs or a.seed != b.seed:
+        raise ValueError(f"paired_difference: results are not paired (runs {a.runs} vs {b.runs}, seed {a.seed} vs {b.seed})")
+    difference = (a.total_cost - b.total_cost).double()
+    mean = float(difference.mean())
+    se = float(difference.std() / math.sqrt(a.runs)) if a.runs > 1 else float("nan")
+    return {"a": a.method, "b": b.method, "mean": mean, "se": se, "ci95": [mean - 1.96 * se, mean + 1.96 * se]}
+
+
+def standard_normal_draws(runs: int, steps: int, state_dim: int, measurement_dim: int, seed: int):
+    """The common random numbers: z0 [runs, n], process [runs, steps, n], measurement [runs, steps, p]."""
+    generator = torch.Generator().manual_seed(seed)
+    initial = torch.randn(runs, state_dim, generator=generator, dtype=torch.float64)
+    process = torch.randn(runs, steps, state_dim, generator=generator, dtype=torch.float64)
+    measurement = torch.randn(runs, steps, measurement_dim, generator=generator, dtype=torch.float64)
+    return initial, process, measurement
+
+
+def _scaled(cov: Tensor, z: Tensor) -> Tensor:
+    """A draw of N(0, cov) from standard normals z [..., d]; cov [d, d] or [..., d, d]."""
+    factor, _ = robust_cholesky(cov)
+    return (factor @ z.unsqueeze(-1)).squeeze(-1)
+
+
+def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int, estimator: UKF | None = None,
+             progress: Progress | None = None) -> SimulationResult:
+    """Simulate ``runs`` closed loops of ``steps`` steps, all as one batch.
+
+    Each step: plan on the current estimate; apply the input to the true
+    system with process noise; measure with measurement noise; UKF predict and
+    update. A run whose true state fails ``system.is_safe`` stops there; the
+    others go on. Ctrl-C returns the steps completed, marked incomplete.
+    """
+    if not isinstance(runs, int) or runs < 1 or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"simulate: runs and steps must be integers >= 1, got runs={runs!r}, steps={steps!r}")
+    ukf = estimator or UKF(system)
+    dtype, device = system.dtype, system.device
+    n, m, p = system.state_dim, system.input_dim, system.measurement_dim
+    z0, zw, zv = (t.to(dtype=dtype, device=device) for t in standard_normal_draws(runs, steps, n, p, seed))
+    nan = float("nan")
+    true_states = torch.full((runs, steps + 1, n), nan, dtype=dtype, device=device)
+    means, covs = torch.full_like(true_states, nan), torch.full((runs, steps + 1, n, n), nan, dtype=dtype, device=device)
+    inputs = torch.full((runs, steps, m), nan, dtype=dtype, device=device)
+    stage_costs = torch.full((runs, steps), nan, dtype=dtype, device=device)
+    expected_costs = torch.full_like(stage_costs, nan)
+    statuses = torch.full((runs, steps), -1, dtype=torch.int64)
+    planning_time = torch.full((steps,), nan, dtype=torch.float64)
+    stop_step = torch.full((runs,), -1, dtype=torch.int64)
+
+    x = system.initial_mean + _scaled(system.initial_cov, z0)
+    belief = Gaussian(system.initial_mean.expand(runs, n), system.initial_cov.expand(runs, n, n))
+    active = torch.ones(runs, dtype=torch.bool, device=device)
+    if system.is_safe is not None:
+        unsafe = ~system.is_safe(x)
+        stop_step[unsafe.cpu()] = 0
+        active = active & ~unsafe
+    planner.reset()
+    done, complete = 0, True
+    try:
+        for k in range(steps):
+            keep = active.unsqueeze(-1)
+            true_states[:, k] = torch.where(keep, x, nan)
+            means[:, k] = torch.where(keep, belief.mean, nan)
+            covs[:, k] = torch.where(keep.unsqueeze(-1), belief.cov, nan)
+            tick = time.perf_counter()
+            result = planner.plan(belief, k)
+            planning_time[k] = time.perf_counter() - tick
+            u = system.clip_input(result.input.detach())
+            with torch.no_grad():
+                inputs[:, k] = torch.where(keep, u, nan)
+                stage_costs[:, k] = torch.where(active, system.cost.stage(x, u, k), nan)
+                expected_costs[:, k] = torch.where(active, result.expected_cost.detach(), nan)
+                statuses[:, k] = torch.where(active.cpu(), result.status.cpu(), -1)
+
+                predicted_true = system.dynamics(x, u, k)
+                x_next = predicted_true + _scaled(system.process_cov(predicted_true, k), zw[:, k])
+                y = system.measure(x_next, k + 1) + _scaled(system.measurement_cov(x_next, k + 1), zv[:, k])
+                posterior = ukf.update(ukf.predict(belief, u, k), y, k + 1)
+                x = torch.where(keep, x_next, x)
+                belief = Gaussian(torch.where(keep, posterior.mean, belief.mean),
+                                  torch.where(keep.unsqueeze(-1), posterior.cov, belief.cov))
+                if system.is_safe is not None:
+                    crashed = active & ~system.is_safe(x)
+                    stop_step[crashed.cpu()] = k + 1
+                    active = active & ~crashed
+            done = k + 1
+            if progress is not None:
+                progress(done, steps, int((stop_step >= 0).sum()))
+    except KeyboardInterrupt:
+        complete = False
+        log.warning("simulation of %s interrupted after %d of %d steps", planner.name, done, steps)
+    keep = active.unsqueeze(-1)
+    true_states[:, done] = torch.where(keep, x, nan)
+    means[:, done] = torch.where(keep, belief.mean, nan)
+    covs[:, done] = torch.where(keep.unsqueeze(-1), belief.cov, nan)
+    return SimulationResult(
+        method=planner.name, seed=seed, true_states=true_states[:, :done + 1], means=means[:, :done + 1],
+        covs=covs[:, :done + 1], inputs=inputs[:, :done], stage_costs=stage_costs[:, :done],
+        expected_costs=expected_costs[:, :done], statuses=statuses[:, :done], planning_time=planning_time[:done],
+        stop_step=stop_step, complete=complete)
