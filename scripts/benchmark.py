@@ -1,12 +1,18 @@
 #!/usr/bin/env python
-"""torchclf's main job.
+"""torchclf's main job: reproduce the paper's Table I and Figs. 3-5, compare measurement branching.
 
-Until the planners land, the default run is the kernel timing (``--kernel``):
-one forward + backward pass of the belief tree's expected cost on the tunnel
-walker, over a grid of horizons N, branch counts L and root batches B, timed
-against a per-node Python loop over single-node UKF steps (forward only) in
-the same run. Results go to ``--out`` (default ``results/<timestamp>``) as
-``kernel.json`` and ``kernel.md``.
+    python scripts/benchmark.py                 # quick default: configs/tunnel_quick.toml (10 runs x 50 steps)
+    python scripts/benchmark.py --paper         # configs/tunnel.toml: 50 x 50, all methods + branching
+    python scripts/benchmark.py --branching     # add the branching comparison to the chosen config
+    python scripts/benchmark.py --config FILE   # any scenario file
+    python scripts/benchmark.py --resume DIR    # continue an interrupted run
+    python scripts/benchmark.py --kernel        # time the belief-tree kernel against a per-node loop
+
+Results go to --out (default results/<timestamp>): results.json (config, seed,
+versions, machine, per-method summaries, per-run totals and stops), table.md,
+fig3_tunnel.png, fig4_trajectories.png, fig5_covariance.png, and with the
+branching comparison branching.md and branching.png. Each method's results
+are written as soon as it finishes.
 """
 
 from __future__ import annotations
@@ -22,9 +28,12 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 
 import torchclf as tc  # noqa: E402
+from torchclf.cli import add_run_arguments, run_from_args  # noqa: E402
+from torchclf.config import ConfigError  # noqa: E402
 from torchclf.results import environment, write_json_atomic  # noqa: E402
 
 MAX_NODES = 10**6          # skip trees with more nodes (all roots, all depths)
@@ -157,32 +166,48 @@ def kernel_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--kernel", action="store_true", help="time the rollout kernel (the default for now)")
-    parser.add_argument("--horizons", type=int, nargs="+", default=[3, 5, 7])
-    parser.add_argument("--branches", type=int, nargs="+", default=[1, 3, 5])
-    parser.add_argument("--batches", type=int, nargs="+", default=[1, 50])
-    parser.add_argument("--dtype", choices=["float64", "float32"], default="float64")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (1 on shared machines)")
-    parser.add_argument("--out", type=Path, default=None, help="output folder (default results/<timestamp>)")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    torch.set_num_threads(args.threads)
+def kernel_job(args) -> int:
     out = args.out or Path("results") / datetime.now().strftime("%Y%m%d-%H%M%S")
-
     started = time.perf_counter()
-    rows = kernel_timing(args.horizons, args.branches, args.batches, getattr(torch, args.dtype))
-    ops = ops_per_ukf_step(getattr(torch, args.dtype))
+    rows = kernel_timing(args.horizons, args.branches, args.batches, getattr(torch, args.dtype or "float64"))
+    ops = ops_per_ukf_step(getattr(torch, args.dtype or "float64"))
     table = kernel_table(rows) + "\nTensor ops per UKF call (forward): " + ", ".join(
         f"{name} {count}" for name, count in ops.items()) + "\n"
-    result = {"job": "kernel", "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-              "seed": 0, "environment": environment(), "wall_time_s": time.perf_counter() - started, "rows": rows,
-              "ops_per_ukf_call": ops}
+    config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    result = {"job": "kernel", "config": config, "seed": 0, "environment": environment(),
+              "wall_time_s": time.perf_counter() - started, "rows": rows, "ops_per_ukf_call": ops}
     write_json_atomic(out / "kernel.json", result)
     (out / "kernel.md").write_text(table)
     print(table)
     print(f"wrote {out / 'kernel.json'} and {out / 'kernel.md'} in {result['wall_time_s']:.0f} s")
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--paper", action="store_true", help="the paper's setup: configs/tunnel.toml with branching")
+    parser.add_argument("--config", type=Path, help="a TOML scenario file (default configs/tunnel_quick.toml)")
+    parser.add_argument("--kernel", action="store_true", help="time the rollout kernel instead")
+    parser.add_argument("--horizons", type=int, nargs="+", default=[3, 5, 7], help="--kernel: horizons")
+    parser.add_argument("--branches", type=int, nargs="+", default=[1, 3, 5], help="--kernel: branch counts")
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 50], help="--kernel: root batches")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1 on shared machines)")
+    add_run_arguments(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    torch.set_num_threads(args.threads)
+    if args.kernel:
+        return kernel_job(args)
+    configs = ROOT / "configs"
+    config = args.config or (configs / "tunnel.toml" if args.paper else configs / "tunnel_quick.toml")
+    try:
+        run_from_args(config, args, branching=args.branching or args.paper)
+    except ConfigError as error:
+        print(f"benchmark: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt as interrupt:
+        print(f"\nbenchmark: {interrupt or 'interrupted'}; rerun with --resume DIR to continue", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -1,0 +1,105 @@
+"""The ``torchclf`` command line: run a scenario, redraw its figures, print its table.
+
+    torchclf run CONFIG.toml [--runs N] [--steps N] [--seed S] [--methods A B] [--branching] [--out DIR] [--resume DIR]
+    torchclf plot RESULTS_DIR
+    torchclf table RESULTS_DIR
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+from .config import ConfigError, load_config
+
+log = logging.getLogger("torchclf")
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options shared by ``torchclf run`` and ``scripts/benchmark.py``."""
+    parser.add_argument("--runs", type=int, help="Monte Carlo runs (overrides [experiment] runs)")
+    parser.add_argument("--steps", type=int, help="time steps per run")
+    parser.add_argument("--seed", type=int, help="seed of the common random numbers")
+    parser.add_argument("--methods", nargs="+", help="methods to compare (names of [planners.NAME] tables or types)")
+    parser.add_argument("--device", help="torch device, e.g. cpu or cuda")
+    parser.add_argument("--dtype", choices=["float64", "float32"])
+    parser.add_argument("--branching", action="store_true", help="also run the measurement-branching comparison")
+    parser.add_argument("--out", type=Path, help="output folder (default results/<timestamp>)")
+    parser.add_argument("--resume", type=Path, metavar="DIR", help="continue an interrupted run in DIR")
+
+
+def overrides_of(args) -> dict:
+    methods = tuple(args.methods) if args.methods else None
+    return {"runs": args.runs, "steps": args.steps, "seed": args.seed, "methods": methods, "device": args.device,
+            "dtype": args.dtype}
+
+
+def write_report(out: Path) -> list[Path]:
+    """table.md, the figures and (with a branching comparison) branching.md, from OUT/results.json."""
+    from . import plots
+    from .results import branching_markdown, table_markdown
+
+    out = Path(out)
+    results_path = out / "results.json"
+    if not results_path.exists():
+        raise ConfigError(f"{out}: no results.json (run `torchclf run` first)")
+    results = json.loads(results_path.read_text())
+    (out / "table.md").write_text(table_markdown(results))
+    written = [out / "table.md", *plots.all_figures(results, out)]
+    if results.get("branching"):
+        (out / "branching.md").write_text(branching_markdown(results, results.get("information_accounting")))
+        written.append(out / "branching.md")
+    return written
+
+
+def run_from_args(config_path: Path, args, branching: bool | None = None) -> Path:
+    """Load the config with the command-line overrides, run it, write the report; return the output folder."""
+    from .experiment import run_experiment
+
+    config = load_config(config_path, overrides_of(args))
+    out = args.resume or args.out or Path("results") / datetime.now().strftime("%Y%m%d-%H%M%S")
+    started = time.perf_counter()
+    run_experiment(config, out, branching=args.branching if branching is None else branching, resume=args.resume is not None)
+    written = write_report(out)
+    print((out / "table.md").read_text())
+    if (out / "branching.md").exists():
+        print((out / "branching.md").read_text())
+    print(f"wall time {time.perf_counter() - started:.0f} s; wrote " + ", ".join(str(p) for p in [out / "results.json", *written]))
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="torchclf", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    commands = parser.add_subparsers(dest="command", required=True)
+    run = commands.add_parser("run", help="run a scenario file")
+    run.add_argument("config", type=Path)
+    add_run_arguments(run)
+    for name, text in [("plot", "redraw the figures of a results folder"), ("table", "print the table of a results folder")]:
+        commands.add_parser(name, help=text).add_argument("results", type=Path)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    try:
+        if args.command == "run":
+            run_from_args(args.config, args)
+        elif args.command == "plot":
+            for path in write_report(args.results):
+                print(path)
+        else:
+            write_report(args.results)
+            print((args.results / "table.md").read_text())
+    except ConfigError as error:
+        print(f"torchclf: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt as interrupt:
+        print(f"\ntorchclf: {interrupt or 'interrupted'}; rerun with --resume to continue", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

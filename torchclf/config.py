@@ -1,0 +1,219 @@
+"""TOML scenario files. Keys map one-to-one onto the settings dataclasses.
+
+A file has up to four tables::
+
+    [experiment]          # ExperimentSettings: runs, steps, seed, methods, dtype, device
+    [system]              # name = "tunnel" and any keyword of torchclf.systems.tunnel()
+    [planners.NAME]       # the settings dataclass of the planner NAME (or of `type`)
+    [branching]           # BranchingSettings; [branching.settings] holds ApproxCLFSettings fields
+
+Measurement rules are written as strings: "expected", "sigma-points",
+"gauss-hermite-Q" (Q points per dimension) and "none". An unknown key or a
+bad value raises ``ConfigError`` naming the file, the table and the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+from .measurements import Expected, GaussHermite, MeasurementRule, NoMeasurement, SigmaPoints
+from .planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings
+from .systems import tunnel
+
+PLANNER_TYPES = {"LQG": (LQG, LQGSettings), "ApproxCLF": (ApproxCLF, ApproxCLFSettings),
+                 "DiscreteCLF": (DiscreteCLF, DiscreteCLFSettings), "OLF": (OLF, ApproxCLFSettings)}
+SYSTEMS = {"tunnel": tunnel}
+DTYPES = ("float64", "float32")
+
+
+class ConfigError(ValueError):
+    """A scenario file (or an override) that cannot be used; the message names the file and key."""
+
+
+def parse_rule(text: str) -> MeasurementRule:
+    """"expected" | "sigma-points" | "gauss-hermite-Q" | "none" -> a MeasurementRule."""
+    if isinstance(text, MeasurementRule):
+        return text
+    fixed = {"expected": Expected(), "sigma-points": SigmaPoints(), "none": NoMeasurement()}
+    if text in fixed:
+        return fixed[text]
+    match = re.fullmatch(r"gauss-hermite-(\d+)", str(text))
+    if match:
+        return GaussHermite(int(match.group(1)))
+    raise ValueError(f"unknown measurement rule {text!r}; use 'expected', 'sigma-points', 'gauss-hermite-Q' or 'none'")
+
+
+def rule_name(rule: MeasurementRule) -> str:
+    """The config spelling of a rule (inverse of ``parse_rule``)."""
+    if isinstance(rule, GaussHermite):
+        return f"gauss-hermite-{rule.points_per_dim}"
+    return {Expected: "expected", SigmaPoints: "sigma-points", NoMeasurement: "none"}[type(rule)]
+
+
+@dataclass(frozen=True)
+class ExperimentSettings:
+    """The Monte Carlo experiment."""
+
+    runs: int = 10
+    """Monte Carlo runs, simulated as one batch."""
+    steps: int = 50
+    """Time steps per run."""
+    seed: int = 0
+    """Seed of the common random numbers (the same for every method)."""
+    methods: tuple[str, ...] = ("LQG", "DiscreteCLF", "ApproxCLF", "OLF")
+    """Names of [planners.NAME] tables (or planner types) to compare, in order."""
+    dtype: str = "float64"
+    """"float64" or "float32"."""
+    device: str = "cpu"
+    """Torch device of the simulation."""
+
+    def __post_init__(self) -> None:
+        for name in ("runs", "steps"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if not isinstance(self.seed, int):
+            raise ValueError(f"seed must be an integer, got {self.seed!r}")
+        if self.dtype not in DTYPES:
+            raise ValueError(f"dtype must be one of {DTYPES}, got {self.dtype!r}")
+        if len(self.methods) == 0:
+            raise ValueError("methods must name at least one planner")
+
+
+@dataclass(frozen=True)
+class BranchingSettings:
+    """The measurement-branching comparison: ApproxCLF per rule (tree controls), plus OLF."""
+
+    horizon: int = 4
+    """The common horizon of every compared planner."""
+    rules: tuple[str, ...] = ("expected", "gauss-hermite-2", "gauss-hermite-3", "gauss-hermite-5", "sigma-points")
+    """Measurement rules to compare."""
+    olf: bool = True
+    """Also run OLF (no anticipated measurement) at the same horizon."""
+    settings: dict = field(default_factory=dict)
+    """ApproxCLFSettings fields shared by all compared planners (besides horizon and rule)."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.horizon, int) or self.horizon < 1:
+            raise ValueError(f"horizon must be an integer >= 1, got {self.horizon!r}")
+        for rule in self.rules:
+            parse_rule(rule)
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole scenario: experiment, system, planners and (optionally) the branching comparison."""
+
+    experiment: ExperimentSettings = ExperimentSettings()
+    system: dict = field(default_factory=lambda: {"name": "tunnel"})
+    planners: dict = field(default_factory=dict)
+    """NAME -> (type name, settings dataclass instance)."""
+    branching: BranchingSettings | None = None
+    source: str = "<defaults>"
+
+    def planner_spec(self, name: str):
+        """(type name, settings) of a method: its [planners.NAME] table, or the type's defaults."""
+        if name in self.planners:
+            return self.planners[name]
+        if name in PLANNER_TYPES:
+            return name, PLANNER_TYPES[name][1]()
+        raise ConfigError(f"{self.source}: [experiment] methods: unknown method {name!r}; "
+                          f"define [planners.{name}] or use one of {sorted(PLANNER_TYPES)}")
+
+    def make_system(self):
+        options = dict(self.system)
+        name = options.pop("name", "tunnel")
+        import torch
+        try:
+            return SYSTEMS[name](**options, dtype=getattr(torch, self.experiment.dtype), device=self.experiment.device)
+        except (TypeError, ValueError) as error:
+            raise ConfigError(f"{self.source}: [system] {error}") from None
+
+    def to_dict(self) -> dict:
+        """A JSON-ready record of the whole configuration (rules spelled as in the file)."""
+        def settings_dict(settings):
+            out = {}
+            for f in dataclasses.fields(settings):
+                value = getattr(settings, f.name)
+                out[f.name] = rule_name(value) if isinstance(value, MeasurementRule) else value
+            return out
+        return {"source": self.source, "experiment": dataclasses.asdict(self.experiment), "system": dict(self.system),
+                "planners": {name: {"type": kind, **settings_dict(settings)} for name, (kind, settings) in self.planners.items()},
+                "branching": None if self.branching is None else dataclasses.asdict(self.branching)}
+
+
+def _build(cls, table: dict, where: str):
+    """Instantiate a settings dataclass from a TOML table, naming any bad key or value."""
+    known = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key {unknown[0]!r} (allowed: {', '.join(sorted(known))})")
+    values = {}
+    for key, value in table.items():
+        if key == "measurement_rule":
+            try:
+                value = parse_rule(value)
+            except ValueError as error:
+                raise ConfigError(f"{where} measurement_rule: {error}") from None
+        elif isinstance(value, list):
+            value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+        values[key] = value
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as error:
+        message = str(error)
+        key = next((k for k in values if k in message), None)
+        raise ConfigError(f"{where}{' ' + key if key else ''}: {message}") from None
+
+
+def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None = None) -> Config:
+    """Validate a parsed TOML document (plus command-line overrides of [experiment])."""
+    allowed = {"experiment", "system", "planners", "branching"}
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise ConfigError(f"{source}: unknown table [{unknown[0]}] (allowed: {', '.join(sorted(allowed))})")
+    experiment_table = dict(data.get("experiment", {}))
+    experiment_table.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    experiment = _build(ExperimentSettings, experiment_table, f"{source}: [experiment]")
+    system = dict(data.get("system", {"name": "tunnel"}))
+    if system.get("name", "tunnel") not in SYSTEMS:
+        raise ConfigError(f"{source}: [system] name: unknown system {system.get('name')!r} (known: {sorted(SYSTEMS)})")
+    planners = {}
+    for name, table in data.get("planners", {}).items():
+        table = dict(table)
+        kind = table.pop("type", name)
+        if kind not in PLANNER_TYPES:
+            raise ConfigError(f"{source}: [planners.{name}] type: unknown planner {kind!r} (known: {sorted(PLANNER_TYPES)})")
+        planners[name] = (kind, _build(PLANNER_TYPES[kind][1], table, f"{source}: [planners.{name}]"))
+    branching = None
+    if "branching" in data:
+        table = dict(data["branching"])
+        shared = table.pop("settings", {})
+        if "horizon" in shared or "measurement_rule" in shared:
+            raise ConfigError(f"{source}: [branching.settings]: horizon and measurement_rule are set by [branching]")
+        _build(ApproxCLFSettings, shared, f"{source}: [branching.settings]")  # validates the keys early
+        branching = _build(BranchingSettings, {**table, "settings": shared}, f"{source}: [branching]")
+    config = Config(experiment=experiment, system=system, planners=planners, branching=branching, source=source)
+    for method in experiment.methods:
+        config.planner_spec(method)
+    return config
+
+
+def load_config(path: str | Path, overrides: dict | None = None) -> Config:
+    """Read and validate a TOML scenario file."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path}: not valid TOML ({error})") from None
+    return config_from_dict(data, str(path), overrides)

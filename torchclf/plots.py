@@ -1,0 +1,155 @@
+"""Figures from a results.json: the paper's Figs. 3-5 and the branching comparison.
+
+matplotlib is imported lazily and only through ``matplotlib.figure.Figure``
+(no pyplot, no global backend switch), so importing torchclf never touches a
+display or another program's matplotlib state.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+COLORS = {"ApproxCLF": "tab:green", "DiscreteCLF": "tab:blue", "LQG": "tab:red", "OLF": "tab:orange"}
+
+
+def _figure(**kwargs):
+    from matplotlib.figure import Figure
+
+    return Figure(**kwargs)
+
+
+def _array(nested) -> np.ndarray:
+    return np.array([[np.nan if v is None else v for v in row] for row in nested], dtype=float)
+
+
+def _color(label: str, index: int) -> str:
+    for key, color in COLORS.items():
+        if label.startswith(key):
+            return color
+    return f"C{index % 10}"
+
+
+def _main(results: dict) -> dict:
+    return {k: v for k, v in results["methods"].items() if v["settings"]["group"] == "main"}
+
+
+def _walls(results: dict) -> tuple[float, float]:
+    system = results["config"]["system"]
+    return float(system.get("wall", 17.0)), float(system.get("crash_limit", 12.0))
+
+
+def fig3_tunnel(results: dict, path: Path, runs_shown: int = 10) -> Path:
+    """The tunnel (walls, crash limits) with sample true trajectories of each method."""
+    methods = _main(results)
+    wall, crash = _walls(results)
+    fig = _figure(figsize=(9, 2.2 * len(methods)))
+    axes = fig.subplots(len(methods), 1, sharex=True, squeeze=False)
+    for i, (label, record) in enumerate(methods.items()):
+        ax = axes[i, 0]
+        true_x = _array(record["trajectories"]["true_x"])
+        steps = np.arange(true_x.shape[1])
+        ax.axhspan(wall, wall + 3, color="0.6"), ax.axhspan(-wall - 3, -wall, color="0.6")
+        ax.axhline(crash, color="k", ls="--", lw=0.8), ax.axhline(-crash, color="k", ls="--", lw=0.8)
+        for run in range(min(runs_shown, true_x.shape[0])):
+            ax.plot(steps, true_x[run], color=_color(label, i), lw=0.9, alpha=0.8)
+            stop = record["stop_steps"][run]
+            if stop is not None and stop >= 0:
+                last = np.nanmax(np.where(np.isfinite(true_x[run]))[0])
+                ax.plot(last, true_x[run, last], "kx", ms=7)
+        ax.set_ylim(-wall - 3, wall + 3)
+        ax.set_ylabel("x (cm)")
+        ax.set_title(f"{label}: {record['summary']['safety_stops']} safety stops of {len(record['stop_steps'])} runs "
+                     f"(x marks a stop)", fontsize=9)
+    axes[-1, 0].set_xlabel("time step k")
+    fig.suptitle("Fig. 3: the tunnel (walls at +-%g cm, crash limits dashed) and sample true trajectories" % wall, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def fig4_trajectories(results: dict, path: Path, run: int = 0) -> Path:
+    """One run per method (same seed): (a) the true trajectory, (b) the estimate with +-3 sigma bands."""
+    methods = _main(results)
+    wall, crash = _walls(results)
+    fig = _figure(figsize=(9, 6.5))
+    top, bottom = fig.subplots(2, 1, sharex=True)
+    for i, (label, record) in enumerate(methods.items()):
+        t = record["trajectories"]
+        true_x, mean, std = (_array(t[key])[run] for key in ("true_x", "estimate_x", "estimate_std_x"))
+        steps = np.arange(len(true_x))
+        color = _color(label, i)
+        top.plot(steps, true_x, color=color, label=label)
+        bottom.plot(steps, mean, color=color, label=label)
+        bottom.plot(steps, mean + 3 * std, color=color, ls="--", lw=0.7)
+        bottom.plot(steps, mean - 3 * std, color=color, ls="--", lw=0.7)
+        bottom.fill_between(steps, mean - 3 * std, mean + 3 * std, color=color, alpha=0.12)
+    for ax in (top, bottom):
+        ax.axhline(crash, color="k", ls=":", lw=0.8), ax.axhline(-crash, color="k", ls=":", lw=0.8)
+        ax.set_ylim(-wall, wall)
+        ax.set_ylabel("x (cm)")
+        ax.legend(fontsize=8, loc="upper right")
+    top.set_title(f"(a) true system, run {run}", fontsize=9)
+    bottom.set_title("(b) state estimate: mean, +-3 sigma (clipped to the tunnel)", fontsize=9)
+    bottom.set_xlabel("time step k")
+    fig.suptitle("Fig. 4: one example run per method, common random numbers", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def fig5_covariance(results: dict, path: Path) -> Path:
+    """Mean det(estimate covariance) over time, per method, log scale."""
+    fig = _figure(figsize=(8, 4))
+    ax = fig.subplots()
+    for i, (label, record) in enumerate(_main(results).items()):
+        det = np.array([np.nan if v is None else v for v in record["summary"]["mean_det_cov_per_step"]])
+        ax.semilogy(np.arange(len(det)), det, color=_color(label, i), label=label)
+    ax.set_xlabel("time step k")
+    ax.set_ylabel("mean det(P_k)")
+    ax.set_title("Fig. 5: estimation quality, mean determinant of the UKF covariance over the runs", fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def branching_figure(results: dict, path: Path) -> Path:
+    """Cost +- 95% CI, safety stops, det(P) at the end and planning time per branching method."""
+    methods = {k: v for k, v in results["methods"].items() if v["settings"]["group"] == "branching"}
+    labels = list(methods)
+    summaries = [methods[k]["summary"] for k in labels]
+    mean = np.array([s["total_cost_mean"] for s in summaries])
+    ci = np.array([s["total_cost_ci95"] for s in summaries], dtype=float)
+    fig = _figure(figsize=(11, 7))
+    axes = fig.subplots(2, 2)
+    x = np.arange(len(labels))
+    axes[0, 0].errorbar(x, mean, yerr=[mean - ci[:, 0], ci[:, 1] - mean], fmt="o", capsize=4)
+    axes[0, 0].set_title("total realized cost (mean, 95% CI)", fontsize=9)
+    axes[0, 1].bar(x, [s["safety_stops"] for s in summaries], color="tab:red")
+    axes[0, 1].set_title("safety stops", fontsize=9)
+    final_det = [next((v for v in reversed(s["mean_det_cov_per_step"]) if v is not None), math.nan) for s in summaries]
+    axes[1, 0].bar(x, final_det, color="tab:purple")
+    axes[1, 0].set_yscale("log")
+    axes[1, 0].set_title("mean det(P) at the last step", fontsize=9)
+    axes[1, 1].bar(x, [1e3 * s["median_planning_time_s"] for s in summaries], color="tab:gray")
+    axes[1, 1].set_yscale("log")
+    axes[1, 1].set_title("median planning time per step (ms, all runs batched)", fontsize=9)
+    for ax in axes.flat:
+        ax.set_xticks(x)
+        ax.set_xticklabels([f"{k}\n({methods[k]['tree_nodes_per_root']} nodes)" for k in labels], fontsize=7, rotation=20)
+    fig.suptitle("Measurement branching: what each extra branch buys and costs", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def all_figures(results: dict, out: Path) -> list[Path]:
+    out = Path(out)
+    paths = [fig3_tunnel(results, out / "fig3_tunnel.png"), fig4_trajectories(results, out / "fig4_trajectories.png"),
+             fig5_covariance(results, out / "fig5_covariance.png")]
+    if any(v["settings"]["group"] == "branching" for v in results["methods"].values()):
+        paths.append(branching_figure(results, out / "branching.png"))
+    return paths
