@@ -15,6 +15,7 @@ bad value raises ``ConfigError`` naming the file, the table and the key.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -186,6 +187,10 @@ def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None 
     system = dict(data.get("system", {"name": "tunnel"}))
     if system.get("name", "tunnel") not in SYSTEMS:
         raise ConfigError(f"{source}: [system] name: unknown system {system.get('name')!r} (known: {sorted(SYSTEMS)})")
+    parameters = set(inspect.signature(SYSTEMS[system.get("name", "tunnel")]).parameters) - {"dtype", "device"}
+    unknown = sorted(set(system) - parameters - {"name"})
+    if unknown:
+        raise ConfigError(f"{source}: [system]: unknown key {unknown[0]!r} (allowed: name, {', '.join(sorted(parameters))})")
     planners = {}
     for name, table in data.get("planners", {}).items():
         table = dict(table)

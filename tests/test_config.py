@@ -1,0 +1,77 @@
+"""Scenario files: keys map onto the settings dataclasses; bad keys and values name the file and key."""
+
+from pathlib import Path
+
+import pytest
+
+import torchclf as tc
+from torchclf.config import ConfigError, config_from_dict, load_config, parse_rule, rule_name
+from torchclf.planners import ApproxCLFSettings
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+@pytest.mark.parametrize("name", ["tunnel.toml", "tunnel_quick.toml", "branching.toml"])
+def test_shipped_configs_load(name):
+    config = load_config(CONFIGS / name)
+    assert config.experiment.runs >= 1 and config.branching is not None
+    assert config.make_system().name == "tunnel"
+
+
+def test_paper_config_is_the_papers_setup():
+    config = load_config(CONFIGS / "tunnel.toml")
+    assert (config.experiment.runs, config.experiment.steps) == (50, 50)
+    kind, settings = config.planner_spec("DiscreteCLF")
+    assert settings.horizon == 3 and [u[0] for u in settings.inputs] == [-0.2, -0.1, 0.0, 0.1, 0.2]
+    kind, settings = config.planner_spec("ApproxCLF")
+    assert isinstance(settings, ApproxCLFSettings) and settings.measurement_rule == tc.Expected()
+
+
+def test_keys_map_onto_settings_and_overrides_apply(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text('[experiment]\nruns = 3\nmethods = ["Fast"]\n[planners.Fast]\ntype = "ApproxCLF"\n'
+                    'horizon = 2\nmeasurement_rule = "gauss-hermite-3"\ngammas = [0.0, 1.0]\n'
+                    '[system]\nname = "tunnel"\nmeasurement_noise = 1.0\n')
+    config = load_config(path, overrides={"steps": 7, "seed": 5})
+    assert (config.experiment.runs, config.experiment.steps, config.experiment.seed) == (3, 7, 5)
+    kind, settings = config.planner_spec("Fast")
+    assert kind == "ApproxCLF" and settings.gammas == (0.0, 1.0) and settings.measurement_rule == tc.GaussHermite(3)
+    assert config.make_system().measurement_noise.item() == 1.0
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[experiment]\nrunz = 3\n", r"s.toml: \[experiment\]: unknown key 'runz'"),
+    ("[experiment]\nruns = 0\n", r"s.toml: \[experiment\] runs: runs must be an integer >= 1"),
+    ("[experiment]\ndtype = 'float16'\n", r"\[experiment\] dtype"),
+    ("[planners.ApproxCLF]\nhorizn = 3\n", r"\[planners.ApproxCLF\]: unknown key 'horizn'"),
+    ("[planners.ApproxCLF]\nhorizon = -1\n", r"\[planners.ApproxCLF\] horizon"),
+    ("[planners.ApproxCLF]\nmeasurement_rule = 'magic'\n", r"\[planners.ApproxCLF\] measurement_rule: unknown measurement rule"),
+    ("[planners.X]\ntype = 'MPPI'\n", r"\[planners.X\] type: unknown planner 'MPPI'"),
+    ("[experiment]\nmethods = ['Nope']\n", r"unknown method 'Nope'"),
+    ("[sistem]\nname = 'tunnel'\n", r"unknown table \[sistem\]"),
+    ("[system]\nname = 'cartpole'\n", r"\[system\] name: unknown system 'cartpole'"),
+    ("[system]\nwal = 3\n", r"\[system\]: unknown key 'wal'"),
+    ("[system]\ncrash_limit = 20.0\n", r"\[system\] tunnel: crash_limit"),
+    ("[branching]\nrules = ['expected', 'gh']\n", r"\[branching\].*unknown measurement rule 'gh'"),
+    ("[branching.settings]\niteratons = 3\n", r"\[branching.settings\]: unknown key 'iteratons'"),
+    ("[experiment\n", r"not valid TOML"),
+])
+def test_bad_config_names_file_and_key(tmp_path, text, message):
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        load_config(path).make_system()
+
+
+def test_missing_file_and_rule_names_round_trip(tmp_path):
+    with pytest.raises(ConfigError, match="no such config file"):
+        load_config(tmp_path / "missing.toml")
+    for text in ("expected", "sigma-points", "gauss-hermite-4", "none"):
+        assert rule_name(parse_rule(text)) == text
+
+
+def test_config_record_is_json_ready():
+    import json
+    config = config_from_dict({"planners": {"ApproxCLF": {"measurement_rule": "gauss-hermite-2"}}}, "x.toml")
+    record = json.loads(json.dumps(config.to_dict()))
+    assert record["planners"]["ApproxCLF"]["measurement_rule"] == "gauss-hermite-2"

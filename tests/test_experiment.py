@@ -1,0 +1,113 @@
+"""The main job: results files, resume after a hard kill, the CLI, the report."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from torchclf import cli
+from torchclf.config import config_from_dict, tomllib
+from torchclf.experiment import run_experiment
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = """
+[experiment]
+runs = 3
+steps = 6
+seed = 11
+methods = ["LQG", "ApproxCLF", "DiscreteCLF"]
+[planners.ApproxCLF]
+horizon = 3
+iterations = 4
+continuation_steps = 1
+[planners.DiscreteCLF]
+horizon = 2
+[branching]
+horizon = 2
+rules = ["expected", "gauss-hermite-2"]
+[branching.settings]
+candidates = 2
+iterations = 2
+continuation_steps = 1
+"""
+
+
+def comparable(results):
+    """What must not depend on interruption: per-run costs, stops and trajectories of every method."""
+    return {label: (r["total_costs"], r["stop_steps"], r["trajectories"], r["complete"]) for label, r in results["methods"].items()}
+
+
+def benchmark(*args, env=None):
+    return subprocess.Popen([sys.executable, str(ROOT / "scripts" / "benchmark.py"), *args], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
+
+
+def test_kill_midway_then_resume_gives_the_uninterrupted_results(tmp_path):
+    config = tmp_path / "small.toml"
+    config.write_text(SMALL)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    full = benchmark("--config", str(config), "--out", str(tmp_path / "full"), env=env)
+    assert full.wait(timeout=300) == 0, full.stdout.read().decode()
+
+    killed = benchmark("--config", str(config), "--out", str(tmp_path / "killed"), env=env)
+    first = tmp_path / "killed" / "methods" / "LQG.json"
+    deadline = time.time() + 120
+    while not first.exists() and time.time() < deadline and killed.poll() is None:
+        time.sleep(0.05)
+    killed.send_signal(signal.SIGKILL)
+    killed.wait()
+    assert first.exists()
+    partial = json.loads((tmp_path / "killed" / "results.json").read_text())
+    assert "LQG" in partial["methods"] and not (tmp_path / "killed" / "methods" / "DiscreteCLF.json").exists()
+
+    resumed = benchmark("--config", str(config), "--resume", str(tmp_path / "killed"), env=env)
+    output = resumed.communicate(timeout=300)[0].decode()
+    assert resumed.returncode == 0, output
+    assert "already complete" in output
+    a = json.loads((tmp_path / "full" / "results.json").read_text())
+    b = json.loads((tmp_path / "killed" / "results.json").read_text())
+    assert comparable(a) == comparable(b)
+    for name in ("table.md", "fig3_tunnel.png", "fig4_trajectories.png", "fig5_covariance.png"):
+        assert (tmp_path / "killed" / name).exists()
+
+
+def test_results_record_config_seed_versions_and_branching(tmp_path):
+    config = config_from_dict(tomllib.loads(SMALL), "small.toml")
+    results = run_experiment(config, tmp_path, branching=True, progress=None)
+    assert results["seed"] == 11 and results["config"]["experiment"]["runs"] == 3
+    assert {"torch", "numpy", "torchclf", "python", "machine"} <= set(results["environment"])
+    assert list(results["methods"]) == ["LQG", "ApproxCLF", "DiscreteCLF", "ApproxCLF expected",
+                                        "ApproxCLF gauss-hermite-2", "OLF (no anticipation)"]
+    branch = results["methods"]["ApproxCLF gauss-hermite-2"]
+    assert branch["branches"] == 2 and branch["tree_nodes_per_root"] == 1 + 2 + 4
+    assert len(branch["total_costs"]) == 3 and len(branch["stop_steps"]) == 3
+    rows = results["information_accounting"]
+    expected, hermite = rows[0], rows[1]
+    assert hermite["total"] == pytest.approx(hermite["no_measurement"], rel=1e-10)  # the law of total variance
+    assert expected["spread"] == pytest.approx(0.0, abs=1e-12) and expected["total"] <= expected["no_measurement"]
+    written = cli.write_report(tmp_path)
+    assert (tmp_path / "branching.md").exists() and (tmp_path / "branching.png").exists()
+    assert "Paired differences" in (tmp_path / "table.md").read_text()
+    assert len(written) == 6
+
+
+def test_cli_run_plot_table_and_errors(tmp_path, capsys):
+    config = tmp_path / "small.toml"
+    config.write_text(SMALL.replace('methods = ["LQG", "ApproxCLF", "DiscreteCLF"]', 'methods = ["LQG"]'))
+    assert cli.main(["run", str(config), "--out", str(tmp_path / "r"), "--steps", "4"]) == 0
+    assert json.loads((tmp_path / "r" / "results.json").read_text())["config"]["experiment"]["steps"] == 4
+    (tmp_path / "r" / "fig5_covariance.png").unlink()
+    assert cli.main(["plot", str(tmp_path / "r")]) == 0 and (tmp_path / "r" / "fig5_covariance.png").exists()
+    assert cli.main(["table", str(tmp_path / "r")]) == 0
+    assert "Table I" in capsys.readouterr().out
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[experiment]\nrunz = 1\n")
+    assert cli.main(["run", str(bad)]) == 2
+    assert "unknown key 'runz'" in capsys.readouterr().err
+    assert cli.main(["table", str(tmp_path / "nowhere")]) == 2
+    assert cli.main(["run", str(config), "--resume", str(tmp_path / "r"), "--seed", "99"]) == 2  # config differs
