@@ -32,8 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 
 import torchclf as tc  # noqa: E402
-from torchclf.cli import add_run_arguments, run_from_args  # noqa: E402
-from torchclf.config import ConfigError  # noqa: E402
+from torchclf.cli import add_run_arguments, exit_code, run_from_args  # noqa: E402
 from torchclf.results import environment, write_json_atomic  # noqa: E402
 
 MAX_NODES = 10**6          # skip trees with more nodes (all roots, all depths)
@@ -200,15 +199,7 @@ def main(argv=None) -> int:
         return kernel_job(args)
     configs = ROOT / "configs"
     config = args.config or (configs / "tunnel.toml" if args.paper else configs / "tunnel_quick.toml")
-    try:
-        run_from_args(config, args, branching=args.branching or args.paper)
-    except ConfigError as error:
-        print(f"benchmark: {error}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt as interrupt:
-        print(f"\nbenchmark: {interrupt or 'interrupted'}; rerun with --resume DIR to continue", file=sys.stderr)
-        return 130
-    return 0
+    return exit_code("benchmark", lambda: run_from_args(config, args, branching=args.branching or args.paper))
 
 
 if __name__ == "__main__":

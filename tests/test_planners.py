@@ -11,6 +11,8 @@ from torchclf.planners import (LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteC
 from torchclf.planners.approx_clf import linearize_along, nominal_rollout, successive_lqg
 from torchclf.planners.linearize import riccati_gains
 
+from brute_force import q_values
+
 A = np.array([[1.0, 0.2], [-0.1, 0.95]])
 B = np.array([[0.0], [0.2]])
 H = np.array([[1.0, 0.3]])
@@ -150,26 +152,7 @@ def test_discrete_clf_equals_brute_force():
     result = DiscreteCLF(system, settings).plan(belief, 0)
     inputs = [torch.tensor([u], dtype=torch.float64) for u in (-0.2, -0.1, 0.0, 0.1, 0.2)]
 
-    def value(node, depth):
-        if depth == 2:
-            return ukf.expected_terminal_cost(node)
-        best = None
-        for u in inputs:
-            q = ukf.expected_stage_cost(node, u, depth)
-            predicted = ukf.predict(node, u, depth)
-            prediction = ukf.predict_measurement(predicted, depth + 1)
-            ys, weights = rule.points(ukf, predicted, prediction, depth + 1)
-            for j in range(3):
-                q = q + weights[j] * value(ukf.correct(predicted, prediction, ys[..., j, :]), depth + 1)
-            best = q if best is None else torch.minimum(best, q)
-        return best
-
-    root_q = torch.stack([ukf.expected_stage_cost(belief, u, 0) + sum(
-        w * value(ukf.correct(p, pm, ys[..., j, :]), 1)
-        for j, w in enumerate(rule.points(ukf, p, pm, 1)[1]))
-        for u in inputs
-        for p in [ukf.predict(belief, u, 0)] for pm in [ukf.predict_measurement(p, 1)]
-        for ys in [rule.points(ukf, p, pm, 1)[0]]], dim=-1)
+    root_q = q_values(ukf, rule, inputs, belief, 0, 2)
     torch.testing.assert_close(result.expected_cost, root_q.amin(-1), rtol=0, atol=1e-12)
     torch.testing.assert_close(result.input[:, 0], torch.stack(inputs)[root_q.argmin(-1), 0])
 

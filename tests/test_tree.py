@@ -8,6 +8,7 @@ import torch
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter, unscented_transform
 
 import torchclf as tc
+from brute_force import value
 from reference_systems import ALL
 
 GH3_NODES = np.array([-np.sqrt(3.0), 0.0, np.sqrt(3.0)])
@@ -137,21 +138,7 @@ def test_input_set_tree_equals_brute_force_min():
     tree = tc.expand_tree(ukf, rule, root, horizon, input_set=input_set)
     assert [b.batch_shape[1] for b in tree.beliefs] == [1, 9, 81]
 
-    def value(belief, depth):
-        if depth == horizon:
-            return ukf.expected_terminal_cost(belief)
-        best = None
-        for u in input_set:
-            q = ukf.expected_stage_cost(belief, u, depth)
-            predicted = ukf.predict(belief, u, depth)
-            prediction = ukf.predict_measurement(predicted, depth + 1)
-            ys, weights = rule.points(ukf, predicted, prediction, depth + 1)
-            for j in range(3):
-                q = q + weights[j] * value(ukf.correct(predicted, prediction, ys[..., j, :]), depth + 1)
-            best = q if best is None else torch.minimum(best, q)
-        return best
-
-    torch.testing.assert_close(tree.expected_cost, value(root, 0), rtol=0, atol=1e-12)
+    torch.testing.assert_close(tree.expected_cost, value(ukf, rule, input_set, root, 0, horizon), rtol=0, atol=1e-12)
     assert tree.root_values.shape == (1, 3)
     torch.testing.assert_close(tree.root_values.amin(-1), tree.expected_cost)
 

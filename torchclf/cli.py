@@ -83,7 +83,8 @@ def main(argv=None) -> int:
         commands.add_parser(name, help=text).add_argument("results", type=Path)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    try:
+
+    def command() -> None:
         if args.command == "run":
             run_from_args(args.config, args)
         elif args.command == "plot":
@@ -92,11 +93,18 @@ def main(argv=None) -> int:
         else:
             write_report(args.results)
             print((args.results / "table.md").read_text())
+    return exit_code("torchclf", command)
+
+
+def exit_code(program: str, command) -> int:
+    """Run ``command()``; a config error exits 2 with its message, an interrupt 130 (results kept)."""
+    try:
+        command()
     except ConfigError as error:
-        print(f"torchclf: {error}", file=sys.stderr)
+        print(f"{program}: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as interrupt:
-        print(f"\ntorchclf: {interrupt or 'interrupted'}; rerun with --resume to continue", file=sys.stderr)
+        print(f"\n{program}: {interrupt or 'interrupted'}; rerun with --resume DIR to continue", file=sys.stderr)
         return 130
     return 0
 
