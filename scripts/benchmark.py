@@ -91,6 +91,33 @@ def naive_forward(ukf: tc.UKF, rule: tc.MeasurementRule, root: tc.Gaussian, cont
     return time.perf_counter() - start, expansions
 
 
+def tree_inputs(system: tc.System, horizon: int, branches: int, batch: int):
+    """Seeded root beliefs [B] around the initial mean and per-node controls [B, T, 1] (requiring grad)."""
+    generator = torch.Generator().manual_seed(0)
+    dtype = system.dtype
+    means = system.initial_mean + torch.randn(batch, 2, generator=generator, dtype=dtype)
+    root = tc.Gaussian(means, system.initial_cov.expand(batch, 2, 2))
+    controls = 0.2 * torch.rand(batch, tc.tree_control_count(horizon, branches), 1, generator=generator, dtype=dtype) - 0.1
+    return root, controls.requires_grad_(True)
+
+
+def forward_backward(ukf: tc.UKF, rule: tc.MeasurementRule, root: tc.Gaussian, controls: torch.Tensor, horizon: int):
+    """One forward + backward pass of the tree's expected cost."""
+    controls.grad = None
+    tc.expand_tree(ukf, rule, root, horizon, controls=controls).expected_cost.sum().backward()
+
+
+def urdf_kernel_ratio(horizon: int = 5, branches: int = 3, batch: int = 50, dtype=torch.float64) -> dict:
+    """The kernel with the URDF walker's measurement model (pytorch-kinematics) against the closed form."""
+    times = {}
+    for robot in ("closed-form", "urdf"):
+        system = tc.systems.tunnel(robot=robot, dtype=dtype)
+        root, controls = tree_inputs(system, horizon, branches, batch)
+        times[robot] = time_call(lambda: forward_backward(tc.UKF(system), rule_for(branches), root, controls, horizon))
+    return {"horizon": horizon, "branches": branches, "batch": batch, "closed_form_ms": 1e3 * times["closed-form"],
+            "urdf_ms": 1e3 * times["urdf"], "ratio": times["urdf"] / times["closed-form"]}
+
+
 def kernel_timing(horizons, branch_counts, batches, dtype=torch.float64) -> list[dict]:
     system = tc.systems.tunnel(dtype=dtype)
     ukf = tc.UKF(system)
@@ -101,18 +128,8 @@ def kernel_timing(horizons, branch_counts, batches, dtype=torch.float64) -> list
             log.info("skip N=%d L=%d B=%d: %d nodes > %d", horizon, branches, batch, nodes_per_root * batch, MAX_NODES)
             continue
         rule = rule_for(branches)
-        generator = torch.Generator().manual_seed(0)
-        means = system.initial_mean + torch.randn(batch, 2, generator=generator, dtype=dtype)
-        root = tc.Gaussian(means, system.initial_cov.expand(batch, 2, 2))
-        controls = 0.2 * torch.rand(batch, tc.tree_control_count(horizon, branches), 1, generator=generator, dtype=dtype) - 0.1
-        controls.requires_grad_(True)
-
-        def forward_backward():
-            controls.grad = None
-            tree = tc.expand_tree(ukf, rule, root, horizon, controls=controls)
-            tree.expected_cost.sum().backward()
-
-        kernel_s = time_call(forward_backward)
+        root, controls = tree_inputs(system, horizon, branches, batch)
+        kernel_s = time_call(lambda: forward_backward(ukf, rule, root, controls, horizon))
         expansions_total = batch * tc.tree_control_count(horizon, branches)
         naive_s, done = naive_forward(ukf, rule, root, controls.detach(), horizon, NAIVE_EXPANSIONS)
         naive_total_s = naive_s * expansions_total / done
@@ -170,11 +187,15 @@ def kernel_job(args) -> int:
     started = time.perf_counter()
     rows = kernel_timing(args.horizons, args.branches, args.batches, getattr(torch, args.dtype or "float64"))
     ops = ops_per_ukf_step(getattr(torch, args.dtype or "float64"))
+    urdf = urdf_kernel_ratio(dtype=getattr(torch, args.dtype or "float64"))
     table = kernel_table(rows) + "\nTensor ops per UKF call (forward): " + ", ".join(
-        f"{name} {count}" for name, count in ops.items()) + "\n"
+        f"{name} {count}" for name, count in ops.items()) + "\n" + (
+        f"\nURDF measurement model (pytorch-kinematics) at N={urdf['horizon']}, L={urdf['branches']}, B={urdf['batch']}: "
+        f"{urdf['urdf_ms']:.1f} ms vs closed form {urdf['closed_form_ms']:.1f} ms, {urdf['ratio']:.1f}x\n")
     config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
     result = {"job": "kernel", "config": config, "seed": 0, "environment": environment(),
-              "wall_time_s": time.perf_counter() - started, "rows": rows, "ops_per_ukf_call": ops}
+              "wall_time_s": time.perf_counter() - started, "rows": rows, "ops_per_ukf_call": ops,
+              "urdf_measurement": urdf}
     write_json_atomic(out / "kernel.json", result)
     (out / "kernel.md").write_text(table)
     print(table)

@@ -111,3 +111,15 @@ def test_cli_run_plot_table_and_errors(tmp_path, capsys):
     assert "unknown key 'runz'" in capsys.readouterr().err
     assert cli.main(["table", str(tmp_path / "nowhere")]) == 2
     assert cli.main(["run", str(config), "--resume", str(tmp_path / "r"), "--seed", "99"]) == 2  # config differs
+
+
+def test_urdf_walker_reports_footprint_and_centre_based_stops(tmp_path):
+    config = config_from_dict(tomllib.loads(SMALL.replace('methods = ["LQG", "ApproxCLF", "DiscreteCLF"]',
+                                                          'methods = ["LQG"]')), "small.toml",
+                              overrides={"robot": "urdf", "runs": 12, "steps": 30})
+    assert config.make_system().name == "tunnel-urdf" and config.make_model_system().name == "tunnel"
+    results = run_experiment(config, tmp_path, progress=None)
+    record = results["methods"]["LQG"]
+    assert record["centre_stops"] <= record["summary"]["safety_stops"]  # the footprint stops first
+    cli.write_report(tmp_path)
+    assert "centre-based stops" in (tmp_path / "table.md").read_text()

@@ -28,6 +28,8 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--methods", nargs="+", help="methods to compare (names of [planners.NAME] tables or types)")
     parser.add_argument("--device", help="torch device, e.g. cpu or cuda")
     parser.add_argument("--dtype", choices=["float64", "float32"])
+    parser.add_argument("--robot", choices=["closed-form", "urdf"],
+                        help="the simulated walker: closed form, or the URDF body with footprint-based safety stops")
     parser.add_argument("--branching", action="store_true", help="also run the measurement-branching comparison")
     parser.add_argument("--out", type=Path, help="output folder (default results/<timestamp>)")
     parser.add_argument("--resume", type=Path, metavar="DIR", help="continue an interrupted run in DIR")
@@ -36,7 +38,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
 def overrides_of(args) -> dict:
     methods = tuple(args.methods) if args.methods else None
     return {"runs": args.runs, "steps": args.steps, "seed": args.seed, "methods": methods, "device": args.device,
-            "dtype": args.dtype}
+            "dtype": args.dtype, "robot": args.robot}
 
 
 def write_report(out: Path) -> list[Path]:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 try:
@@ -138,6 +138,13 @@ class Config:
         except (TypeError, ValueError) as error:
             raise ConfigError(f"{self.source}: [system] {error}") from None
 
+    def make_model_system(self):
+        """The planners' and estimator's model. With the URDF walker and its sensor at the body centre this
+        is the closed form, equal to 1e-8 and ~40x faster in the planners' hot path; otherwise the true system."""
+        if self.system.get("robot", "closed-form") == "urdf" and tuple(self.system.get("sensor_offset", (0.0, 0.0))) == (0.0, 0.0):
+            return replace(self, system={**self.system, "robot": "closed-form"}).make_system()
+        return self.make_system()
+
     def to_dict(self) -> dict:
         """A JSON-ready record of the whole configuration (rules spelled as in the file)."""
         def settings_dict(settings):
@@ -181,10 +188,14 @@ def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None 
     unknown = sorted(set(data) - allowed)
     if unknown:
         raise ConfigError(f"{source}: unknown table [{unknown[0]}] (allowed: {', '.join(sorted(allowed))})")
+    overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
+    robot = overrides.pop("robot", None)
     experiment_table = dict(data.get("experiment", {}))
-    experiment_table.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    experiment_table.update(overrides)
     experiment = _build(ExperimentSettings, experiment_table, f"{source}: [experiment]")
     system = dict(data.get("system", {"name": "tunnel"}))
+    if robot is not None:
+        system["robot"] = robot
     if system.get("name", "tunnel") not in SYSTEMS:
         raise ConfigError(f"{source}: [system] name: unknown system {system.get('name')!r} (known: {sorted(SYSTEMS)})")
     parameters = set(inspect.signature(SYSTEMS[system.get("name", "tunnel")]).parameters) - {"dtype", "device"}

@@ -25,6 +25,7 @@ from .planners import ApproxCLFSettings
 from .results import environment, write_json_atomic
 from .simulate import SimulationResult, simulate
 from .tree import tree_nodes
+from .ukf import UKF
 
 log = logging.getLogger(__name__)
 
@@ -93,13 +94,19 @@ def _settings_record(method: Method) -> dict:
     return out
 
 
-def method_record(method: Method, result: SimulationResult, wall_time: float, measurement_dim: int) -> dict:
-    """What results.json keeps of one method: summary, per-run totals and stops, trajectories for the figures."""
+def method_record(method: Method, result: SimulationResult, wall_time: float, measurement_dim: int,
+                  crash_limit: float = 12.0) -> dict:
+    """What results.json keeps of one method: summary, per-run totals and stops, trajectories for the figures.
+
+    ``centre_stops`` counts the runs whose centre passed the crash limit |x| > crash_limit: the paper's
+    centre-based stop, beside the system's own safety check (the footprint, for the URDF walker).
+    """
     std = result.covs[..., 0, 0].clamp_min(0).sqrt()
+    centre_stops = int((result.true_states[..., 0].abs() > crash_limit).any(-1).sum())
     return _finite({
         "label": method.label, "settings": _settings_record(method), "complete": result.complete,
         "wall_time_s": wall_time, "tree_nodes_per_root": method.tree_nodes(measurement_dim),
-        "branches": method.branches(measurement_dim),
+        "branches": method.branches(measurement_dim), "centre_stops": centre_stops,
         "summary": result.summary(), "total_costs": result.total_cost.tolist(), "stop_steps": result.stop_step.tolist(),
         "trajectories": {"true_x": result.true_states[..., 0].tolist(), "estimate_x": result.means[..., 0].tolist(),
                          "estimate_std_x": std.tolist(), "input": result.inputs[..., 0].tolist()},
@@ -142,7 +149,8 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, resume
         previous = json.loads(results_path.read_text())
         if previous["config"] != json.loads(json.dumps(header["config"])) or previous.get("branching") != branching:
             raise ConfigError(f"--resume {out}: its config differs from the one given now")
-    system = config.make_system()
+    system, model = config.make_system(), config.make_model_system()
+    crash_limit = float(config.system.get("crash_limit", 12.0))
     ex = config.experiment
     records: dict[str, dict] = {}
     for method in methods:
@@ -153,12 +161,12 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, resume
                 log.info("resume: %s already complete", method.label)
                 records[method.label] = record
                 continue
-        planner = PLANNER_TYPES[method.kind][0](system, method.settings)
+        planner = PLANNER_TYPES[method.kind][0](model, method.settings)
         planner.name = method.label
         started = time.perf_counter()
-        result = simulate(system, planner, ex.runs, ex.steps, ex.seed,
+        result = simulate(system, planner, ex.runs, ex.steps, ex.seed, estimator=UKF(model),
                           progress=progress(method.label) if progress else None)
-        record = method_record(method, result, time.perf_counter() - started, system.measurement_dim)
+        record = method_record(method, result, time.perf_counter() - started, system.measurement_dim, crash_limit)
         write_json_atomic(path, record)
         records[method.label] = record
         write_json_atomic(results_path, {**header, "methods": records, "paired_differences": paired(records)})

@@ -62,9 +62,11 @@ def table_markdown(results: dict) -> str:
     main = {k: v for k, v in results["methods"].items() if v["settings"]["group"] == "main"}
     ex = results["config"]["experiment"]
     reference = main.get("ApproxCLF", {}).get("summary", {}).get("total_cost_mean")
+    urdf = results["config"]["system"].get("robot") == "urdf"
+    stops_header = "safety stops (footprint) | centre-based stops" if urdf else "safety stops"
     lines = [f"# Table I: {ex['runs']} runs x {ex['steps']} steps, seed {results['seed']}, common random numbers", "",
-             "| method | total cost (mean, 95% CI) | per step | ratio to ApproxCLF | safety stops | paper cost | paper ratio | paper stops |",
-             "|---|---|---|---|---|---|---|---|"]
+             f"| method | total cost (mean, 95% CI) | per step | ratio to ApproxCLF | {stops_header} | paper cost | paper ratio | paper stops |",
+             "|---|---|---|---|---|---|---|---|" + ("---|" if urdf else "")]
     for label, record in main.items():
         s = record["summary"]
         key = _paper_key(label)
@@ -73,6 +75,7 @@ def table_markdown(results: dict) -> str:
         paper_ratio = f"{paper_cost / PAPER_TABLE_I['ApproxCLF'][0]:.2f}" if paper_cost else "-"
         lines.append(f"| {label} | {s['total_cost_mean']:.2f} [{s['total_cost_ci95'][0]:.2f}, {s['total_cost_ci95'][1]:.2f}] "
                      f"| {s['mean_cost_per_step']:.3f} | {ratio} | {s['safety_stops']} of {s['runs']} "
+                     + (f"| {record.get('centre_stops')} of {s['runs']} " if urdf else "") +
                      f"| {paper_cost if paper_cost is not None else '-'} | {paper_ratio} "
                      f"| {f'{paper_stops} of 50' if paper_stops is not None else '-'} |")
     lines += ["", "Paired differences of total realized cost (a - b), same noise for both:", "",
@@ -82,6 +85,10 @@ def table_markdown(results: dict) -> str:
             lines.append(f"| {d['a']} | {d['b']} | {d['mean']:.2f} | {d['se']:.2f} | [{d['ci95'][0]:.2f}, {d['ci95'][1]:.2f}] "
                          f"| {'yes' if d['significant'] else 'no'} |")
     lines += ["", "**How the cost is defined.** " + COST_DEFINITION, ""]
+    if urdf:
+        lines += ["**Safety stops with the URDF walker** are footprint-based: a run stops when a leg tip of the "
+                  "rotated body crosses a wall. 'Centre-based stops' counts the runs whose centre passed the "
+                  "paper's |x| > 12 cm limit before that; the difference is the runs stopped by rotation.", ""]
     differing = [label for label, record in main.items()
                  if _paper_key(label) and record["summary"]["safety_stops"] * 50 != PAPER_TABLE_I[_paper_key(label)][1] * record["summary"]["runs"]]
     if differing:

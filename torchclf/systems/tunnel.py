@@ -24,8 +24,8 @@ from ..system import System
 def tunnel(*, wall: float = 17.0, crash_limit: float = 12.0, input_bound: float = 0.2,
            process_noise=((0.3, 0.0), (0.0, 0.001)), measurement_noise: float = 0.5,
            initial_mean=(5.0, 0.0), initial_cov=((0.1, 0.0), (0.0, 0.03)),
-           state_weight=((0.1, 0.0), (0.0, 1.0)), input_weight: float = 1.0,
-           dtype: torch.dtype = torch.float64, device=None) -> System:
+           state_weight=((0.1, 0.0), (0.0, 1.0)), input_weight: float = 1.0, robot: str = "closed-form",
+           sensor_offset=(0.0, 0.0), dtype: torch.dtype = torch.float64, device=None) -> System:
     """The tunnel walker with every constant as in the paper; any can be overridden.
 
     Args:
@@ -35,9 +35,15 @@ def tunnel(*, wall: float = 17.0, crash_limit: float = 12.0, input_bound: float 
         process_noise: C_w [2, 2].  measurement_noise: C_v (a number).
         initial_mean, initial_cov: the initial belief N(x_0, C_0).
         state_weight, input_weight: the quadratic cost x'Qx + u'Ru.
+        robot: "closed-form" (h = wall - |x|, centre-based crash limit; the fast default) or
+            "urdf" (the packaged six-legged walker through pytorch-kinematics: the sensor's
+            distance to the nearest wall, and a safety check on the rotated footprint).
+        sensor_offset: with robot="urdf", the sensor mount in the body frame (cm).
     """
     if not crash_limit < wall:
         raise ValueError(f"tunnel: crash_limit ({crash_limit}) must be smaller than wall ({wall})")
+    if robot not in ("closed-form", "urdf"):
+        raise ValueError(f"tunnel: robot must be 'closed-form' or 'urdf', got {robot!r}")
 
     # unbind/squeeze instead of x[..., i]: their backward is one stack/view, not a zero-fill per index
     def dynamics(x: Tensor, u: Tensor, k: int) -> Tensor:
@@ -52,10 +58,17 @@ def tunnel(*, wall: float = 17.0, crash_limit: float = 12.0, input_bound: float 
     def is_safe(x: Tensor) -> Tensor:
         return x[..., 0].abs() <= crash_limit
 
+    name = "tunnel"
+    if robot == "urdf":
+        from .kinematics import walker
+
+        body = walker(wall=wall, sensor_offset=sensor_offset, dtype=dtype, device=device)
+        measure, is_safe, name = body.measure, body.is_safe, "tunnel-urdf"
+
     mean = torch.as_tensor(initial_mean, dtype=dtype, device=device)
     return System(
         dynamics=dynamics, measure=measure,
         process_noise=process_noise, measurement_noise=measurement_noise,
         input_lower=[-input_bound], input_upper=[input_bound],
         cost=QuadraticCost(state_weight, input_weight, dtype=dtype, device=device),
-        initial_mean=mean, initial_cov=initial_cov, is_safe=is_safe, name="tunnel")
+        initial_mean=mean, initial_cov=initial_cov, is_safe=is_safe, name=name)
