@@ -209,8 +209,9 @@ def information_accounting(config: Config, mean=(1.0, 0.0), variances=(1.0, 0.03
     system = config.make_system()
     ukf = UKF(system)
     Q = system.cost.state_weight
-    belief = Gaussian(torch.tensor([mean], dtype=system.dtype), torch.diag(torch.tensor(variances, dtype=system.dtype))[None])
-    u = torch.zeros(1, system.input_dim, dtype=system.dtype)
+    options = dict(dtype=system.dtype, device=system.device)
+    belief = Gaussian(torch.tensor([mean], **options), torch.diag(torch.tensor(variances, **options))[None])
+    u = torch.zeros(1, system.input_dim, **options)
     predicted = ukf.predict(belief, u, 0)
     prediction = ukf.predict_measurement(predicted, 1)
     no_measurement = float(system.cost.expected_terminal(predicted.mean, predicted.cov))

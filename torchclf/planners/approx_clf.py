@@ -261,7 +261,7 @@ class ApproxCLF(Planner):
         deep, unlikely branches from converging orders of magnitude slower.
         """
         if self.settings.policy == "sequence":
-            return torch.ones(self.settings.horizon, 1, dtype=tree.expected_cost.dtype)
+            return torch.ones(self.settings.horizon, 1, dtype=tree.expected_cost.dtype, device=tree.expected_cost.device)
         return torch.cat(tree.path_weights[:-1]).unsqueeze(-1).clamp_min(1e-12)
 
     def _descend(self, roots: Gaussian, controls: Tensor, k: int, history: list[Tensor]):
@@ -310,7 +310,7 @@ class ApproxCLF(Planner):
         start_cost, _, start_ok = self._evaluate(roots, start, k, gradient=False)
 
         controls, history = start, []
-        total_iterations = torch.zeros(rows, dtype=torch.int64)
+        total_iterations = torch.zeros(rows, dtype=torch.int64, device=belief.device)
         for gamma in s.schedule():
             self.homotopy.gamma = gamma
             controls, cost, ok, iterations, converged = self._descend(roots, controls, k, history)
@@ -325,7 +325,7 @@ class ApproxCLF(Planner):
         # the cheapest valid candidate of each root wins
         ranked = torch.where(final_ok, final_cost, torch.full_like(final_cost, float("inf"))).view(batch, K)
         best = ranked.argmin(-1)
-        pick = torch.arange(batch) * K + best
+        pick = torch.arange(batch, device=best.device) * K + best
         chosen = controls[pick]
         failed = ~final_ok.view(batch, K).any(-1)
         lqg_input = sequences[:, 0, 0]

@@ -64,5 +64,5 @@ class DiscreteCLF(Planner):
         best = values.argmin(-1)
         ok = tree.valid & torch.isfinite(values.amin(-1))
         status = torch.where(ok, int(PlanStatus.CONVERGED), int(PlanStatus.NUMERICAL_FAILURE))
-        return PlanResult(input=self.inputs[best], status=status, iterations=torch.zeros(batch, dtype=torch.int64),
+        return PlanResult(input=self.inputs[best], status=status, iterations=torch.zeros(batch, dtype=torch.int64, device=belief.device),
                           expected_cost=tree.expected_cost)

@@ -65,5 +65,5 @@ class LQG(Planner):
         u = torch.where(ok.unsqueeze(-1), u, self.system.clip_input(torch.zeros_like(u)))
         value = ((offset.unsqueeze(-2) @ P).squeeze(-2) * offset).sum(-1) + (P * belief.cov.detach()).sum((-2, -1))
         status = torch.where(ok, int(PlanStatus.CONVERGED), int(PlanStatus.NUMERICAL_FAILURE))
-        return PlanResult(input=u, status=status, iterations=torch.zeros(batch, dtype=torch.int64),
+        return PlanResult(input=u, status=status, iterations=torch.zeros(batch, dtype=torch.int64, device=belief.device),
                           expected_cost=value)
