@@ -145,13 +145,17 @@ def nominal_rollout(system: System, mean: Tensor, controls: Tensor, start: int) 
     return torch.stack(states, dim=1)
 
 
-def linearize_along(system: System, states: Tensor, controls: Tensor, start: int) -> dict[str, Tensor]:
-    """A, B, f0 at (x_d, u_d) and H, h0 at x_{d+1}, d = 0..N-1, for states [R, N+1, n], controls [R, N, m]."""
-    terms: dict[str, list] = {"f0": [], "A": [], "B": [], "h0": [], "H": []}
+def linearize_along(system: System, states: Tensor, controls: Tensor, start: int,
+                    measurement: bool = True) -> dict[str, Tensor]:
+    """A, B, f0 at (x_d, u_d) and (if ``measurement``) H, h0 at x_{d+1}, d = 0..N-1,
+    for states [R, N+1, n] and controls [R, N, m]."""
+    names = ("f0", "A", "B", "h0", "H") if measurement else ("f0", "A", "B")
+    terms: dict[str, list] = {name: [] for name in names}
     for d in range(controls.shape[1]):
-        f0, A, B = linearize_dynamics(system, states[:, d], controls[:, d], start + d)
-        h0, H = linearize_measurement(system, states[:, d + 1], start + d + 1)
-        for name, value in zip(("f0", "A", "B", "h0", "H"), (f0, A, B, h0, H)):
+        values = linearize_dynamics(system, states[:, d], controls[:, d], start + d)
+        if measurement:
+            values = (*values, *linearize_measurement(system, states[:, d + 1], start + d + 1))
+        for name, value in zip(names, values):
             terms[name].append(value)
     stacked = {name: torch.stack(values, dim=1) for name, values in terms.items()}
     return {"x": states, "u": controls, **stacked}
@@ -165,7 +169,7 @@ def successive_lqg(system: System, mean: Tensor, controls: Tensor, start: int, p
     cost = require_quadratic_cost(system, "ApproxCLF")
     for _ in range(passes):
         states = nominal_rollout(system, mean, controls, start)
-        terms = linearize_along(system, states, controls, start)
+        terms = linearize_along(system, states, controls, start, measurement=False)
         gains, _ = riccati_gains(terms["A"], terms["B"], cost.state_weight, cost.input_weight, cost.terminal_weight)
         x, inputs = mean, []
         with torch.no_grad():
