@@ -7,10 +7,11 @@ display or another program's matplotlib state.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
+
+from .results import last_value
 
 COLORS = {"ApproxCLF": "tab:green", "DiscreteCLF": "tab:blue", "LQG": "tab:red", "OLF": "tab:orange"}
 
@@ -130,7 +131,7 @@ def branching_figure(results: dict, path: Path) -> Path:
     axes[0, 0].set_title("total realized cost (mean, 95% CI)", fontsize=9)
     axes[0, 1].bar(x, [s["safety_stops"] for s in summaries], color="tab:red")
     axes[0, 1].set_title("safety stops", fontsize=9)
-    final_det = [next((v for v in reversed(s["mean_det_cov_per_step"]) if v is not None), math.nan) for s in summaries]
+    final_det = [last_value(s["mean_det_cov_per_step"]) for s in summaries]
     axes[1, 0].bar(x, final_det, color="tab:purple")
     axes[1, 0].set_yscale("log")
     axes[1, 0].set_title("mean det(P) at the last step", fontsize=9)

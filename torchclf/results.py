@@ -53,6 +53,17 @@ COST_DEFINITION = (
     "orderings, not absolute values.")
 
 
+def last_value(values: list) -> float:
+    """The last entry that is not None (NaN if none)."""
+    return next((v for v in reversed(values) if v is not None), float("nan"))
+
+
+def _mean_abs_x(summary: dict, start: int) -> float:
+    """Mean over steps >= start of the across-run mean |estimate x| (state 0)."""
+    values = [row[0] for row in summary.get("mean_abs_estimate_per_step", [])[start:] if row[0] is not None]
+    return sum(values) / len(values) if values else float("nan")
+
+
 def _paper_key(label: str) -> str | None:
     return next((key for key in PAPER_TABLE_I if label == key or label.startswith(key + " ")), None)
 
@@ -65,8 +76,9 @@ def table_markdown(results: dict) -> str:
     urdf = results["config"]["system"].get("robot") == "urdf"
     stops_header = "safety stops (footprint) | centre-based stops" if urdf else "safety stops"
     lines = [f"# Table I: {ex['runs']} runs x {ex['steps']} steps, seed {results['seed']}, common random numbers", "",
-             f"| method | total cost (mean, 95% CI) | per step | ratio to ApproxCLF | {stops_header} | paper cost | paper ratio | paper stops |",
-             "|---|---|---|---|---|---|---|---|" + ("---|" if urdf else "")]
+             f"| method | total cost (mean, 95% CI) | per step | ratio to ApproxCLF | {stops_header} | paper cost | paper ratio "
+             "| paper stops | mean det P, last step | mean abs(estimate x), k >= 10 |",
+             "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if urdf else "")]
     for label, record in main.items():
         s = record["summary"]
         key = _paper_key(label)
@@ -77,7 +89,8 @@ def table_markdown(results: dict) -> str:
                      f"| {s['mean_cost_per_step']:.3f} | {ratio} | {s['safety_stops']} of {s['runs']} "
                      + (f"| {record.get('centre_stops')} of {s['runs']} " if urdf else "") +
                      f"| {paper_cost if paper_cost is not None else '-'} | {paper_ratio} "
-                     f"| {f'{paper_stops} of 50' if paper_stops is not None else '-'} |")
+                     f"| {f'{paper_stops} of 50' if paper_stops is not None else '-'} "
+                     f"| {last_value(s['mean_det_cov_per_step']):.3g} | {_mean_abs_x(s, 10):.2f} |")
     lines += ["", "Paired differences of total realized cost (a - b), same noise for both:", "",
               "| a | b | mean | standard error | 95% CI | significant at 5% |", "|---|---|---|---|---|---|"]
     for d in results.get("paired_differences", []):
@@ -113,7 +126,7 @@ def branching_markdown(results: dict, accounting: list[dict] | None = None) -> s
              "|---|---|---|---|---|---|---|"]
     for label, record in methods.items():
         s = record["summary"]
-        det = next((v for v in reversed(s["mean_det_cov_per_step"]) if v is not None), float("nan"))
+        det = last_value(s["mean_det_cov_per_step"])
         lines.append(f"| {label} | {record['branches']} | {record['tree_nodes_per_root']} | {s['total_cost_mean']:.2f} "
                      f"[{s['total_cost_ci95'][0]:.2f}, {s['total_cost_ci95'][1]:.2f}] | {s['safety_stops']} of {s['runs']} "
                      f"| {det:.3g} | {1e3 * s['median_planning_time_s']:.0f} ms |")

@@ -71,7 +71,8 @@ class SimulationResult:
         return int((self.stop_step >= 0).sum())
 
     def summary(self) -> dict:
-        """Across runs: total realized cost (mean, std, 95% CI), per-step costs, stops, det(cov), planning time.
+        """Across runs: total realized cost (mean, std, 95% CI), per-step costs, stops, det(cov),
+        mean |estimate mean| per step and state [steps+1][n], planning time.
 
         The 95% CI is mean +- 1.96 std / sqrt(runs) (normal approximation).
         Stopped runs contribute the cost of the steps they executed.
@@ -91,6 +92,7 @@ class SimulationResult:
             "safety_stops": self.safety_stops,
             "stop_steps": self.stop_step.tolist(),
             "mean_det_cov_per_step": det.nanmean(0).tolist(),
+            "mean_abs_estimate_per_step": self.means.double().abs().nanmean(0).tolist(),
             "median_planning_time_s": float(self.planning_time.median()) if self.steps else float("nan"),
         }
 
