@@ -133,8 +133,7 @@ def branching_figure(results: dict, path: Path) -> Path:
     axes[0, 1].set_title("safety stops", fontsize=9)
     final_det = [last_value(s["mean_det_cov_per_step"]) for s in summaries]
     axes[1, 0].bar(x, final_det, color="tab:purple")
-    axes[1, 0].set_yscale("log")
-    axes[1, 0].set_title("mean det(P) at the last step", fontsize=9)
+    axes[1, 0].set_title("mean det(P) at the last step (linear scale, from 0)", fontsize=9)
     axes[1, 1].bar(x, [1e3 * s["median_planning_time_s"] for s in summaries], color="tab:gray")
     axes[1, 1].set_yscale("log")
     axes[1, 1].set_title("median planning time per step (ms, all runs batched)", fontsize=9)
