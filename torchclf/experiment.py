@@ -23,7 +23,7 @@ from typing import Callable
 from .config import PLANNER_TYPES, Config, ConfigError, parse_rule, rule_name
 from .planners import ApproxCLFSettings
 from .results import environment, write_json_atomic
-from .simulate import SimulationResult, simulate
+from .simulate import SimulationResult, paired_statistics, simulate
 from .tree import tree_nodes
 from .ukf import UKF
 
@@ -178,21 +178,13 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, resume
 
 
 def paired(records: dict[str, dict]) -> list[dict]:
-    """Paired differences of total realized cost between all main methods (and each branching method vs the first)."""
+    """Paired differences of total realized cost between every two completed methods."""
     import torch
 
     labels = [label for label, r in records.items() if r["complete"]]
-    out = []
-    for i, a in enumerate(labels):
-        for b in labels[i + 1:]:
-            ta = torch.tensor(records[a]["total_costs"], dtype=torch.float64)
-            tb = torch.tensor(records[b]["total_costs"], dtype=torch.float64)
-            difference = ta - tb
-            se = float(difference.std() / math.sqrt(len(difference))) if len(difference) > 1 else float("nan")
-            mean = float(difference.mean())
-            out.append(_finite({"a": a, "b": b, "mean": mean, "se": se, "ci95": [mean - 1.96 * se, mean + 1.96 * se],
-                                "significant": abs(mean) > 1.96 * se}))
-    return out
+    totals = {label: torch.tensor(records[label]["total_costs"], dtype=torch.float64) for label in labels}
+    return [_finite({"a": a, "b": b, **paired_statistics(totals[a], totals[b])})
+            for i, a in enumerate(labels) for b in labels[i + 1:]]
 
 
 def information_accounting(config: Config, mean=(1.0, 0.0), variances=(1.0, 0.03)) -> list[dict]:

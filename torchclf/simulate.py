@@ -97,14 +97,19 @@ class SimulationResult:
         }
 
 
+def paired_statistics(a: Tensor, b: Tensor) -> dict:
+    """Mean of a - b [runs] over paired runs, its standard error, 95% CI and whether it excludes 0."""
+    difference = (a - b).double()
+    mean = float(difference.mean())
+    se = float(difference.std() / math.sqrt(difference.shape[0])) if difference.shape[0] > 1 else float("nan")
+    return {"mean": mean, "se": se, "ci95": [mean - 1.96 * se, mean + 1.96 * se], "significant": abs(mean) > 1.96 * se}
+
+
 def paired_difference(a: SimulationResult, b: SimulationResult) -> dict:
-    """Mean of total_cost(a) - total_cost(b) over paired runs, with its standard error and 95% CI."""
+    """``paired_statistics`` of total_cost(a) - total_cost(b): the same seed, so the same noise in each pair."""
     if a.runs != b.runs or a.seed != b.seed:
         raise ValueError(f"paired_difference: results are not paired (runs {a.runs} vs {b.runs}, seed {a.seed} vs {b.seed})")
-    difference = (a.total_cost - b.total_cost).double()
-    mean = float(difference.mean())
-    se = float(difference.std() / math.sqrt(a.runs)) if a.runs > 1 else float("nan")
-    return {"a": a.method, "b": b.method, "mean": mean, "se": se, "ci95": [mean - 1.96 * se, mean + 1.96 * se]}
+    return {"a": a.method, "b": b.method, **paired_statistics(a.total_cost, b.total_cost)}
 
 
 def standard_normal_draws(runs: int, steps: int, state_dim: int, measurement_dim: int, seed: int):
