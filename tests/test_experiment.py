@@ -81,6 +81,8 @@ def test_results_record_config_seed_versions_and_branching(tmp_path):
     results = run_experiment(config, tmp_path, branching=True, progress=None)
     assert results["seed"] == 11 and results["config"]["experiment"]["runs"] == 3
     assert {"torch", "numpy", "torchclf", "python", "machine"} <= set(results["environment"])
+    method_file = json.loads((tmp_path / "methods" / "LQG.json").read_text())
+    assert method_file["seed"] == 11 and method_file["environment"]["torch"] and method_file["config"]["experiment"]
     assert list(results["methods"]) == ["LQG", "ApproxCLF", "DiscreteCLF", "ApproxCLF expected",
                                         "ApproxCLF gauss-hermite-2", "OLF (no anticipation)"]
     branch = results["methods"]["ApproxCLF gauss-hermite-2"]

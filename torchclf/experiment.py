@@ -159,7 +159,7 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, resume
             record = json.loads(path.read_text())
             if record.get("complete"):
                 log.info("resume: %s already complete", method.label)
-                records[method.label] = record
+                records[method.label] = {k: v for k, v in record.items() if k not in header}
                 continue
         planner = PLANNER_TYPES[method.kind][0](model, method.settings)
         planner.name = method.label
@@ -167,7 +167,7 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, resume
         result = simulate(system, planner, ex.runs, ex.steps, ex.seed, estimator=UKF(model),
                           progress=progress(method.label) if progress else None)
         record = method_record(method, result, time.perf_counter() - started, system.measurement_dim, crash_limit)
-        write_json_atomic(path, record)
+        write_json_atomic(path, {**record, **header})  # each file says what produced it
         records[method.label] = record
         write_json_atomic(results_path, {**header, "methods": records, "paired_differences": paired(records)})
         if not result.complete:
