@@ -112,8 +112,9 @@ def urdf_kernel_ratio(horizon: int = 5, branches: int = 3, batch: int = 50, dtyp
     times = {}
     for robot in ("closed-form", "urdf"):
         system = tc.systems.tunnel(robot=robot, dtype=dtype)
+        ukf, rule = tc.UKF(system), rule_for(branches)
         root, controls = tree_inputs(system, horizon, branches, batch)
-        times[robot] = time_call(lambda: forward_backward(tc.UKF(system), rule_for(branches), root, controls, horizon))
+        times[robot] = time_call(lambda: forward_backward(ukf, rule, root, controls, horizon))  # noqa: B023 (called now)
     return {"horizon": horizon, "branches": branches, "batch": batch, "closed_form_ms": 1e3 * times["closed-form"],
             "urdf_ms": 1e3 * times["urdf"], "ratio": times["urdf"] / times["closed-form"]}
 
@@ -129,7 +130,7 @@ def kernel_timing(horizons, branch_counts, batches, dtype=torch.float64) -> list
             continue
         rule = rule_for(branches)
         root, controls = tree_inputs(system, horizon, branches, batch)
-        kernel_s = time_call(lambda: forward_backward(ukf, rule, root, controls, horizon))
+        kernel_s = time_call(lambda: forward_backward(ukf, rule, root, controls, horizon))  # noqa: B023 (called now)
         expansions_total = batch * tc.tree_control_count(horizon, branches)
         naive_s, done = naive_forward(ukf, rule, root, controls.detach(), horizon, NAIVE_EXPANSIONS)
         naive_total_s = naive_s * expansions_total / done

@@ -28,7 +28,7 @@ from torch import Tensor
 from ..gaussian import Gaussian
 from ..measurements import AGGREGATIONS, Expected, MeasurementRule, NoMeasurement
 from ..system import System
-from ..tree import expand_tree, tree_control_count
+from ..tree import expand_tree
 from ..ukf import UKF
 from .base import Planner, PlanResult, PlanStatus, check_belief_batch
 from .linearize import linearize_dynamics, linearize_measurement, riccati_gains
