@@ -45,10 +45,11 @@ def test_safety_stops_freeze_a_run_and_the_others_continue():
     assert 0 < result.safety_stops < 30 and result.safety_stops == int(stopped.sum())
     for run in torch.nonzero(stopped).flatten().tolist():
         step = int(result.stop_step[run])
-        assert result.true_states[run, step - 1 if step > 0 else 0].isfinite().all() or step == 0
-        assert torch.isnan(result.true_states[run, step:]).all()
+        assert result.true_states[run, step, 0].abs() > 5.5  # the crossing state is kept ...
+        assert torch.isnan(result.true_states[run, step + 1:]).all()  # ... and nothing after it
+        assert torch.isnan(result.means[run, step:]).all()
         assert torch.isnan(result.stage_costs[run, step:]).all() and (result.statuses[run, step:] == -1).all()
-        assert step == 0 or result.true_states[run, step - 1, 0].abs() <= 5.5
+        assert step == 0 or (result.true_states[run, :step, 0].abs() <= 5.5).all()
     assert result.stage_costs[~stopped].isfinite().all()
 
 

@@ -57,9 +57,8 @@ def fig3_tunnel(results: dict, path: Path, runs_shown: int = 10) -> Path:
         for run in range(min(runs_shown, true_x.shape[0])):
             ax.plot(steps, true_x[run], color=_color(label, i), lw=0.9, alpha=0.8)
             stop = record["stop_steps"][run]
-            if stop is not None and stop >= 0:
-                last = np.nanmax(np.where(np.isfinite(true_x[run]))[0])
-                ax.plot(last, true_x[run, last], "kx", ms=7)
+            if stop is not None and stop >= 0:  # the state that crossed the limit
+                ax.plot(stop, true_x[run, stop], "kx", ms=7)
         ax.set_ylim(-wall - 3, wall + 3)
         ax.set_ylabel("x (cm)")
         ax.set_title(f"{label}: {record['summary']['safety_stops']} safety stops of {len(record['stop_steps'])} runs "

@@ -33,7 +33,7 @@ class SimulationResult:
     method: str
     seed: int
     true_states: Tensor
-    """[runs, steps+1, n] x_0 .. x_T."""
+    """[runs, steps+1, n] x_0 .. x_T; a stopped run's last entry is the state that crossed the limit."""
     means: Tensor
     """[runs, steps+1, n] estimate means (index k: the estimate the planner saw at step k)."""
     covs: Tensor
@@ -121,6 +121,11 @@ def standard_normal_draws(runs: int, steps: int, state_dim: int, measurement_dim
     return initial, process, measurement
 
 
+def _stopped_at(stop_step: Tensor, k: int, device) -> Tensor:
+    """[runs, 1] True for the runs whose safety stop is at step k: their crossing state is recorded."""
+    return (stop_step == k).to(device).unsqueeze(-1)
+
+
 def _scaled(cov: Tensor, z: Tensor) -> Tensor:
     """A draw of N(0, cov) from standard normals z [..., d]; cov [d, d] or [..., d, d]."""
     factor, _ = robust_cholesky(cov)
@@ -164,7 +169,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
     try:
         for k in range(steps):
             keep = active.unsqueeze(-1)
-            true_states[:, k] = torch.where(keep, x, nan)
+            true_states[:, k] = torch.where(keep | _stopped_at(stop_step, k, device), x, nan)
             means[:, k] = torch.where(keep, belief.mean, nan)
             covs[:, k] = torch.where(keep.unsqueeze(-1), belief.cov, nan)
             tick = time.perf_counter()
@@ -195,7 +200,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
         complete = False
         log.warning("simulation of %s interrupted after %d of %d steps", planner.name, done, steps)
     keep = active.unsqueeze(-1)
-    true_states[:, done] = torch.where(keep, x, nan)
+    true_states[:, done] = torch.where(keep | _stopped_at(stop_step, done, device), x, nan)
     means[:, done] = torch.where(keep, belief.mean, nan)
     covs[:, done] = torch.where(keep.unsqueeze(-1), belief.cov, nan)
     return SimulationResult(
