@@ -118,21 +118,24 @@ class _Homotopy:
             return linear()
         return self.gamma * exact() + (1.0 - self.gamma) * linear()
 
+    def _term(self, name: str, index: int, like: Tensor) -> Tensor:
+        """Per-root term ``terms[name][:, index]`` [R, *event], shaped to broadcast against ``like`` [R, ..., n]."""
+        t = self.terms[name][:, index]
+        return t.reshape(t.shape[0], *([1] * (like.ndim - 2)), *t.shape[1:])
+
     def dynamics(self, x: Tensor, u: Tensor, k: int) -> Tensor:
-        def linear():
+        def linear():  # f0 + A (x - x_nom) + B (u - u_nom) at depth d
             d = k - self.start
-            view = lambda t: t.reshape(t.shape[0], *([1] * (x.ndim - 2)), *t.shape[1:])  # noqa: E731
-            dx = (x - view(self.terms["x"][:, d])).unsqueeze(-1)
-            du = (u - view(self.terms["u"][:, d])).unsqueeze(-1)
-            return view(self.terms["f0"][:, d]) + (view(self.terms["A"][:, d]) @ dx + view(self.terms["B"][:, d]) @ du).squeeze(-1)
+            dx = (x - self._term("x", d, x)).unsqueeze(-1)
+            du = (u - self._term("u", d, x)).unsqueeze(-1)
+            return self._term("f0", d, x) + (self._term("A", d, x) @ dx + self._term("B", d, x) @ du).squeeze(-1)
         return self._blend(lambda: self.system.dynamics(x, u, k), linear)
 
     def measure(self, x: Tensor, k: int) -> Tensor:
-        def linear():
-            d = k - self.start  # the state after d steps: nominal index d
-            view = lambda t: t.reshape(t.shape[0], *([1] * (x.ndim - 2)), *t.shape[1:])  # noqa: E731
-            dx = (x - view(self.terms["x"][:, d])).unsqueeze(-1)
-            return view(self.terms["h0"][:, d - 1]) + (view(self.terms["H"][:, d - 1]) @ dx).squeeze(-1)
+        def linear():  # h0 + H (x - x_nom) for the state after d steps, linearized at nominal index d
+            d = k - self.start
+            dx = (x - self._term("x", d, x)).unsqueeze(-1)
+            return self._term("h0", d - 1, x) + (self._term("H", d - 1, x) @ dx).squeeze(-1)
         return self._blend(lambda: self.system.measure(x, k), linear)
 
 
