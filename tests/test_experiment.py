@@ -55,7 +55,7 @@ def test_kill_midway_then_resume_gives_the_uninterrupted_results(tmp_path):
     assert full.wait(timeout=300) == 0, full.stdout.read().decode()
 
     killed = benchmark("--config", str(config), "--out", str(tmp_path / "killed"), env=env)
-    first = tmp_path / "killed" / "methods" / "LQG.json"
+    first = tmp_path / "killed" / "methods" / "LQG" / "seed-11.json"
     deadline = time.time() + 120
     while not first.exists() and time.time() < deadline and killed.poll() is None:
         time.sleep(0.05)
@@ -63,7 +63,7 @@ def test_kill_midway_then_resume_gives_the_uninterrupted_results(tmp_path):
     killed.wait()
     assert first.exists()
     partial = json.loads((tmp_path / "killed" / "results.json").read_text())
-    assert "LQG" in partial["methods"] and not (tmp_path / "killed" / "methods" / "DiscreteCLF.json").exists()
+    assert "LQG" in partial["methods"] and not (tmp_path / "killed" / "methods" / "DiscreteCLF" / "seed-11.json").exists()
 
     resumed = benchmark("--config", str(config), "--resume", str(tmp_path / "killed"), env=env)
     output = resumed.communicate(timeout=300)[0].decode()
@@ -72,7 +72,7 @@ def test_kill_midway_then_resume_gives_the_uninterrupted_results(tmp_path):
     a = json.loads((tmp_path / "full" / "results.json").read_text())
     b = json.loads((tmp_path / "killed" / "results.json").read_text())
     assert comparable(a) == comparable(b)
-    for name in ("table.md", "fig3_tunnel.png", "fig4_trajectories.png", "fig5_covariance.png"):
+    for name in ("table.md", "fig3_runs.png", "fig4_trajectories.png", "fig5_covariance.png"):
         assert (tmp_path / "killed" / name).exists()
 
 
@@ -81,7 +81,7 @@ def test_results_record_config_seed_versions_and_branching(tmp_path):
     results = run_experiment(config, tmp_path, branching=True, progress=None)
     assert results["seed"] == 11 and results["config"]["experiment"]["runs"] == 3
     assert {"torch", "numpy", "torchclf", "python", "machine"} <= set(results["environment"])
-    method_file = json.loads((tmp_path / "methods" / "LQG.json").read_text())
+    method_file = json.loads((tmp_path / "methods" / "LQG" / "seed-11.json").read_text())
     assert method_file["seed"] == 11 and method_file["environment"]["torch"] and method_file["config"]["experiment"]
     assert list(results["methods"]) == ["LQG", "ApproxCLF", "DiscreteCLF", "ApproxCLF expected",
                                         "ApproxCLF gauss-hermite-2", "OLF (no anticipation)"]
@@ -122,6 +122,6 @@ def test_urdf_walker_reports_footprint_and_centre_based_stops(tmp_path):
     assert config.make_system().name == "tunnel-urdf" and config.make_model_system().name == "tunnel"
     results = run_experiment(config, tmp_path, progress=None)
     record = results["methods"]["LQG"]
-    assert record["centre_stops"] <= record["summary"]["safety_stops"]  # the footprint stops first
+    assert record["limit_stops"] <= record["summary"]["safety_stops"]  # the footprint stops first
     cli.write_report(tmp_path)
     assert "centre-based stops" in (tmp_path / "table.md").read_text()

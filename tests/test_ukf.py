@@ -50,7 +50,7 @@ def test_ukf_matches_filterpy_batched(name, rng):
     ys = simulate_measurements(ref, rng, inputs)
     expected_means, expected_covs = filterpy_run(ref, inputs, ys)
 
-    ukf = tc.UKF(system, alpha=0.5, beta=2.0)
+    ukf = tc.UKF(system, tc.UnscentedSettings(alpha=0.5, beta=2.0))
     n = system.state_dim
     belief = tc.Gaussian(system.initial_mean.expand(BATCH, n), system.initial_cov.expand(BATCH, n, n))
     u, y = torch.as_tensor(inputs), torch.as_tensor(ys)

@@ -9,13 +9,13 @@ from .gaussian import Gaussian, robust_cholesky
 from .measurements import Expected, GaussHermite, MeasurementRule, NoMeasurement, SigmaPoints, aggregate
 from .system import System
 from .tree import BeliefTree, expand_tree, tree_control_count, tree_nodes
-from .ukf import UKF, MeasurementPrediction, MerweSigmaPoints
+from .ukf import UKF, MeasurementPrediction, UnscentedSettings
 from . import systems
 
 __version__ = "0.1.0"
 
 __all__ = [
     "BeliefTree", "Cost", "Expected", "Gaussian", "GaussHermite", "MeasurementPrediction",
-    "MeasurementRule", "MerweSigmaPoints", "NoMeasurement", "QuadraticCost", "SigmaPoints", "System",
-    "UKF", "aggregate", "expand_tree", "robust_cholesky", "systems", "tree_control_count", "tree_nodes",
+    "MeasurementRule", "NoMeasurement", "QuadraticCost", "SigmaPoints", "System",
+    "UKF", "UnscentedSettings", "aggregate", "expand_tree", "robust_cholesky", "systems", "tree_control_count", "tree_nodes",
 ]

@@ -1,6 +1,7 @@
 """The ``torchclf`` command line: run a scenario, redraw its figures, print its table.
 
-    torchclf run CONFIG.toml [--runs N] [--steps N] [--seed S] [--methods A B] [--branching] [--out DIR] [--resume DIR]
+    torchclf run CONFIG.toml [--runs N] [--steps N] [--seed S | --seeds S1 S2 ...] [--methods A B] [--branching]
+                             [--estimator-sweep] [--out DIR] [--resume DIR]
     torchclf plot RESULTS_DIR
     torchclf table RESULTS_DIR
 """
@@ -25,26 +26,30 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runs", type=int, help="Monte Carlo runs (overrides [experiment] runs)")
     parser.add_argument("--steps", type=int, help="time steps per run")
     parser.add_argument("--seed", type=int, help="seed of the common random numbers")
+    parser.add_argument("--seeds", type=int, nargs="+", help="several seeds: run once per seed and pool the tables")
     parser.add_argument("--methods", nargs="+", help="methods to compare (names of [planners.NAME] tables or types)")
     parser.add_argument("--device", help="torch device, e.g. cpu or cuda")
     parser.add_argument("--dtype", choices=["float64", "float32"])
     parser.add_argument("--robot", choices=["closed-form", "urdf"],
                         help="the simulated walker: closed form, or the URDF body with footprint-based safety stops")
     parser.add_argument("--branching", action="store_true", help="also run the measurement-branching comparison")
+    parser.add_argument("--estimator-sweep", action="store_true",
+                        help="also run the methods under several unscented settings (ISAS, Julier, Merwe)")
     parser.add_argument("--out", type=Path, help="output folder (default results/<timestamp>)")
     parser.add_argument("--resume", type=Path, metavar="DIR", help="continue an interrupted run in DIR")
 
 
 def overrides_of(args) -> dict:
     methods = tuple(args.methods) if args.methods else None
-    return {"runs": args.runs, "steps": args.steps, "seed": args.seed, "methods": methods, "device": args.device,
-            "dtype": args.dtype, "robot": args.robot}
+    seeds = tuple(args.seeds) if args.seeds else None
+    return {"runs": args.runs, "steps": args.steps, "seed": args.seed, "seeds": seeds, "methods": methods,
+            "device": args.device, "dtype": args.dtype, "robot": args.robot}
 
 
 def write_report(out: Path) -> list[Path]:
     """table.md, the figures and (with a branching comparison) branching.md, from OUT/results.json."""
     from . import plots
-    from .results import branching_markdown, table_markdown
+    from .results import branching_markdown, estimators_markdown, table_markdown
 
     out = Path(out)
     results_path = out / "results.json"
@@ -56,6 +61,9 @@ def write_report(out: Path) -> list[Path]:
     if results.get("branching"):
         (out / "branching.md").write_text(branching_markdown(results, results.get("information_accounting")))
         written.append(out / "branching.md")
+    if results.get("estimator_sweep"):
+        (out / "estimators.md").write_text(estimators_markdown(results))
+        written.append(out / "estimators.md")
     return written
 
 
@@ -66,11 +74,12 @@ def run_from_args(config_path: Path, args, branching: bool | None = None) -> Pat
     config = load_config(config_path, overrides_of(args))
     out = args.resume or args.out or Path("results") / datetime.now().strftime("%Y%m%d-%H%M%S")
     started = time.perf_counter()
-    run_experiment(config, out, branching=args.branching if branching is None else branching, resume=args.resume is not None)
+    run_experiment(config, out, branching=args.branching if branching is None else branching,
+                   estimator_sweep=args.estimator_sweep, resume=args.resume is not None)
     written = write_report(out)
-    print((out / "table.md").read_text())
-    if (out / "branching.md").exists():
-        print((out / "branching.md").read_text())
+    for name in ("table.md", "branching.md", "estimators.md"):
+        if (out / name).exists():
+            print((out / name).read_text())
     print(f"wall time {time.perf_counter() - started:.0f} s; wrote " + ", ".join(str(p) for p in [out / "results.json", *written]))
     return out
 

@@ -4,8 +4,11 @@ A file has up to four tables::
 
     [experiment]          # ExperimentSettings: runs, steps, seed, methods, dtype, device
     [system]              # name = "tunnel" and any keyword of torchclf.systems.tunnel()
+    [estimator]           # UnscentedSettings of the simulator's UKF and every planner's: alpha, beta, kappa
     [planners.NAME]       # the settings dataclass of the planner NAME (or of `type`)
+    [planners.NAME.estimator]  # this method's own UnscentedSettings (filter and planner model)
     [branching]           # BranchingSettings; [branching.settings] holds ApproxCLFSettings fields
+    [estimator_sweep]     # EstimatorSweepSettings: the same methods under several unscented settings
 
 Measurement rules are written as strings: "expected", "sigma-points",
 "gauss-hermite-Q" (Q points per dimension) and "none". An unknown key or a
@@ -17,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import re
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 try:
@@ -26,12 +29,14 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
 from .measurements import Expected, GaussHermite, MeasurementRule, NoMeasurement, SigmaPoints
-from .planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings
-from .systems import tunnel
+from .planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings, Oracle
+from .systems import tunnel, unknown_gain
+from .ukf import PRESETS, UnscentedSettings
 
 PLANNER_TYPES = {"LQG": (LQG, LQGSettings), "ApproxCLF": (ApproxCLF, ApproxCLFSettings),
-                 "DiscreteCLF": (DiscreteCLF, DiscreteCLFSettings), "OLF": (OLF, ApproxCLFSettings)}
-SYSTEMS = {"tunnel": tunnel}
+                 "DiscreteCLF": (DiscreteCLF, DiscreteCLFSettings), "OLF": (OLF, ApproxCLFSettings),
+                 "Oracle": (Oracle, LQGSettings)}
+SYSTEMS = {"tunnel": tunnel, "unknown_gain": unknown_gain}
 DTYPES = ("float64", "float32")
 
 
@@ -69,6 +74,8 @@ class ExperimentSettings:
     """Time steps per run."""
     seed: int = 0
     """Seed of the common random numbers (the same for every method)."""
+    seeds: tuple[int, ...] | None = None
+    """Several seeds: the scenario runs once per seed and the tables pool them (overrides ``seed``)."""
     methods: tuple[str, ...] = ("LQG", "DiscreteCLF", "ApproxCLF", "OLF")
     """Names of [planners.NAME] tables (or planner types) to compare, in order."""
     dtype: str = "float64"
@@ -81,12 +88,36 @@ class ExperimentSettings:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        if not isinstance(self.seed, int):
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
             raise ValueError(f"seed must be an integer, got {self.seed!r}")
+        if self.seeds is not None:
+            if (len(self.seeds) == 0 or any(not isinstance(v, int) or isinstance(v, bool) for v in self.seeds)
+                    or len(set(self.seeds)) != len(self.seeds)):
+                raise ValueError(f"seeds must be a non-empty list of distinct integers, got {self.seeds!r}")
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {DTYPES}, got {self.dtype!r}")
         if len(self.methods) == 0:
             raise ValueError("methods must name at least one planner")
+
+    @property
+    def seed_list(self) -> tuple[int, ...]:
+        """The seeds to run: ``seeds``, or ``(seed,)``."""
+        return tuple(self.seeds) if self.seeds is not None else (self.seed,)
+
+
+@dataclass(frozen=True)
+class EstimatorSweepSettings:
+    """The unscented-transform comparison: the same methods under several ``UnscentedSettings`` presets."""
+
+    presets: tuple[str, ...] = ("isas", "julier", "merwe")
+    """Names of ``UnscentedSettings`` presets: "isas", "julier", "merwe"."""
+    methods: tuple[str, ...] | None = None
+    """Methods to compare; None: the main methods that use an estimator (all but perfect-information ones)."""
+
+    def __post_init__(self) -> None:
+        unknown = [p for p in self.presets if p not in PRESETS]
+        if not self.presets or unknown:
+            raise ValueError(f"presets must name some of {PRESETS}, got {self.presets!r}")
 
 
 @dataclass(frozen=True)
@@ -118,6 +149,11 @@ class Config:
     planners: dict = field(default_factory=dict)
     """NAME -> (type name, settings dataclass instance)."""
     branching: BranchingSettings | None = None
+    estimator: UnscentedSettings = UnscentedSettings()
+    """The UKF of the simulator and of every planner ([estimator])."""
+    planner_estimators: dict = field(default_factory=dict)
+    """NAME -> UnscentedSettings overriding ``estimator`` for that method ([planners.NAME.estimator])."""
+    estimator_sweep: EstimatorSweepSettings | None = None
     source: str = "<defaults>"
 
     def planner_spec(self, name: str):
@@ -139,11 +175,12 @@ class Config:
             raise ConfigError(f"{self.source}: [system] {error}") from None
 
     def make_model_system(self):
-        """The planners' and estimator's model. With the URDF walker and its sensor at the body centre this
-        is the closed form, equal to 1e-8 and ~40x faster in the planners' hot path; otherwise the true system."""
-        if self.system.get("robot", "closed-form") == "urdf" and tuple(self.system.get("sensor_offset", (0.0, 0.0))) == (0.0, 0.0):
-            return replace(self, system={**self.system, "robot": "closed-form"}).make_system()
-        return self.make_system()
+        """The planners' and estimator's model: the system's ``model`` (its scenario's planning model, if any)."""
+        return self.make_system().model
+
+    def estimator_of(self, name: str) -> UnscentedSettings:
+        """The unscented settings of a method: its [planners.NAME.estimator], else [estimator]."""
+        return self.planner_estimators.get(name, self.estimator)
 
     def to_dict(self) -> dict:
         """A JSON-ready record of the whole configuration (rules spelled as in the file)."""
@@ -154,8 +191,13 @@ class Config:
                 out[f.name] = rule_name(value) if isinstance(value, MeasurementRule) else value
             return out
         return {"source": self.source, "experiment": dataclasses.asdict(self.experiment), "system": dict(self.system),
-                "planners": {name: {"type": kind, **settings_dict(settings)} for name, (kind, settings) in self.planners.items()},
-                "branching": None if self.branching is None else dataclasses.asdict(self.branching)}
+                "estimator": dataclasses.asdict(self.estimator),
+                "planners": {name: {"type": kind, **settings_dict(settings),
+                                    **({"estimator": dataclasses.asdict(self.planner_estimators[name])}
+                                       if name in self.planner_estimators else {})}
+                             for name, (kind, settings) in self.planners.items()},
+                "branching": None if self.branching is None else dataclasses.asdict(self.branching),
+                "estimator_sweep": None if self.estimator_sweep is None else dataclasses.asdict(self.estimator_sweep)}
 
 
 def _build(cls, table: dict, where: str):
@@ -182,15 +224,36 @@ def _build(cls, table: dict, where: str):
         raise ConfigError(f"{where}{' ' + key if key else ''}: {message}") from None
 
 
+def _estimator(table, where: str, base: UnscentedSettings) -> UnscentedSettings:
+    """[estimator]: ``preset = "isas" | "julier" | "merwe"`` and/or alpha, beta, kappa (keys override the preset);
+    keys left out keep ``base``."""
+    if table is None:
+        return base
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: expected a table, got {table!r}")
+    table = dict(table)
+    if "preset" in table:
+        try:
+            base = UnscentedSettings.preset(table.pop("preset"))
+        except ValueError as error:
+            raise ConfigError(f"{where} preset: {error}") from None
+    if table.get("kappa") == "3-n":  # TOML has no None: the Merwe/Julier default kappa = 3 - n
+        table["kappa"] = None
+    merged = {**dataclasses.asdict(base), **table}
+    return _build(UnscentedSettings, merged, where)
+
+
 def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None = None) -> Config:
     """Validate a parsed TOML document (plus command-line overrides of [experiment])."""
-    allowed = {"experiment", "system", "planners", "branching"}
+    allowed = {"experiment", "system", "planners", "branching", "estimator", "estimator_sweep"}
     unknown = sorted(set(data) - allowed)
     if unknown:
         raise ConfigError(f"{source}: unknown table [{unknown[0]}] (allowed: {', '.join(sorted(allowed))})")
     overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
     robot = overrides.pop("robot", None)
     experiment_table = dict(data.get("experiment", {}))
+    if "seed" in overrides and "seeds" not in overrides:
+        experiment_table.pop("seeds", None)  # --seed S on the command line means that one seed
     experiment_table.update(overrides)
     experiment = _build(ExperimentSettings, experiment_table, f"{source}: [experiment]")
     system = dict(data.get("system", {"name": "tunnel"}))
@@ -202,9 +265,12 @@ def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None 
     unknown = sorted(set(system) - parameters - {"name"})
     if unknown:
         raise ConfigError(f"{source}: [system]: unknown key {unknown[0]!r} (allowed: name, {', '.join(sorted(parameters))})")
-    planners = {}
+    estimator = _estimator(data.get("estimator"), f"{source}: [estimator]", UnscentedSettings())
+    planners, planner_estimators = {}, {}
     for name, table in data.get("planners", {}).items():
         table = dict(table)
+        if "estimator" in table:
+            planner_estimators[name] = _estimator(table.pop("estimator"), f"{source}: [planners.{name}.estimator]", estimator)
         kind = table.pop("type", name)
         if kind not in PLANNER_TYPES:
             raise ConfigError(f"{source}: [planners.{name}] type: unknown planner {kind!r} (known: {sorted(PLANNER_TYPES)})")
@@ -217,7 +283,11 @@ def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None 
             raise ConfigError(f"{source}: [branching.settings]: horizon and measurement_rule are set by [branching]")
         _build(ApproxCLFSettings, shared, f"{source}: [branching.settings]")  # validates the keys early
         branching = _build(BranchingSettings, {**table, "settings": shared}, f"{source}: [branching]")
-    config = Config(experiment=experiment, system=system, planners=planners, branching=branching, source=source)
+    sweep = None
+    if "estimator_sweep" in data:
+        sweep = _build(EstimatorSweepSettings, dict(data["estimator_sweep"]), f"{source}: [estimator_sweep]")
+    config = Config(experiment=experiment, system=system, planners=planners, branching=branching, source=source,
+                    estimator=estimator, planner_estimators=planner_estimators, estimator_sweep=sweep)
     for method in experiment.methods:
         config.planner_spec(method)
     return config

@@ -1,10 +1,16 @@
-"""Run a scenario: every method on the same noise, one results file per method, resumable.
+"""Run a scenario: every method on the same noise, per seed, one results file per (method, seed), resumable.
 
-Results are written after each method finishes, atomically (temporary file,
-then rename), to ``OUT/methods/<method>.json``, and ``OUT/results.json`` is
-rewritten with everything completed so far. ``resume=True`` skips methods whose
-file is complete; simulations are deterministic for a seed, so a resumed run
-gives the same results as an uninterrupted one.
+Each simulation's full record is written as soon as it finishes, atomically
+(temporary file, then rename), to ``OUT/methods/<method>/seed-<s>.json``, and
+``OUT/results.json`` is rewritten with everything completed so far: per
+method the summary pooled over all seeds, the per-seed summaries beside it,
+and paired differences computed within each seed and then pooled.
+``resume=True`` skips the (method, seed) simulations whose file is complete and
+was produced by the same method settings; simulations are deterministic for a
+seed, so a resumed run gives the same results as an uninterrupted one.
+
+Nothing here knows a particular system: limits, plotted state and reference
+numbers come from the system's ``Scenario``.
 """
 
 from __future__ import annotations
@@ -21,45 +27,43 @@ from pathlib import Path
 from typing import Callable
 
 from .config import PLANNER_TYPES, Config, ConfigError, parse_rule, rule_name
-from .planners import ApproxCLFSettings
+from .planners import ApproxCLFSettings, Planner
 from .results import environment, write_json_atomic
-from .simulate import SimulationResult, paired_statistics, simulate
-from .tree import tree_nodes
-from .ukf import UKF
+from .simulate import SimulationResult, json_ready as _finite, paired_statistics, simulate
+from .system import System
+from .ukf import UKF, UnscentedSettings
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class Method:
-    """One entry of a comparison: a label, a planner type and its settings."""
+    """One entry of a comparison: a label, a planner type, its settings and its estimator."""
 
     label: str
     kind: str
     settings: object
+    estimator: UnscentedSettings = UnscentedSettings()
+    """The unscented settings of this method's filter and of its planner's model."""
     group: str = "main"
-    """"main" (Table I) or "branching"."""
+    """"main" (Table I), "branching" or "estimators" (the unscented-transform comparison)."""
 
-    def branches(self, measurement_dim: int) -> int | None:
-        """L, the representative measurements per step (None for LQG)."""
-        if self.kind == "LQG":
-            return None
-        return 1 if self.kind == "OLF" else self.settings.measurement_rule.branches(measurement_dim)
-
-    def tree_nodes(self, measurement_dim: int) -> int | None:
-        """Nodes per root of the planner's tree (all depths), or None for LQG."""
-        s = self.settings
-        if self.kind == "LQG":
-            return None
-        if self.kind == "DiscreteCLF":
-            return sum(tree_nodes(s.horizon, s.measurement_rule.branches(measurement_dim), len(s.inputs)))
-        rule = parse_rule("none") if self.kind == "OLF" else s.measurement_rule
-        return sum(tree_nodes(s.horizon, rule.branches(measurement_dim)))
+    def build(self, model: System) -> Planner:
+        """The planner on ``model``; tree planners get this method's UKF as their model of the filter."""
+        cls = PLANNER_TYPES[self.kind][0]
+        if self.kind in ("LQG", "Oracle"):
+            planner = cls(model, self.settings)
+        else:
+            planner = cls(model, self.settings, UKF(model, self.estimator))
+        planner.name = self.label
+        return planner
 
 
-def methods_of(config: Config, branching: bool) -> list[Method]:
-    """The main methods of the config, then (if asked and configured) the branching comparison."""
-    methods = [Method(name, *config.planner_spec(name)) for name in config.experiment.methods]
+def methods_of(config: Config, branching: bool, estimator_sweep: bool = False) -> list[Method]:
+    """The main methods of the config, then (if asked and configured) the branching comparison and the
+    unscented-transform comparison."""
+    methods = [Method(name, *config.planner_spec(name), estimator=config.estimator_of(name))
+               for name in config.experiment.methods]
     if branching:
         if config.branching is None:
             raise ConfigError(f"{config.source}: --branching needs a [branching] table")
@@ -67,23 +71,28 @@ def methods_of(config: Config, branching: bool) -> list[Method]:
         for text in b.rules:
             rule = parse_rule(text)
             settings = ApproxCLFSettings(**{**b.settings, "horizon": b.horizon, "measurement_rule": rule, "policy": "tree"})
-            methods.append(Method(f"ApproxCLF {text}", "ApproxCLF", settings, "branching"))
+            methods.append(Method(f"ApproxCLF {text}", "ApproxCLF", settings, config.estimator, "branching"))
         if b.olf:
             settings = ApproxCLFSettings(**{**b.settings, "horizon": b.horizon})
-            methods.append(Method("OLF (no anticipation)", "OLF", settings, "branching"))
+            methods.append(Method("OLF (no anticipation)", "OLF", settings, config.estimator, "branching"))
+    if estimator_sweep:
+        sweep = config.estimator_sweep or _default_sweep()
+        names = sweep.methods or tuple(m.label for m in methods if m.group == "main"
+                                       and not PLANNER_TYPES[m.kind][0].perfect_information)
+        for preset in sweep.presets:
+            for name in names:
+                kind, settings = config.planner_spec(name)
+                methods.append(Method(f"{name} [{preset}]", kind, settings, UnscentedSettings.preset(preset), "estimators"))
     labels = [m.label for m in methods]
     if len(set(labels)) != len(labels):
         raise ConfigError(f"{config.source}: method names repeat: {labels}")
     return methods
 
 
-def _finite(values):
-    """Nested lists with NaN/inf replaced by None (valid JSON)."""
-    if isinstance(values, list):
-        return [_finite(v) for v in values]
-    if isinstance(values, float) and not math.isfinite(values):
-        return None
-    return values
+def _default_sweep():
+    from .config import EstimatorSweepSettings
+
+    return EstimatorSweepSettings()
 
 
 def _settings_record(method: Method) -> dict:
@@ -91,25 +100,45 @@ def _settings_record(method: Method) -> dict:
     for f in dataclasses.fields(method.settings):
         value = getattr(method.settings, f.name)
         out[f.name] = rule_name(value) if hasattr(value, "branches") else value
+    return json.loads(json.dumps(out))  # tuples as lists: comparable with a record read back
+
+
+def _seed_summary(summary: dict) -> dict:
+    """The headline numbers of one seed's summary (its per-step lists stay in the seed's file)."""
+    keys = ("seed", "runs", "total_cost_mean", "total_cost_std", "total_cost_ci95", "safety_stops",
+            "invalid_estimator_updates", "median_planning_time_s")
+    out = {key: summary[key] for key in keys if key in summary}
+    out["final_mean_det_cov"] = next((v for v in reversed(summary["mean_det_cov_per_step"]) if v == v), None)
     return out
 
 
-def method_record(method: Method, result: SimulationResult, wall_time: float, measurement_dim: int,
-                  crash_limit: float = 12.0) -> dict:
-    """What results.json keeps of one method: summary, per-run totals and stops, trajectories for the figures.
+def limit_stops(result: SimulationResult, system: System) -> int | None:
+    """Runs whose plotted state passed the scenario's safety limits (None if it declares none)."""
+    limits = system.scenario.safety_limits
+    if limits is None:
+        return None
+    state = result.true_states[..., system.scenario.plotted_state]
+    return int(((state < limits[0]) | (state > limits[1])).any(-1).sum())
 
-    ``centre_stops`` counts the runs whose centre passed the crash limit |x| > crash_limit: the paper's
-    centre-based stop, beside the system's own safety check (the footprint, for the URDF walker).
-    """
-    std = result.covs[..., 0, 0].clamp_min(0).sqrt()
-    centre_stops = int((result.true_states[..., 0].abs() > crash_limit).any(-1).sum())
+
+def method_record(method: Method, planner: Planner, results: list[SimulationResult], wall_time: float,
+                  system: System) -> dict:
+    """What results.json keeps of one method: the summary pooled over its seeds, the per-seed
+    summaries, per-run totals and stops (seeds in order), and one seed's trajectories for the figures."""
+    pooled = SimulationResult.concatenate(results, method.label)
+    i = system.scenario.plotted_state
+    first = results[0]
+    std = first.covs[..., i, i].clamp_min(0).sqrt()
     return _finite({
-        "label": method.label, "settings": _settings_record(method), "complete": result.complete,
-        "wall_time_s": wall_time, "tree_nodes_per_root": method.tree_nodes(measurement_dim),
-        "branches": method.branches(measurement_dim), "centre_stops": centre_stops,
-        "summary": result.summary(), "total_costs": result.total_cost.tolist(), "stop_steps": result.stop_step.tolist(),
-        "trajectories": {"true_x": result.true_states[..., 0].tolist(), "estimate_x": result.means[..., 0].tolist(),
-                         "estimate_std_x": std.tolist(), "input": result.inputs[..., 0].tolist()},
+        "label": method.label, "settings": _settings_record(method), "estimator": dataclasses.asdict(method.estimator),
+        "dual": planner.dual, "perfect_information": planner.perfect_information, "complete": pooled.complete,
+        "wall_time_s": wall_time, "tree_nodes_per_root": planner.tree_nodes(), "branches": planner.branches(),
+        "limit_stops": limit_stops(pooled, system), "seeds": [r.seed for r in results],
+        "summary": pooled.summary(), "per_seed": [_seed_summary(r.summary()) for r in results],
+        "total_costs": pooled.total_cost.tolist(), "stop_steps": pooled.stop_step.tolist(),
+        "trajectories": {"seed": first.seed, "true_state": first.true_states[..., i].tolist(),
+                         "estimate": first.means[..., i].tolist(), "estimate_std": std.tolist(),
+                         "input": first.inputs[..., 0].tolist()},
     })
 
 
@@ -135,90 +164,140 @@ class ProgressLine:
         self.stream.flush()
 
 
-def run_experiment(config: Config, out: Path, *, branching: bool = False, resume: bool = False,
-                   progress: Callable[[str], Callable] | None = ProgressLine) -> dict:
-    """Simulate every method of the config (common random numbers) and write the results. Returns results.json's content."""
+def _seed_path(out: Path, method: Method, seed: int) -> Path:
+    return out / "methods" / slug(method.label) / f"seed-{seed}.json"
+
+
+def _load_seed(path: Path, method: Method, seed: int) -> SimulationResult | None:
+    """A complete simulation of this method and seed from an earlier run, or None."""
+    if not path.exists():
+        return None
+    record = json.loads(path.read_text())
+    same = (record.get("seed") == seed and record.get("label") == method.label
+            and record.get("settings") == _settings_record(method)
+            and record.get("estimator") == dataclasses.asdict(method.estimator))
+    if not same:
+        log.warning("resume: %s was produced by other settings or another seed; running it again", path)
+        return None
+    return SimulationResult.from_dict(record["result"]) if record.get("complete") else None
+
+
+def run_experiment(config: Config, out: Path, *, branching: bool = False, estimator_sweep: bool = False,
+                   resume: bool = False, progress: Callable[[str], Callable] | None = ProgressLine) -> dict:
+    """Simulate every method of the config on every seed (common random numbers) and write the results.
+    Returns results.json's content."""
     out = Path(out)
-    methods = methods_of(config, branching)
-    header = {"config": config.to_dict(), "seed": config.experiment.seed, "environment": environment(),
-              "branching": branching, "information_accounting": information_accounting(config) if branching else None}
+    methods = methods_of(config, branching, estimator_sweep)
+    system = config.make_system()
+    model = system.model
+    seeds = config.experiment.seed_list
+    header = {"config": config.to_dict(), "seed": seeds[0], "seeds": list(seeds), "environment": environment(),
+              "branching": branching, "estimator_sweep": estimator_sweep, "scenario": system.scenario.to_dict(),
+              "information_accounting": information_accounting(config) if branching else None}
     results_path = out / "results.json"
     if resume:
         if not results_path.exists():
             raise ConfigError(f"--resume {out}: no results.json there")
         previous = json.loads(results_path.read_text())
-        if previous["config"] != json.loads(json.dumps(header["config"])) or previous.get("branching") != branching:
+        same = (previous.get("config") == json.loads(json.dumps(header["config"])) and previous.get("branching") == branching
+                and previous.get("estimator_sweep", False) == estimator_sweep)
+        if not same:
             raise ConfigError(f"--resume {out}: its config differs from the one given now")
-    system, model = config.make_system(), config.make_model_system()
-    crash_limit = float(config.system.get("crash_limit", 12.0))
     ex = config.experiment
     records: dict[str, dict] = {}
+
+    def save() -> dict:
+        content = {**header, "methods": records, "paired_differences": paired(records)}
+        write_json_atomic(results_path, content)
+        return content
+
+    save()
     for method in methods:
-        path = out / "methods" / f"{slug(method.label)}.json"
-        if resume and path.exists():
-            record = json.loads(path.read_text())
-            if record.get("complete"):
-                log.info("resume: %s already complete", method.label)
-                records[method.label] = {k: v for k, v in record.items() if k not in header}
-                continue
-        planner = PLANNER_TYPES[method.kind][0](model, method.settings)
-        planner.name = method.label
-        started = time.perf_counter()
-        result = simulate(system, planner, ex.runs, ex.steps, ex.seed, estimator=UKF(model),
-                          progress=progress(method.label) if progress else None)
-        record = method_record(method, result, time.perf_counter() - started, system.measurement_dim, crash_limit)
-        write_json_atomic(path, {**record, **header})  # each file says what produced it
-        records[method.label] = record
-        write_json_atomic(results_path, {**header, "methods": records, "paired_differences": paired(records)})
-        if not result.complete:
-            raise KeyboardInterrupt(f"interrupted during {method.label}; partial results saved in {out}")
-    content = {**header, "methods": records, "paired_differences": paired(records)}
-    write_json_atomic(results_path, content)
-    return content
+        planner, results, wall = method.build(model), [], 0.0
+        for seed in seeds:
+            path = _seed_path(out, method, seed)
+            result = _load_seed(path, method, seed) if resume else None
+            if result is not None:
+                log.info("resume: %s seed %d already complete", method.label, seed)
+            else:
+                label = method.label if len(seeds) == 1 else f"{method.label} s{seed}"
+                started = time.perf_counter()
+                result = simulate(system, planner, ex.runs, ex.steps, seed, estimator=UKF(model, method.estimator),
+                                  progress=progress(label) if progress else None)
+                elapsed = time.perf_counter() - started
+                write_json_atomic(path, {"label": method.label, "seed": seed, "settings": _settings_record(method),
+                                         "estimator": dataclasses.asdict(method.estimator), "complete": result.complete,
+                                         "wall_time_s": elapsed, "config": header["config"],
+                                         "environment": header["environment"], "result": result.to_dict()}, indent=None)
+                wall += elapsed
+            results.append(result)
+            if not result.complete:
+                records[method.label] = method_record(method, planner, results, wall, system)
+                save()
+                raise KeyboardInterrupt(f"interrupted during {method.label} seed {seed}; partial results saved in {out}")
+        records[method.label] = method_record(method, planner, results, wall, system)
+        save()
+    return save()
 
 
 def paired(records: dict[str, dict]) -> list[dict]:
-    """Paired differences of total realized cost between every two completed methods."""
+    """Paired differences of total realized cost between every two completed methods with the same seeds:
+    paired within each seed (the same noise), then pooled over all runs; ``per_seed`` beside."""
     import torch
 
     labels = [label for label, r in records.items() if r["complete"]]
-    totals = {label: torch.tensor(records[label]["total_costs"], dtype=torch.float64) for label in labels}
-    return [_finite({"a": a, "b": b, **paired_statistics(totals[a], totals[b])})
-            for i, a in enumerate(labels) for b in labels[i + 1:]]
+    totals = {label: torch.tensor([math.nan if v is None else v for v in records[label]["total_costs"]],
+                                  dtype=torch.float64) for label in labels}
+    rows = []
+    for i, a in enumerate(labels):
+        for b in labels[i + 1:]:
+            seeds = records[a]["seeds"]
+            if records[b]["seeds"] != seeds or totals[a].shape != totals[b].shape:
+                continue
+            per_seed = [{"seed": seed, **paired_statistics(x, y)}
+                        for seed, x, y in zip(seeds, totals[a].chunk(len(seeds)), totals[b].chunk(len(seeds)))]
+            rows.append(_finite({"a": a, "b": b, **paired_statistics(totals[a], totals[b]), "per_seed": per_seed}))
+    return rows
 
 
-def information_accounting(config: Config, mean=(1.0, 0.0), variances=(1.0, 0.03)) -> list[dict]:
-    """One UKF step per rule from a belief near the centre: expected posterior trace vs spread of branch means.
+def information_accounting(config: Config) -> list[dict]:
+    """One UKF step per rule from the scenario's probe belief: expected posterior cost split into the
+    covariance part and the spread of the branch means, against no measurement.
 
-    Shows the law of total variance in numbers: for rules matching S the two
-    add up to the no-measurement value; the expected measurement (L = 1) has no spread.
+    Shows the law of total variance in numbers: for rules matching S the two add up to the
+    no-measurement value; the expected measurement (L = 1) has no spread. Costs come from the
+    ``Cost`` API (closed form, or sigma points for other costs).
     """
     import torch
 
     from .gaussian import Gaussian
-    from .ukf import UKF
 
-    system = config.make_system()
-    ukf = UKF(system)
-    Q = system.cost.state_weight
+    system = config.make_system().model
+    ukf = UKF(system, config.estimator)
     options = dict(dtype=system.dtype, device=system.device)
-    belief = Gaussian(torch.tensor([mean], **options), torch.diag(torch.tensor(variances, **options))[None])
-    u = torch.zeros(1, system.input_dim, **options)
+    probe = system.scenario.probe_belief
+    if probe is None:
+        mean, cov = system.initial_mean[None], system.initial_cov[None]
+    else:
+        mean, cov = torch.tensor([probe[0]], **options), torch.diag(torch.tensor(probe[1], **options))[None]
+    belief = Gaussian(mean, cov)
+    u = system.clip_input(torch.zeros(1, system.input_dim, **options))
     predicted = ukf.predict(belief, u, 0)
     prediction = ukf.predict_measurement(predicted, 1)
-    no_measurement = float(system.cost.expected_terminal(predicted.mean, predicted.cov))
+    no_measurement = float(ukf.expected_terminal_cost(predicted)[0])
+    at_mean = float(system.cost.terminal(predicted.mean)[0])
     rules = config.branching.rules if config.branching else ("expected", "gauss-hermite-3")
     rows = []
     for text in rules:
         rule = parse_rule(text)
         ys, weights = rule.points(ukf, predicted, prediction, 1)
         posterior = ukf.correct_branches(predicted, prediction, ys)  # [1, L]
-        centre = predicted.mean.unsqueeze(-2)
-        offset = posterior.mean - centre
-        spread = float((((offset @ Q) * offset).sum(-1) * weights).sum())
-        trace = float(((Q * posterior.cov).sum((-2, -1)) * weights).sum())
-        mean_term = float((((centre @ Q) * centre).sum(-1)).sum())
-        rows.append({"rule": text, "branches": int(weights.shape[0]), "posterior_trace": trace, "spread": spread,
-                     "total": trace + spread + mean_term, "no_measurement": no_measurement,
-                     "belief": f"mean {list(mean)}, covariance diag{tuple(variances)}, u = 0"})
+        expected = ukf.expected_terminal_cost(posterior)[0]          # E g_N under each branch [L]
+        at_branch_means = system.cost.terminal(posterior.mean)[0]    # g_N at each branch mean [L]
+        total = float((expected * weights).sum())
+        spread = float((at_branch_means * weights).sum()) - at_mean
+        rows.append({"rule": text, "branches": int(weights.shape[0]), "posterior_trace": total - spread - at_mean,
+                     "spread": spread, "total": total, "no_measurement": no_measurement,
+                     "belief": f"mean {mean[0].tolist()}, covariance diag{tuple(cov[0].diagonal().tolist())}, "
+                               f"u = {u[0].tolist()}"})
     return rows

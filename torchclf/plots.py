@@ -13,7 +13,8 @@ import numpy as np
 
 from .results import last_value
 
-COLORS = {"ApproxCLF": "tab:green", "DiscreteCLF": "tab:blue", "LQG": "tab:red", "OLF": "tab:orange"}
+COLORS = {"ApproxCLF": "tab:green", "DiscreteCLF": "tab:blue", "LQG": "tab:red", "OLF": "tab:orange",
+          "Oracle": "black"}
 
 
 def _figure(**kwargs):
@@ -37,34 +38,44 @@ def _main(results: dict) -> dict:
     return {k: v for k, v in results["methods"].items() if v["settings"]["group"] == "main"}
 
 
-def _walls(results: dict) -> tuple[float, float]:
-    system = results["config"]["system"]
-    return float(system.get("wall", 17.0)), float(system.get("crash_limit", 12.0))
+def _scenario(results: dict) -> dict:
+    return results.get("scenario") or {}
 
 
-def fig3_tunnel(results: dict, path: Path, runs_shown: int = 10) -> Path:
-    """The tunnel (walls, crash limits) with sample true trajectories of each method."""
+def _decorate(ax, scenario: dict, line=":") -> None:
+    """Grey bands beyond the walls and dashed safety limits of the plotted state, from the scenario."""
+    walls, limits = scenario.get("walls"), scenario.get("safety_limits")
+    if walls:
+        span = 0.15 * (walls[1] - walls[0])
+        ax.axhspan(walls[1], walls[1] + span, color="0.6"), ax.axhspan(walls[0] - span, walls[0], color="0.6")
+        ax.set_ylim(walls[0] - span, walls[1] + span)
+    if limits:
+        for value in limits:
+            ax.axhline(value, color="k", ls=line, lw=0.8)
+    ax.set_ylabel(scenario.get("state_label", "x"))
+
+
+def fig3_runs(results: dict, path: Path, runs_shown: int = 10) -> Path:
+    """Sample true trajectories of each method, with the scenario's walls and safety limits."""
     methods = _main(results)
-    wall, crash = _walls(results)
+    scenario = _scenario(results)
     fig = _figure(figsize=(9, 2.2 * len(methods)))
     axes = fig.subplots(len(methods), 1, sharex=True, squeeze=False)
     for i, (label, record) in enumerate(methods.items()):
         ax = axes[i, 0]
-        true_x = _array(record["trajectories"]["true_x"])
+        true_x = _array(record["trajectories"]["true_state"])
         steps = np.arange(true_x.shape[1])
-        ax.axhspan(wall, wall + 3, color="0.6"), ax.axhspan(-wall - 3, -wall, color="0.6")
-        ax.axhline(crash, color="k", ls="--", lw=0.8), ax.axhline(-crash, color="k", ls="--", lw=0.8)
-        for run in range(min(runs_shown, true_x.shape[0])):
+        _decorate(ax, scenario, line="--")
+        runs = min(runs_shown, true_x.shape[0])
+        for run in range(runs):
             ax.plot(steps, true_x[run], color=_color(label, i), lw=0.9, alpha=0.8)
-            stop = record["stop_steps"][run]
+            stop = record["stop_steps"][run]  # the first seed's runs come first
             if stop is not None and stop >= 0:  # the state that crossed the limit
                 ax.plot(stop, true_x[run, stop], "kx", ms=7)
-        ax.set_ylim(-wall - 3, wall + 3)
-        ax.set_ylabel("x (cm)")
-        ax.set_title(f"{label}: {record['summary']['safety_stops']} safety stops of {len(record['stop_steps'])} runs "
-                     f"(x marks a stop)", fontsize=9)
+        ax.set_title(f"{label}: {record['summary']['safety_stops']} safety stops of {record['summary']['runs']} runs "
+                     f"(first {runs} runs of seed {record['trajectories'].get('seed')} shown, x marks a stop)", fontsize=9)
     axes[-1, 0].set_xlabel("time step k")
-    fig.suptitle("Fig. 3: the tunnel (walls at +-%g cm, crash limits dashed) and sample true trajectories" % wall, fontsize=10)
+    fig.suptitle("Fig. 3: sample true trajectories (walls grey, safety limits dashed)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     return path
@@ -73,38 +84,39 @@ def fig3_tunnel(results: dict, path: Path, runs_shown: int = 10) -> Path:
 def fig4_trajectories(results: dict, path: Path, run: int = 0) -> Path:
     """One run per method (same seed): (a) the true trajectory, (b) the estimate with +-3 sigma bands."""
     methods = _main(results)
-    wall, crash = _walls(results)
+    scenario = _scenario(results)
     fig = _figure(figsize=(9, 6.5))
     top, bottom = fig.subplots(2, 1, sharex=True)
     for i, (label, record) in enumerate(methods.items()):
         t = record["trajectories"]
-        true_x, mean, std = (_array(t[key])[run] for key in ("true_x", "estimate_x", "estimate_std_x"))
+        true_x, mean, std = (_array(t[key])[run] for key in ("true_state", "estimate", "estimate_std"))
         steps = np.arange(len(true_x))
         color = _color(label, i)
         top.plot(steps, true_x, color=color, label=label)
+        if record.get("perfect_information"):
+            continue  # the Oracle plans on the true state; its filter's estimate is beside the point
         bottom.plot(steps, mean, color=color, label=label)
         bottom.plot(steps, mean + 3 * std, color=color, ls="--", lw=0.7)
         bottom.plot(steps, mean - 3 * std, color=color, ls="--", lw=0.7)
         bottom.fill_between(steps, mean - 3 * std, mean + 3 * std, color=color, alpha=0.12)
     for ax in (top, bottom):
-        ax.axhline(crash, color="k", ls=":", lw=0.8), ax.axhline(-crash, color="k", ls=":", lw=0.8)
-        ax.set_ylim(-wall, wall)
-        ax.set_ylabel("x (cm)")
+        _decorate(ax, scenario)
         ax.legend(fontsize=8, loc="upper right")
     top.set_title(f"(a) true system, run {run}", fontsize=9)
-    bottom.set_title("(b) state estimate: mean, +-3 sigma (clipped to the tunnel)", fontsize=9)
+    bottom.set_title("(b) state estimate: mean, +-3 sigma", fontsize=9)
     bottom.set_xlabel("time step k")
     fig.suptitle("Fig. 4: one example run per method, common random numbers", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     return path
 
-
 def fig5_covariance(results: dict, path: Path) -> Path:
     """Mean det(estimate covariance) over time, per method, log scale."""
     fig = _figure(figsize=(8, 4))
     ax = fig.subplots()
     for i, (label, record) in enumerate(_main(results).items()):
+        if record.get("perfect_information"):
+            continue
         det = np.array([np.nan if v is None else v for v in record["summary"]["mean_det_cov_per_step"]])
         ax.semilogy(np.arange(len(det)), det, color=_color(label, i), label=label)
     ax.set_xlabel("time step k")
@@ -147,7 +159,7 @@ def branching_figure(results: dict, path: Path) -> Path:
 
 def all_figures(results: dict, out: Path) -> list[Path]:
     out = Path(out)
-    paths = [fig3_tunnel(results, out / "fig3_tunnel.png"), fig4_trajectories(results, out / "fig4_trajectories.png"),
+    paths = [fig3_runs(results, out / "fig3_runs.png"), fig4_trajectories(results, out / "fig4_trajectories.png"),
              fig5_covariance(results, out / "fig5_covariance.png")]
     if any(v["settings"]["group"] == "branching" for v in results["methods"].values()):
         paths.append(branching_figure(results, out / "branching.png"))

@@ -24,14 +24,15 @@ def environment() -> dict:
     }
 
 
-def write_json_atomic(path: str | Path, data) -> Path:
-    """Write ``data`` as JSON via a temporary file and a rename, so a reader never sees half a file."""
+def write_json_atomic(path: str | Path, data, indent: int | None = 2) -> Path:
+    """Write ``data`` as JSON via a temporary file and a rename, so a reader never sees half a file.
+    ``indent=None`` writes compactly (large records)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(descriptor, "w") as handle:
-            json.dump(data, handle, indent=2, sort_keys=False)
+            json.dump(data, handle, indent=indent, sort_keys=False)
             handle.write("\n")
         os.replace(temporary, path)
     except BaseException:
@@ -40,82 +41,140 @@ def write_json_atomic(path: str | Path, data) -> Path:
     return path
 
 
-PAPER_TABLE_I = {  # Chlebek & Hanebeck, Table I: "phi cost" and safety stops of 50 runs
-    "ApproxCLF": (8.47, 0), "DiscreteCLF": (9.39, 0), "LQG": (16.75, 12),
-}
-
-COST_DEFINITION = (
-    "Our cost is the realized cost on the true state: the sum over the executed steps of "
-    "g(x_k, u_k) = x_k' diag(0.1, 1) x_k + u_k^2 (total), and that total divided by the number of "
-    "steps (per step). A run with a safety stop contributes the steps it executed. The paper does not "
-    "define its 'average cost', and its values cannot be a 50-step sum of this stage cost (the "
-    "noise-free, known-state optimum from x0 = [5, 0] is already about 13.5), so compare ratios and "
-    "orderings, not absolute values.")
-
-
 def last_value(values: list) -> float:
     """The last entry that is not None (NaN if none)."""
     return next((v for v in reversed(values) if v is not None), float("nan"))
 
 
-def _mean_abs_x(summary: dict, start: int) -> float:
-    """Mean over steps >= start of the across-run mean |estimate x| (state 0)."""
-    values = [row[0] for row in summary.get("mean_abs_estimate_per_step", [])[start:] if row[0] is not None]
+def _mean_abs_state(summary: dict, state: int, start: int) -> float:
+    """Mean over steps >= start of the across-run mean |estimate| of one state component."""
+    values = [row[state] for row in summary.get("mean_abs_estimate_per_step", [])[start:] if row[state] is not None]
     return sum(values) / len(values) if values else float("nan")
 
 
-def _paper_key(label: str) -> str | None:
-    return next((key for key in PAPER_TABLE_I if label == key or label.startswith(key + " ")), None)
+def _reference_key(label: str, reference: dict | None) -> str | None:
+    if not reference:
+        return None
+    return next((key for key in reference["costs"] if label == key or label.startswith(key + " ")), None)
+
+
+def _stops(record: dict) -> str:
+    s = record["summary"]
+    return f"{s['safety_stops']} of {s['runs']}"
+
+
+def _ci(s: dict) -> str:
+    return f"{s['total_cost_mean']:.2f} [{s['total_cost_ci95'][0]:.2f}, {s['total_cost_ci95'][1]:.2f}]"
+
+
+def _seeds_text(results: dict) -> str:
+    seeds = results.get("seeds", [results.get("seed")])
+    return f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(str(v) for v in seeds)} pooled"
 
 
 def table_markdown(results: dict) -> str:
-    """Table I side by side with the paper's numbers, the paired differences and the cost definition."""
+    """Table I (pooled over seeds) beside the scenario's reference numbers, a per-seed block, the
+    paired differences and the cost definition. Everything scenario-specific comes from results["scenario"]."""
+    scenario = results.get("scenario") or {}
+    reference = scenario.get("reference")
+    state = scenario.get("plotted_state", 0)
+    state_name = (scenario.get("state_label") or "x").split(" (")[0]
+    limit_label = scenario.get("limit_stop_label")
     main = {k: v for k, v in results["methods"].items() if v["settings"]["group"] == "main"}
     ex = results["config"]["experiment"]
-    reference = main.get("ApproxCLF", {}).get("summary", {}).get("total_cost_mean")
-    urdf = results["config"]["system"].get("robot") == "urdf"
-    stops_header = "safety stops (footprint) | centre-based stops" if urdf else "safety stops"
-    lines = [f"# Table I: {ex['runs']} runs x {ex['steps']} steps, seed {results['seed']}, common random numbers", "",
-             f"| method | total cost (mean, 95% CI) | per step | ratio to ApproxCLF | {stops_header} | paper cost | paper ratio "
-             "| paper stops | mean det P, last step | mean abs(estimate x), k >= 10 |",
-             "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if urdf else "")]
+    seeds = results.get("seeds", [results.get("seed")])
+    baseline = next((label for label in main if reference and _reference_key(label, reference) == reference["baseline"]),
+                    next((label for label, r in main.items() if r.get("dual")), next(iter(main), None)))
+    base_cost = main[baseline]["summary"]["total_cost_mean"] if baseline else None
+    ref_head = (f" {reference['source']} cost | its ratio | its stops |" if reference else "")
+    head = (f"| method | total cost (mean, 95% CI) | per step | ratio to {baseline} | safety stops |"
+            + (f" {limit_label} |" if limit_label else "") + ref_head
+            + f" mean det P, last step | mean abs(estimate {state_name}), k >= 10 |")
+    lines = [f"# Table I: {ex['runs']} runs x {ex['steps']} steps per seed, {_seeds_text(results)}, common random numbers",
+             "", head, "|" + "---|" * (head.count("|") - 1)]
     for label, record in main.items():
         s = record["summary"]
-        key = _paper_key(label)
-        paper_cost, paper_stops = PAPER_TABLE_I.get(key, (None, None))
-        ratio = f"{s['total_cost_mean'] / reference:.2f}" if reference else "-"
-        paper_ratio = f"{paper_cost / PAPER_TABLE_I['ApproxCLF'][0]:.2f}" if paper_cost else "-"
-        lines.append(f"| {label} | {s['total_cost_mean']:.2f} [{s['total_cost_ci95'][0]:.2f}, {s['total_cost_ci95'][1]:.2f}] "
-                     f"| {s['mean_cost_per_step']:.3f} | {ratio} | {s['safety_stops']} of {s['runs']} "
-                     + (f"| {record.get('centre_stops')} of {s['runs']} " if urdf else "") +
-                     f"| {paper_cost if paper_cost is not None else '-'} | {paper_ratio} "
-                     f"| {f'{paper_stops} of 50' if paper_stops is not None else '-'} "
-                     f"| {last_value(s['mean_det_cov_per_step']):.3g} | {_mean_abs_x(s, 10):.2f} |")
-    lines += ["", "Paired differences of total realized cost (a - b), same noise for both:", "",
-              "| a | b | mean | standard error | 95% CI | significant at 5% |", "|---|---|---|---|---|---|"]
+        ratio = f"{s['total_cost_mean'] / base_cost:.2f}" if base_cost else "-"
+        name = label + (" (perfect state information: a floor, not a controller)" if record.get("perfect_information") else "")
+        row = f"| {name} | {_ci(s)} | {s['mean_cost_per_step']:.3f} | {ratio} | {_stops(record)} |"
+        if limit_label:
+            row += f" {record.get('limit_stops')} of {s['runs']} |"
+        if reference:
+            key = _reference_key(label, reference)
+            if key is None:
+                row += " - | - | - |"
+            else:
+                cost = reference["costs"][key]
+                row += f" {cost} | {cost / reference['costs'][reference['baseline']]:.2f} | {reference['stops'][key]} of {reference['runs']} |"
+        row += f" {last_value(s['mean_det_cov_per_step']):.3g} | {_mean_abs_state(s, state, 10):.2f} |"
+        lines.append(row)
+    if len(seeds) > 1:
+        lines += ["", "Per seed (total cost mean [95% CI], safety stops):", "",
+                  "| method | " + " | ".join(f"seed {v}" for v in seeds) + " |", "|---|" + "---|" * len(seeds)]
+        for label, record in main.items():
+            cells = [f"{_ci(p)}, {p['safety_stops']} of {p['runs']}" for p in record.get("per_seed", [])]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += ["", "Paired differences of total realized cost (a - b): paired within each seed (the same noise), "
+              "then pooled over all runs:", "",
+              "| a | b | mean | standard error | 95% CI | significant at 5% |" + (" per-seed means |" if len(seeds) > 1 else ""),
+              "|---|---|---|---|---|---|" + ("---|" if len(seeds) > 1 else "")]
     for d in results.get("paired_differences", []):
         if d["a"] in main and d["b"] in main and d["se"] is not None:
-            lines.append(f"| {d['a']} | {d['b']} | {d['mean']:.2f} | {d['se']:.2f} | [{d['ci95'][0]:.2f}, {d['ci95'][1]:.2f}] "
-                         f"| {'yes' if d['significant'] else 'no'} |")
-    lines += ["", "**How the cost is defined.** " + COST_DEFINITION, ""]
-    if urdf:
-        lines += ["**Safety stops with the URDF walker** are footprint-based: a run stops when a leg tip of the "
-                  "rotated body crosses a wall. 'Centre-based stops' counts the runs whose centre passed the "
-                  "paper's |x| > 12 cm limit before that; the difference is the runs stopped by rotation.", ""]
-    differing = [label for label, record in main.items()
-                 if _paper_key(label) and record["summary"]["safety_stops"] * 50 != PAPER_TABLE_I[_paper_key(label)][1] * record["summary"]["runs"]]
-    if differing:
-        def example(label):
-            stopped = [(run, step) for run, step in enumerate(main[label]["stop_steps"]) if step is not None and step >= 0]
-            if not stopped:
-                return "none of our runs stopped"
-            run, step = stopped[0]
-            return f"e.g. run {run} stopped at step {step}, see fig3_tunnel.png"
-        lines.append("**Safety stops that differ from the paper** (as a fraction of runs): " + "; ".join(
-            f"{label}: {main[label]['summary']['safety_stops']} of {main[label]['summary']['runs']} vs the paper's "
-            f"{PAPER_TABLE_I[_paper_key(label)][1]} of 50 ({example(label)})" for label in differing) + ".")
-        lines.append("")
+            row = (f"| {d['a']} | {d['b']} | {d['mean']:.2f} | {d['se']:.2f} | [{d['ci95'][0]:.2f}, {d['ci95'][1]:.2f}] "
+                   f"| {'yes' if d['significant'] else 'no'} |")
+            if len(seeds) > 1:
+                row += " " + " / ".join(f"{p['mean']:.2f}" for p in d.get("per_seed", [])) + " |"
+            lines.append(row)
+    if scenario.get("cost_description"):
+        lines += ["", "**How the cost is defined.** Our cost is " + scenario["cost_description"]]
+    if any(r.get("perfect_information") for r in main.values()):
+        lines += ["", "**Oracle** applies the LQR gain to the *true* state (perfect state information) on the same "
+                  "noise. With the state known only the process noise is left to fight, so it marks the floor of "
+                  "the cost scale (over a long run; its gain is the infinite-horizon one, so over a few steps a "
+                  "planner can come out cheaper). It is a reference, not a dual method or a feasible controller."]
+    lines.append("")
+    lines += [note + "\n" for note in scenario.get("notes", ())]
+    if reference:
+        differing = [label for label, record in main.items() if _reference_key(label, reference)
+                     and record["summary"]["safety_stops"] * reference["runs"]
+                     != reference["stops"][_reference_key(label, reference)] * record["summary"]["runs"]]
+        if differing:
+            def example(label):
+                stopped = [(run, step) for run, step in enumerate(main[label]["stop_steps"]) if step is not None and step >= 0]
+                if not stopped:
+                    return "none of our runs stopped"
+                run, step = stopped[0]
+                return f"e.g. run {run} stopped at step {step}, see fig3_runs.png"
+            lines.append(f"**Safety stops that differ from {reference['source']}** (as a fraction of runs): " + "; ".join(
+                f"{label}: {_stops(main[label])} vs {reference['stops'][_reference_key(label, reference)]} of "
+                f"{reference['runs']} ({example(label)})" for label in differing) + ".")
+            lines.append("")
     return "\n".join(lines)
+
+
+def estimators_markdown(results: dict) -> str:
+    """The unscented-transform comparison: each method's pooled cost and stops under each preset."""
+    rows: dict[str, dict[str, dict]] = {}
+    presets: list[str] = []
+    for label, record in results["methods"].items():
+        if record["settings"]["group"] != "estimators":
+            continue
+        name, preset = label.rsplit(" [", 1)
+        preset = preset.rstrip("]")
+        presets += [preset] if preset not in presets else []
+        rows.setdefault(name, {})[preset] = record
+    described = {p: next(r for row in rows.values() for q, r in row.items() if q == p)["estimator"] for p in presets}
+    lines = [f"# Unscented transform comparison ({_seeds_text(results)})", "",
+             "Total realized cost (mean, 95% CI) and safety stops of each method with its filter and its planner's "
+             "model on the same unscented settings:", "",
+             "| method | " + " | ".join(f"{p} (alpha {e['alpha']:g}, beta {e['beta']:g}, kappa "
+                                       f"{'3-n' if e['kappa'] is None else format(e['kappa'], 'g')})"
+                                       for p, e in described.items()) + " |",
+             "|---|" + "---|" * len(presets)]
+    for name, row in rows.items():
+        lines.append(f"| {name} | " + " | ".join(f"{_ci(row[p]['summary'])}, {_stops(row[p])}" if p in row else "-"
+                                                for p in presets) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def branching_markdown(results: dict, accounting: list[dict] | None = None) -> str:
@@ -127,7 +186,7 @@ def branching_markdown(results: dict, accounting: list[dict] | None = None) -> s
     for label, record in methods.items():
         s = record["summary"]
         det = last_value(s["mean_det_cov_per_step"])
-        lines.append(f"| {label} | {record['branches']} | {record['tree_nodes_per_root']} | {s['total_cost_mean']:.2f} "
+        lines.append(f"| {label} | {record['branches'] or '-'} | {record['tree_nodes_per_root']} | {s['total_cost_mean']:.2f} "
                      f"[{s['total_cost_ci95'][0]:.2f}, {s['total_cost_ci95'][1]:.2f}] | {s['safety_stops']} of {s['runs']} "
                      f"| {det:.3g} | {1e3 * s['median_planning_time_s']:.0f} ms |")
     lines += ["", "All methods use the same horizon, per-node tree controls and the same noise. Planning time is one "
@@ -135,8 +194,9 @@ def branching_markdown(results: dict, accounting: list[dict] | None = None) -> s
     if accounting:
         lines += ["## Where the value of information goes (law of total variance)", "",
                   "One UKF step from the belief below, then the expected quadratic state cost "
-                  "E_j[m_j' Q m_j + tr(Q P_j)] over the rule's branches j:", "",
-                  "| rule | L | E_j tr(Q P_j) | spread of branch means E_j (m_j - m)' Q (m_j - m) | sum | no measurement |",
+                  "E_j E{g_N(x) | branch j} over the rule's branches j (for a quadratic cost E_j[m_j' Q m_j + tr(Q P_j)]; "
+                  "m is the predicted mean):", "",
+                  "| rule | L | covariance part E_j [E g(x_j) - g(m_j)] | branch means E_j g(m_j) - g(m) | sum | no measurement |",
                   "|---|---|---|---|---|---|"]
         for row in accounting:
             lines.append(f"| {row['rule']} | {row['branches']} | {row['posterior_trace']:.5f} | {row['spread']:.5f} "
@@ -148,5 +208,7 @@ def branching_markdown(results: dict, accounting: list[dict] | None = None) -> s
                   "only through better *future* control in each branch, which needs per-node controls and a "
                   "horizon long enough for the branches to act differently. L = 1 (the expected measurement) has "
                   "no spread, so it books the covariance drop K S K' as a gain: that is what makes the paper's "
-                  "configuration seek information cheaply, and also what makes it optimistic.", ""]
+                  "configuration seek information cheaply, and also what makes it optimistic. (Its one branch "
+                  "mean moves only where y = h(E{x}) differs from the unscented mean of h, e.g. at a kink of h "
+                  "that the sigma points straddle.)", ""]
     return "\n".join(lines)

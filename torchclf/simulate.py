@@ -31,7 +31,8 @@ class SimulationResult:
     """Records of a closed-loop simulation. After a run's safety stop its entries are NaN."""
 
     method: str
-    seed: int
+    seed: int | list[int]
+    """The seed of the common random numbers (a list for pooled results, one per block of runs)."""
     true_states: Tensor
     """[runs, steps+1, n] x_0 .. x_T; a stopped run's last entry is the state that crossed the limit."""
     means: Tensor
@@ -52,6 +53,51 @@ class SimulationResult:
     """[runs] int64: the step k whose true state x_k crossed the safety limit, -1 if none."""
     complete: bool
     """False if the simulation was interrupted; the records then hold the steps completed."""
+    estimator_valid: Tensor | None = None
+    """[runs, steps] bool: the estimator's update after step k kept a positive definite covariance
+    (True after a stop); None for records that predate it."""
+
+    FIELDS = ("true_states", "means", "covs", "inputs", "stage_costs", "expected_costs", "statuses",
+              "planning_time", "stop_step", "estimator_valid")
+
+    def to_dict(self) -> dict:
+        """Every record as nested lists (NaN as None), lossless through JSON: ``from_dict`` inverts it."""
+        out = {"method": self.method, "seed": self.seed, "complete": self.complete,
+               "dtype": str(self.true_states.dtype).removeprefix("torch.")}
+        for name in self.FIELDS:
+            value = getattr(self, name)
+            out[name] = None if value is None else json_ready(value.cpu().tolist())
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "SimulationResult":
+        """Rebuild the tensors written by ``to_dict`` (bit for bit)."""
+        dtype = getattr(torch, data["dtype"])
+        kinds = {"statuses": torch.int64, "stop_step": torch.int64, "estimator_valid": torch.bool,
+                 "planning_time": torch.float64}
+        values = {}
+        for name in cls.FIELDS:
+            raw = data.get(name)
+            if raw is None:
+                values[name] = None
+                continue
+            kind = kinds.get(name, dtype)
+            values[name] = torch.tensor(_from_json(raw) if kind.is_floating_point else raw, dtype=kind)
+        return cls(method=data["method"], seed=data["seed"], complete=data["complete"], **values)
+
+    @staticmethod
+    def concatenate(results: list["SimulationResult"], method: str | None = None) -> "SimulationResult":
+        """Pool results of the same method and sizes (e.g. one per seed) into one, runs stacked in order.
+        ``seed`` becomes the list of seeds; ``planning_time`` [steps * len(results)] all plan calls."""
+        if len({(r.steps, r.true_states.shape[1]) for r in results}) != 1:
+            raise ValueError("SimulationResult.concatenate: the results differ in their number of steps")
+        cat = lambda name, dim=0: torch.cat([getattr(r, name) for r in results], dim)  # noqa: E731
+        valid = None if any(r.estimator_valid is None for r in results) else cat("estimator_valid")
+        return SimulationResult(
+            method=method or results[0].method, seed=[r.seed for r in results], true_states=cat("true_states"),
+            means=cat("means"), covs=cat("covs"), inputs=cat("inputs"), stage_costs=cat("stage_costs"),
+            expected_costs=cat("expected_costs"), statuses=cat("statuses"), planning_time=cat("planning_time"),
+            stop_step=cat("stop_step"), complete=all(r.complete for r in results), estimator_valid=valid)
 
     @property
     def runs(self) -> int:
@@ -94,7 +140,26 @@ class SimulationResult:
             "mean_det_cov_per_step": det.nanmean(0).tolist(),
             "mean_abs_estimate_per_step": self.means.double().abs().nanmean(0).tolist(),
             "median_planning_time_s": float(self.planning_time.median()) if self.steps else float("nan"),
+            "invalid_estimator_updates": None if self.estimator_valid is None else int((~self.estimator_valid).sum()),
+            "runs_with_invalid_estimator_update": None if self.estimator_valid is None
+            else int((~self.estimator_valid).any(-1).sum()),
         }
+
+
+def json_ready(values):
+    """Nested lists with NaN/inf replaced by None (valid JSON)."""
+    if isinstance(values, list):
+        return [json_ready(v) for v in values]
+    if isinstance(values, float) and not math.isfinite(values):
+        return None
+    return values
+
+
+def _from_json(values):
+    """Inverse of ``json_ready`` for float records: None -> NaN."""
+    if isinstance(values, list):
+        return [_from_json(v) for v in values]
+    return float("nan") if values is None else values
 
 
 def paired_statistics(a: Tensor, b: Tensor) -> dict:
@@ -140,6 +205,9 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
     system with process noise; measure with measurement noise; UKF predict and
     update. A run whose true state fails ``system.is_safe`` stops there; the
     others go on. Ctrl-C returns the steps completed, marked incomplete.
+
+    A planner with ``perfect_information`` (the Oracle) plans on the true state;
+    the estimator still runs, so its records stay comparable.
     """
     if not isinstance(runs, int) or runs < 1 or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"simulate: runs and steps must be integers >= 1, got runs={runs!r}, steps={steps!r}")
@@ -154,6 +222,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
     stage_costs = torch.full((runs, steps), nan, dtype=dtype, device=device)
     expected_costs = torch.full_like(stage_costs, nan)
     statuses = torch.full((runs, steps), -1, dtype=torch.int64)
+    estimator_valid = torch.ones((runs, steps), dtype=torch.bool)
     planning_time = torch.full((steps,), nan, dtype=torch.float64)
     stop_step = torch.full((runs,), -1, dtype=torch.int64)
 
@@ -172,8 +241,10 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
             true_states[:, k] = torch.where(keep | _stopped_at(stop_step, k, device), x, nan)
             means[:, k] = torch.where(keep, belief.mean, nan)
             covs[:, k] = torch.where(keep.unsqueeze(-1), belief.cov, nan)
+            # a perfect-information reference (Oracle) is handed the true state, with zero covariance
+            seen = Gaussian(x, torch.zeros_like(belief.cov)) if planner.perfect_information else belief
             tick = time.perf_counter()
-            result = planner.plan(belief, k)
+            result = planner.plan(seen, k)
             planning_time[k] = time.perf_counter() - tick
             u = system.clip_input(result.input.detach())
             with torch.no_grad():
@@ -186,6 +257,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
                 x_next = predicted_true + _scaled(system.process_cov(predicted_true, k), zw[:, k])
                 y = system.measure(x_next, k + 1) + _scaled(system.measurement_cov(x_next, k + 1), zv[:, k])
                 posterior = ukf.update(ukf.predict(belief, u, k), y, k + 1)
+                estimator_valid[:, k] = (posterior.valid | ~active).cpu()
                 x = torch.where(keep, x_next, x)
                 belief = Gaussian(torch.where(keep, posterior.mean, belief.mean),
                                   torch.where(keep.unsqueeze(-1), posterior.cov, belief.cov))
@@ -207,4 +279,4 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
         method=planner.name, seed=seed, true_states=true_states[:, :done + 1], means=means[:, :done + 1],
         covs=covs[:, :done + 1], inputs=inputs[:, :done], stage_costs=stage_costs[:, :done],
         expected_costs=expected_costs[:, :done], statuses=statuses[:, :done], planning_time=planning_time[:done],
-        stop_step=stop_step, complete=complete)
+        stop_step=stop_step, complete=complete, estimator_valid=estimator_valid[:, :done])

@@ -18,6 +18,61 @@ NoiseModel = Callable[[Tensor, int], Tensor]           # (mean [..., n], k) -> c
 Noise = Union[Tensor, NoiseModel]
 
 
+@dataclass(frozen=True)
+class ReferenceResults:
+    """Published numbers to print beside ours (e.g. a paper's table)."""
+
+    source: str
+    """Where they come from, e.g. "Chlebek & Hanebeck, Table I"."""
+    runs: int
+    """Monte Carlo runs behind the published stop counts."""
+    costs: dict
+    """method label prefix -> published cost."""
+    stops: dict
+    """method label prefix -> published safety stops (of ``runs``)."""
+    baseline: str
+    """The method the published ratios are taken against."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """What the reports need to know about a system besides its model.
+
+    Experiment, results and plotting code read only this, so they never name
+    a particular system.
+    """
+
+    plotted_state: int = 0
+    """Index of the state component drawn in the trajectory figures."""
+    state_label: str = "x"
+    """Axis label of that component (with its unit)."""
+    safety_limits: tuple[float, float] | None = None
+    """(lower, upper) of the plotted state, drawn dashed; runs beyond them are counted as limit stops."""
+    walls: tuple[float, float] | None = None
+    """(lower, upper) obstacles of the plotted state, drawn as grey bands."""
+    limit_stop_label: str | None = None
+    """If set, tables list the runs that passed ``safety_limits`` under this heading beside the
+    system's own safety stops (useful when ``is_safe`` checks something else, e.g. a footprint)."""
+    cost_description: str = ""
+    """How the realized cost is defined, in words, for the tables."""
+    notes: tuple[str, ...] = ()
+    """Paragraphs printed under Table I."""
+    reference: ReferenceResults | None = None
+    """Published numbers to compare with, if any."""
+    input_set: tuple[tuple[float, ...], ...] | None = None
+    """The finite input set of discrete planners; None means 5 levels per input between the bounds."""
+    probe_belief: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+    """(mean [n], variances [n]) of the belief used to illustrate one measurement update; None: the initial belief."""
+    planning_model: object | None = None
+    """The System that planners and the estimator use instead of this one (an equivalent, faster model), or None."""
+
+    def to_dict(self) -> dict:
+        """A JSON-ready record (without the planning model)."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "planning_model"}
+        out["reference"] = None if self.reference is None else dataclasses.asdict(self.reference)
+        return out
+
+
 @dataclass(frozen=True, eq=False)
 class System:
     """A stochastic nonlinear system with additive Gaussian noise.
@@ -52,6 +107,8 @@ class System:
     """Optional safety predicate on true states: x [..., n] -> bool [...]."""
     name: str = "system"
     """Label used in results."""
+    scenario: Scenario = Scenario()
+    """What the reports need (plotted state, limits, walls, reference numbers, input set)."""
 
     state_dim: int = field(init=False)
     input_dim: int = field(init=False)
@@ -90,6 +147,8 @@ class System:
         set_("measurement_dim", p)
         set_("process_noise", self._noise(self.process_noise, "process_noise", n, mean, convert))
         set_("measurement_noise", self._noise(self.measurement_noise, "measurement_noise", p, mean, convert))
+        if not isinstance(self.scenario, Scenario):
+            raise ValueError(f"System.scenario: expected a torchclf.Scenario, got {type(self.scenario).__name__}")
         if not isinstance(self.cost, Cost):
             raise ValueError(f"System.cost: expected a torchclf.Cost, got {type(self.cost).__name__}")
         self.cost.check_dimensions(n, m)
@@ -158,6 +217,11 @@ class System:
         noise = self.measurement_noise
         return noise if isinstance(noise, Tensor) else noise(mean, k)
 
+    @property
+    def model(self) -> "System":
+        """The model planners and the estimator use: ``scenario.planning_model`` or this system."""
+        return self.scenario.planning_model or self
+
     def clip_input(self, u: Tensor) -> Tensor:
         """Project u [..., m] onto the input bounds."""
         return torch.maximum(torch.minimum(u, self.input_upper), self.input_lower)
@@ -185,8 +249,11 @@ class System:
         """A copy with all stored tensors (and the cost) on ``dtype``/``device``."""
         dtype = dtype or self.dtype
         move = lambda t: t.to(dtype=dtype, device=device) if isinstance(t, Tensor) else t  # noqa: E731
+        scenario = self.scenario
+        if scenario.planning_model is not None:
+            scenario = dataclasses.replace(scenario, planning_model=scenario.planning_model.to(dtype, device))
         return dataclasses.replace(
-            self, process_noise=move(self.process_noise), measurement_noise=move(self.measurement_noise),
+            self, scenario=scenario, process_noise=move(self.process_noise), measurement_noise=move(self.measurement_noise),
             input_lower=move(self.input_lower), input_upper=move(self.input_upper),
             cost=self.cost.to(dtype=dtype, device=device), initial_mean=move(self.initial_mean),
             initial_cov=move(self.initial_cov))

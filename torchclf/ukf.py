@@ -1,4 +1,4 @@
-"""Batched, differentiable unscented Kalman filter (Merwe scaled sigma points).
+"""Batched, differentiable unscented Kalman filter (scaled sigma points, one ``UnscentedSettings``).
 
 Every function works on any leading batch shape and broadcasts the belief
 against the input or measurement, so the same code filters one estimate, a
@@ -23,30 +23,74 @@ from .system import System
 
 
 @dataclass(frozen=True)
-class MerweSigmaPoints:
-    """Van der Merwe's scaled sigma points: 2n+1 points, lambda = alpha^2 (n + kappa) - n."""
+class UnscentedSettings:
+    """The unscented transform: Van der Merwe's scaled sigma points, lambda = alpha^2 (n + kappa) - n.
+
+    2n+1 points: the mean and mean +- sqrt(n + lambda) times the columns of the
+    lower Cholesky factor. Named presets (see ``PRESETS``):
+
+    - ``merwe()`` alpha 0.5, beta 2, kappa 3 - n: the library default (filterpy's usual choice);
+      the points sit at +-sqrt(0.75) sigma for n = 2.
+    - ``isas()`` alpha 1, beta 0, kappa 0.5: the Nonlinear Estimation Toolbox of the paper's
+      group (ISAS, KIT; ``GaussianSamplingUKF``, sample scaling 0.5): points at +-sqrt(n + 0.5)
+      sigma, all 2n+1 weights 1/(2n+1). The paper reproduction uses it.
+    - ``julier()`` alpha 1, beta 0, kappa 3 - n (n + kappa = 3, Julier & Uhlmann 1997).
+    """
 
     alpha: float = 0.5
     """Spread of the points around the mean."""
     beta: float = 2.0
-    """Prior knowledge of the distribution (2 is optimal for Gaussians)."""
+    """Prior knowledge of the distribution (2 is optimal for Gaussians); adds to the centre's covariance weight."""
     kappa: float | None = None
     """Secondary scaling; None means 3 - n."""
 
     def __post_init__(self) -> None:
+        for name in ("alpha", "beta", "kappa"):
+            value = getattr(self, name)
+            if value is None and name == "kappa":
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"UnscentedSettings.{name}: must be a finite number, got {value!r}")
         if not self.alpha > 0:
-            raise ValueError(f"MerweSigmaPoints.alpha: must be > 0, got {self.alpha}")
+            raise ValueError(f"UnscentedSettings.alpha: must be > 0, got {self.alpha}")
+
+    @classmethod
+    def merwe(cls) -> "UnscentedSettings":
+        return cls(0.5, 2.0, None)
+
+    @classmethod
+    def isas(cls) -> "UnscentedSettings":
+        return cls(1.0, 0.0, 0.5)
+
+    @classmethod
+    def julier(cls) -> "UnscentedSettings":
+        return cls(1.0, 0.0, None)
+
+    @classmethod
+    def preset(cls, name: str) -> "UnscentedSettings":
+        """``"merwe"``, ``"isas"`` or ``"julier"``."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown unscented preset {name!r} (known: {', '.join(PRESETS)})")
+        return getattr(cls, name)()
 
     def parameters(self, n: int) -> tuple[list[float], list[float], float]:
         """Mean weights [2n+1], covariance weights [2n+1] and the spread sqrt(n + lambda)."""
         kappa = 3.0 - n if self.kappa is None else self.kappa
         lam = self.alpha**2 * (n + kappa) - n
         if n + lam <= 0:
-            raise ValueError(f"MerweSigmaPoints: n + lambda = {n + lam} must be > 0 (alpha={self.alpha}, kappa={kappa})")
+            raise ValueError(f"UnscentedSettings: n + lambda = {n + lam} must be > 0 (alpha={self.alpha}, kappa={kappa})")
         c = 0.5 / (n + lam)
         wm = [lam / (n + lam)] + [c] * (2 * n)
         wc = [lam / (n + lam) + (1.0 - self.alpha**2 + self.beta)] + [c] * (2 * n)
         return wm, wc, math.sqrt(n + lam)
+
+    def describe(self) -> str:
+        """A short label, e.g. ``alpha 1, beta 0, kappa 0.5``."""
+        kappa = "3-n" if self.kappa is None else f"{self.kappa:g}"
+        return f"alpha {self.alpha:g}, beta {self.beta:g}, kappa {kappa}"
+
+
+PRESETS = ("merwe", "isas", "julier")
 
 
 class MeasurementPrediction(NamedTuple):
@@ -89,8 +133,8 @@ class _UnscentedMaps:
     one BLAS call each, forward and backward.
     """
 
-    def __init__(self, sigma_points: MerweSigmaPoints, n: int, dtype: torch.dtype, device: torch.device):
-        wm, wc, spread = sigma_points.parameters(n)
+    def __init__(self, settings: UnscentedSettings, n: int, dtype: torch.dtype, device: torch.device):
+        wm, wc, spread = settings.parameters(n)
         S = 2 * n + 1
         self.count = S
         # sigma s, coordinate i: mean_i + sign_s * spread * L[i, column_s]
@@ -123,20 +167,28 @@ class UKF:
 
     Args:
         system: the model (f, h, Q, R).
-        alpha, beta, kappa: Merwe parameters; ``kappa=None`` means 3 - n.
+        settings: the unscented transform; None means ``UnscentedSettings()`` (Merwe 0.5, 2, 3 - n).
     """
 
-    def __init__(self, system: System, alpha: float = 0.5, beta: float = 2.0, kappa: float | None = None):
+    def __init__(self, system: System, settings: UnscentedSettings | None = None):
+        if settings is not None and not isinstance(settings, UnscentedSettings):
+            raise ValueError(f"UKF: settings must be an UnscentedSettings, got {type(settings).__name__}")
         self.system = system
-        self.sigma_points = MerweSigmaPoints(alpha, beta, kappa)
-        self.sigma_points.parameters(system.state_dim)  # validates n + lambda > 0 now
+        self.settings = settings or UnscentedSettings()
+        self.settings.parameters(system.state_dim)  # validates n + lambda > 0 now
         self._maps: dict = {}
+
+    def with_system(self, system: System) -> "UKF":
+        """The same filter on another model with the same dimensions (shares the constant maps)."""
+        clone = UKF.__new__(UKF)
+        clone.system, clone.settings, clone._maps = system, self.settings, self._maps
+        return clone
 
     def maps(self, like: Tensor) -> _UnscentedMaps:
         """The constant matrices on ``like``'s dtype and device (cached)."""
         key = (like.dtype, like.device)
         if key not in self._maps:
-            self._maps[key] = _UnscentedMaps(self.sigma_points, self.system.state_dim, like.dtype, like.device)
+            self._maps[key] = _UnscentedMaps(self.settings, self.system.state_dim, like.dtype, like.device)
         return self._maps[key]
 
     def points(self, belief: Gaussian) -> tuple[Tensor, Tensor, Tensor]:

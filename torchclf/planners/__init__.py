@@ -3,7 +3,7 @@
 from .approx_clf import OLF, ApproxCLF, ApproxCLFSettings
 from .base import Planner, PlanInfo, PlanResult, PlanStatus
 from .discrete_clf import DiscreteCLF, DiscreteCLFSettings
-from .lqg import LQG, LQGSettings
+from .lqg import LQG, LQGSettings, Oracle
 
 __all__ = ["ApproxCLF", "ApproxCLFSettings", "DiscreteCLF", "DiscreteCLFSettings", "LQG", "LQGSettings", "OLF",
-           "PlanInfo", "PlanResult", "PlanStatus", "Planner"]
+           "Oracle", "PlanInfo", "PlanResult", "PlanStatus", "Planner"]

@@ -28,7 +28,7 @@ from torch import Tensor
 from ..gaussian import Gaussian
 from ..measurements import AGGREGATIONS, Expected, MeasurementRule, NoMeasurement
 from ..system import System
-from ..tree import expand_tree
+from ..tree import expand_tree, tree_nodes
 from ..ukf import UKF
 from .base import Planner, PlanResult, PlanStatus, check_belief_batch
 from .linearize import linearize_dynamics, linearize_measurement, riccati_gains
@@ -99,17 +99,28 @@ class ApproxCLFSettings:
         return [1.0] if steps == 0 else [i / steps for i in range(steps + 1)]
 
 
-class _Homotopy:
+@dataclass(frozen=True, eq=False)
+class HomotopyModel:
     """f_gamma and h_gamma for one batch of R roots, linearized along their nominal trajectories.
 
-    Tree tensors have the roots as their first dimension, so the per-root
-    linearization of depth d broadcasts over every node, branch and sigma point.
+    ``f_gamma = gamma f + (1 - gamma) (f0 + A dx + B du)`` and likewise h. One value per gamma,
+    handed to the kernel through ``UKF.with_system(model.system())``; nothing is mutated. Tree
+    tensors have the roots as their first dimension, so the per-root linearization of depth d
+    broadcasts over every node, branch and sigma point.
     """
 
-    def __init__(self, system: System):
-        self.system, self.gamma = system, 1.0
-        self.start = 0
-        self.terms: dict[str, Tensor] = {}
+    base: System
+    """The exact model."""
+    terms: dict
+    """``linearize_along`` output: x [R, N+1, n], u [R, N, m], f0, A, B, h0, H per depth."""
+    start: int
+    """The time step k of the roots."""
+    gamma: float
+    """The continuation parameter in [0, 1]; 1 is the exact model."""
+
+    def system(self) -> System:
+        """The blended model as a System (no re-validation: its functions are tied to these R roots)."""
+        return self.base.with_functions(dynamics=self.dynamics, measure=self.measure)
 
     def _blend(self, exact, linear):
         if self.gamma == 1.0:
@@ -129,14 +140,14 @@ class _Homotopy:
             dx = (x - self._term("x", d, x)).unsqueeze(-1)
             du = (u - self._term("u", d, x)).unsqueeze(-1)
             return self._term("f0", d, x) + (self._term("A", d, x) @ dx + self._term("B", d, x) @ du).squeeze(-1)
-        return self._blend(lambda: self.system.dynamics(x, u, k), linear)
+        return self._blend(lambda: self.base.dynamics(x, u, k), linear)
 
     def measure(self, x: Tensor, k: int) -> Tensor:
         def linear():  # h0 + H (x - x_nom) for the state after d steps, linearized at nominal index d
             d = k - self.start
             dx = (x - self._term("x", d, x)).unsqueeze(-1)
             return self._term("h0", d - 1, x) + (self._term("H", d - 1, x) @ dx).squeeze(-1)
-        return self._blend(lambda: self.system.measure(x, k), linear)
+        return self._blend(lambda: self.base.measure(x, k), linear)
 
 
 def nominal_rollout(system: System, mean: Tensor, controls: Tensor, start: int) -> Tensor:
@@ -201,22 +212,24 @@ class ApproxCLF(Planner):
     """Approximate closed-loop feedback control (Chlebek & Hanebeck, Sec. III)."""
 
     name = "ApproxCLF"
+    dual = True
 
     def __init__(self, system: System, settings: ApproxCLFSettings | None = None, estimator: UKF | None = None):
         self.system = system
         self.settings = settings or ApproxCLFSettings()
         require_quadratic_cost(system, type(self).__name__)
-        reference = estimator or UKF(system)
-        self.homotopy = _Homotopy(system)
-        blended = system.with_functions(dynamics=self.homotopy.dynamics, measure=self.homotopy.measure)
-        sp = reference.sigma_points
-        self.ukf = UKF(blended, sp.alpha, sp.beta, sp.kappa)
-        self.branches = self.settings.measurement_rule.branches(system.measurement_dim)
+        self.ukf = estimator.with_system(system) if estimator is not None else UKF(system)
+        self._branches = self.settings.measurement_rule.branches(system.measurement_dim)
         self._warm: Tensor | None = None  # [B, N, m] previous solution as a sequence
-        self._node_weights: Tensor | None = None  # [T, 1] path probability of each control's node
 
     def reset(self) -> None:
         self._warm = None
+
+    def branches(self) -> int | None:
+        return None if isinstance(self.settings.measurement_rule, NoMeasurement) else self._branches
+
+    def tree_nodes(self) -> int:
+        return sum(tree_nodes(self.settings.horizon, self._branches))
 
     @property
     def warm_start(self) -> Tensor | None:
@@ -227,7 +240,7 @@ class ApproxCLF(Planner):
     def _controls_for(self, sequence: Tensor) -> Tensor:
         if self.settings.policy == "sequence":
             return sequence
-        return sequence_to_tree(sequence, self.branches)
+        return sequence_to_tree(sequence, self._branches)
 
     def _candidates(self, mean: Tensor, k: int) -> Tensor:
         """Candidate sequences [B, K, N, m]."""
@@ -242,12 +255,12 @@ class ApproxCLF(Planner):
                  "probe+": system.clip_input(zeros + half_range), "probe-": system.clip_input(zeros - half_range)}
         return torch.stack([kinds[name] for name in CANDIDATE_KINDS[:s.candidates]], dim=1)
 
-    def _evaluate(self, roots: Gaussian, controls: Tensor, k: int, gradient: bool):
-        """Expected cost [R], its gradient [R, T, m] (or None) and validity [R]."""
+    def _evaluate(self, ukf: UKF, roots: Gaussian, controls: Tensor, k: int, gradient: bool):
+        """Expected cost [R], its gradient [R, T, m] (or None), validity [R] and the tree."""
         s = self.settings
         with torch.enable_grad() if gradient else torch.no_grad():
             leaf = controls.detach().requires_grad_(gradient)
-            tree = expand_tree(self.ukf, s.measurement_rule, roots, s.horizon, controls=leaf, start_step=k,
+            tree = expand_tree(ukf, s.measurement_rule, roots, s.horizon, controls=leaf, start_step=k,
                                aggregation=s.aggregation)
             cost = tree.expected_cost
             ok = tree.valid & torch.isfinite(cost)
@@ -255,9 +268,7 @@ class ApproxCLF(Planner):
         if grad is not None:
             ok = ok & torch.isfinite(grad).flatten(1).all(-1)
             grad = torch.where(ok[:, None, None], grad, torch.zeros_like(grad))
-        if self._node_weights is None:
-            self._node_weights = self._control_weights(tree)
-        return cost.detach(), grad, ok
+        return cost.detach(), grad, ok, tree
 
     def _control_weights(self, tree) -> Tensor:
         """[T, 1] path probability of the node each control belongs to (1 for a shared sequence).
@@ -269,22 +280,25 @@ class ApproxCLF(Planner):
         """
         if self.settings.policy == "sequence":
             return torch.ones(self.settings.horizon, 1, dtype=tree.expected_cost.dtype, device=tree.expected_cost.device)
-        return torch.cat(tree.path_weights[:-1]).unsqueeze(-1).clamp_min(1e-12)
+        return torch.cat([w.detach() for w in tree.path_weights[:-1]], dim=-1).unsqueeze(-1).clamp_min(1e-12)
 
-    def _descend(self, roots: Gaussian, controls: Tensor, k: int, history: list[Tensor]):
-        """Projected gradient descent at the current gamma. Returns controls, cost, ok, iterations, converged."""
+    def _descend(self, ukf: UKF, roots: Gaussian, controls: Tensor, k: int, node_weights: Tensor,
+                 history: list[Tensor]):
+        """Projected gradient descent on one blended model (``ukf``). Appends one [R] cost per
+        iteration to ``history`` (NaN for elements that did not iterate).
+        Returns controls, cost, ok, iterations, converged."""
         s, system = self.settings, self.system
         lower, upper = system.input_lower, system.input_upper
         project = lambda u: torch.maximum(torch.minimum(u, upper), lower)  # noqa: E731
-        cost, grad, ok = self._evaluate(roots, controls, k, gradient=s.iterations > 0)
+        cost, grad, ok, _ = self._evaluate(ukf, roots, controls, k, gradient=s.iterations > 0)
         step = torch.full_like(cost, s.step_size)
         active = ok.clone()
         iterations = torch.zeros_like(cost, dtype=torch.int64)
         for _ in range(s.iterations):
             if not bool(active.any()):
                 break
-            trial = project(controls - step[:, None, None] * grad / self._node_weights)
-            trial_cost, trial_grad, trial_ok = self._evaluate(roots, trial, k, gradient=True)
+            trial = project(controls - step[:, None, None] * grad / node_weights)
+            trial_cost, trial_grad, trial_ok, _ = self._evaluate(ukf, roots, trial, k, gradient=True)
             predicted = (grad * (trial - controls)).flatten(1).sum(-1)  # <= 0 for a projected descent step
             accept = active & trial_ok & (trial_cost <= cost + s.armijo * predicted)
             controls = torch.where(accept[:, None, None], trial, controls)
@@ -292,9 +306,9 @@ class ApproxCLF(Planner):
             grad = torch.where(accept[:, None, None], trial_grad, grad)
             step = torch.where(accept, 2.0 * step, 0.5 * step)
             iterations = iterations + active.long()
-            projected_step = (controls - project(controls - grad / self._node_weights)).flatten(1).norm(dim=-1)
+            history.append(torch.where(active, cost, torch.full_like(cost, float("nan"))))
+            projected_step = (controls - project(controls - grad / node_weights)).flatten(1).norm(dim=-1)
             active = active & (projected_step > s.tolerance) & (step > s.tolerance)
-            history.append(torch.where(ok, cost, torch.full_like(cost, float("nan"))))
         converged = ok & ~active
         return controls, cost, ok, iterations, converged
 
@@ -309,18 +323,20 @@ class ApproxCLF(Planner):
         flat_sequences = sequences.reshape(rows, s.horizon, system.input_dim)
         roots = Gaussian(belief.mean.repeat_interleave(K, 0), belief.cov.repeat_interleave(K, 0))
         states = nominal_rollout(system, roots.mean, flat_sequences, k)
-        self.homotopy.terms = linearize_along(system, states, flat_sequences, k)
-        self.homotopy.start = k
+        terms = linearize_along(system, states, flat_sequences, k)
 
         start = self._controls_for(flat_sequences)
-        self.homotopy.gamma = 1.0
-        start_cost, _, start_ok = self._evaluate(roots, start, k, gradient=False)
+        start_cost, _, start_ok, start_tree = self._evaluate(self.ukf, roots, start, k, gradient=False)
+        node_weights = self._control_weights(start_tree)
 
-        controls, history = start, []
+        controls, history, history_gamma = start, [], []
         total_iterations = torch.zeros(rows, dtype=torch.int64, device=belief.device)
         for gamma in s.schedule():
-            self.homotopy.gamma = gamma
-            controls, cost, ok, iterations, converged = self._descend(roots, controls, k, history)
+            model = HomotopyModel(system, terms, k, gamma)
+            ukf = self.ukf if gamma == 1.0 else self.ukf.with_system(model.system())
+            columns = len(history)
+            controls, cost, ok, iterations, converged = self._descend(ukf, roots, controls, k, node_weights, history)
+            history_gamma += [gamma] * (len(history) - columns)
             total_iterations = total_iterations + iterations
         final_cost, final_ok = cost, ok
         if s.schedule()[-1] == 1.0:  # safeguard; with gamma < 1 the optimized model is a different one
@@ -337,14 +353,15 @@ class ApproxCLF(Planner):
         failed = ~final_ok.view(batch, K).any(-1)
         lqg_input = sequences[:, 0, 0]
         u = torch.where(failed[:, None], lqg_input, chosen[:, 0])
-        sequence = tree_to_sequence(chosen, s.horizon, self.branches)
+        sequence = tree_to_sequence(chosen, s.horizon, self._branches)
         self._warm = torch.cat([sequence[:, 1:], sequence[:, -1:]], dim=1).detach()  # shifted by one step
 
         status = torch.where(converged[pick], int(PlanStatus.CONVERGED), int(PlanStatus.MAX_ITERATIONS))
         status = torch.where(failed, int(PlanStatus.NUMERICAL_FAILURE), status)
         history_tensor = torch.stack(history, dim=1)[pick] if history else None
+        gamma_tensor = torch.tensor(history_gamma, dtype=torch.float64) if history else None
         return PlanResult(input=system.clip_input(u), status=status, iterations=total_iterations[pick],
-                          expected_cost=final_cost[pick], history=history_tensor)
+                          expected_cost=final_cost[pick], history=history_tensor, history_gamma=gamma_tensor)
 
 
 class OLF(ApproxCLF):

@@ -42,7 +42,10 @@ class PlanResult:
     expected_cost: Tensor
     """[B] the planner's own expected cost of its plan (its model, its horizon)."""
     history: Tensor | None = None
-    """[B, I] expected cost after each iteration (NaN-padded), for iterative planners."""
+    """[B, I] expected cost after each iteration, for iterative planners; NaN where the element
+    did not iterate (it had converged, or its evaluation failed)."""
+    history_gamma: Tensor | None = None
+    """[I] the continuation parameter gamma of each history column (ApproxCLF)."""
 
     def info(self, index: int) -> PlanInfo:
         history = [] if self.history is None else [v for v in self.history[index].tolist() if v == v]
@@ -54,6 +57,18 @@ class Planner:
     """Interface: ``plan(belief [B], k) -> PlanResult``; ``reset()`` forgets the warm start."""
 
     name: str = "planner"
+    dual: bool = False
+    """True for planners that anticipate measurements (and so may act to gain information)."""
+    perfect_information: bool = False
+    """True for a reference that is handed the true state (a zero-covariance belief) instead of the estimate."""
+
+    def tree_nodes(self) -> int | None:
+        """Belief nodes per root of the planner's tree (all depths), or None if it builds no tree."""
+        return None
+
+    def branches(self) -> int | None:
+        """Representative measurements per step L, or None if it anticipates no measurement."""
+        return None
 
     def plan(self, belief: Gaussian, k: int) -> PlanResult:
         raise NotImplementedError

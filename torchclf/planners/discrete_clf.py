@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+import math
 from dataclasses import dataclass
 
 import torch
@@ -9,7 +11,7 @@ import torch
 from ..gaussian import Gaussian
 from ..measurements import AGGREGATIONS, Expected, MeasurementRule
 from ..system import System
-from ..tree import expand_tree
+from ..tree import expand_tree, tree_nodes
 from ..ukf import UKF
 from .base import Planner, PlanResult, PlanStatus, check_belief_batch
 
@@ -18,8 +20,9 @@ from .base import Planner, PlanResult, PlanStatus, check_belief_batch
 class DiscreteCLFSettings:
     """Settings of the discrete-input closed-loop tree search."""
 
-    inputs: tuple[tuple[float, ...], ...] = ((-0.2,), (-0.1,), (0.0,), (0.1,), (0.2,))
-    """The finite input set U_d, one tuple of m values per input."""
+    inputs: tuple[tuple[float, ...], ...] | None = None
+    """The finite input set U_d, one tuple of m values per input; None: the system's
+    ``scenario.input_set``, else 5 evenly spaced levels per input between the bounds."""
     horizon: int = 3
     """Search horizon N; the tree has (M*L)**N leaves."""
     measurement_rule: MeasurementRule = Expected()
@@ -30,7 +33,7 @@ class DiscreteCLFSettings:
     def __post_init__(self) -> None:
         if not isinstance(self.horizon, int) or self.horizon < 1:
             raise ValueError(f"DiscreteCLFSettings.horizon: must be an integer >= 1, got {self.horizon!r}")
-        if len(self.inputs) == 0 or len({len(u) for u in self.inputs}) != 1:
+        if self.inputs is not None and (len(self.inputs) == 0 or len({len(u) for u in self.inputs}) != 1):
             raise ValueError(f"DiscreteCLFSettings.inputs: must be a non-empty list of equally long inputs, got {self.inputs!r}")
         if self.aggregation not in AGGREGATIONS:
             raise ValueError(f"DiscreteCLFSettings.aggregation: expected one of {AGGREGATIONS}, got {self.aggregation!r}")
@@ -38,21 +41,42 @@ class DiscreteCLFSettings:
             raise ValueError(f"DiscreteCLFSettings.measurement_rule: expected a MeasurementRule, got {self.measurement_rule!r}")
 
 
+def input_set(system: System, inputs=None, levels: int = 5) -> tuple[tuple[float, ...], ...]:
+    """The discrete input set: ``inputs`` if given, else the system's ``scenario.input_set``, else
+    ``levels`` evenly spaced values per input between its (finite) bounds, all combinations."""
+    if inputs is not None:
+        return tuple(tuple(u) for u in inputs)
+    if system.scenario.input_set is not None:
+        return system.scenario.input_set
+    lower, upper = system.input_lower.tolist(), system.input_upper.tolist()
+    if not all(math.isfinite(v) for v in lower + upper):
+        raise ValueError("DiscreteCLFSettings.inputs: the input bounds are not finite, so give the input set explicitly")
+    grids = [[lo + (hi - lo) * i / (levels - 1) for i in range(levels)] for lo, hi in zip(lower, upper)]
+    return tuple(itertools.product(*grids))
+
+
 class DiscreteCLF(Planner):
     """Backward DP on the kernel's enumerated tree: V = min_u [E g + sum_j w_j V(child)], argmin at the root."""
 
     name = "DiscreteCLF"
+    dual = True
 
     def __init__(self, system: System, settings: DiscreteCLFSettings | None = None, estimator: UKF | None = None):
         self.system, self.settings = system, settings or DiscreteCLFSettings()
         self.ukf = estimator or UKF(system)
-        inputs = torch.tensor(self.settings.inputs, dtype=system.dtype, device=system.device)
+        inputs = torch.tensor(input_set(system, self.settings.inputs), dtype=system.dtype, device=system.device)
         if inputs.shape[1] != system.input_dim:
             raise ValueError(f"DiscreteCLFSettings.inputs: each input needs {system.input_dim} values, got {inputs.shape[1]}")
         outside = (inputs < system.input_lower) | (inputs > system.input_upper)
         if outside.any():
             raise ValueError(f"DiscreteCLFSettings.inputs: {inputs[outside.any(-1)].tolist()} lie outside the input bounds")
         self.inputs = inputs
+
+    def branches(self) -> int:
+        return self.settings.measurement_rule.branches(self.system.measurement_dim)
+
+    def tree_nodes(self) -> int:
+        return sum(tree_nodes(self.settings.horizon, self.branches(), self.inputs.shape[0]))
 
     def plan(self, belief: Gaussian, k: int) -> PlanResult:
         s = self.settings

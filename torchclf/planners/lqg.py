@@ -67,3 +67,15 @@ class LQG(Planner):
         status = torch.where(ok, int(PlanStatus.CONVERGED), int(PlanStatus.NUMERICAL_FAILURE))
         return PlanResult(input=u, status=status, iterations=torch.zeros(batch, dtype=torch.int64, device=belief.device),
                           expected_cost=value)
+
+
+class Oracle(LQG):
+    """The LQR gain on the *true* state: perfect state information, the same noise.
+
+    The simulator hands it the true state as a zero-covariance belief. No
+    controller that only sees measurements can beat it in expectation, so it
+    calibrates the cost scale. It is a reference, not a feasible (or dual) controller.
+    """
+
+    name = "Oracle"
+    perfect_information = True

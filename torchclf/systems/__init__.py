@@ -1,6 +1,7 @@
-"""Concrete models: the paper's tunnel walker, and URDF robots through pytorch-kinematics."""
+"""Concrete models: the paper's tunnel walker, URDF robots through pytorch-kinematics, the integrator with unknown gain."""
 
 from .kinematics import Scene, URDFRobot, walker, walker_urdf
 from .tunnel import tunnel
+from .unknown_gain import unknown_gain
 
-__all__ = ["Scene", "URDFRobot", "tunnel", "walker", "walker_urdf"]
+__all__ = ["Scene", "URDFRobot", "tunnel", "unknown_gain", "walker", "walker_urdf"]

@@ -14,11 +14,30 @@ through motion. That is what makes the problem dual.
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 from torch import Tensor
 
 from ..cost import QuadraticCost
-from ..system import System
+from ..system import ReferenceResults, Scenario, System
+
+# Chlebek & Hanebeck, Table I: "phi cost" and safety stops of 50 runs.
+PAPER_TABLE_I = ReferenceResults(source="Chlebek & Hanebeck, Table I", runs=50,
+                                 costs={"ApproxCLF": 8.47, "DiscreteCLF": 9.39, "LQG": 16.75},
+                                 stops={"ApproxCLF": 0, "DiscreteCLF": 0, "LQG": 12}, baseline="ApproxCLF")
+
+
+def _cost_description(state_weight, input_weight, initial_mean) -> str:
+    q = [[float(v) for v in row] for row in state_weight]
+    diagonal = all(q[i][j] == 0 for i in range(len(q)) for j in range(len(q)) if i != j)
+    weight = f"diag({', '.join(f'{q[i][i]:g}' for i in range(len(q)))})" if diagonal else str(q)
+    return (f"the realized cost on the true state: the sum over the executed steps of g(x_k, u_k) = x_k' {weight} x_k "
+            f"+ {float(input_weight):g} u_k^2 (total), and that total divided by the number of steps (per step). "
+            "A run with a safety stop contributes the steps it executed. The paper does not define its 'average "
+            "cost', and its values cannot be a 50-step sum of this stage cost (with the paper's constants the "
+            f"noise-free, known-state optimum from x0 = {list(initial_mean)} is already about 13.5), so compare "
+            "ratios and orderings, not absolute values.")
 
 
 def tunnel(*, wall: float = 17.0, crash_limit: float = 12.0, input_bound: float = 0.2,
@@ -58,17 +77,32 @@ def tunnel(*, wall: float = 17.0, crash_limit: float = 12.0, input_bound: float 
     def is_safe(x: Tensor) -> Tensor:
         return x[..., 0].abs() <= crash_limit
 
-    name = "tunnel"
-    if robot == "urdf":
-        from .kinematics import walker
-
-        body = walker(wall=wall, sensor_offset=sensor_offset, dtype=dtype, device=device)
-        measure, is_safe, name = body.measure, body.is_safe, "tunnel-urdf"
-
+    levels = (-1.0, -0.5, 0.0, 0.5, 1.0)
+    scenario = Scenario(
+        plotted_state=0, state_label="x (cm)", safety_limits=(-crash_limit, crash_limit), walls=(-wall, wall),
+        cost_description=_cost_description(state_weight, input_weight, initial_mean), reference=PAPER_TABLE_I,
+        input_set=tuple((input_bound * level,) for level in levels),  # the paper's U_d = {-0.2, -0.1, 0, 0.1, 0.2}
+        probe_belief=((1.0, 0.0), (1.0, 0.03)))  # near the centre, where the sensor is least informative
     mean = torch.as_tensor(initial_mean, dtype=dtype, device=device)
-    return System(
+    closed_form = System(
         dynamics=dynamics, measure=measure,
         process_noise=process_noise, measurement_noise=measurement_noise,
         input_lower=[-input_bound], input_upper=[input_bound],
         cost=QuadraticCost(state_weight, input_weight, dtype=dtype, device=device),
-        initial_mean=mean, initial_cov=initial_cov, is_safe=is_safe, name=name)
+        initial_mean=mean, initial_cov=initial_cov, is_safe=is_safe, name="tunnel", scenario=scenario)
+    if robot == "closed-form":
+        return closed_form
+
+    from .kinematics import walker
+
+    body = walker(wall=wall, sensor_offset=sensor_offset, dtype=dtype, device=device)
+    # With the sensor at the body centre the URDF measurement equals the closed form (to 1e-8), which is
+    # ~40x faster in the planners' hot path: planners and the estimator then use the closed form.
+    centred = tuple(float(v) for v in sensor_offset) == (0.0, 0.0)
+    urdf_scenario = dataclasses.replace(
+        scenario, planning_model=closed_form if centred else None,
+        limit_stop_label=f"centre-based stops (|x| > {crash_limit:g} cm)",
+        notes=("**Safety stops with the URDF walker** are footprint-based: a run stops when a leg tip of the "
+               "rotated body crosses a wall. 'Centre-based stops' counts the runs whose centre passed the "
+               f"paper's |x| > {crash_limit:g} cm limit before that; the difference is the runs stopped by rotation.",))
+    return closed_form.replace(measure=body.measure, is_safe=body.is_safe, name="tunnel-urdf", scenario=urdf_scenario)
