@@ -3,7 +3,7 @@
 A file has up to four tables::
 
     [experiment]          # ExperimentSettings: runs, steps, seed, methods, dtype, device
-    [system]              # name = "tunnel" and any keyword of torchclf.systems.tunnel()
+    [system]              # name = a key of torchclf.systems.SYSTEMS, and any keyword of that factory
     [estimator]           # UnscentedSettings of the simulator's UKF and every planner's: alpha, beta, kappa
     [planners.NAME]       # the settings dataclass of the planner NAME (or of `type`)
     [planners.NAME.estimator]  # this method's own UnscentedSettings (filter and planner model)
@@ -30,13 +30,12 @@ except ModuleNotFoundError:  # Python 3.10
 
 from .measurements import Expected, GaussHermite, MeasurementRule, NoMeasurement, SigmaPoints
 from .planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings, Oracle
-from .systems import tunnel, unknown_gain
+from .systems import DEFAULT_SYSTEM, SYSTEMS
 from .ukf import PRESETS, UnscentedSettings
 
 PLANNER_TYPES = {"LQG": (LQG, LQGSettings), "ApproxCLF": (ApproxCLF, ApproxCLFSettings),
                  "DiscreteCLF": (DiscreteCLF, DiscreteCLFSettings), "OLF": (OLF, ApproxCLFSettings),
                  "Oracle": (Oracle, LQGSettings)}
-SYSTEMS = {"tunnel": tunnel, "unknown_gain": unknown_gain}
 DTYPES = ("float64", "float32")
 
 
@@ -145,7 +144,7 @@ class Config:
     """A whole scenario: experiment, system, planners and (optionally) the branching comparison."""
 
     experiment: ExperimentSettings = ExperimentSettings()
-    system: dict = field(default_factory=lambda: {"name": "tunnel"})
+    system: dict = field(default_factory=lambda: {"name": DEFAULT_SYSTEM})
     planners: dict = field(default_factory=dict)
     """NAME -> (type name, settings dataclass instance)."""
     branching: BranchingSettings | None = None
@@ -167,7 +166,7 @@ class Config:
 
     def make_system(self):
         options = dict(self.system)
-        name = options.pop("name", "tunnel")
+        name = options.pop("name", DEFAULT_SYSTEM)
         import torch
         try:
             return SYSTEMS[name](**options, dtype=getattr(torch, self.experiment.dtype), device=self.experiment.device)
@@ -256,12 +255,13 @@ def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None 
         experiment_table.pop("seeds", None)  # --seed S on the command line means that one seed
     experiment_table.update(overrides)
     experiment = _build(ExperimentSettings, experiment_table, f"{source}: [experiment]")
-    system = dict(data.get("system", {"name": "tunnel"}))
+    system = dict(data.get("system", {}))
+    system.setdefault("name", DEFAULT_SYSTEM)
     if robot is not None:
         system["robot"] = robot
-    if system.get("name", "tunnel") not in SYSTEMS:
+    if system["name"] not in SYSTEMS:
         raise ConfigError(f"{source}: [system] name: unknown system {system.get('name')!r} (known: {sorted(SYSTEMS)})")
-    parameters = set(inspect.signature(SYSTEMS[system.get("name", "tunnel")]).parameters) - {"dtype", "device"}
+    parameters = set(inspect.signature(SYSTEMS[system["name"]]).parameters) - {"dtype", "device"}
     unknown = sorted(set(system) - parameters - {"name"})
     if unknown:
         raise ConfigError(f"{source}: [system]: unknown key {unknown[0]!r} (allowed: name, {', '.join(sorted(parameters))})")

@@ -1,4 +1,4 @@
-"""Figures from a results.json: the paper's Figs. 3-5 and the branching comparison.
+"""Figures from a results.json: Figs. 3-5 (sample runs, one run with its estimate, det P) and the branching comparison.
 
 matplotlib is imported lazily and only through ``matplotlib.figure.Figure``
 (no pyplot, no global backend switch), so importing torchclf never touches a
@@ -98,7 +98,7 @@ def fig4_trajectories(results: dict, path: Path, run: int = 0) -> Path:
         bottom.plot(steps, mean, color=color, label=label)
         bottom.plot(steps, mean + 3 * std, color=color, ls="--", lw=0.7)
         bottom.plot(steps, mean - 3 * std, color=color, ls="--", lw=0.7)
-        bottom.fill_between(steps, mean - 3 * std, mean + 3 * std, color=color, alpha=0.12)
+        bottom.fill_between(steps, mean - 3 * std, mean + 3 * std, color=color, alpha=0.15)
     for ax in (top, bottom):
         _decorate(ax, scenario)
         ax.legend(fontsize=8, loc="upper right")

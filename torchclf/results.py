@@ -207,8 +207,8 @@ def branching_markdown(results: dict, accounting: list[dict] | None = None) -> s
                   "expected cost equals the no-measurement cost: information has no value by itself. It pays "
                   "only through better *future* control in each branch, which needs per-node controls and a "
                   "horizon long enough for the branches to act differently. L = 1 (the expected measurement) has "
-                  "no spread, so it books the covariance drop K S K' as a gain: that is what makes the paper's "
-                  "configuration seek information cheaply, and also what makes it optimistic. (Its one branch "
+                  "no spread, so it books the covariance drop K S K' as a gain: that is what makes the expected-"
+                  "measurement configuration seek information cheaply, and also what makes it optimistic. (Its one branch "
                   "mean moves only where y = h(E{x}) differs from the unscented mean of h, e.g. at a kink of h "
                   "that the sigma points straddle.)", ""]
     return "\n".join(lines)
