@@ -2,17 +2,19 @@
 """torchclf's main job: reproduce the paper's Table I and Figs. 3-5, compare measurement branching.
 
     python scripts/benchmark.py                 # quick default: configs/tunnel_quick.toml (10 runs x 50 steps)
-    python scripts/benchmark.py --paper         # configs/tunnel.toml: 50 x 50, all methods + branching
+    python scripts/benchmark.py --paper         # configs/tunnel.toml: 50 x 50 on seed 0, all methods + branching
+    python scripts/benchmark.py --paper --seeds 0 1 2   # the same on three seeds, pooled
     python scripts/benchmark.py --branching     # add the branching comparison to the chosen config
+    python scripts/benchmark.py --estimator-sweep   # add the unscented-transform comparison
     python scripts/benchmark.py --config FILE   # any scenario file
     python scripts/benchmark.py --resume DIR    # continue an interrupted run
     python scripts/benchmark.py --kernel        # time the belief-tree kernel against a per-node loop
 
-Results go to --out (default results/<timestamp>): results.json (config, seed,
-versions, machine, per-method summaries, per-run totals and stops), table.md,
-fig3_tunnel.png, fig4_trajectories.png, fig5_covariance.png, and with the
-branching comparison branching.md and branching.png. Each method's results
-are written as soon as it finishes.
+Results go to --out (default results/<timestamp>): results.json (config, seeds,
+versions, machine, pooled and per-seed summaries, per-run totals and stops),
+table.md, fig3_runs.png, fig4_trajectories.png, fig5_covariance.png, with the
+branching comparison branching.md and branching.png, with the estimator sweep
+estimators.md. Each (method, seed) simulation is written as soon as it finishes.
 """
 
 from __future__ import annotations

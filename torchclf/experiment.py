@@ -50,11 +50,7 @@ class Method:
 
     def build(self, model: System) -> Planner:
         """The planner on ``model``; tree planners get this method's UKF as their model of the filter."""
-        cls = PLANNER_TYPES[self.kind][0]
-        if self.kind in ("LQG", "Oracle"):
-            planner = cls(model, self.settings)
-        else:
-            planner = cls(model, self.settings, UKF(model, self.estimator))
+        planner = PLANNER_TYPES[self.kind][0](model, self.settings, UKF(model, self.estimator))
         planner.name = self.label
         return planner
 

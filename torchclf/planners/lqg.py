@@ -40,7 +40,8 @@ class LQG(Planner):
 
     name = "LQG"
 
-    def __init__(self, system: System, settings: LQGSettings | None = None):
+    def __init__(self, system: System, settings: LQGSettings | None = None, estimator=None):
+        """``estimator`` is accepted for a uniform signature and unused: certainty equivalence needs no filter model."""
         self.system, self.settings = system, settings or LQGSettings()
         self.cost = require_quadratic_cost(system, "LQG")
 
