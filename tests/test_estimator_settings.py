@@ -99,5 +99,6 @@ def test_tunnel_configs_use_the_paper_groups_ukf(name):
 def test_estimator_sweep_runs_the_methods_under_each_preset():
     config = config_from_dict(tomllib.loads(BASE.replace(', "ApproxCLF", "Wide"', ', "Oracle"')), "e.toml")
     sweep = [m for m in methods_of(config, branching=False, estimator_sweep=True) if m.group == "estimators"]
-    assert [m.label for m in sweep] == ["LQG [isas]", "LQG [julier]", "LQG [merwe]"]  # the Oracle uses no estimate
-    assert [m.estimator for m in sweep] == [tc.UnscentedSettings.preset(p) for p in ("isas", "julier", "merwe")]
+    # the Oracle uses no estimate, and the main LQG already runs the file's estimator (here Merwe)
+    assert [m.label for m in sweep] == ["LQG [isas]", "LQG [julier]"]
+    assert [m.estimator for m in sweep] == [tc.UnscentedSettings.preset(p) for p in ("isas", "julier")]

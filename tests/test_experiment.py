@@ -118,7 +118,7 @@ def test_cli_run_plot_table_and_errors(tmp_path, capsys):
 def test_urdf_walker_reports_footprint_and_centre_based_stops(tmp_path):
     config = config_from_dict(tomllib.loads(SMALL.replace('methods = ["LQG", "ApproxCLF", "DiscreteCLF"]',
                                                           'methods = ["LQG"]')), "small.toml",
-                              overrides={"robot": "urdf", "runs": 12, "steps": 30})
+                              overrides={"system": {"robot": "urdf"}, "runs": 12, "steps": 30})
     assert config.make_system().name == "tunnel-urdf" and config.make_model_system().name == "tunnel"
     results = run_experiment(config, tmp_path, progress=None)
     record = results["methods"]["LQG"]

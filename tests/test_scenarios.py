@@ -13,7 +13,7 @@ import torchclf as tc
 from torchclf import cli
 from torchclf.config import ConfigError, config_from_dict, load_config, tomllib
 from torchclf.experiment import methods_of, run_experiment
-from torchclf.planners import LQG, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, Oracle
+from torchclf.planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, Oracle
 from torchclf.simulate import SimulationResult, simulate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,7 +56,10 @@ def test_oracle_plans_on_the_true_state_and_lqg_on_the_estimate():
     gain, _, _ = LQG(system).gain(torch.zeros(1, 2, dtype=torch.float64), 0)
     torch.testing.assert_close(oracle.inputs, -(oracle.true_states[:, :-1] @ gain[0].mT))
     torch.testing.assert_close(lqg.inputs, -(lqg.means[:, :-1] @ gain[0].mT))
-    assert Oracle.perfect_information and not Oracle.dual and ApproxCLF.dual and DiscreteCLF.dual and not LQG.dual
+    tunnel = tc.systems.tunnel()
+    assert Oracle.perfect_information and not Oracle(tunnel).dual and not LQG(tunnel).dual
+    assert ApproxCLF(tunnel).dual and DiscreteCLF(tunnel).dual and not OLF(tunnel).dual
+    assert not ApproxCLF(tunnel, ApproxCLFSettings(measurement_rule=tc.NoMeasurement())).dual
 
 
 SMALL = """
@@ -67,6 +70,8 @@ seeds = [3, 4]
 methods = ["LQG", "ApproxCLF", "Oracle"]
 [estimator]
 preset = "isas"
+[system]
+crash_limit = 5.5  # the runs start at 5 cm: some stop
 [planners.ApproxCLF]
 horizon = 2
 iterations = 2
@@ -86,12 +91,15 @@ def test_pooled_statistics_equal_a_hand_computation_from_per_seed_runs(tmp_path)
         totals = np.concatenate([single[seed][label].total_cost.numpy() for seed in (3, 4)])
         s = record["summary"]
         assert record["total_costs"] == totals.tolist() and record["seeds"] == [3, 4]
-        assert s["runs"] == 8 and s["safety_stops"] == sum(single[seed][label].safety_stops for seed in (3, 4))
+        stops = [single[seed][label].safety_stops for seed in (3, 4)]
+        assert s["runs"] == 8 and s["safety_stops"] == sum(stops) and [p["safety_stops"] for p in record["per_seed"]] == stops
+        assert record["stop_steps"] == single[3][label].stop_step.tolist() + single[4][label].stop_step.tolist()
         assert s["total_cost_mean"] == pytest.approx(totals.mean(), rel=1e-12)
         half = 1.96 * totals.std(ddof=1) / math.sqrt(8)
         assert s["total_cost_ci95"] == pytest.approx([totals.mean() - half, totals.mean() + half], rel=1e-12)
         assert [p["total_cost_mean"] for p in record["per_seed"]] == pytest.approx(
             [float(single[seed][label].total_cost.mean()) for seed in (3, 4)], rel=1e-12)
+    assert results["methods"]["LQG"]["summary"]["safety_stops"] > 0  # the stops are pooled, not only zeros
     difference = next(d for d in results["paired_differences"] if (d["a"], d["b"]) == ("LQG", "ApproxCLF"))
     by_run = np.concatenate([(single[s]["LQG"].total_cost - single[s]["ApproxCLF"].total_cost).numpy() for s in (3, 4)])
     assert difference["mean"] == pytest.approx(by_run.mean(), rel=1e-12)
@@ -163,7 +171,7 @@ def test_plan_history_marks_each_column_with_its_gamma_and_pads_converged_elemen
             values = row[torch.tensor(gammas) == gamma]
             finite = torch.isfinite(values)
             assert not (finite[1:] & ~finite[:-1]).any()
-    assert int(torch.isfinite(result.history).sum(-1)[0]) <= int(result.iterations[0])
+    assert torch.isfinite(result.history).sum(-1).tolist() == result.iterations.tolist()
 
 
 def test_discrete_input_set_comes_from_the_scenario_or_the_bounds():
@@ -178,6 +186,7 @@ def test_discrete_input_set_comes_from_the_scenario_or_the_bounds():
 def test_unknown_gain_scenario_runs_end_to_end(tmp_path, capsys):
     path = tmp_path / "ug.toml"
     text = (ROOT / "configs" / "unknown_gain.toml").read_text()
+    assert text.count("horizon = 5") == 2  # ApproxCLF and OLF, made small below
     path.write_text(text.replace("horizon = 5", "horizon = 2\niterations = 2\ncontinuation_steps = 1"))
     assert cli.main(["run", str(path), "--runs", "3", "--steps", "6", "--seeds", "0", "1", "--out", str(tmp_path / "r")]) == 0
     results = json.loads((tmp_path / "r" / "results.json").read_text())
@@ -205,3 +214,56 @@ def test_no_tunnel_constant_in_the_generic_stages(module):
     text = (ROOT / "torchclf" / module).read_text()
     found = [pattern for pattern in TUNNEL if re.search(pattern, text, re.IGNORECASE)]
     assert not found, f"torchclf/{module} names the tunnel: {found}"
+
+
+def test_ctrl_c_in_a_later_seed_keeps_the_finished_seeds_and_resume_completes(tmp_path):
+    config = config_from_dict(tomllib.loads(SMALL.replace('"LQG", "ApproxCLF", "Oracle"', '"LQG"')), "small.toml")
+
+    def interrupt_in_seed_4(label):
+        def progress(done, steps, stops):
+            if label.endswith("s4") and done == 2:
+                raise KeyboardInterrupt
+        return progress
+    with pytest.raises(KeyboardInterrupt, match="interrupted during LQG seed 4"):
+        run_experiment(config, tmp_path, progress=interrupt_in_seed_4)
+    partial = json.loads((tmp_path / "results.json").read_text())["methods"]["LQG"]
+    assert partial["complete"] is False and partial["seeds"] == [3] and partial["summary"]["runs"] == 4
+    assert json.loads((tmp_path / "methods" / "LQG" / "seed-4.json").read_text())["complete"] is False
+    resumed = run_experiment(config, tmp_path, resume=True, progress=None)["methods"]["LQG"]
+    fresh = run_experiment(config, tmp_path / "fresh", progress=None)["methods"]["LQG"]
+    assert resumed["complete"] and resumed["total_costs"] == fresh["total_costs"] and resumed["wall_time_s"] > 0
+
+
+def test_estimator_sweep_does_not_rerun_the_main_setting_and_the_table_reads_it_from_there(tmp_path):
+    config = config_from_dict(tomllib.loads(SMALL.replace('"LQG", "ApproxCLF", "Oracle"', '"LQG", "Oracle"')), "s.toml")
+    results = run_experiment(config, tmp_path, estimator_sweep=True, progress=None)
+    assert [k for k, v in results["methods"].items() if v["settings"]["group"] == "estimators"] == ["LQG [julier]", "LQG [merwe]"]
+    cli.write_report(tmp_path)
+    row = next(line for line in (tmp_path / "estimators.md").read_text().splitlines() if line.startswith("| LQG |"))
+    s = results["methods"]["LQG"]["summary"]
+    assert row.split(" | ")[1].startswith(f"{s['total_cost_mean']:.2f}") and row.count(" of 8") == 3
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("plotted_state", 2, r"Scenario.plotted_state: must be an index in 0..1"),
+    ("plotted_input", 1, r"Scenario.plotted_input: must be an index in 0..0"),
+    ("safety_limits", (3.0, -3.0), r"Scenario.safety_limits: must be \(lower, upper\)"),
+    ("walls", (1.0,), r"Scenario.walls"),
+    ("input_set", ((0.1, 0.2),), r"Scenario.input_set: must be a non-empty list of inputs with 1 values"),
+    ("probe_belief", ((1.0,), (1.0,)), r"Scenario.probe_belief: must be \(mean \[2\], variances \[2\]\)"),
+    ("planning_model", "fast", r"Scenario.planning_model: expected a System"),
+])
+def test_a_scenario_that_does_not_fit_the_system_is_rejected_at_construction(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        tc.systems.tunnel().replace(scenario=tc.Scenario(**{field: value}))
+
+
+def test_system_keywords_from_the_command_line(tmp_path):
+    config = tmp_path / "ug.toml"
+    config.write_text('[experiment]\nruns = 2\nsteps = 2\nmethods = ["LQG"]\n[system]\nname = "unknown_gain"\n')
+    assert cli.main(["run", str(config), "--system", "gain=0.25", "limit=4", "--out", str(tmp_path / "r")]) == 0
+    assert json.loads((tmp_path / "r" / "results.json").read_text())["config"]["system"] == {
+        "name": "unknown_gain", "gain": 0.25, "limit": 4}
+    with pytest.raises(ConfigError, match=r"unknown key 'robot' \(set on the command line\) for system 'unknown_gain'"):
+        load_config(config, overrides={"system": {"robot": "urdf"}})
+    assert cli.main(["run", str(config), "--system", "gain"]) == 2

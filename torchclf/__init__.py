@@ -7,7 +7,7 @@ simulate``; see the README and DESIGN.md.
 from .cost import Cost, QuadraticCost
 from .gaussian import Gaussian, robust_cholesky
 from .measurements import Expected, GaussHermite, MeasurementRule, NoMeasurement, SigmaPoints, aggregate
-from .system import System
+from .system import ReferenceResults, Scenario, System
 from .tree import BeliefTree, expand_tree, tree_control_count, tree_nodes
 from .ukf import UKF, MeasurementPrediction, UnscentedSettings
 from . import systems
@@ -16,6 +16,6 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BeliefTree", "Cost", "Expected", "Gaussian", "GaussHermite", "MeasurementPrediction",
-    "MeasurementRule", "NoMeasurement", "QuadraticCost", "SigmaPoints", "System",
+    "MeasurementRule", "NoMeasurement", "QuadraticCost", "ReferenceResults", "Scenario", "SigmaPoints", "System",
     "UKF", "UnscentedSettings", "aggregate", "expand_tree", "robust_cholesky", "systems", "tree_control_count", "tree_nodes",
 ]

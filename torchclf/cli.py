@@ -30,8 +30,11 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--methods", nargs="+", help="methods to compare (names of [planners.NAME] tables or types)")
     parser.add_argument("--device", help="torch device, e.g. cpu or cuda")
     parser.add_argument("--dtype", choices=["float64", "float32"])
+    parser.add_argument("--system", nargs="+", metavar="KEY=VALUE", default=[],
+                        help="override [system] keywords, values in TOML syntax, e.g. --system measurement_noise=1.0")
     parser.add_argument("--robot", choices=["closed-form", "urdf"],
-                        help="the simulated walker: closed form, or the URDF body with footprint-based safety stops")
+                        help="shorthand for --system robot=VALUE (the tunnel walker: closed form, or the URDF body "
+                             "with footprint-based safety stops)")
     parser.add_argument("--branching", action="store_true", help="also run the measurement-branching comparison")
     parser.add_argument("--estimator-sweep", action="store_true",
                         help="also run the methods under several unscented settings (ISAS, Julier, Merwe)")
@@ -42,8 +45,27 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
 def overrides_of(args) -> dict:
     methods = tuple(args.methods) if args.methods else None
     seeds = tuple(args.seeds) if args.seeds else None
+    system = system_overrides(args.system)
+    if args.robot is not None:
+        system["robot"] = args.robot
     return {"runs": args.runs, "steps": args.steps, "seed": args.seed, "seeds": seeds, "methods": methods,
-            "device": args.device, "dtype": args.dtype, "robot": args.robot}
+            "device": args.device, "dtype": args.dtype, "system": system or None}
+
+
+def system_overrides(pairs: list[str]) -> dict:
+    """["key=value", ...] with TOML values -> {key: value}; a malformed pair is a ConfigError."""
+    from .config import tomllib
+
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--system {pair!r}: expected KEY=VALUE")
+        try:
+            out[key.strip()] = tomllib.loads(f"value = {value}")["value"]
+        except tomllib.TOMLDecodeError:
+            out[key.strip()] = value  # a bare word is a string, e.g. robot=urdf
+    return out
 
 
 def write_report(out: Path) -> list[Path]:

@@ -108,7 +108,7 @@ class ExperimentSettings:
 class EstimatorSweepSettings:
     """The unscented-transform comparison: the same methods under several ``UnscentedSettings`` presets."""
 
-    presets: tuple[str, ...] = ("isas", "julier", "merwe")
+    presets: tuple[str, ...] = PRESETS
     """Names of ``UnscentedSettings`` presets: "isas", "julier", "merwe"."""
     methods: tuple[str, ...] | None = None
     """Methods to compare; None: the main methods that use an estimator (all but perfect-information ones)."""
@@ -249,7 +249,7 @@ def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None 
     if unknown:
         raise ConfigError(f"{source}: unknown table [{unknown[0]}] (allowed: {', '.join(sorted(allowed))})")
     overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
-    robot = overrides.pop("robot", None)
+    system_overrides = overrides.pop("system", None) or {}
     experiment_table = dict(data.get("experiment", {}))
     if "seed" in overrides and "seeds" not in overrides:
         experiment_table.pop("seeds", None)  # --seed S on the command line means that one seed
@@ -257,14 +257,15 @@ def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None 
     experiment = _build(ExperimentSettings, experiment_table, f"{source}: [experiment]")
     system = dict(data.get("system", {}))
     system.setdefault("name", DEFAULT_SYSTEM)
-    if robot is not None:
-        system["robot"] = robot
+    system.update(system_overrides)
     if system["name"] not in SYSTEMS:
         raise ConfigError(f"{source}: [system] name: unknown system {system.get('name')!r} (known: {sorted(SYSTEMS)})")
     parameters = set(inspect.signature(SYSTEMS[system["name"]]).parameters) - {"dtype", "device"}
     unknown = sorted(set(system) - parameters - {"name"})
     if unknown:
-        raise ConfigError(f"{source}: [system]: unknown key {unknown[0]!r} (allowed: name, {', '.join(sorted(parameters))})")
+        origin = " (set on the command line)" if unknown[0] in system_overrides else ""
+        raise ConfigError(f"{source}: [system]: unknown key {unknown[0]!r}{origin} for system {system['name']!r} "
+                          f"(allowed: name, {', '.join(sorted(parameters))})")
     estimator = _estimator(data.get("estimator"), f"{source}: [estimator]", UnscentedSettings())
     planners, planner_estimators = {}, {}
     for name, table in data.get("planners", {}).items():

@@ -75,8 +75,11 @@ def methods_of(config: Config, branching: bool, estimator_sweep: bool = False) -
         sweep = config.estimator_sweep or _default_sweep()
         names = sweep.methods or tuple(m.label for m in methods if m.group == "main"
                                        and not PLANNER_TYPES[m.kind][0].perfect_information)
+        main = {m.label: m for m in methods if m.group == "main"}
         for preset in sweep.presets:
             for name in names:
+                if name in main and main[name].estimator == UnscentedSettings.preset(preset):
+                    continue  # the main run already is this cell; the table reads it from there
                 kind, settings = config.planner_spec(name)
                 methods.append(Method(f"{name} [{preset}]", kind, settings, UnscentedSettings.preset(preset), "estimators"))
     labels = [m.label for m in methods]
@@ -134,7 +137,7 @@ def method_record(method: Method, planner: Planner, results: list[SimulationResu
         "total_costs": pooled.total_cost.tolist(), "stop_steps": pooled.stop_step.tolist(),
         "trajectories": {"seed": first.seed, "true_state": first.true_states[..., i].tolist(),
                          "estimate": first.means[..., i].tolist(), "estimate_std": std.tolist(),
-                         "input": first.inputs[..., 0].tolist()},
+                         "input": first.inputs[..., system.scenario.plotted_input].tolist()},
     })
 
 
@@ -164,18 +167,20 @@ def _seed_path(out: Path, method: Method, seed: int) -> Path:
     return out / "methods" / slug(method.label) / f"seed-{seed}.json"
 
 
-def _load_seed(path: Path, method: Method, seed: int) -> SimulationResult | None:
-    """A complete simulation of this method and seed from an earlier run, or None."""
+def _load_seed(path: Path, method: Method, seed: int) -> tuple[SimulationResult | None, float]:
+    """A complete simulation of this method and seed from an earlier run (or None) and its wall time."""
     if not path.exists():
-        return None
+        return None, 0.0
     record = json.loads(path.read_text())
     same = (record.get("seed") == seed and record.get("label") == method.label
             and record.get("settings") == _settings_record(method)
             and record.get("estimator") == dataclasses.asdict(method.estimator))
     if not same:
         log.warning("resume: %s was produced by other settings or another seed; running it again", path)
-        return None
-    return SimulationResult.from_dict(record["result"]) if record.get("complete") else None
+        return None, 0.0
+    if not record.get("complete"):
+        return None, 0.0
+    return SimulationResult.from_dict(record["result"]), float(record.get("wall_time_s", 0.0))
 
 
 def run_experiment(config: Config, out: Path, *, branching: bool = False, estimator_sweep: bool = False,
@@ -212,9 +217,10 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, estima
         planner, results, wall = method.build(model), [], 0.0
         for seed in seeds:
             path = _seed_path(out, method, seed)
-            result = _load_seed(path, method, seed) if resume else None
+            result, elapsed = _load_seed(path, method, seed) if resume else (None, 0.0)
             if result is not None:
                 log.info("resume: %s seed %d already complete", method.label, seed)
+                wall += elapsed
             else:
                 label = method.label if len(seeds) == 1 else f"{method.label} s{seed}"
                 started = time.perf_counter()
@@ -226,9 +232,11 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, estima
                                          "wall_time_s": elapsed, "config": header["config"],
                                          "environment": header["environment"], "result": result.to_dict()}, indent=None)
                 wall += elapsed
-            results.append(result)
-            if not result.complete:
-                records[method.label] = method_record(method, planner, results, wall, system)
+            if result.complete:
+                results.append(result)
+            else:  # keep the seeds finished before the interruption
+                if results:
+                    records[method.label] = {**method_record(method, planner, results, wall, system), "complete": False}
                 save()
                 raise KeyboardInterrupt(f"interrupted during {method.label} seed {seed}; partial results saved in {out}")
         records[method.label] = method_record(method, planner, results, wall, system)

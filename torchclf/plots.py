@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .results import last_value
+from .results import FIG3_RUNS, last_value
 
 COLORS = {"ApproxCLF": "tab:green", "DiscreteCLF": "tab:blue", "LQG": "tab:red", "OLF": "tab:orange",
           "Oracle": "black"}
@@ -55,7 +55,7 @@ def _decorate(ax, scenario: dict, line=":") -> None:
     ax.set_ylabel(scenario.get("state_label", "x"))
 
 
-def fig3_runs(results: dict, path: Path, runs_shown: int = 10) -> Path:
+def fig3_runs(results: dict, path: Path, runs_shown: int = FIG3_RUNS) -> Path:
     """Sample true trajectories of each method, with the scenario's walls and safety limits."""
     methods = _main(results)
     scenario = _scenario(results)
@@ -94,7 +94,7 @@ def fig4_trajectories(results: dict, path: Path, run: int = 0) -> Path:
         color = _color(label, i)
         top.plot(steps, true_x, color=color, label=label)
         if record.get("perfect_information"):
-            continue  # the Oracle plans on the true state; its filter's estimate is beside the point
+            continue  # the Oracle plans on the true state: it has no estimate to show (see the caption)
         bottom.plot(steps, mean, color=color, label=label)
         bottom.plot(steps, mean + 3 * std, color=color, ls="--", lw=0.7)
         bottom.plot(steps, mean - 3 * std, color=color, ls="--", lw=0.7)
@@ -103,7 +103,8 @@ def fig4_trajectories(results: dict, path: Path, run: int = 0) -> Path:
         _decorate(ax, scenario)
         ax.legend(fontsize=8, loc="upper right")
     top.set_title(f"(a) true system, run {run}", fontsize=9)
-    bottom.set_title("(b) state estimate: mean, +-3 sigma", fontsize=9)
+    bottom.set_title("(b) state estimate: mean, +-3 sigma (the Oracle uses the true state, so it has none here)",
+                     fontsize=9)
     bottom.set_xlabel("time step k")
     fig.suptitle("Fig. 4: one example run per method, common random numbers", fontsize=10)
     fig.tight_layout()
@@ -115,9 +116,10 @@ def fig5_covariance(results: dict, path: Path) -> Path:
     fig = _figure(figsize=(8, 4))
     ax = fig.subplots()
     for i, (label, record) in enumerate(_main(results).items()):
-        if record.get("perfect_information"):
-            continue
         det = np.array([np.nan if v is None else v for v in record["summary"]["mean_det_cov_per_step"]])
+        if record.get("perfect_information"):  # a filter run beside the Oracle, on its trajectory; it does not use it
+            ax.semilogy(np.arange(len(det)), det, color=_color(label, i), ls="--", label=f"{label} (filter unused)")
+            continue
         ax.semilogy(np.arange(len(det)), det, color=_color(label, i), label=label)
     ax.set_xlabel("time step k")
     ax.set_ylabel("mean det(P_k)")

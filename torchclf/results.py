@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -11,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from .ukf import PRESETS, UnscentedSettings
 
 
 def environment() -> dict:
@@ -41,6 +44,10 @@ def write_json_atomic(path: str | Path, data, indent: int | None = 2) -> Path:
     return path
 
 
+FIG3_RUNS = 10
+"""Runs of the first seed drawn per method in Fig. 3."""
+
+
 def last_value(values: list) -> float:
     """The last entry that is not None (NaN if none)."""
     return next((v for v in reversed(values) if v is not None), float("nan"))
@@ -53,9 +60,8 @@ def _mean_abs_state(summary: dict, state: int, start: int) -> float:
 
 
 def _reference_key(label: str, reference: dict | None) -> str | None:
-    if not reference:
-        return None
-    return next((key for key in reference["costs"] if label == key or label.startswith(key + " ")), None)
+    """The reference entry of a method: its label exactly (a variant such as "ApproxCLF N=5" has none)."""
+    return label if reference and label in reference["costs"] else None
 
 
 def _stops(record: dict) -> str:
@@ -64,7 +70,9 @@ def _stops(record: dict) -> str:
 
 
 def _ci(s: dict) -> str:
-    return f"{s['total_cost_mean']:.2f} [{s['total_cost_ci95'][0]:.2f}, {s['total_cost_ci95'][1]:.2f}]"
+    """"mean [low, high]"; a single run has no interval."""
+    low, high = s["total_cost_ci95"]
+    return f"{s['total_cost_mean']:.2f}" + ("" if low is None or high is None else f" [{low:.2f}, {high:.2f}]")
 
 
 def _seeds_text(results: dict) -> str:
@@ -130,8 +138,9 @@ def table_markdown(results: dict) -> str:
     if any(r.get("perfect_information") for r in main.values()):
         lines += ["", "**Oracle** applies the LQR gain to the *true* state (perfect state information) on the same "
                   "noise. With the state known only the process noise is left to fight, so it marks the floor of "
-                  "the cost scale (over a long run; its gain is the infinite-horizon one, so over a few steps a "
-                  "planner can come out cheaper). It is a reference, not a dual method or a feasible controller."]
+                  "the cost scale. Two caveats: its gain is the infinite-horizon one, so over a few steps a planner "
+                  "can come out cheaper; and a stopped run contributes only the steps it executed, so a method "
+                  "that stops often can undercut it. It is a reference, not a dual method or a feasible controller."]
     lines.append("")
     lines += [note + "\n" for note in scenario.get("notes", ())]
     if reference:
@@ -140,11 +149,15 @@ def table_markdown(results: dict) -> str:
                      != reference["stops"][_reference_key(label, reference)] * record["summary"]["runs"]]
         if differing:
             def example(label):
-                stopped = [(run, step) for run, step in enumerate(main[label]["stop_steps"]) if step is not None and step >= 0]
+                record = main[label]
+                runs = record["summary"]["runs"] // max(len(record.get("seeds", [0])), 1)
+                stopped = [(index, step) for index, step in enumerate(record["stop_steps"]) if step is not None and step >= 0]
                 if not stopped:
                     return "none of our runs stopped"
-                run, step = stopped[0]
-                return f"e.g. run {run} stopped at step {step}, see fig3_runs.png"
+                index, step = stopped[0]
+                seed, run = record.get("seeds", [None])[index // runs], index % runs
+                shown = index < runs and run < FIG3_RUNS
+                return f"e.g. seed {seed}, run {run} stopped at step {step}" + (", see fig3_runs.png" if shown else "")
             lines.append(f"**Safety stops that differ from {reference['source']}** (as a fraction of runs): " + "; ".join(
                 f"{label}: {_stops(main[label])} vs {reference['stops'][_reference_key(label, reference)]} of "
                 f"{reference['runs']} ({example(label)})" for label in differing) + ".")
@@ -154,16 +167,19 @@ def table_markdown(results: dict) -> str:
 
 def estimators_markdown(results: dict) -> str:
     """The unscented-transform comparison: each method's pooled cost and stops under each preset."""
+    sweep = results["config"].get("estimator_sweep") or {}
+    presets = list(sweep.get("presets") or PRESETS)
+    described = {p: dataclasses.asdict(UnscentedSettings.preset(p)) for p in presets}
     rows: dict[str, dict[str, dict]] = {}
-    presets: list[str] = []
     for label, record in results["methods"].items():
-        if record["settings"]["group"] != "estimators":
-            continue
-        name, preset = label.rsplit(" [", 1)
-        preset = preset.rstrip("]")
-        presets += [preset] if preset not in presets else []
-        rows.setdefault(name, {})[preset] = record
-    described = {p: next(r for row in rows.values() for q, r in row.items() if q == p)["estimator"] for p in presets}
+        if record["settings"]["group"] == "estimators":
+            name, preset = label.rsplit(" [", 1)
+            rows.setdefault(name, {})[preset.rstrip("]")] = record
+    for name, row in rows.items():  # a cell equal to the main run is not run twice: read it from there
+        main = results["methods"].get(name)
+        for preset in presets:
+            if preset not in row and main is not None and main.get("estimator") == described[preset]:
+                row[preset] = main
     lines = [f"# Unscented transform comparison ({_seeds_text(results)})", "",
              "Total realized cost (mean, 95% CI) and safety stops of each method with its filter and its planner's "
              "model on the same unscented settings:", "",

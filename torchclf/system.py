@@ -46,6 +46,8 @@ class Scenario:
     """Index of the state component drawn in the trajectory figures."""
     state_label: str = "x"
     """Axis label of that component (with its unit)."""
+    plotted_input: int = 0
+    """Index of the input component kept in the result files' trajectories."""
     safety_limits: tuple[float, float] | None = None
     """(lower, upper) of the plotted state, drawn dashed; runs beyond them are counted as limit stops."""
     walls: tuple[float, float] | None = None
@@ -65,6 +67,27 @@ class Scenario:
     """(mean [n], variances [n]) of the belief used to illustrate one measurement update; None: the initial belief."""
     planning_model: object | None = None
     """The System that planners and the estimator use instead of this one (an equivalent, faster model), or None."""
+
+    def check(self, state_dim: int, input_dim: int) -> None:
+        """Raise ValueError naming the field if the description does not fit an n-state, m-input system."""
+        for name, index, size in [("plotted_state", self.plotted_state, state_dim), ("plotted_input", self.plotted_input, input_dim)]:
+            if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < size:
+                raise ValueError(f"Scenario.{name}: must be an index in 0..{size - 1}, got {index!r}")
+        for name in ("safety_limits", "walls"):
+            pair = getattr(self, name)
+            if pair is not None and (len(pair) != 2 or not float(pair[0]) < float(pair[1])):
+                raise ValueError(f"Scenario.{name}: must be (lower, upper) with lower < upper, got {pair!r}")
+        if self.input_set is not None and (len(self.input_set) == 0 or any(len(u) != input_dim for u in self.input_set)):
+            raise ValueError(f"Scenario.input_set: must be a non-empty list of inputs with {input_dim} values each, "
+                             f"got {self.input_set!r}")
+        if self.probe_belief is not None and (len(self.probe_belief) != 2 or any(len(v) != state_dim for v in self.probe_belief)):
+            raise ValueError(f"Scenario.probe_belief: must be (mean [{state_dim}], variances [{state_dim}]), "
+                             f"got {self.probe_belief!r}")
+        if self.planning_model is not None and not isinstance(self.planning_model, System):
+            raise ValueError(f"Scenario.planning_model: expected a System, got {type(self.planning_model).__name__}")
+        if self.planning_model is not None and (self.planning_model.state_dim, self.planning_model.input_dim) != (
+                state_dim, input_dim):
+            raise ValueError("Scenario.planning_model: its state and input dimensions differ from the system's")
 
     def to_dict(self) -> dict:
         """A JSON-ready record (without the planning model)."""
@@ -149,6 +172,7 @@ class System:
         set_("measurement_noise", self._noise(self.measurement_noise, "measurement_noise", p, mean, convert))
         if not isinstance(self.scenario, Scenario):
             raise ValueError(f"System.scenario: expected a torchclf.Scenario, got {type(self.scenario).__name__}")
+        self.scenario.check(n, m)
         if not isinstance(self.cost, Cost):
             raise ValueError(f"System.cost: expected a torchclf.Cost, got {type(self.cost).__name__}")
         self.cost.check_dimensions(n, m)

@@ -90,7 +90,7 @@ class UnscentedSettings:
         return f"alpha {self.alpha:g}, beta {self.beta:g}, kappa {kappa}"
 
 
-PRESETS = ("merwe", "isas", "julier")
+PRESETS = ("isas", "julier", "merwe")
 
 
 class MeasurementPrediction(NamedTuple):

@@ -212,7 +212,6 @@ class ApproxCLF(Planner):
     """Approximate closed-loop feedback control (Chlebek & Hanebeck, Sec. III)."""
 
     name = "ApproxCLF"
-    dual = True
 
     def __init__(self, system: System, settings: ApproxCLFSettings | None = None, estimator: UKF | None = None):
         self.system = system
@@ -225,8 +224,13 @@ class ApproxCLF(Planner):
     def reset(self) -> None:
         self._warm = None
 
+    @property
+    def dual(self) -> bool:
+        """Dual unless it anticipates no measurement (OLF, or ``measurement_rule=NoMeasurement()``)."""
+        return not isinstance(self.settings.measurement_rule, NoMeasurement)
+
     def branches(self) -> int | None:
-        return None if isinstance(self.settings.measurement_rule, NoMeasurement) else self._branches
+        return self._branches if self.dual else None
 
     def tree_nodes(self) -> int:
         return sum(tree_nodes(self.settings.horizon, self._branches))
@@ -271,7 +275,7 @@ class ApproxCLF(Planner):
         return cost.detach(), grad, ok, tree
 
     def _control_weights(self, tree) -> Tensor:
-        """[T, 1] path probability of the node each control belongs to (1 for a shared sequence).
+        """[T, 1] path probability of the node each control belongs to ([N, 1] ones for a shared sequence).
 
         A node's control only acts on its own subtree, so its gradient carries
         the node's path probability as a factor. Dividing it out (a diagonal

@@ -28,7 +28,7 @@ PAPER_TABLE_I = ReferenceResults(source="Chlebek & Hanebeck, Table I", runs=50,
                                  stops={"ApproxCLF": 0, "DiscreteCLF": 0, "LQG": 12}, baseline="ApproxCLF")
 
 
-def _cost_description(state_weight, input_weight, initial_mean) -> str:
+def _cost_description(state_weight, input_weight) -> str:
     q = [[float(v) for v in row] for row in state_weight]
     diagonal = all(q[i][j] == 0 for i in range(len(q)) for j in range(len(q)) if i != j)
     weight = f"diag({', '.join(f'{q[i][i]:g}' for i in range(len(q)))})" if diagonal else str(q)
@@ -36,7 +36,7 @@ def _cost_description(state_weight, input_weight, initial_mean) -> str:
             f"+ {float(input_weight):g} u_k^2 (total), and that total divided by the number of steps (per step). "
             "A run with a safety stop contributes the steps it executed. The paper does not define its 'average "
             "cost', and its values cannot be a 50-step sum of this stage cost (with the paper's constants the "
-            f"noise-free, known-state optimum from x0 = {list(initial_mean)} is already about 13.5), so compare "
+            "noise-free, known-state optimum from x0 = [5, 0] is already about 13.5), so compare "
             "ratios and orderings, not absolute values.")
 
 
@@ -80,7 +80,7 @@ def tunnel(*, wall: float = 17.0, crash_limit: float = 12.0, input_bound: float 
     levels = (-1.0, -0.5, 0.0, 0.5, 1.0)
     scenario = Scenario(
         plotted_state=0, state_label="x (cm)", safety_limits=(-crash_limit, crash_limit), walls=(-wall, wall),
-        cost_description=_cost_description(state_weight, input_weight, initial_mean), reference=PAPER_TABLE_I,
+        cost_description=_cost_description(state_weight, input_weight), reference=PAPER_TABLE_I,
         input_set=tuple((input_bound * level,) for level in levels),  # the paper's U_d = {-0.2, -0.1, 0, 0.1, 0.2}
         probe_belief=((1.0, 0.0), (1.0, 0.03)))  # near the centre, where the sensor is least informative
     mean = torch.as_tensor(initial_mean, dtype=dtype, device=device)
