@@ -186,11 +186,13 @@ def test_discrete_input_set_comes_from_the_scenario_or_the_bounds():
 def test_unknown_gain_scenario_runs_end_to_end(tmp_path, capsys):
     path = tmp_path / "ug.toml"
     text = (ROOT / "configs" / "unknown_gain.toml").read_text()
-    assert text.count("horizon = 5") == 2  # ApproxCLF and OLF, made small below
-    path.write_text(text.replace("horizon = 5", "horizon = 2\niterations = 2\ncontinuation_steps = 1"))
+    assert text.count("horizon = 5") == 2 and text.count("horizon = 4") == 1  # the ApproxCLF-type tables, made small
+    small = "horizon = 2\niterations = 2\ncontinuation_steps = 1"
+    path.write_text(text.replace("horizon = 5", small).replace("horizon = 4", small).replace("horizon = 3", "horizon = 2"))
     assert cli.main(["run", str(path), "--runs", "3", "--steps", "6", "--seeds", "0", "1", "--out", str(tmp_path / "r")]) == 0
     results = json.loads((tmp_path / "r" / "results.json").read_text())
-    assert list(results["methods"]) == ["ApproxCLF", "DiscreteCLF", "LQG", "OLF", "Oracle"]
+    assert list(results["methods"]) == ["ApproxCLF", "ApproxCLF GH-3", "DiscreteCLF", "DiscreteCLF GH-3", "LQG", "OLF",
+                                        "Oracle"]
     assert results["scenario"]["safety_limits"] == [-10.0, 10.0] and results["config"]["system"]["name"] == "unknown_gain"
     assert all(r["complete"] and r["summary"]["runs"] == 6 for r in results["methods"].values())
     table = (tmp_path / "r" / "table.md").read_text()
