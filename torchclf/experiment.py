@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from .config import PLANNER_TYPES, Config, ConfigError, parse_rule, rule_name
+from .config import PLANNER_TYPES, Config, ConfigError, EstimatorSweepSettings, parse_rule, rule_name
 from .planners import ApproxCLFSettings, Planner
 from .results import environment, write_json_atomic
 from .simulate import SimulationResult, json_ready as _finite, paired_statistics, simulate
@@ -72,7 +72,7 @@ def methods_of(config: Config, branching: bool, estimator_sweep: bool = False) -
             settings = ApproxCLFSettings(**{**b.settings, "horizon": b.horizon})
             methods.append(Method("OLF (no anticipation)", "OLF", settings, config.estimator, "branching"))
     if estimator_sweep:
-        sweep = config.estimator_sweep or _default_sweep()
+        sweep = config.estimator_sweep or EstimatorSweepSettings()
         names = sweep.methods or tuple(m.label for m in methods if m.group == "main"
                                        and not PLANNER_TYPES[m.kind][0].perfect_information)
         main = {m.label: m for m in methods if m.group == "main"}
@@ -86,12 +86,6 @@ def methods_of(config: Config, branching: bool, estimator_sweep: bool = False) -
     if len(set(labels)) != len(labels):
         raise ConfigError(f"{config.source}: method names repeat: {labels}")
     return methods
-
-
-def _default_sweep():
-    from .config import EstimatorSweepSettings
-
-    return EstimatorSweepSettings()
 
 
 def _settings_record(method: Method) -> dict:
