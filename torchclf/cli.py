@@ -71,21 +71,26 @@ def system_overrides(pairs: list[str]) -> dict:
 def write_report(out: Path) -> list[Path]:
     """table.md, the figures and (with a branching comparison) branching.md, from OUT/results.json."""
     from . import plots
-    from .results import branching_markdown, estimators_markdown, table_markdown
+    from .results import ResultsError, branching_markdown, estimators_markdown, load_results, table_markdown
 
     out = Path(out)
     results_path = out / "results.json"
     if not results_path.exists():
         raise ConfigError(f"{out}: no results.json (run `torchclf run` first)")
-    results = json.loads(results_path.read_text())
-    (out / "table.md").write_text(table_markdown(results))
-    written = [out / "table.md", *plots.all_figures(results, out)]
-    if results.get("branching"):
-        (out / "branching.md").write_text(branching_markdown(results, results.get("information_accounting")))
-        written.append(out / "branching.md")
-    if results.get("estimator_sweep"):
-        (out / "estimators.md").write_text(estimators_markdown(results))
-        written.append(out / "estimators.md")
+    try:
+        results = load_results(results_path)
+        (out / "table.md").write_text(table_markdown(results))
+        written = [out / "table.md", *plots.all_figures(results, out)]
+        if results.get("branching"):
+            (out / "branching.md").write_text(branching_markdown(results, results.get("information_accounting")))
+            written.append(out / "branching.md")
+        if results.get("estimator_sweep"):
+            (out / "estimators.md").write_text(estimators_markdown(results))
+            written.append(out / "estimators.md")
+    except ResultsError as error:
+        raise ConfigError(str(error)) from None
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as error:  # passed the schema, still malformed
+        raise ConfigError(f"{results_path}: a value has the wrong form ({type(error).__name__}: {error})") from None
     return written
 
 

@@ -16,6 +16,7 @@ numbers come from the system's ``Scenario``.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import math
@@ -28,7 +29,7 @@ from typing import Callable
 
 from .config import PLANNER_TYPES, Config, ConfigError, EstimatorSweepSettings, parse_rule, rule_name
 from .planners import ApproxCLFSettings, Planner
-from .results import environment, write_json_atomic
+from .results import SCHEMA_VERSION, environment, load_results, write_json_atomic
 from .simulate import SimulationResult, json_ready as _finite, paired_statistics, simulate
 from .system import System
 from .ukf import UKF, UnscentedSettings
@@ -98,8 +99,9 @@ def _settings_record(method: Method) -> dict:
 
 def _seed_summary(summary: dict) -> dict:
     """The headline numbers of one seed's summary (its per-step lists stay in the seed's file)."""
-    keys = ("seed", "runs", "total_cost_mean", "total_cost_std", "total_cost_ci95", "safety_stops",
-            "invalid_estimator_updates", "median_planning_time_s")
+    keys = ("seed", "runs", "total_cost_mean", "total_cost_std", "total_cost_ci95", "safety_stops", "failed_runs",
+            "failed_run_indices", "runs_in_cost", "plan_status_counts", "invalid_estimator_updates",
+            "median_planning_time_s")
     out = {key: summary[key] for key in keys if key in summary}
     out["final_mean_det_cov"] = next((v for v in reversed(summary["mean_det_cov_per_step"]) if v == v), None)
     return out
@@ -161,20 +163,51 @@ def _seed_path(out: Path, method: Method, seed: int) -> Path:
     return out / "methods" / slug(method.label) / f"seed-{seed}.json"
 
 
-def _load_seed(path: Path, method: Method, seed: int) -> tuple[SimulationResult | None, float]:
-    """A complete simulation of this method and seed from an earlier run (or None) and its wall time."""
+def config_hash(config: Config) -> str:
+    """sha256 of the resolved configuration (as recorded in results.json)."""
+    return hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode()).hexdigest()
+
+
+def provenance(config: Config, method: Method, seed: int) -> dict:
+    """What produced one simulation file; resume accepts the file only if all of it matches."""
+    from . import __version__
+
+    return {"config_hash": config_hash(config), "label": method.label, "settings": _settings_record(method),
+            "estimator": dataclasses.asdict(method.estimator), "seed": seed, "torchclf": __version__}
+
+
+def _load_seed(path: Path, expected: dict) -> tuple[SimulationResult | None, float]:
+    """A complete simulation with exactly the ``expected`` provenance from an earlier run (or None), and its
+    wall time. Anything else (another seed, config, settings or version; a broken file) is run again."""
     if not path.exists():
         return None, 0.0
-    record = json.loads(path.read_text())
-    same = (record.get("seed") == seed and record.get("label") == method.label
-            and record.get("settings") == _settings_record(method)
-            and record.get("estimator") == dataclasses.asdict(method.estimator))
-    if not same:
-        log.warning("resume: %s was produced by other settings or another seed; running it again", path)
+    try:
+        record = json.loads(path.read_text())
+        found = record.get("provenance")
+        if found != expected:
+            differing = sorted(k for k in expected if not isinstance(found, dict) or found.get(k) != expected[k])
+            log.warning("resume: %s was produced by another %s; running it again", path, ", ".join(differing))
+            return None, 0.0
+        if not record.get("complete"):
+            return None, 0.0
+        return SimulationResult.from_dict(record["result"]), float(record.get("wall_time_s", 0.0))
+    except (ValueError, KeyError, TypeError, AttributeError, RecursionError) as error:
+        log.warning("resume: %s is not a readable simulation record (%s); running it again", path, error)
         return None, 0.0
-    if not record.get("complete"):
-        return None, 0.0
-    return SimulationResult.from_dict(record["result"]), float(record.get("wall_time_s", 0.0))
+
+
+def _prepare_output(out: Path, resume: bool) -> None:
+    """Refuse a non-empty --out folder (it is --resume's job) and prove the folder is writable, before any simulation."""
+    if not resume and out.exists() and any(out.iterdir()):
+        raise ConfigError(f"--out {out}: the folder is not empty; continue it with --resume {out}, "
+                          "or choose a new folder")
+    probe = out / ".write-probe"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as error:
+        raise ConfigError(f"--out {out}: cannot write there ({error.strerror or error})") from None
 
 
 def run_experiment(config: Config, out: Path, *, branching: bool = False, estimator_sweep: bool = False,
@@ -186,18 +219,22 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, estima
     system = config.make_system()
     model = system.model
     seeds = config.experiment.seed_list
-    header = {"config": config.to_dict(), "seed": seeds[0], "seeds": list(seeds), "environment": environment(),
+    header = {"schema": SCHEMA_VERSION, "config": config.to_dict(), "seed": seeds[0], "seeds": list(seeds), "environment": environment(),
               "branching": branching, "estimator_sweep": estimator_sweep, "scenario": system.scenario.to_dict(),
               "information_accounting": information_accounting(config) if branching else None}
     results_path = out / "results.json"
-    if resume:
-        if not results_path.exists():
-            raise ConfigError(f"--resume {out}: no results.json there")
-        previous = json.loads(results_path.read_text())
+    if resume and results_path.exists():
+        previous = load_results(results_path)
         same = (previous.get("config") == json.loads(json.dumps(header["config"])) and previous.get("branching") == branching
                 and previous.get("estimator_sweep", False) == estimator_sweep)
         if not same:
             raise ConfigError(f"--resume {out}: its config differs from the one given now")
+    elif resume:
+        log.info("resume: no results.json in %s yet; starting from the beginning", out)
+    _prepare_output(out, resume)
+    planners = {m.label: m.build(model) for m in methods}  # every planner is checked before the first simulation
+    for planner in planners.values():
+        planner.check_size(config.experiment.runs)
     ex = config.experiment
     records: dict[str, dict] = {}
 
@@ -208,10 +245,11 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, estima
 
     save()
     for method in methods:
-        planner, results, wall = method.build(model), [], 0.0
+        planner, results, wall = planners[method.label], [], 0.0
         for seed in seeds:
             path = _seed_path(out, method, seed)
-            result, elapsed = _load_seed(path, method, seed) if resume else (None, 0.0)
+            expected = provenance(config, method, seed)
+            result, elapsed = _load_seed(path, expected) if resume else (None, 0.0)
             if result is not None:
                 log.info("resume: %s seed %d already complete", method.label, seed)
                 wall += elapsed
@@ -221,8 +259,8 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, estima
                 result = simulate(system, planner, ex.runs, ex.steps, seed, estimator=UKF(model, method.estimator),
                                   progress=progress(label) if progress else None)
                 elapsed = time.perf_counter() - started
-                write_json_atomic(path, {"label": method.label, "seed": seed, "settings": _settings_record(method),
-                                         "estimator": dataclasses.asdict(method.estimator), "complete": result.complete,
+                write_json_atomic(path, {"schema": SCHEMA_VERSION, "provenance": expected, "label": method.label,
+                                         "seed": seed, "complete": result.complete,
                                          "wall_time_s": elapsed, "config": header["config"],
                                          "environment": header["environment"], "result": result.to_dict()}, indent=None)
                 wall += elapsed

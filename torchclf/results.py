@@ -27,6 +27,64 @@ def environment() -> dict:
     }
 
 
+SCHEMA_VERSION = 2
+"""Version of the results.json / simulation-file layout (2: per-(method, seed) files, pooled summaries)."""
+
+_REQUIRED_METHOD_KEYS = ("label", "settings", "complete", "summary", "total_costs", "stop_steps", "trajectories")
+_REQUIRED_SUMMARY_KEYS = ("runs", "total_cost_mean", "total_cost_ci95", "mean_cost_per_step", "safety_stops",
+                          "mean_det_cov_per_step", "mean_abs_estimate_per_step", "median_planning_time_s")
+
+
+class ResultsError(ValueError):
+    """A results file that is not (or no longer) a torchclf results file; the message names the file and the problem."""
+
+
+def load_results(path: str | Path) -> dict:
+    """Read and check a results.json: valid JSON, this schema version, the keys the tables and figures read."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ResultsError(f"{path}: no such file") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ResultsError(f"{path}: not valid JSON ({error})") from None
+    except RecursionError:
+        raise ResultsError(f"{path}: nested too deeply to be a results file") from None
+    problem = _schema_problem(data)
+    if problem:
+        raise ResultsError(f"{path}: not a torchclf results file: {problem}")
+    return data
+
+
+def _schema_problem(data) -> str | None:
+    if not isinstance(data, dict):
+        return f"expected a JSON object, got {type(data).__name__}"
+    if data.get("schema") != SCHEMA_VERSION:
+        return f"schema version {data.get('schema')!r}, this torchclf reads {SCHEMA_VERSION} (rerun the experiment)"
+    for key in ("config", "methods", "seeds", "scenario"):
+        if key not in data:
+            return f"missing key {key!r}"
+    if not isinstance(data["methods"], dict) or not isinstance(data["config"], dict):
+        return "'methods' and 'config' must be objects"
+    experiment = data["config"].get("experiment")
+    if not isinstance(experiment, dict) or not {"runs", "steps"} <= set(experiment):
+        return "config.experiment needs 'runs' and 'steps'"
+    for label, record in data["methods"].items():
+        if not isinstance(record, dict):
+            return f"methods[{label!r}] is not an object"
+        missing = [key for key in _REQUIRED_METHOD_KEYS if key not in record]
+        if missing:
+            return f"methods[{label!r}] misses {missing[0]!r}"
+        if not isinstance(record["summary"], dict) or not isinstance(record["settings"], dict):
+            return f"methods[{label!r}]: 'summary' and 'settings' must be objects"
+        missing = [key for key in _REQUIRED_SUMMARY_KEYS if key not in record["summary"]]
+        if missing:
+            return f"methods[{label!r}].summary misses {missing[0]!r}"
+        if "group" not in record["settings"]:
+            return f"methods[{label!r}].settings misses 'group'"
+    return None
+
+
 def write_json_atomic(path: str | Path, data, indent: int | None = 2) -> Path:
     """Write ``data`` as JSON via a temporary file and a rename, so a reader never sees half a file.
     ``indent=None`` writes compactly (large records)."""
@@ -75,6 +133,20 @@ def _ci(s: dict) -> str:
     return f"{s['total_cost_mean']:.2f}" + ("" if low is None or high is None else f" [{low:.2f}, {high:.2f}]")
 
 
+def _escape(text: str) -> str:
+    """A label safe inside a Markdown table cell."""
+    return str(text).replace("\\", "\\\\").replace("|", "\\|").replace("\n", " ")
+
+
+def _failed_runs(record: dict, shown: int = 5) -> str:
+    """"(seed, run), ..." of a method's failed runs, pooled order mapped back to seeds."""
+    s = record["summary"]
+    seeds = record.get("seeds") or [None]
+    per_seed = s["runs"] // max(len(seeds), 1)
+    pairs = [f"({seeds[i // per_seed]}, {i % per_seed})" for i in s.get("failed_run_indices", [])]
+    return ", ".join(pairs[:shown]) + (f", ... ({len(pairs)} in all)" if len(pairs) > shown else "")
+
+
 def _seeds_text(results: dict) -> str:
     seeds = results.get("seeds", [results.get("seed")])
     return f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(str(v) for v in seeds)} pooled"
@@ -104,7 +176,7 @@ def table_markdown(results: dict) -> str:
         s = record["summary"]
         ratio = f"{s['total_cost_mean'] / base_cost:.2f}" if base_cost else "-"
         name = label + (" (perfect state information: a floor, not a controller)" if record.get("perfect_information") else "")
-        row = f"| {name} | {_ci(s)} | {s['mean_cost_per_step']:.3f} | {ratio} | {_stops(record)} |"
+        row = f"| {_escape(name)} | {_ci(s)} | {s['mean_cost_per_step']:.3f} | {ratio} | {_stops(record)} |"
         if limit_label:
             row += f" {record.get('limit_stops')} of {s['runs']} |"
         if reference:
@@ -116,19 +188,35 @@ def table_markdown(results: dict) -> str:
                 row += f" {cost} | {cost / reference['costs'][reference['baseline']]:.2f} | {reference['stops'][key]} of {reference['runs']} |"
         row += f" {last_value(s['mean_det_cov_per_step']):.3g} | {_mean_abs_state(s, state, 10):.2f} |"
         lines.append(row)
+    if any(r["summary"].get("failed_runs") for r in main.values()):
+        lines += ["", "**Failed runs are kept out of the cost statistics**: the cost columns average the runs that "
+                  "ended normally or with a safety stop (see the run outcomes below)."]
+    lines += ["", "Run outcomes: failed runs (a NaN or inf in the true system, the estimator or the planner) and the "
+              "planner's status over all plan calls:", "",
+              "| method | runs in the cost | failed runs (system / estimator / planner) | failed (seed, run) "
+              "| converged | max iterations | numerical failure | invalid estimator updates |",
+              "|---|---|---|---|---|---|---|---|"]
+    for label, record in main.items():
+        s = record["summary"]
+        causes = s.get("failures_by_cause") or {}
+        counts = s.get("plan_status_counts") or {}
+        lines.append(f"| {_escape(label)} | {s.get('runs_in_cost', s['runs'])} of {s['runs']} | {s.get('failed_runs', 0)} "
+                     f"({causes.get('system', 0)} / {causes.get('estimator', 0)} / {causes.get('planner', 0)}) "
+                     f"| {_failed_runs(record) or '-'} | {counts.get('CONVERGED', '-')} | {counts.get('MAX_ITERATIONS', '-')} "
+                     f"| {counts.get('NUMERICAL_FAILURE', '-')} | {s.get('invalid_estimator_updates', '-')} |")
     if len(seeds) > 1:
         lines += ["", "Per seed (total cost mean [95% CI], safety stops):", "",
                   "| method | " + " | ".join(f"seed {v}" for v in seeds) + " |", "|---|" + "---|" * len(seeds)]
         for label, record in main.items():
             cells = [f"{_ci(p)}, {p['safety_stops']} of {p['runs']}" for p in record.get("per_seed", [])]
-            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+            lines.append(f"| {_escape(label)} | " + " | ".join(cells) + " |")
     lines += ["", "Paired differences of total realized cost (a - b): paired within each seed (the same noise), "
               "then pooled over all runs:", "",
               "| a | b | mean | standard error | 95% CI | significant at 5% |" + (" per-seed means |" if len(seeds) > 1 else ""),
               "|---|---|---|---|---|---|" + ("---|" if len(seeds) > 1 else "")]
     for d in results.get("paired_differences", []):
         if d["a"] in main and d["b"] in main and d["se"] is not None:
-            row = (f"| {d['a']} | {d['b']} | {d['mean']:.2f} | {d['se']:.2f} | [{d['ci95'][0]:.2f}, {d['ci95'][1]:.2f}] "
+            row = (f"| {_escape(d['a'])} | {_escape(d['b'])} | {d['mean']:.2f} | {d['se']:.2f} | [{d['ci95'][0]:.2f}, {d['ci95'][1]:.2f}] "
                    f"| {'yes' if d['significant'] else 'no'} |")
             if len(seeds) > 1:
                 row += " " + " / ".join(f"{p['mean']:.2f}" for p in d.get("per_seed", [])) + " |"
@@ -188,7 +276,7 @@ def estimators_markdown(results: dict) -> str:
                                        for p, e in described.items()) + " |",
              "|---|" + "---|" * len(presets)]
     for name, row in rows.items():
-        lines.append(f"| {name} | " + " | ".join(f"{_ci(row[p]['summary'])}, {_stops(row[p])}" if p in row else "-"
+        lines.append(f"| {_escape(name)} | " + " | ".join(f"{_ci(row[p]['summary'])}, {_stops(row[p])}" if p in row else "-"
                                                 for p in presets) + " |")
     return "\n".join(lines) + "\n"
 
@@ -202,7 +290,7 @@ def branching_markdown(results: dict, accounting: list[dict] | None = None) -> s
     for label, record in methods.items():
         s = record["summary"]
         det = last_value(s["mean_det_cov_per_step"])
-        lines.append(f"| {label} | {record['branches'] or '-'} | {record['tree_nodes_per_root']} | {s['total_cost_mean']:.2f} "
+        lines.append(f"| {_escape(label)} | {record['branches'] or '-'} | {record['tree_nodes_per_root']} | {s['total_cost_mean']:.2f} "
                      f"[{s['total_cost_ci95'][0]:.2f}, {s['total_cost_ci95'][1]:.2f}] | {s['safety_stops']} of {s['runs']} "
                      f"| {det:.3g} | {1e3 * s['median_planning_time_s']:.0f} ms |")
     lines += ["", "All methods use the same horizon, per-node tree controls and the same noise. Planning time is one "

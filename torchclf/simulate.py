@@ -12,13 +12,14 @@ import logging
 import math
 import time
 from dataclasses import dataclass
+from enum import IntEnum
 from typing import Callable
 
 import torch
 from torch import Tensor
 
 from .gaussian import Gaussian, robust_cholesky
-from .planners.base import Planner
+from .planners.base import Planner, PlanStatus
 from .system import System
 from .ukf import UKF
 
@@ -56,9 +57,21 @@ class SimulationResult:
     estimator_valid: Tensor | None = None
     """[runs, steps] bool: the estimator's update after step k kept a positive definite covariance
     (True after a stop); None for records that predate it."""
+    failure: Tensor | None = None
+    """[runs] int64 ``Failure`` code: 0 for a run that ended normally or with a safety stop; else the
+    part that produced NaN or inf (the true system, the estimator or the planner). None: no failures."""
+    failed_step: Tensor | None = None
+    """[runs] int64: the step at which a failed run was stopped, -1 if it did not fail."""
 
     FIELDS = ("true_states", "means", "covs", "inputs", "stage_costs", "expected_costs", "statuses",
-              "planning_time", "stop_step", "estimator_valid")
+              "planning_time", "stop_step", "estimator_valid", "failure", "failed_step")
+
+    @property
+    def failed(self) -> Tensor:
+        """[runs] bool: the run ended in a numerical failure (kept out of the cost statistics)."""
+        if self.failure is None:
+            return torch.zeros(self.runs, dtype=torch.bool)
+        return self.failure > 0
 
     def to_dict(self) -> dict:
         """Every record as nested lists (NaN as None), lossless through JSON: ``from_dict`` inverts it."""
@@ -74,7 +87,7 @@ class SimulationResult:
         """Rebuild the tensors written by ``to_dict`` (bit for bit)."""
         dtype = getattr(torch, data["dtype"])
         kinds = {"statuses": torch.int64, "stop_step": torch.int64, "estimator_valid": torch.bool,
-                 "planning_time": torch.float64}
+                 "planning_time": torch.float64, "failure": torch.int64, "failed_step": torch.int64}
         values = {}
         for name in cls.FIELDS:
             raw = data.get(name)
@@ -92,12 +105,13 @@ class SimulationResult:
         if len({(r.steps, r.true_states.shape[1]) for r in results}) != 1:
             raise ValueError("SimulationResult.concatenate: the results differ in their number of steps")
         cat = lambda name, dim=0: torch.cat([getattr(r, name) for r in results], dim)  # noqa: E731
-        valid = None if any(r.estimator_valid is None for r in results) else cat("estimator_valid")
+        optional = lambda name: None if any(getattr(r, name) is None for r in results) else cat(name)  # noqa: E731
         return SimulationResult(
             method=method or results[0].method, seed=[r.seed for r in results], true_states=cat("true_states"),
             means=cat("means"), covs=cat("covs"), inputs=cat("inputs"), stage_costs=cat("stage_costs"),
             expected_costs=cat("expected_costs"), statuses=cat("statuses"), planning_time=cat("planning_time"),
-            stop_step=cat("stop_step"), complete=all(r.complete for r in results), estimator_valid=valid)
+            stop_step=cat("stop_step"), complete=all(r.complete for r in results),
+            estimator_valid=optional("estimator_valid"), failure=optional("failure"), failed_step=optional("failed_step"))
 
     @property
     def runs(self) -> int:
@@ -109,8 +123,9 @@ class SimulationResult:
 
     @property
     def total_cost(self) -> Tensor:
-        """[runs] realized cost sum_k g_k(x_k, u_k) over the steps each run executed."""
-        return self.stage_costs.nan_to_num(0.0).sum(-1)
+        """[runs] realized cost sum_k g_k(x_k, u_k) over the steps each run executed; NaN for a failed run."""
+        total = self.stage_costs.nan_to_num(0.0).sum(-1)
+        return torch.where(self.failed.to(total.device), torch.full_like(total, float("nan")), total)
 
     @property
     def safety_stops(self) -> int:
@@ -121,17 +136,22 @@ class SimulationResult:
         mean |estimate mean| per step and state [steps+1][n], planning time.
 
         The 95% CI is mean +- 1.96 std / sqrt(runs) (normal approximation).
-        Stopped runs contribute the cost of the steps they executed.
+        Stopped runs contribute the cost of the steps they executed. Failed runs
+        are counted and listed, and kept out of the cost statistics.
         """
-        total = self.total_cost.double()
-        runs = total.shape[0]
-        std = float(total.std()) if runs > 1 else 0.0
-        half_width = 1.96 * std / math.sqrt(runs) if runs > 1 else float("nan")
+        runs = self.runs
+        failed = self.failed
+        total = self.total_cost.double()[~failed.to(self.total_cost.device)]
+        counted = total.shape[0]
+        std = float(total.std()) if counted > 1 else 0.0
+        half_width = 1.96 * std / math.sqrt(counted) if counted > 1 else float("nan")
+        codes = [] if self.failure is None else self.failure.tolist()
+        statuses = self.statuses[self.statuses >= 0]
         det = torch.linalg.det(self.covs.double().nan_to_num(0.0))
         det = torch.where(torch.isnan(self.covs.flatten(-2)).any(-1), torch.full_like(det, float("nan")), det)
         return {
             "method": self.method, "seed": self.seed, "runs": runs, "steps": self.steps, "complete": self.complete,
-            "total_cost_mean": float(total.mean()), "total_cost_std": std,
+            "total_cost_mean": float(total.mean()) if counted else float("nan"), "total_cost_std": std,
             "total_cost_ci95": [float(total.mean()) - half_width, float(total.mean()) + half_width],
             "mean_cost_per_step": float(total.mean()) / max(self.steps, 1),
             "stage_cost_per_step": self.stage_costs.double().nanmean(0).tolist(),
@@ -140,10 +160,26 @@ class SimulationResult:
             "mean_det_cov_per_step": det.nanmean(0).tolist(),
             "mean_abs_estimate_per_step": self.means.double().abs().nanmean(0).tolist(),
             "median_planning_time_s": float(self.planning_time.median()) if self.steps else float("nan"),
+            "failed_runs": int(failed.sum()), "failed_run_indices": torch.nonzero(failed).flatten().tolist(),
+            "failures_by_cause": {cause.name.lower(): codes.count(int(cause)) for cause in Failure if cause},
+            "runs_in_cost": counted,
+            "plan_status_counts": {status.name: int((statuses == int(status)).sum()) for status in PlanStatus},
             "invalid_estimator_updates": None if self.estimator_valid is None else int((~self.estimator_valid).sum()),
             "runs_with_invalid_estimator_update": None if self.estimator_valid is None
             else int((~self.estimator_valid).any(-1).sum()),
         }
+
+
+class Failure(IntEnum):
+    """Why a run ended as a failed run (``SimulationResult.failure``)."""
+
+    NONE = 0
+    SYSTEM = 1
+    """The true system's state or measurement became NaN or inf."""
+    ESTIMATOR = 2
+    """The estimator's mean or covariance became NaN or inf."""
+    PLANNER = 3
+    """The planner's input or the realized stage cost was not finite."""
 
 
 def json_ready(values):
@@ -163,11 +199,15 @@ def _from_json(values):
 
 
 def paired_statistics(a: Tensor, b: Tensor) -> dict:
-    """Mean of a - b [runs] over paired runs, its standard error, 95% CI and whether it excludes 0."""
+    """Mean of a - b [runs] over paired runs, its standard error, 95% CI and whether it excludes 0.
+    A pair with a NaN (a failed run) is left out; ``pairs`` counts the pairs used."""
     difference = (a - b).double()
-    mean = float(difference.mean())
-    se = float(difference.std() / math.sqrt(difference.shape[0])) if difference.shape[0] > 1 else float("nan")
-    return {"mean": mean, "se": se, "ci95": [mean - 1.96 * se, mean + 1.96 * se], "significant": abs(mean) > 1.96 * se}
+    difference = difference[torch.isfinite(difference)]
+    pairs = difference.shape[0]
+    mean = float(difference.mean()) if pairs else float("nan")
+    se = float(difference.std() / math.sqrt(pairs)) if pairs > 1 else float("nan")
+    return {"mean": mean, "se": se, "ci95": [mean - 1.96 * se, mean + 1.96 * se], "significant": abs(mean) > 1.96 * se,
+            "pairs": pairs}
 
 
 def paired_difference(a: SimulationResult, b: SimulationResult) -> dict:
@@ -223,6 +263,8 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
     expected_costs = torch.full_like(stage_costs, nan)
     statuses = torch.full((runs, steps), -1, dtype=torch.int64)
     estimator_valid = torch.ones((runs, steps), dtype=torch.bool)
+    failure = torch.zeros(runs, dtype=torch.int64)
+    failed_step = torch.full((runs,), -1, dtype=torch.int64)
     planning_time = torch.full((steps,), nan, dtype=torch.float64)
     stop_step = torch.full((runs,), -1, dtype=torch.int64)
 
@@ -258,6 +300,17 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
                 y = system.measure(x_next, k + 1) + _scaled(system.measurement_cov(x_next, k + 1), zv[:, k])
                 posterior = ukf.update(ukf.predict(belief, u, k), y, k + 1)
                 estimator_valid[:, k] = (posterior.valid | ~active).cpu()
+                # a run that turns NaN or inf ends here as a failed run, never as a cheap total
+                causes = [(Failure.PLANNER, ~torch.isfinite(u).all(-1) | ~torch.isfinite(stage_costs[:, k])),
+                          (Failure.SYSTEM, ~(torch.isfinite(x_next).all(-1) & torch.isfinite(y).all(-1))),
+                          (Failure.ESTIMATOR, ~(torch.isfinite(posterior.mean).all(-1)
+                                                & torch.isfinite(posterior.cov).flatten(-2).all(-1)))]
+                for cause, broken in causes:
+                    newly = (active & broken).cpu() & (failure == 0)
+                    failure[newly] = int(cause)
+                    failed_step[newly] = k
+                active = active & (failure == 0).to(device)
+                keep = active.unsqueeze(-1)
                 x = torch.where(keep, x_next, x)
                 belief = Gaussian(torch.where(keep, posterior.mean, belief.mean),
                                   torch.where(keep.unsqueeze(-1), posterior.cov, belief.cov))
@@ -279,4 +332,5 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
         method=planner.name, seed=seed, true_states=true_states[:, :done + 1], means=means[:, :done + 1],
         covs=covs[:, :done + 1], inputs=inputs[:, :done], stage_costs=stage_costs[:, :done],
         expected_costs=expected_costs[:, :done], statuses=statuses[:, :done], planning_time=planning_time[:done],
-        stop_step=stop_step, complete=complete, estimator_valid=estimator_valid[:, :done])
+        stop_step=stop_step, complete=complete, estimator_valid=estimator_valid[:, :done], failure=failure,
+        failed_step=failed_step)

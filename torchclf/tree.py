@@ -75,6 +75,47 @@ class BeliefTree:
         return len(self.stage_costs)
 
 
+SMALL_TREE_BYTES = 2**28
+"""Trees estimated below this size are built without checking the available memory."""
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to this process now (Linux /proc/meminfo), or None if unknown."""
+    try:
+        for line in open("/proc/meminfo"):
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def check_tree_size(horizon: int, branches: int, roots: int, state_dim: int, dtype: torch.dtype,
+                    controls_per_node: int = 1, budget: int | None = None) -> int:
+    """Estimate the peak memory of one forward + backward pass over the tree and refuse a tree that
+    does not fit, with the numbers. Returns the estimate in bytes.
+
+    About ``2 (2n+1)(n + n^2)`` numbers per belief node: the belief, its sigma points and what
+    autograd keeps (measured on the tunnel: 380-550 bytes per node for n = 2, float64).
+    ``budget`` defaults to 80% of the memory available now.
+    """
+    nodes = roots * sum(tree_nodes(horizon, branches, controls_per_node))
+    itemsize = torch.empty((), dtype=dtype).element_size()
+    estimate = nodes * itemsize * 2 * (2 * state_dim + 1) * (state_dim + state_dim**2)
+    if budget is None and estimate < SMALL_TREE_BYTES:
+        return estimate  # no need to ask the OS (this runs on every kernel call)
+    if budget is None:
+        available = available_memory()
+        budget = None if available is None else int(0.8 * available)
+    if budget is not None and estimate > budget:
+        raise ValueError(f"belief tree too large: {nodes:,} nodes ({roots} roots x "
+                         f"{nodes // max(roots, 1):,} per root: horizon {horizon}, {branches} branches"
+                         f"{f', {controls_per_node} inputs' if controls_per_node > 1 else ''} per node) need about "
+                         f"{estimate / 2**30:.1f} GiB, more than the {budget / 2**30:.1f} GiB available; "
+                         "shorten the horizon or use fewer branches")
+    return estimate
+
+
 def _controls_per_depth(controls: Tensor, batch: int, horizon: int, branches: int, m: int) -> list[Tensor]:
     """Split [B, N, m] or [B, T, m] controls into per-depth tensors [B, nodes_d or 1, 1, m]."""
     per_node = tree_control_count(horizon, branches)
@@ -120,6 +161,7 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian, horizon: int, *
             raise ValueError(f"input_set: expected [M, m={m}], got {tuple(input_set.shape)}")
         per_depth = [input_set[None, None]] * horizon
         controls_per_node = input_set.shape[0]
+    check_tree_size(horizon, branches, batch, system.state_dim, root.dtype, controls_per_node)
 
     belief = root.unsqueeze(-1)  # [B, 1]
     one = torch.ones(1, dtype=root.dtype, device=root.device)

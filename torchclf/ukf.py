@@ -18,7 +18,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from .gaussian import Gaussian, robust_cholesky, symmetrize
+from .gaussian import Gaussian, cholesky_ex, robust_cholesky, symmetrize
 from .system import System
 
 
@@ -114,6 +114,13 @@ def _replicator(count: int, d: int, dtype: torch.dtype, device: torch.device) ->
 def replicator(count: int, d: int, like: Tensor) -> Tensor:
     """[d, count*d]: ``x @ replicator`` repeats x [..., d] count times along the last dim."""
     return _replicator(count, d, like.dtype, like.device)
+
+
+def noise_is_positive_definite(noise: Tensor, batch: torch.Size) -> Tensor:
+    """[batch] bool: the noise covariance [..., d, d] (from a user's noise model) is finite and positive definite."""
+    finite = torch.isfinite(noise).flatten(-2).all(-1)
+    _, positive = cholesky_ex(torch.where(finite[..., None, None], noise, torch.zeros_like(noise)))
+    return (finite & positive).expand(batch)
 
 
 def kalman_gain(cross: Tensor, innovation_cov: Tensor) -> Tensor:
@@ -220,17 +227,25 @@ class UKF:
         sigmas, _, ok = self.points(belief)
         propagated = self.system.dynamics(sigmas, u.unsqueeze(-2), k)
         mean, deviation, weighted = self._moments(propagated)
-        cov = deviation.mT @ weighted + self.system.process_cov(mean, k)
-        return Gaussian(mean, cov, belief.valid & ok)
+        noise = self.system.process_cov(mean, k)
+        cov = deviation.mT @ weighted + noise
+        valid = belief.valid & ok
+        if callable(self.system.process_noise):  # a noise model is checked at every call, not only at construction
+            valid = valid & noise_is_positive_definite(noise, valid.shape)
+        return Gaussian(mean, cov, valid)
 
     def predict_measurement(self, belief: Gaussian, k: int) -> MeasurementPrediction:
         """Predicted measurement mean [..., p], covariance S [..., p, p] and cross covariance [..., n, p]."""
         sigmas, state_deviation, ok = self.points(belief)
         measured = self.system.measure(sigmas, k)
         mean, deviation, weighted = self._moments(measured)
-        cov = deviation.mT @ weighted + self.system.measurement_cov(belief.mean, k)
+        noise = self.system.measurement_cov(belief.mean, k)
+        cov = deviation.mT @ weighted + noise
         cross = state_deviation.mT @ weighted
-        return MeasurementPrediction(mean, cov, cross, belief.valid & ok)
+        valid = belief.valid & ok
+        if callable(self.system.measurement_noise):
+            valid = valid & noise_is_positive_definite(noise, valid.shape) & cholesky_ex(cov)[1]
+        return MeasurementPrediction(mean, cov, cross, valid)
 
     def _gain_and_posterior_cov(self, belief: Gaussian, prediction: MeasurementPrediction) -> tuple[Tensor, Tensor]:
         """Kalman gain K [..., n, p] and posterior covariance P - K S K' = P - K C' [..., n, n]."""

@@ -28,7 +28,7 @@ from torch import Tensor
 from ..gaussian import Gaussian
 from ..measurements import AGGREGATIONS, Expected, MeasurementRule, NoMeasurement
 from ..system import System
-from ..tree import expand_tree, tree_nodes
+from ..tree import check_tree_size, expand_tree, tree_nodes
 from ..ukf import UKF
 from .base import Planner, PlanResult, PlanStatus, check_belief_batch
 from .linearize import linearize_dynamics, linearize_measurement, riccati_gains
@@ -235,6 +235,10 @@ class ApproxCLF(Planner):
     def tree_nodes(self) -> int:
         return sum(tree_nodes(self.settings.horizon, self._branches))
 
+    def check_size(self, batch: int) -> None:
+        check_tree_size(self.settings.horizon, self._branches, batch * self.settings.candidates,
+                        self.system.state_dim, self.system.dtype)
+
     @property
     def warm_start(self) -> Tensor | None:
         """[B, N, m] the previous solution shifted by one step (as a sequence), or None."""
@@ -317,7 +321,7 @@ class ApproxCLF(Planner):
         return controls, cost, ok, iterations, converged
 
     # -------------------------------------------------------------------- plan
-    def plan(self, belief: Gaussian, k: int) -> PlanResult:
+    def _plan(self, belief: Gaussian, k: int) -> PlanResult:
         s, system = self.settings, self.system
         batch = check_belief_batch(belief, system.state_dim)
         belief = belief.detach()

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
-from ..gaussian import Gaussian
+from ..gaussian import Gaussian, cholesky_ex
+
+if TYPE_CHECKING:
+    from ..system import System
 
 
 class PlanStatus(IntEnum):
@@ -54,7 +58,17 @@ class PlanResult:
 
 
 class Planner:
-    """Interface: ``plan(belief [B], k) -> PlanResult``; ``reset()`` forgets the warm start."""
+    """Interface: ``plan(belief [B], k) -> PlanResult``; ``reset()`` forgets the warm start.
+
+    Subclasses implement ``_plan``. ``plan`` guards it: a batch element whose
+    belief is unusable (NaN or inf in the mean or covariance, or a covariance
+    that is not positive definite) is planned on a stand-in belief, and every
+    element whose belief was unusable or whose input came out non-finite gets
+    the fallback input (``fallback_input``) and ``NUMERICAL_FAILURE``. The
+    other elements are unaffected.
+    """
+
+    system: "System"
 
     name: str = "planner"
     dual: bool = False
@@ -70,11 +84,54 @@ class Planner:
         """Representative measurements per step L, or None if it anticipates no measurement."""
         return None
 
+    def check_size(self, batch: int) -> None:
+        """Raise ValueError, with the numbers, if planning for ``batch`` beliefs would not fit in memory."""
+
     def plan(self, belief: Gaussian, k: int) -> PlanResult:
+        """Plan for a belief batch [B] at time step k; the input is always finite and within the bounds."""
+        batch = check_belief_batch(belief, self.system.state_dim)
+        belief = belief.detach()
+        usable = usable_beliefs(belief, allow_zero_cov=self.perfect_information)
+        if not bool(usable.all()):  # plan the others on their own; stand in for the broken ones
+            mean = torch.where(usable[:, None], belief.mean, self.system.initial_mean)
+            cov = torch.where(usable[:, None, None], belief.cov, self.system.initial_cov)
+            belief = Gaussian(mean, cov)
+        result = self._plan(belief, k)
+        ok = usable & torch.isfinite(result.input).all(-1)
+        if bool(ok.all()):
+            return result
+        failed = int(PlanStatus.NUMERICAL_FAILURE)
+        return PlanResult(
+            input=torch.where(ok[:, None], result.input, fallback_input(self.system).expand(batch, -1)),
+            status=torch.where(ok, result.status, torch.full_like(result.status, failed)),
+            iterations=result.iterations,
+            expected_cost=torch.where(ok, result.expected_cost, torch.full_like(result.expected_cost, float("nan"))),
+            history=result.history, history_gamma=result.history_gamma)
+
+    def _plan(self, belief: Gaussian, k: int) -> PlanResult:
+        """The planner proper, on a batch [B] of usable beliefs."""
         raise NotImplementedError
 
     def reset(self) -> None:
         """Forget any warm start (call between independent simulations)."""
+
+
+def fallback_input(system: "System") -> Tensor:
+    """[m] the input applied where planning failed: the midpoint of the bounds where both are
+    finite, else 0 projected onto the bounds (0 if it is inside)."""
+    lower, upper = system.input_lower, system.input_upper
+    both = torch.isfinite(lower) & torch.isfinite(upper)
+    return torch.where(both, 0.5 * (lower + upper), system.clip_input(torch.zeros_like(lower)))
+
+
+def usable_beliefs(belief: Gaussian, allow_zero_cov: bool = False) -> Tensor:
+    """[B] True where the mean and covariance are finite and the covariance is positive definite
+    (or, with ``allow_zero_cov``, merely finite: a perfect-information belief has P = 0)."""
+    finite = torch.isfinite(belief.mean).all(-1) & torch.isfinite(belief.cov).flatten(-2).all(-1)
+    if allow_zero_cov:
+        return finite
+    _, positive = cholesky_ex(torch.where(finite[..., None, None], belief.cov, torch.ones_like(belief.cov)))
+    return finite & positive
 
 
 def check_belief_batch(belief: Gaussian, state_dim: int) -> int:

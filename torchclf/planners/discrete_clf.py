@@ -11,7 +11,7 @@ import torch
 from ..gaussian import Gaussian
 from ..measurements import AGGREGATIONS, Expected, MeasurementRule
 from ..system import System
-from ..tree import expand_tree, tree_nodes
+from ..tree import check_tree_size, expand_tree, tree_nodes
 from ..ukf import UKF
 from .base import Planner, PlanResult, PlanStatus, check_belief_batch
 
@@ -78,7 +78,11 @@ class DiscreteCLF(Planner):
     def tree_nodes(self) -> int:
         return sum(tree_nodes(self.settings.horizon, self.branches(), self.inputs.shape[0]))
 
-    def plan(self, belief: Gaussian, k: int) -> PlanResult:
+    def check_size(self, batch: int) -> None:
+        check_tree_size(self.settings.horizon, self.branches(), batch, self.system.state_dim, self.system.dtype,
+                        controls_per_node=self.inputs.shape[0])
+
+    def _plan(self, belief: Gaussian, k: int) -> PlanResult:
         s = self.settings
         batch = check_belief_batch(belief, self.system.state_dim)
         with torch.no_grad():

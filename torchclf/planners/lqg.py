@@ -57,7 +57,7 @@ class LQG(Planner):
                                  cost.state_weight, cost.input_weight, cost.terminal_weight)
         return gains[:, 0], P, torch.isfinite(gains[:, 0]).flatten(-2).all(-1)
 
-    def plan(self, belief: Gaussian, k: int) -> PlanResult:
+    def _plan(self, belief: Gaussian, k: int) -> PlanResult:
         batch = check_belief_batch(belief, self.system.state_dim)
         mean = belief.mean.detach()
         gain, P, ok = self.gain(mean, k)
