@@ -14,7 +14,8 @@ from test_config import CONFIGS
 def linear_system(n):
     return tc.System(dynamics=lambda x, u, k: x + u.sum(-1, keepdim=True) * 0, measure=lambda x, k: x[..., :1],
                      process_noise=torch.eye(n), measurement_noise=1.0, input_lower=[-1.0], input_upper=[1.0],
-                     cost=tc.QuadraticCost(torch.eye(n), 1.0), initial_mean=torch.zeros(n), initial_cov=torch.eye(n))
+                     cost=tc.QuadraticCost(torch.eye(n), 1.0), initial_mean=torch.zeros(n, dtype=torch.float64),
+                     initial_cov=torch.eye(n))
 
 
 @pytest.mark.parametrize("n", [2, 3])
@@ -80,7 +81,7 @@ def test_a_partial_override_keeps_the_other_keys_of_the_file_estimator():
     ("[estimator]\nalpha = 0.0\n", r"e.toml: \[estimator\] alpha: UnscentedSettings.alpha: must be > 0"),
     ("[estimator]\nalpah = 1.0\n", r"e.toml: \[estimator\]: unknown key 'alpah' \(allowed: alpha, beta, kappa\)"),
     ("[estimator]\npreset = \"best\"\n", r"e.toml: \[estimator\] preset: unknown unscented preset 'best'"),
-    ("[estimator]\nbeta = \"two\"\n", r"e.toml: \[estimator\] beta: UnscentedSettings.beta: must be a finite number"),
+    ("[estimator]\nbeta = \"two\"\n", r"e.toml: \[estimator\] beta: expected a finite number, got 'two'"),
     ("[planners.LQG.estimator]\nkappa = nan\n", r"\[planners.LQG.estimator\] kappa"),
     ("estimator = 3\n", r"\[estimator\]: expected a table"),
     ("[estimator_sweep]\npresets = [\"isas\", \"x\"]\n", r"\[estimator_sweep\] presets"),

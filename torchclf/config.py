@@ -19,7 +19,10 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
 import re
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,6 +40,35 @@ PLANNER_TYPES = {"LQG": (LQG, LQGSettings), "ApproxCLF": (ApproxCLF, ApproxCLFSe
                  "DiscreteCLF": (DiscreteCLF, DiscreteCLFSettings), "OLF": (OLF, ApproxCLFSettings),
                  "Oracle": (Oracle, LQGSettings)}
 DTYPES = ("float64", "float32")
+
+
+def check_device(device: str) -> None:
+    """Raise ValueError unless ``device`` names a torch device that exists on this machine."""
+    import torch
+
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, TypeError) as error:
+        raise ValueError(f"{device!r} is not a torch device ({error})") from None
+    available = {"cpu": True, "cuda": torch.cuda.is_available(),
+                 "mps": getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()}
+    if not available.get(parsed.type, False):
+        raise ValueError(f"{device!r} is not available on this machine")
+    if parsed.type == "cuda" and parsed.index is not None and parsed.index >= torch.cuda.device_count():
+        raise ValueError(f"{device!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+
+
+def _kind_of(default):
+    """The annotation a factory keyword's default implies: numbers, strings, booleans or lists."""
+    if isinstance(default, bool):
+        return bool
+    if isinstance(default, (int, float)):
+        return float
+    if isinstance(default, str):
+        return str
+    if isinstance(default, (tuple, list)):
+        return tuple[object, ...]
+    return None
 
 
 class ConfigError(ValueError):
@@ -87,14 +119,15 @@ class ExperimentSettings:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
-            raise ValueError(f"seed must be an integer, got {self.seed!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**63:
+            raise ValueError(f"seed must be an integer in [0, 2**63), got {self.seed!r}")
         if self.seeds is not None:
             if (len(self.seeds) == 0 or any(not isinstance(v, int) or isinstance(v, bool) for v in self.seeds)
                     or len(set(self.seeds)) != len(self.seeds)):
                 raise ValueError(f"seeds must be a non-empty list of distinct integers, got {self.seeds!r}")
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {DTYPES}, got {self.dtype!r}")
+        check_device(self.device)
         if len(self.methods) == 0:
             raise ValueError("methods must name at least one planner")
 
@@ -199,14 +232,58 @@ class Config:
                 "estimator_sweep": None if self.estimator_sweep is None else dataclasses.asdict(self.estimator_sweep)}
 
 
+def _describe(hint) -> str:
+    """A type annotation in words, for error messages."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in args)
+    if origin is tuple:
+        return f"a list of {_plural(args[0])}"
+    return {bool: "true or false", int: "an integer", float: "a finite number", str: "a string",
+            type(None): "none"}.get(hint, getattr(hint, "__name__", str(hint)))
+
+
+def _plural(hint) -> str:
+    if typing.get_origin(hint) is tuple:
+        return f"lists of {_plural(typing.get_args(hint)[0])}"
+    return {bool: "booleans", int: "integers", float: "finite numbers", str: "strings"}.get(hint, "values")
+
+
+def _type_problem(value, hint) -> str | None:
+    """None if a TOML value fits the annotation, else what was expected. Unknown annotations pass."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        problems = [_type_problem(value, a) for a in args if a is not type(None)]
+        return None if (value is None and type(None) in args) or None in problems else f"expected {_describe(hint)}"
+    if hint is bool:
+        return None if isinstance(value, bool) else f"expected {_describe(hint)}"
+    if hint is int:
+        return None if isinstance(value, int) and not isinstance(value, bool) else f"expected {_describe(hint)}"
+    if hint is float:
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        return None if number and math.isfinite(value) else f"expected {_describe(hint)}"
+    if hint is str:
+        return None if isinstance(value, str) else f"expected {_describe(hint)}"
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+        if not isinstance(value, (list, tuple)):
+            return f"expected {_describe(hint)}"
+        inner = [_type_problem(v, args[0]) for v in value]
+        return next((f"expected {_describe(hint)}" for problem in inner if problem), None)
+    return None
+
+
 def _build(cls, table: dict, where: str):
     """Instantiate a settings dataclass from a TOML table, naming any bad key or value."""
     known = {f.name for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(table) - known)
     if unknown:
         raise ConfigError(f"{where}: unknown key {unknown[0]!r} (allowed: {', '.join(sorted(known))})")
+    hints = typing.get_type_hints(cls)
     values = {}
     for key, value in table.items():
+        problem = None if key == "measurement_rule" else _type_problem(value, hints.get(key))
+        if problem:
+            raise ConfigError(f"{where} {key}: {problem}, got {value!r}")
         if key == "measurement_rule":
             try:
                 value = parse_rule(value)
@@ -260,12 +337,18 @@ def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None 
     system.update(system_overrides)
     if system["name"] not in SYSTEMS:
         raise ConfigError(f"{source}: [system] name: unknown system {system.get('name')!r} (known: {sorted(SYSTEMS)})")
-    parameters = set(inspect.signature(SYSTEMS[system["name"]]).parameters) - {"dtype", "device"}
+    signature = inspect.signature(SYSTEMS[system["name"]]).parameters
+    parameters = set(signature) - {"dtype", "device"}
     unknown = sorted(set(system) - parameters - {"name"})
     if unknown:
         origin = " (set on the command line)" if unknown[0] in system_overrides else ""
         raise ConfigError(f"{source}: [system]: unknown key {unknown[0]!r}{origin} for system {system['name']!r} "
                           f"(allowed: name, {', '.join(sorted(parameters))})")
+    for key, value in system.items():  # a value of the wrong kind is named here, not deep in the factory
+        default = signature[key].default if key in signature else None
+        problem = _type_problem(value, _kind_of(default)) if default is not None else None
+        if problem:
+            raise ConfigError(f"{source}: [system] {key}: {problem}, got {value!r}")
     estimator = _estimator(data.get("estimator"), f"{source}: [estimator]", UnscentedSettings())
     planners, planner_estimators = {}, {}
     for name, table in data.get("planners", {}).items():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Callable, Union
 
@@ -161,6 +162,9 @@ class System:
         check_finite(upper, "System.input_upper", allow_inf=True)
         if (lower > upper).any():
             raise ValueError(f"System.input_lower > System.input_upper: {lower.tolist()} > {upper.tolist()}")
+        if (lower == math.inf).any() or (upper == -math.inf).any():
+            raise ValueError(f"System.input_lower/input_upper: a bound at the wrong infinity leaves no input: "
+                             f"lower {lower.tolist()}, upper {upper.tolist()}")
 
         for name, value in [("initial_mean", mean), ("initial_cov", cov), ("input_lower", lower),
                             ("input_upper", upper), ("state_dim", n), ("input_dim", m)]:
@@ -176,6 +180,7 @@ class System:
         if not isinstance(self.cost, Cost):
             raise ValueError(f"System.cost: expected a torchclf.Cost, got {type(self.cost).__name__}")
         self.cost.check_dimensions(n, m)
+        self._probe_cost(mean, u0)
         if self.is_safe is not None:
             with torch.no_grad():
                 safe = torch.as_tensor(self.is_safe(mean.expand(3, n)))
@@ -192,6 +197,9 @@ class System:
             y = self.measure(x0, 0)
             yb = self.measure(x0.expand(3, n), 0)
         for name, value, shape in [("dynamics", x1, (n,)), ("dynamics (batched)", xb, (3, n))]:
+            if isinstance(value, Tensor) and value.dtype != x0.dtype:
+                raise ValueError(f"System.{name}: f(x, u, k) returns {value.dtype} for x of {x0.dtype}; it must keep "
+                                 "the state's dtype (the system's dtype is that of initial_mean)")
             if not isinstance(value, Tensor) or tuple(value.shape) != shape:
                 got = tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
                 raise ValueError(f"System.{name}: f(x, u, k) must return shape {shape} for x of shape "
@@ -200,6 +208,9 @@ class System:
             raise ValueError(f"System.measure: h(x, k) must return shape [p] for x of shape [{n}], got "
                              f"{tuple(y.shape) if isinstance(y, Tensor) else type(y).__name__}")
         p = y.shape[0]
+        if y.dtype != x0.dtype:
+            raise ValueError(f"System.measure: h(x, k) returns {y.dtype} for x of {x0.dtype}; it must keep the "
+                             "state's dtype (the system's dtype is that of initial_mean)")
         if not isinstance(yb, Tensor) or tuple(yb.shape) != (3, p):
             raise ValueError(f"System.measure (batched): expected shape (3, {p}) for x of shape (3, {n}), "
                              f"got {tuple(yb.shape) if isinstance(yb, Tensor) else type(yb).__name__}")
@@ -207,11 +218,26 @@ class System:
         check_finite(y, "System.measure at the initial mean")
         return p
 
+    def _probe_cost(self, x0: Tensor, u0: Tensor) -> None:
+        """The cost must work on the system's dtype and device (e.g. no float64 weights for a float32 system)."""
+        try:
+            with torch.no_grad():
+                value = self.cost.stage(x0, u0, 0)
+        except RuntimeError as error:
+            raise ValueError(f"System.cost: fails on a {x0.dtype} state ({error}); build the cost with the "
+                             f"system's dtype, e.g. QuadraticCost(..., dtype={x0.dtype})") from None
+        if not isinstance(value, Tensor) or value.dtype != x0.dtype:
+            got = value.dtype if isinstance(value, Tensor) else type(value).__name__
+            raise ValueError(f"System.cost: stage cost is {got} for a {x0.dtype} state; build the cost with the "
+                             f"system's dtype, e.g. QuadraticCost(..., dtype={x0.dtype})")
+
     @staticmethod
     def _noise(value, name: str, dim: int, mean: Tensor, convert) -> Noise:
         if callable(value) and not isinstance(value, Tensor):
             with torch.no_grad():
                 probe = value(mean.expand(3, mean.shape[0]), 0)
+            if isinstance(probe, Tensor) and probe.dtype != mean.dtype:
+                raise ValueError(f"System.{name}(mean, k): returns {probe.dtype}, the system's dtype is {mean.dtype}")
             check_shape(probe, (3, dim, dim), f"System.{name}(mean [3, n], k)")
             check_spd(probe, f"System.{name}(mean, k)")
             return value

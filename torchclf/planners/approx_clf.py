@@ -68,7 +68,7 @@ class ApproxCLFSettings:
 
     def __post_init__(self) -> None:
         def positive_int(name, value, minimum=1):
-            if not isinstance(value, int) or value < minimum:
+            if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
                 raise ValueError(f"ApproxCLFSettings.{name}: must be an integer >= {minimum}, got {value!r}")
         positive_int("horizon", self.horizon)
         positive_int("continuation_steps", self.continuation_steps, 0)

@@ -31,10 +31,13 @@ class DiscreteCLFSettings:
     """"mean" over branches, or "worst" (max)."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.horizon, int) or self.horizon < 1:
+        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
             raise ValueError(f"DiscreteCLFSettings.horizon: must be an integer >= 1, got {self.horizon!r}")
         if self.inputs is not None and (len(self.inputs) == 0 or len({len(u) for u in self.inputs}) != 1):
             raise ValueError(f"DiscreteCLFSettings.inputs: must be a non-empty list of equally long inputs, got {self.inputs!r}")
+        if self.inputs is not None and not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                                               for u in self.inputs for v in u):
+            raise ValueError(f"DiscreteCLFSettings.inputs: every value must be a finite number, got {self.inputs!r}")
         if self.aggregation not in AGGREGATIONS:
             raise ValueError(f"DiscreteCLFSettings.aggregation: expected one of {AGGREGATIONS}, got {self.aggregation!r}")
         if not isinstance(self.measurement_rule, MeasurementRule):

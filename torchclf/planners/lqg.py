@@ -21,7 +21,8 @@ class LQGSettings:
     """Finite Riccati horizon N, or None for the infinite-horizon gain (DARE)."""
 
     def __post_init__(self) -> None:
-        if self.horizon is not None and (not isinstance(self.horizon, int) or self.horizon < 1):
+        if self.horizon is not None and (not isinstance(self.horizon, int) or isinstance(self.horizon, bool)
+                                         or self.horizon < 1):
             raise ValueError(f"LQGSettings.horizon: must be None or an integer >= 1, got {self.horizon!r}")
 
 
