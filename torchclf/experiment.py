@@ -233,8 +233,11 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, estima
         log.info("resume: no results.json in %s yet; starting from the beginning", out)
     _prepare_output(out, resume)
     planners = {m.label: m.build(model) for m in methods}  # every planner is checked before the first simulation
-    for planner in planners.values():
-        planner.check_size(config.experiment.runs)
+    for label, planner in planners.items():
+        try:
+            planner.check_size(config.experiment.runs)
+        except ValueError as error:
+            raise ConfigError(f"{config.source}: [planners.{label}] {error}") from None
     ex = config.experiment
     records: dict[str, dict] = {}
 

@@ -123,6 +123,20 @@ def noise_is_positive_definite(noise: Tensor, batch: torch.Size) -> Tensor:
     return (finite & positive).expand(batch)
 
 
+LOW_PRECISION = (torch.float32, torch.float16, torch.bfloat16)
+PRECISION_LIMIT = 1e-2
+"""Largest relative rounding error of the sigma-point deviations, |mean| eps / sigma, that a belief may have."""
+
+
+def keeps_precision(mean: Tensor, factor: Tensor) -> Tensor:
+    """[...] bool: the mean [..., n] is small enough against the spread (Cholesky factor [..., n, n]) that
+    mean + deviation still resolves the deviation. Far from the origin a float32 belief loses its
+    covariance (at |x| = 1e7 a 0.3 variance comes back as 4): such a belief is marked invalid."""
+    scale = mean.abs().amax(-1) * torch.finfo(mean.dtype).eps
+    spread = factor.diagonal(dim1=-2, dim2=-1).amin(-1)
+    return scale <= PRECISION_LIMIT * spread
+
+
 def kalman_gain(cross: Tensor, innovation_cov: Tensor) -> Tensor:
     """K = C S^-1 for C [..., n, p] and symmetric S [..., p, p] (a division when p = 1)."""
     if innovation_cov.shape[-1] == 1:
@@ -202,6 +216,8 @@ class UKF:
         """Sigma points [..., 2n+1, n] (mean, mean + columns, mean - columns of the scaled
         Cholesky factor), their deviations from the mean [..., 2n+1, n] and the ok mask [...]."""
         factor, ok = robust_cholesky(belief.cov)
+        if belief.mean.dtype in LOW_PRECISION:
+            ok = ok & keeps_precision(belief.mean, factor)
         maps = self.maps(belief.mean)
         n = belief.dim
         deviation = factor.flatten(-2) @ maps.offsets
