@@ -14,7 +14,7 @@ from torchclf import cli
 from torchclf.config import ConfigError, config_from_dict, load_config, tomllib
 from torchclf.experiment import methods_of, run_experiment
 from torchclf.planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, Oracle
-from torchclf.simulate import SimulationResult, simulate
+from torchclf.simulate import Failure, SimulationResult, simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -154,8 +154,10 @@ def test_simulate_records_invalid_estimator_updates():
             valid[1] = k < 3
             return tc.Gaussian(posterior.mean, posterior.cov, valid)
     result = simulate(system, LQG(system), 3, 4, seed=0, estimator=Broken(system))
-    assert result.estimator_valid[1].tolist() == [True, True, False, False] and result.estimator_valid[[0, 2]].all()
-    assert result.summary()["invalid_estimator_updates"] == 2 and result.summary()["runs_with_invalid_estimator_update"] == 1
+    # the update after step 2 breaks run 1's belief: it is counted, and the run ends there as a failed run
+    assert result.estimator_valid[1].tolist() == [True, True, False, True] and result.estimator_valid[[0, 2]].all()
+    assert result.summary()["invalid_estimator_updates"] == 1 and result.summary()["runs_with_invalid_estimator_update"] == 1
+    assert result.failure.tolist() == [0, int(Failure.ESTIMATOR), 0] and result.failed_step.tolist() == [-1, 2, -1]
 
 
 def test_plan_history_marks_each_column_with_its_gamma_and_pads_converged_elements_with_nan():

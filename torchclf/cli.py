@@ -16,6 +16,7 @@ from datetime import datetime
 from pathlib import Path
 
 from .config import ConfigError, load_config
+from .results import ResultsError
 
 log = logging.getLogger("torchclf")
 
@@ -70,7 +71,7 @@ def system_overrides(pairs: list[str]) -> dict:
 def write_report(out: Path) -> list[Path]:
     """table.md, the figures and (with a branching comparison) branching.md, from OUT/results.json."""
     from . import plots
-    from .results import ResultsError, branching_markdown, estimators_markdown, load_results, table_markdown
+    from .results import branching_markdown, estimators_markdown, load_results, table_markdown
 
     out = Path(out)
     results_path = out / "results.json"
@@ -88,7 +89,7 @@ def write_report(out: Path) -> list[Path]:
             written.append(out / "estimators.md")
     except ResultsError as error:
         raise ConfigError(str(error)) from None
-    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as error:  # passed the schema, still malformed
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError, ZeroDivisionError) as error:  # still malformed
         raise ConfigError(f"{results_path}: a value has the wrong form ({type(error).__name__}: {error})") from None
     return written
 
@@ -137,7 +138,7 @@ def exit_code(program: str, command) -> int:
     """Run ``command()``; a config error exits 2 with its message, an interrupt 130 (results kept)."""
     try:
         command()
-    except ConfigError as error:
+    except (ConfigError, ResultsError) as error:
         print(f"{program}: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as interrupt:

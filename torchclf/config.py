@@ -122,9 +122,9 @@ class ExperimentSettings:
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**63:
             raise ValueError(f"seed must be an integer in [0, 2**63), got {self.seed!r}")
         if self.seeds is not None:
-            if (len(self.seeds) == 0 or any(not isinstance(v, int) or isinstance(v, bool) for v in self.seeds)
-                    or len(set(self.seeds)) != len(self.seeds)):
-                raise ValueError(f"seeds must be a non-empty list of distinct integers, got {self.seeds!r}")
+            if (len(self.seeds) == 0 or any(not isinstance(v, int) or isinstance(v, bool) or not 0 <= v < 2**63
+                                            for v in self.seeds) or len(set(self.seeds)) != len(self.seeds)):
+                raise ValueError(f"seeds must be a non-empty list of distinct integers in [0, 2**63), got {self.seeds!r}")
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {DTYPES}, got {self.dtype!r}")
         check_device(self.device)

@@ -29,7 +29,7 @@ from typing import Callable
 
 from .config import PLANNER_TYPES, Config, ConfigError, EstimatorSweepSettings, parse_rule, rule_name
 from .planners import ApproxCLFSettings, Planner
-from .results import SCHEMA_VERSION, environment, load_results, write_json_atomic
+from .results import SCHEMA_VERSION, ResultsError, environment, load_results, write_json_atomic
 from .simulate import SimulationResult, json_ready as _finite, paired_statistics, simulate
 from .system import System
 from .ukf import UKF, UnscentedSettings
@@ -86,6 +86,11 @@ def methods_of(config: Config, branching: bool, estimator_sweep: bool = False) -
     labels = [m.label for m in methods]
     if len(set(labels)) != len(labels):
         raise ConfigError(f"{config.source}: method names repeat: {labels}")
+    folders = [slug(label) for label in labels]
+    if len(set(folders)) != len(folders):
+        clash = next(label for label, folder in zip(labels, folders) if folders.count(folder) > 1)
+        raise ConfigError(f"{config.source}: method names {[l for l in labels if slug(l) == slug(clash)]} would share "
+                          f"the result folder {slug(clash)!r}; rename one")
     return methods
 
 
@@ -138,7 +143,11 @@ def method_record(method: Method, planner: Planner, results: list[SimulationResu
 
 
 def slug(label: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", label).strip("_")
+    """A folder name for a method label; labels that would give "", "." or ".." get a hashed name."""
+    name = re.sub(r"[^A-Za-z0-9._-]+", "_", label).strip("_")
+    if name.strip(".") == "":
+        name = "method-" + hashlib.sha256(label.encode()).hexdigest()[:10]
+    return name
 
 
 class ProgressLine:
@@ -197,10 +206,17 @@ def _load_seed(path: Path, expected: dict) -> tuple[SimulationResult | None, flo
 
 
 def _prepare_output(out: Path, resume: bool) -> None:
-    """Refuse a non-empty --out folder (it is --resume's job) and prove the folder is writable, before any simulation."""
-    if not resume and out.exists() and any(out.iterdir()):
+    """Refuse a non-empty --out folder (it is --resume's job; a --resume folder without results.json may hold
+    only simulation files) and prove the folder is writable, before any simulation."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: is a file, not a folder")
+    contents = sorted(p.name for p in out.iterdir()) if out.exists() else []
+    if not resume and contents:
         raise ConfigError(f"--out {out}: the folder is not empty; continue it with --resume {out}, "
                           "or choose a new folder")
+    if resume and not (out / "results.json").exists() and set(contents) - {"methods"}:
+        raise ConfigError(f"--resume {out}: no results.json there, and the folder holds other files "
+                          f"({', '.join(contents[:3])}); it is not an interrupted torchclf run")
     probe = out / ".write-probe"
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -224,7 +240,10 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, estima
               "information_accounting": information_accounting(config) if branching else None}
     results_path = out / "results.json"
     if resume and results_path.exists():
-        previous = load_results(results_path)
+        try:
+            previous = load_results(results_path)
+        except ResultsError as error:
+            raise ConfigError(f"--resume {out}: {error}; start again with a new --out folder") from None
         same = (previous.get("config") == json.loads(json.dumps(header["config"])) and previous.get("branching") == branching
                 and previous.get("estimator_sweep", False) == estimator_sweep)
         if not same:
@@ -232,12 +251,13 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, estima
     elif resume:
         log.info("resume: no results.json in %s yet; starting from the beginning", out)
     _prepare_output(out, resume)
-    planners = {m.label: m.build(model) for m in methods}  # every planner is checked before the first simulation
-    for label, planner in planners.items():
+    planners = {}
+    for method in methods:  # every planner is built and size-checked before the first simulation
         try:
-            planner.check_size(config.experiment.runs)
+            planners[method.label] = method.build(model)
+            planners[method.label].check_size(config.experiment.runs)
         except ValueError as error:
-            raise ConfigError(f"{config.source}: [planners.{label}] {error}") from None
+            raise ConfigError(f"{config.source}: [planners.{method.label}] {error}") from None
     ex = config.experiment
     records: dict[str, dict] = {}
 

@@ -60,7 +60,8 @@ def _schema_problem(data) -> str | None:
     if not isinstance(data, dict):
         return f"expected a JSON object, got {type(data).__name__}"
     if data.get("schema") != SCHEMA_VERSION:
-        return f"schema version {data.get('schema')!r}, this torchclf reads {SCHEMA_VERSION} (rerun the experiment)"
+        return (f"schema version {data.get('schema')!r}, this torchclf reads {SCHEMA_VERSION} (run the experiment "
+                "again into a new --out folder)")
     for key in ("config", "methods", "seeds", "scenario"):
         if key not in data:
             return f"missing key {key!r}"
@@ -135,14 +136,14 @@ def _ci(s: dict) -> str:
 
 def _escape(text: str) -> str:
     """A label safe inside a Markdown table cell."""
-    return str(text).replace("\\", "\\\\").replace("|", "\\|").replace("\n", " ")
+    return str(text).replace("\\", "\\\\").replace("|", "\\|").replace("\r", " ").replace("\n", " ")
 
 
 def _failed_runs(record: dict, shown: int = 5) -> str:
     """"(seed, run), ..." of a method's failed runs, pooled order mapped back to seeds."""
     s = record["summary"]
     seeds = record.get("seeds") or [None]
-    per_seed = s["runs"] // max(len(seeds), 1)
+    per_seed = max(s["runs"] // max(len(seeds), 1), 1)
     pairs = [f"({seeds[i // per_seed]}, {i % per_seed})" for i in s.get("failed_run_indices", [])]
     return ", ".join(pairs[:shown]) + (f", ... ({len(pairs)} in all)" if len(pairs) > shown else "")
 
@@ -276,23 +277,30 @@ def estimators_markdown(results: dict) -> str:
                                        for p, e in described.items()) + " |",
              "|---|" + "---|" * len(presets)]
     for name, row in rows.items():
-        lines.append(f"| {_escape(name)} | " + " | ".join(f"{_ci(row[p]['summary'])}, {_stops(row[p])}" if p in row else "-"
-                                                for p in presets) + " |")
+        lines.append(f"| {_escape(name)} | " + " | ".join(f"{_ci(row[p]['summary'])}, {_stops(row[p])}{_failed_note(row[p])}"
+                                                          if p in row else "-" for p in presets) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _failed_note(record: dict) -> str:
+    """", 2 failed (out of the cost)" for a method with failed runs, else ""."""
+    failed = record["summary"].get("failed_runs") or 0
+    return f", {failed} failed (out of the cost)" if failed else ""
 
 
 def branching_markdown(results: dict, accounting: list[dict] | None = None) -> str:
     """The measurement-branching comparison table and what it means."""
     methods = {k: v for k, v in results["methods"].items() if v["settings"]["group"] == "branching"}
     lines = ["# Measurement branching", "",
-             "| method | L | tree nodes per root | total cost (mean, 95% CI) | safety stops | mean det(P) last step | median planning time per step |",
-             "|---|---|---|---|---|---|---|"]
+             "| method | L | tree nodes per root | total cost (mean, 95% CI) | safety stops | failed runs (out of the cost) "
+             "| mean det(P) last step | median planning time per step |",
+             "|---|---|---|---|---|---|---|---|"]
     for label, record in methods.items():
         s = record["summary"]
         det = last_value(s["mean_det_cov_per_step"])
         lines.append(f"| {_escape(label)} | {record['branches'] or '-'} | {record['tree_nodes_per_root']} | {s['total_cost_mean']:.2f} "
                      f"[{s['total_cost_ci95'][0]:.2f}, {s['total_cost_ci95'][1]:.2f}] | {s['safety_stops']} of {s['runs']} "
-                     f"| {det:.3g} | {1e3 * s['median_planning_time_s']:.0f} ms |")
+                     f"| {s.get('failed_runs', 0)} | {det:.3g} | {1e3 * s['median_planning_time_s']:.0f} ms |")
     lines += ["", "All methods use the same horizon, per-node tree controls and the same noise. Planning time is one "
               "batched plan call for all runs.", ""]
     if accounting:

@@ -143,7 +143,7 @@ class SimulationResult:
         failed = self.failed
         total = self.total_cost.double()[~failed.to(self.total_cost.device)]
         counted = total.shape[0]
-        std = float(total.std()) if counted > 1 else 0.0
+        std = float(total.std()) if counted > 1 else (0.0 if counted else float("nan"))
         half_width = 1.96 * std / math.sqrt(counted) if counted > 1 else float("nan")
         codes = [] if self.failure is None else self.failure.tolist()
         statuses = self.statuses[self.statuses >= 0]
@@ -175,9 +175,9 @@ class Failure(IntEnum):
 
     NONE = 0
     SYSTEM = 1
-    """The true system's state or measurement became NaN or inf."""
+    """The true system's state or measurement became NaN or inf, or its noise covariance lost definiteness."""
     ESTIMATOR = 2
-    """The estimator's mean or covariance became NaN or inf."""
+    """The estimator's mean or covariance became NaN or inf, or its update lost positive definiteness."""
     PLANNER = 3
     """The planner's input or the realized stage cost was not finite."""
 
@@ -231,10 +231,11 @@ def _stopped_at(stop_step: Tensor, k: int, device) -> Tensor:
     return (stop_step == k).to(device).unsqueeze(-1)
 
 
-def _scaled(cov: Tensor, z: Tensor) -> Tensor:
-    """A draw of N(0, cov) from standard normals z [..., d]; cov [d, d] or [..., d, d]."""
-    factor, _ = robust_cholesky(cov)
-    return (factor @ z.unsqueeze(-1)).squeeze(-1)
+def _scaled(cov: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
+    """A draw of N(0, cov) from standard normals z [..., d] (cov [d, d] or [..., d, d]), and whether
+    cov was positive definite ([...] bool; a noise model can turn indefinite at run time)."""
+    factor, ok = robust_cholesky(cov)
+    return (factor @ z.unsqueeze(-1)).squeeze(-1), ok
 
 
 def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int, estimator: UKF | None = None,
@@ -268,7 +269,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
     planning_time = torch.full((steps,), nan, dtype=torch.float64)
     stop_step = torch.full((runs,), -1, dtype=torch.int64)
 
-    x = system.initial_mean + _scaled(system.initial_cov, z0)
+    x = system.initial_mean + _scaled(system.initial_cov, z0)[0]
     belief = Gaussian(system.initial_mean.expand(runs, n), system.initial_cov.expand(runs, n, n))
     active = torch.ones(runs, dtype=torch.bool, device=device)
     if system.is_safe is not None:
@@ -296,14 +297,17 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
                 statuses[:, k] = torch.where(active.cpu(), result.status.cpu(), -1)
 
                 predicted_true = system.dynamics(x, u, k)
-                x_next = predicted_true + _scaled(system.process_cov(predicted_true, k), zw[:, k])
-                y = system.measure(x_next, k + 1) + _scaled(system.measurement_cov(x_next, k + 1), zv[:, k])
+                process, process_ok = _scaled(system.process_cov(predicted_true, k), zw[:, k])
+                x_next = predicted_true + process
+                noise, noise_ok = _scaled(system.measurement_cov(x_next, k + 1), zv[:, k])
+                y = system.measure(x_next, k + 1) + noise
                 posterior = ukf.update(ukf.predict(belief, u, k), y, k + 1)
                 estimator_valid[:, k] = (posterior.valid | ~active).cpu()
-                # a run that turns NaN or inf ends here as a failed run, never as a cheap total
+                # a run that breaks numerically ends here as a failed run, never as a cheap total
                 causes = [(Failure.PLANNER, ~torch.isfinite(u).all(-1) | ~torch.isfinite(stage_costs[:, k])),
-                          (Failure.SYSTEM, ~(torch.isfinite(x_next).all(-1) & torch.isfinite(y).all(-1))),
-                          (Failure.ESTIMATOR, ~(torch.isfinite(posterior.mean).all(-1)
+                          (Failure.SYSTEM, ~(torch.isfinite(x_next).all(-1) & torch.isfinite(y).all(-1)
+                                             & process_ok & noise_ok)),
+                          (Failure.ESTIMATOR, ~(torch.isfinite(posterior.mean).all(-1) & posterior.valid
                                                 & torch.isfinite(posterior.cov).flatten(-2).all(-1)))]
                 for cause, broken in causes:
                     newly = (active & broken).cpu() & (failure == 0)

@@ -146,6 +146,8 @@ class System:
         set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
 
         mean = convert(self.initial_mean, "initial_mean")
+        if mean.dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"System.initial_mean: dtype {mean.dtype} is not supported; use float32 or float64")
         if mean.ndim != 1:
             raise ValueError(f"System.initial_mean: expected shape [n], got {tuple(mean.shape)}")
         n = mean.shape[0]

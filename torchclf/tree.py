@@ -79,8 +79,11 @@ SMALL_TREE_BYTES = 2**28
 """Trees estimated below this size are built without checking the available memory."""
 
 
-def available_memory() -> int | None:
-    """Bytes of memory available to this process now (Linux /proc/meminfo), or None if unknown."""
+def available_memory(device=None) -> int | None:
+    """Bytes of memory available now on ``device``: free GPU memory for CUDA, else the host's
+    MemAvailable (Linux /proc/meminfo); None if unknown."""
+    if device is not None and torch.device(device).type == "cuda":
+        return torch.cuda.mem_get_info(torch.device(device))[0]
     try:
         for line in open("/proc/meminfo"):
             if line.startswith("MemAvailable:"):
@@ -91,21 +94,22 @@ def available_memory() -> int | None:
 
 
 def check_tree_size(horizon: int, branches: int, roots: int, state_dim: int, dtype: torch.dtype,
-                    controls_per_node: int = 1, budget: int | None = None) -> int:
+                    controls_per_node: int = 1, budget: int | None = None, device=None) -> int:
     """Estimate the peak memory of one forward + backward pass over the tree and refuse a tree that
     does not fit, with the numbers. Returns the estimate in bytes.
 
-    About ``2 (2n+1)(n + n^2)`` numbers per belief node: the belief, its sigma points and what
-    autograd keeps (measured on the tunnel: 380-550 bytes per node for n = 2, float64).
-    ``budget`` defaults to 80% of the memory available now.
+    About ``3 (2n+1)(n + n^2)`` numbers per belief node: the belief, its sigma points and what
+    autograd keeps (measured peaks on the tunnel, n = 2, float64: 380-770 bytes per node; the
+    estimate, 720, errs on the safe side). ``budget`` defaults to 80% of the memory available now
+    on ``device`` (host memory, or the GPU's free memory for CUDA).
     """
     nodes = roots * sum(tree_nodes(horizon, branches, controls_per_node))
     itemsize = torch.empty((), dtype=dtype).element_size()
-    estimate = nodes * itemsize * 2 * (2 * state_dim + 1) * (state_dim + state_dim**2)
+    estimate = nodes * itemsize * 3 * (2 * state_dim + 1) * (state_dim + state_dim**2)
     if budget is None and estimate < SMALL_TREE_BYTES:
         return estimate  # no need to ask the OS (this runs on every kernel call)
     if budget is None:
-        available = available_memory()
+        available = available_memory(device)
         budget = None if available is None else int(0.8 * available)
     if budget is not None and estimate > budget:
         raise ValueError(f"belief tree too large: {nodes:,} nodes ({roots} roots x "
@@ -161,7 +165,7 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian, horizon: int, *
             raise ValueError(f"input_set: expected [M, m={m}], got {tuple(input_set.shape)}")
         per_depth = [input_set[None, None]] * horizon
         controls_per_node = input_set.shape[0]
-    check_tree_size(horizon, branches, batch, system.state_dim, root.dtype, controls_per_node)
+    check_tree_size(horizon, branches, batch, system.state_dim, root.dtype, controls_per_node, device=root.device)
 
     belief = root.unsqueeze(-1)  # [B, 1]
     one = torch.ones(1, dtype=root.dtype, device=root.device)

@@ -123,18 +123,25 @@ def noise_is_positive_definite(noise: Tensor, batch: torch.Size) -> Tensor:
     return (finite & positive).expand(batch)
 
 
-LOW_PRECISION = (torch.float32, torch.float16, torch.bfloat16)
 PRECISION_LIMIT = 1e-2
-"""Largest relative rounding error of the sigma-point deviations, |mean| eps / sigma, that a belief may have."""
+"""Largest relative rounding error of the unscented moments that a belief may have."""
+NEGLIGIBLE_ROUNDING = 1e-13
+"""Below this eps x amplification the precision check is skipped (float64 with the usual transforms)."""
 
 
-def keeps_precision(mean: Tensor, factor: Tensor) -> Tensor:
-    """[...] bool: the mean [..., n] is small enough against the spread (Cholesky factor [..., n, n]) that
-    mean + deviation still resolves the deviation. Far from the origin a float32 belief loses its
-    covariance (at |x| = 1e7 a 0.3 variance comes back as 4): such a belief is marked invalid."""
-    scale = mean.abs().amax(-1) * torch.finfo(mean.dtype).eps
+def keeps_precision(mean: Tensor, factor: Tensor, amplification: float) -> Tensor:
+    """[...] bool: the unscented moments of the belief (mean [..., n], Cholesky factor [..., n, n]) are
+    not swamped by rounding.
+
+    The sigma points are mean + deviation, so each carries an error of about |mean| eps; the
+    weighted sums amplify it by ``amplification`` = sum |w_m| / sqrt(n + lambda) relative to sigma
+    (0.6 for ISAS, 5 for Merwe 0.5, about 1e9 for alpha = 1e-3). Far from the origin, or with a
+    tiny alpha, a float32 belief loses its covariance (at |x| = 1e7 a 0.3 variance comes back as 8.6):
+    such a belief is marked invalid.
+    """
+    error = mean.abs().amax(-1) * (torch.finfo(mean.dtype).eps * amplification)
     spread = factor.diagonal(dim1=-2, dim2=-1).amin(-1)
-    return scale <= PRECISION_LIMIT * spread
+    return error <= PRECISION_LIMIT * spread
 
 
 def kalman_gain(cross: Tensor, innovation_cov: Tensor) -> Tensor:
@@ -168,6 +175,7 @@ class _UnscentedMaps:
                     column, sign = (s - 1, 1.0) if s <= n else (s - n - 1, -1.0)
                     self.offsets[i * n + column, s * n + i] = sign * spread
         self._wm, self._wc = wm, wc
+        self.amplification = sum(abs(w) for w in wm) / spread  # rounding of mean + deviation, relative to sigma
         self._per_dim: dict[int, tuple[Tensor, Tensor, Tensor]] = {}
         self.dtype, self.device = dtype, device
 
@@ -216,9 +224,9 @@ class UKF:
         """Sigma points [..., 2n+1, n] (mean, mean + columns, mean - columns of the scaled
         Cholesky factor), their deviations from the mean [..., 2n+1, n] and the ok mask [...]."""
         factor, ok = robust_cholesky(belief.cov)
-        if belief.mean.dtype in LOW_PRECISION:
-            ok = ok & keeps_precision(belief.mean, factor)
         maps = self.maps(belief.mean)
+        if torch.finfo(belief.dtype).eps * maps.amplification > NEGLIGIBLE_ROUNDING:
+            ok = ok & keeps_precision(belief.mean, factor, maps.amplification)
         n = belief.dim
         deviation = factor.flatten(-2) @ maps.offsets
         sigmas = belief.mean @ maps.replicate_mean + deviation

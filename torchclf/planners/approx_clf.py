@@ -237,7 +237,7 @@ class ApproxCLF(Planner):
 
     def check_size(self, batch: int) -> None:
         check_tree_size(self.settings.horizon, self._branches, batch * self.settings.candidates,
-                        self.system.state_dim, self.system.dtype)
+                        self.system.state_dim, self.system.dtype, device=self.system.device)
 
     @property
     def warm_start(self) -> Tensor | None:

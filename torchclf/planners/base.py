@@ -63,9 +63,9 @@ class Planner:
     Subclasses implement ``_plan``. ``plan`` guards it: a batch element whose
     belief is unusable (NaN or inf in the mean or covariance, or a covariance
     that is not positive definite) is planned on a stand-in belief, and every
-    element whose belief was unusable or whose input came out non-finite gets
-    the fallback input (``fallback_input``) and ``NUMERICAL_FAILURE``. The
-    other elements are unaffected.
+    element whose belief was unusable, whose input came out non-finite or
+    whose planner reported ``NUMERICAL_FAILURE`` gets the fallback input
+    (``fallback_input``) with that status. The other elements are unaffected.
     """
 
     system: "System"
@@ -97,7 +97,7 @@ class Planner:
             cov = torch.where(usable[:, None, None], belief.cov, self.system.initial_cov)
             belief = Gaussian(mean, cov)
         result = self._plan(belief, k)
-        ok = usable & torch.isfinite(result.input).all(-1)
+        ok = usable & torch.isfinite(result.input).all(-1) & (result.status != int(PlanStatus.NUMERICAL_FAILURE))
         if bool(ok.all()):
             return result
         failed = int(PlanStatus.NUMERICAL_FAILURE)

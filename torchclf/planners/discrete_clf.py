@@ -83,7 +83,7 @@ class DiscreteCLF(Planner):
 
     def check_size(self, batch: int) -> None:
         check_tree_size(self.settings.horizon, self.branches(), batch, self.system.state_dim, self.system.dtype,
-                        controls_per_node=self.inputs.shape[0])
+                        controls_per_node=self.inputs.shape[0], device=self.system.device)
 
     def _plan(self, belief: Gaussian, k: int) -> PlanResult:
         s = self.settings
