@@ -62,8 +62,9 @@ def test_kill_midway_then_resume_gives_the_uninterrupted_results(tmp_path):
     killed.send_signal(signal.SIGKILL)
     killed.wait()
     assert first.exists()
+    # results.json is whole (atomic writes) and holds at most LQG: the kill may land before or after its update
     partial = json.loads((tmp_path / "killed" / "results.json").read_text())
-    assert "LQG" in partial["methods"] and not (tmp_path / "killed" / "methods" / "DiscreteCLF" / "seed-11.json").exists()
+    assert set(partial["methods"]) <= {"LQG"} and not (tmp_path / "killed" / "methods" / "DiscreteCLF" / "seed-11.json").exists()
 
     resumed = benchmark("--config", str(config), "--resume", str(tmp_path / "killed"), env=env)
     output = resumed.communicate(timeout=300)[0].decode()

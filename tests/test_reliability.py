@@ -107,16 +107,19 @@ BAD = {"nan mean": lambda m, c: (m.index_fill(0, torch.tensor([1]), math.nan), c
                                                                                  dtype=c.dtype), c[2:]]))}
 
 
-@pytest.mark.parametrize("kind", sorted(BAD))
-@pytest.mark.parametrize("make", [LQG, Oracle, DiscreteCLF, lambda s: ApproxCLF(s, ApproxCLFSettings(horizon=2, iterations=2)),
-                                  lambda s: OLF(s, ApproxCLFSettings(horizon=2, iterations=2))])
-def test_a_bad_belief_gets_the_fallback_input_and_numerical_failure(kind, make):
+PLANNERS = {"LQG": LQG, "Oracle": Oracle, "DiscreteCLF": DiscreteCLF,
+            "ApproxCLF": lambda s: ApproxCLF(s, ApproxCLFSettings(horizon=2, iterations=2)),
+            "OLF": lambda s: OLF(s, ApproxCLFSettings(horizon=2, iterations=2))}
+
+
+# the Oracle plans on the state alone, its belief has P = 0 by design: a non-PD covariance is not bad for it
+@pytest.mark.parametrize("kind, name", [(kind, name) for kind in sorted(BAD) for name in PLANNERS
+                                        if not (name == "Oracle" and kind == "not positive definite")])
+def test_a_bad_belief_gets_the_fallback_input_and_numerical_failure(kind, name):
     system = tc.systems.tunnel()
     mean = torch.tensor([[1.0, 0.0], [2.0, 0.1], [3.0, -0.1]], dtype=torch.float64)
     cov = system.initial_cov.expand(3, 2, 2).clone()
-    planner = make(system)
-    if planner.perfect_information and kind == "not positive definite":
-        return  # the Oracle plans on the state alone; its belief has P = 0 by design
+    planner = PLANNERS[name](system)
     good = planner.plan(tc.Gaussian(mean, cov), 0)
     planner.reset()
     bad = planner.plan(tc.Gaussian(*BAD[kind](mean, cov)), 0)
@@ -124,6 +127,14 @@ def test_a_bad_belief_gets_the_fallback_input_and_numerical_failure(kind, make):
     assert bad.status[1] == int(PlanStatus.NUMERICAL_FAILURE) and torch.equal(bad.input[1], fallback_input(system))
     torch.testing.assert_close(bad.input[[0, 2]], good.input[[0, 2]])
     assert (bad.status[[0, 2]] == good.status[[0, 2]]).all()
+
+
+def test_a_planner_numerical_failure_on_a_finite_belief_also_gets_the_fallback():
+    system = tc.systems.tunnel()
+    belief = tc.Gaussian(torch.tensor([[1e300, 0.0], [1.0, 0.0]], dtype=torch.float64), system.initial_cov.expand(2, 2, 2))
+    result = DiscreteCLF(system).plan(belief, 0)  # every value is inf at 1e300: its argmin would be a bound
+    assert result.status.tolist()[0] == int(PlanStatus.NUMERICAL_FAILURE) and result.input[0].tolist() == [0.0]
+    assert result.status.tolist()[1] == int(PlanStatus.CONVERGED)
 
 
 def test_the_fallback_input_is_the_midpoint_or_zero_projected():
@@ -135,6 +146,27 @@ def test_the_fallback_input_is_the_midpoint_or_zero_projected():
 
 
 # 4. callable noise is checked at every call
+def test_an_indefinite_process_noise_is_caught_even_when_the_predicted_covariance_stays_positive():
+    base = tc.systems.tunnel()
+    system = base.replace(process_noise=lambda mean, k: torch.where(
+        (mean[..., 0] > 7)[..., None, None], torch.tensor([[0.3, 0.0], [0.0, -0.0005]], dtype=mean.dtype),
+        torch.tensor([[0.3, 0.0], [0.0, 0.001]], dtype=mean.dtype)))
+    ukf = tc.UKF(system)
+    belief = tc.Gaussian(torch.tensor([[1.0, 0.0], [8.0, 0.0]], dtype=torch.float64), base.initial_cov.expand(2, 2, 2))
+    predicted = ukf.predict(belief, torch.zeros(2, 1, dtype=torch.float64), 0)
+    assert bool(torch.linalg.cholesky_ex(predicted.cov)[1].eq(0).all())  # still positive definite ...
+    assert predicted.valid.tolist() == [True, False]                      # ... but Q itself was not
+
+
+def test_indefinite_noise_of_the_true_system_ends_the_run_as_failed():
+    base = tc.systems.tunnel()
+    system = base.replace(measurement_noise=lambda mean, k: torch.where(
+        (mean[..., 0] < 4.5)[..., None, None], -0.5, 0.5).to(mean.dtype) * torch.ones(1, 1, dtype=mean.dtype))
+    result = simulate(system, LQG(system), 4, 6, seed=0)
+    assert bool((result.failure == int(Failure.SYSTEM)).any() | (result.failure == int(Failure.ESTIMATOR)).any())
+    assert result.summary()["failed_runs"] == int((result.failure > 0).sum()) > 0
+
+
 @pytest.mark.parametrize("field", ["measurement_noise", "process_noise"])
 def test_a_noise_model_that_turns_negative_at_run_time_marks_the_branch_invalid(field):
     base = tc.systems.tunnel(initial_mean=(1.0, 0.0))
@@ -167,6 +199,15 @@ def test_nonsense_settings_are_rejected_at_construction(make, message):
 
 
 # 6. float32 far from the origin loses the covariance: flagged, not trusted
+def test_float32_precision_loss_with_a_tiny_alpha_is_flagged_even_near_the_origin():
+    system = tc.systems.tunnel(dtype=torch.float32)
+    tiny = tc.UKF(system, tc.UnscentedSettings(alpha=1e-3, beta=2.0, kappa=0.0))
+    belief = tc.Gaussian(system.initial_mean[None], system.initial_cov[None])
+    assert not bool(tiny.predict(belief, torch.zeros(1, 1), 0).valid[0])  # float32 gives 0.49 instead of 0.43
+    assert bool(tc.UKF(system.to(torch.float64), tiny.settings).predict(belief.to(torch.float64),
+                                                                        torch.zeros(1, 1, dtype=torch.float64), 0).valid[0])
+
+
 def test_float32_precision_loss_far_from_the_origin_is_flagged():
     for dtype, expect_valid in [(torch.float32, False), (torch.float64, True)]:
         system = tc.systems.tunnel(dtype=dtype, initial_mean=(1e7, 0.0))
@@ -267,3 +308,55 @@ def test_a_tree_beyond_memory_is_refused_before_anything_runs_with_the_numbers(t
         run_experiment(config, tmp_path, progress=lambda label: calls.append(label))
     assert calls == []  # refused before the first simulation, not after LQG
     assert check_tree_size(3, 3, 50, 2, torch.float64, budget=10**9) < 10**9
+
+
+def test_seeds_out_of_range_and_resume_of_broken_or_foreign_folders_are_config_errors(tmp_path, capsys):
+    config = tmp_path / "c.toml"
+    config.write_text(SMALL)
+    assert cli.main(["run", str(config), "--seeds", "0", str(2**70), "--out", str(tmp_path / "a")]) == 2
+    assert cli.main(["run", str(config), "--seeds", "0", "-3", "--out", str(tmp_path / "a")]) == 2
+    assert "seeds must be a non-empty list of distinct integers in [0, 2**63)" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()  # nothing written before the refusal
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "results.json").write_text('{"config": {}}')
+    assert cli.main(["run", str(config), "--resume", str(broken)]) == 2
+    assert "schema version None" in capsys.readouterr().err
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    assert cli.main(["run", str(config), "--resume", str(foreign)]) == 2
+    assert "not an interrupted torchclf run" in capsys.readouterr().err
+    assert cli.main(["run", str(config), "--out", str(config)]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+
+
+def test_planner_and_dtype_errors_found_at_build_are_config_errors(tmp_path):
+    text = SMALL.replace('"LQG", "OLF"', '"DiscreteCLF"') + "[planners.DiscreteCLF]\ninputs = [[5.0], [0.1]]\n"
+    with pytest.raises(ConfigError, match=r"\[planners.DiscreteCLF\] DiscreteCLFSettings.inputs: .* outside the input bounds"):
+        run_experiment(config_from_dict(tomllib.loads(text), "s.toml"), tmp_path, progress=None)
+    with pytest.raises(ValueError, match="dtype torch.float16 is not supported"):
+        tc.systems.tunnel(dtype=torch.float16)
+
+
+def test_labels_that_would_share_or_escape_a_result_folder(tmp_path):
+    text = SMALL.replace('"LQG", "OLF"', '"a|b", "a b"') + '[planners."a|b"]\ntype = "LQG"\n[planners."a b"]\ntype = "LQG"\n'
+    with pytest.raises(ConfigError, match="would share the result folder 'a_b'"):
+        run_experiment(config_from_dict(tomllib.loads(text), "s.toml"), tmp_path, progress=None)
+    text = SMALL.replace('"LQG", "OLF"', '".."') + '[planners.".."]\ntype = "LQG"\n'
+    run_experiment(config_from_dict(tomllib.loads(text), "s.toml"), tmp_path / "r", progress=None)
+    assert [p.name for p in (tmp_path / "r" / "methods").iterdir()][0].startswith("method-")
+
+
+def test_carriage_returns_and_failures_are_marked_in_every_table(tmp_path):
+    from torchclf.results import branching_markdown, estimators_markdown, table_markdown
+
+    text = SMALL.replace('methods = ["LQG", "OLF"]', 'methods = ["a\\rb"]') + '[planners."a\\rb"]\ntype = "LQG"\n'
+    results = run_experiment(config_from_dict(tomllib.loads(text), "s.toml"), tmp_path, progress=None)
+    assert "| a b |" in table_markdown(results)
+    record = results["methods"]["a\rb"]
+    record["summary"]["failed_runs"] = 2
+    results["methods"] = {"x [isas]": {**record, "settings": {**record["settings"], "group": "estimators"}},
+                          "y": {**record, "settings": {**record["settings"], "group": "branching"}}}
+    assert "2 failed (out of the cost)" in estimators_markdown(results)
+    assert "failed runs (out of the cost)" in branching_markdown(results) and "| 0 of 3 | 2 |" in branching_markdown(results)

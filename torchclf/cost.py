@@ -68,6 +68,8 @@ class QuadraticCost(Cost):
 
     def __init__(self, state_weight, input_weight, terminal_weight=None, target=None,
                  dtype: torch.dtype = torch.float64, device=None):
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"QuadraticCost: dtype {dtype} is not supported; use float32 or float64")
         Q = as_tensor(state_weight, "QuadraticCost.state_weight", dtype, device)
         R = as_tensor(input_weight, "QuadraticCost.input_weight", dtype, device)
         if R.ndim == 0:
