@@ -10,12 +10,16 @@ from .measurements import Expected, GaussHermite, MeasurementRule, NoMeasurement
 from .system import ReferenceResults, Scenario, System
 from .tree import BeliefTree, expand_tree, tree_control_count, tree_nodes
 from .ukf import UKF, MeasurementPrediction, UnscentedSettings
+from .mixture import GaussianMixture
+from .gaussian_sum import GaussianSumSettings, GaussianSumUKF
+from .particle import ParticleBelief, ParticleFilter
 from . import systems
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "BeliefTree", "Cost", "Expected", "Gaussian", "GaussHermite", "MeasurementPrediction",
+    "BeliefTree", "Cost", "Expected", "Gaussian", "GaussHermite", "GaussianMixture", "GaussianSumSettings",
+    "GaussianSumUKF", "MeasurementPrediction", "ParticleBelief", "ParticleFilter",
     "MeasurementRule", "NoMeasurement", "QuadraticCost", "ReferenceResults", "Scenario", "SigmaPoints", "System",
     "UKF", "UnscentedSettings", "aggregate", "expand_tree", "robust_cholesky", "systems", "tree_control_count", "tree_nodes",
 ]

@@ -271,6 +271,29 @@ class UKF:
             valid = valid & noise_is_positive_definite(noise, valid.shape) & cholesky_ex(cov)[1]
         return MeasurementPrediction(mean, cov, cross, valid)
 
+    def measurement_nonlinearity(self, belief: Gaussian, k: int) -> tuple[MeasurementPrediction, Tensor]:
+        """The predicted measurement and how nonlinear h is over the belief's sigma points [...].
+
+        The statistical linear regression of h on the sigma points, h(x) ~ y_hat + H (x - m) with
+        H = C' P^-1, leaves residuals e_s; the measure is tr(S^-1 sum_s wc_s e_s e_s'), the share of
+        the innovation covariance that the linearization misses (0 for a linear h). It knows nothing
+        of the system: a kink, a mirror symmetry or a saturation inside the belief all raise it.
+        """
+        sigmas, state_deviation, _ = self.points(belief)
+        measured = self.system.measure(sigmas, k)
+        prediction = self.predict_measurement(belief, k)
+        _, deviation, weighted = self._moments(measured)                            # h(x_s) - y_hat, Wc-weighted
+        regression = torch.linalg.solve(belief.cov, prediction.cross).mT           # H [..., p, n]
+        linear = state_deviation @ regression.mT                                     # [..., S, p]
+        residual = deviation - linear
+        missed = residual.mT @ (weighted - linear * self._covariance_weights(belief.mean)[:, None])  # [..., p, p]
+        ratio = torch.linalg.solve(prediction.cov, missed).diagonal(dim1=-2, dim2=-1).sum(-1)
+        return prediction, ratio
+
+    def _covariance_weights(self, like: Tensor) -> Tensor:
+        """Wc [2n+1] on ``like``'s dtype and device."""
+        return torch.tensor(self.maps(like)._wc, dtype=like.dtype, device=like.device)
+
     def _gain_and_posterior_cov(self, belief: Gaussian, prediction: MeasurementPrediction) -> tuple[Tensor, Tensor]:
         """Kalman gain K [..., n, p] and posterior covariance P - K S K' = P - K C' [..., n, n]."""
         gain = kalman_gain(prediction.cross, prediction.cov)

@@ -1,0 +1,193 @@
+"""Gaussian mixtures, the Gaussian-sum UKF and the particle filter, against independent references."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import torchclf as tc
+from torchclf.gaussian_sum import GaussianSumSettings, GaussianSumUKF
+from torchclf.mixture import GaussianMixture, reduce, split
+from torchclf.particle import ParticleFilter
+
+F64 = dict(dtype=torch.float64)
+
+
+def random_mixture(batch, components, n, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(*batch, components, n, n, generator=g, **F64)
+    return GaussianMixture(torch.randn(*batch, components, generator=g, **F64),
+                           torch.randn(*batch, components, n, generator=g, **F64),
+                           A @ A.mT + 0.1 * torch.eye(n, **F64))
+
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_split_and_reduce_preserve_mean_and_covariance(n):
+    mixture = random_mixture((4,), 3, n)
+    before = mixture.moments()
+    selected = torch.tensor([[True, False, True]] * 4)
+    for directions in (None, torch.randn(4, 3, n, generator=torch.Generator().manual_seed(1), **F64)):
+        children = split(mixture, selected, directions)
+        assert children.components == 9 and bool((torch.linalg.eigvalsh(children.covs) > 0).all())
+        after = children.moments()
+        torch.testing.assert_close(after.mean, before.mean, atol=1e-10, rtol=0)
+        torch.testing.assert_close(after.cov, before.cov, atol=1e-10, rtol=0)
+        for keep in (1, 3, 5):
+            reduced = reduce(children, keep, prune=0.0)
+            assert reduced.components == keep and bool(torch.isfinite(reduced.log_weights).all())
+            torch.testing.assert_close(reduced.moments().mean, before.mean, atol=1e-10, rtol=0)
+            torch.testing.assert_close(reduced.moments().cov, before.cov, atol=1e-10, rtol=0)
+
+
+def test_reduce_merges_the_closest_pair_first():
+    means = torch.tensor([[[0.0], [0.1], [5.0]]], **F64)
+    mixture = GaussianMixture(torch.zeros(1, 3, **F64), means, torch.ones(1, 3, 1, 1, **F64))
+    reduced = reduce(mixture, 2, prune=0.0)
+    assert sorted(reduced.means[0, :, 0].tolist()) == pytest.approx([0.05, 5.0])
+
+
+def test_a_gaussian_is_the_one_component_mixture():
+    belief = tc.Gaussian(torch.tensor([[1.0, 2.0]], **F64), torch.tensor([[[2.0, 0.3], [0.3, 1.0]]], **F64))
+    mixture = GaussianMixture.from_gaussian(belief, components=4)
+    assert mixture.components == 4 and mixture.weights[0].tolist() == [1.0, 0.0, 0.0, 0.0]
+    for view in (mixture.moments(), mixture.dominant()):
+        torch.testing.assert_close(view.mean, belief.mean)
+        torch.testing.assert_close(view.cov, belief.cov)
+    with pytest.raises(ValueError, match="do not match"):
+        GaussianMixture(torch.zeros(2, 3, **F64), torch.zeros(2, 2, 2, **F64), torch.zeros(2, 2, 2, 2, **F64))
+
+
+def run_filters(system, settings, inputs, measurements, belief):
+    ukf, gsf = tc.UKF(system, settings.unscented), GaussianSumUKF(system, settings.unscented, settings.gaussian_sum)
+    single, mixture = belief, gsf.initial(belief)
+    for k in range(inputs.shape[1]):
+        single = ukf.update(ukf.predict(single, inputs[:, k], k), measurements[:, k], k + 1)
+        mixture = gsf.update(gsf.predict(mixture, inputs[:, k], k), measurements[:, k], k + 1)
+        yield single, mixture
+
+
+class Settings:
+    def __init__(self, unscented, gaussian_sum):
+        self.unscented, self.gaussian_sum = unscented, gaussian_sum
+
+
+def test_one_component_without_splitting_is_the_ukf():
+    system = tc.systems.tunnel()
+    g = torch.Generator().manual_seed(0)
+    inputs = 0.2 * torch.rand(3, 15, 1, generator=g, **F64) - 0.1
+    measurements = 12 + 4 * torch.rand(3, 15, 1, generator=g, **F64)
+    belief = tc.Gaussian(torch.tensor([[5.0, 0.0], [0.5, 0.1], [-2.0, 0.0]], **F64), system.initial_cov.expand(3, 2, 2))
+    settings = Settings(tc.UnscentedSettings.isas(), GaussianSumSettings(max_components=1, split_threshold=None))
+    for single, mixture in run_filters(system, settings, inputs, measurements, belief):
+        torch.testing.assert_close(mixture.means[:, 0], single.mean, atol=1e-12, rtol=0)
+        torch.testing.assert_close(mixture.covs[:, 0], single.cov, atol=1e-12, rtol=0)
+
+
+def linear_system():
+    A = np.array([[1.0, 0.3], [0.0, 0.9]])
+    return tc.System(dynamics=lambda x, u, k: x @ torch.tensor(A.T, **F64) + u * torch.tensor([0.0, 0.2], **F64),
+                     measure=lambda x, k: x[..., :1] + 0.5 * x[..., 1:], process_noise=[[0.05, 0.0], [0.0, 0.02]],
+                     measurement_noise=0.3, input_lower=[-1.0], input_upper=[1.0],
+                     cost=tc.QuadraticCost(torch.eye(2), 1.0), initial_mean=torch.tensor([1.0, -0.5], **F64),
+                     initial_cov=[[0.4, 0.1], [0.1, 0.3]]), A
+
+
+def kalman_bank(A, means, covs, weights, inputs, measurements):
+    """The exact posterior of a Gaussian-mixture prior through a linear-Gaussian model (numpy)."""
+    B, H = np.array([0.0, 0.2]), np.array([[1.0, 0.5]])
+    Q, R = np.diag([0.05, 0.02]), np.array([[0.3]])
+    for u, y in zip(inputs, measurements):
+        means = [A @ m + B * u for m in means]
+        covs = [A @ P @ A.T + Q for P in covs]
+        new_means, new_covs, new_weights = [], [], []
+        for m, P, w in zip(means, covs, weights):
+            S = H @ P @ H.T + R
+            K = P @ H.T @ np.linalg.inv(S)
+            r = y - H @ m
+            new_weights.append(w * math.exp(-0.5 * float(r @ np.linalg.solve(S, r))) / math.sqrt(2 * math.pi * float(S[0, 0])))
+            new_means.append(m + K @ r)
+            new_covs.append(P - K @ S @ K.T)
+        total = sum(new_weights)
+        means, covs, weights = new_means, new_covs, [w / total for w in new_weights]
+        yield means, covs, weights
+
+
+def test_three_components_on_a_linear_system_equal_a_bank_of_kalman_filters():
+    system, A = linear_system()
+    prior = split(GaussianMixture.from_gaussian(tc.Gaussian(system.initial_mean[None], system.initial_cov[None])),
+                  torch.tensor([[True]]))  # three components, exactly the moments of the Gaussian
+    settings = GaussianSumSettings(max_components=3, split_threshold=None, prune=0.0)
+    gsf = GaussianSumUKF(system, tc.UnscentedSettings.isas(), settings)
+    g = torch.Generator().manual_seed(5)
+    inputs = (2 * torch.rand(10, generator=g, **F64) - 1).tolist()
+    measurements = (torch.randn(10, generator=g, **F64) + 1.0).tolist()
+    bank = kalman_bank(A, list(prior.means[0].numpy()), list(prior.covs[0].numpy()), list(prior.weights[0].numpy()),
+                       inputs, [np.array([y]) for y in measurements])
+    mixture = prior
+    for k, (means, covs, weights) in enumerate(bank):
+        mixture = gsf.update(gsf.predict(mixture, torch.tensor([[inputs[k]]], **F64), k),
+                             torch.tensor([[measurements[k]]], **F64), k + 1)
+        order = np.argsort([m[0] for m in means])
+        mine = mixture.means[0, :, 0].argsort()
+        np.testing.assert_allclose(mixture.means[0][mine].numpy(), np.array(means)[order], atol=1e-10)
+        np.testing.assert_allclose(mixture.covs[0][mine].numpy(), np.array(covs)[order], atol=1e-10)
+        np.testing.assert_allclose(mixture.weights[0][mine].numpy(), np.array(weights)[order], atol=1e-10)
+
+
+def test_particle_filter_matches_the_kalman_filter_within_monte_carlo_error():
+    system, A = linear_system()
+    pf, kf = ParticleFilter(system, 100000, seed=2), tc.UKF(system, tc.UnscentedSettings.isas())  # a UKF is exact here
+    belief = tc.Gaussian(system.initial_mean[None], system.initial_cov[None])
+    particles, gaussian = pf.initial(belief), belief
+    for k, (u, y) in enumerate([(0.5, 1.2), (-0.3, 0.4), (0.0, -0.2), (1.0, 0.9), (0.2, 0.5)]):
+        u, y = torch.tensor([[u]], **F64), torch.tensor([[y]], **F64)
+        particles = pf.update(pf.predict(particles, u, k), y, k + 1)
+        gaussian = kf.update(kf.predict(gaussian, u, k), y, k + 1)
+        moments, ess = particles.moments(), float(particles.effective_size()[0])
+        sd = gaussian.cov[0].diagonal().sqrt()
+        # mean: within 5 standard errors sigma / sqrt(ESS); covariance: within 5 standard errors of a variance
+        assert ((moments.mean[0] - gaussian.mean[0]).abs() <= 5 * sd / math.sqrt(ess)).all()
+        assert ((moments.cov[0] - gaussian.cov[0]).abs() <= 5 * math.sqrt(2 / ess) * torch.outer(sd, sd) + 1e-12).all()
+
+
+def test_to_mixture_keeps_the_particles_moments():
+    system = tc.systems.tunnel()
+    pf = ParticleFilter(system, 20000, seed=1)
+    particles = pf.initial(tc.Gaussian(torch.tensor([[0.0, 0.0], [3.0, 0.1]], **F64), system.initial_cov.expand(2, 2, 2)))
+    particles = pf.update(particles, torch.tensor([[16.8], [14.0]], **F64), 0)
+    mixture = pf.to_mixture(particles, 3)
+    torch.testing.assert_close(mixture.moments().mean, particles.moments().mean, atol=1e-8, rtol=0)
+    torch.testing.assert_close(mixture.moments().cov, particles.moments().cov, atol=1e-8, rtol=0)
+
+
+def normal_cdf(z):
+    return 0.5 * (1 + torch.erf(z / math.sqrt(2)))
+
+
+@pytest.mark.parametrize("seed", [10, 11, 12])
+def test_the_mixture_follows_the_particle_posterior_at_the_tunnel_centre_and_the_ukf_does_not(seed):
+    """P(x > 0 | y_1..k) against a 1e5-particle filter, the true state started near the centre, 30 steps,
+    inputs 0 then +-0.1. Measured over held-out trajectories (the defaults were chosen on seeds 0-5):
+    the mixture stays within 0.010-0.065 of the particle filter; this asserts 0.1. The UKF is off by up to 0.99."""
+    system = tc.systems.tunnel(initial_mean=(0.3, 0.0))
+    settings = tc.UnscentedSettings.isas()
+    g = torch.Generator().manual_seed(seed)
+    x = system.initial_mean + torch.randn(2, generator=g, **F64) * system.initial_cov.diagonal().sqrt()
+    pf, gsf, ukf = ParticleFilter(system, 100000, seed=seed + 100), GaussianSumUKF(system, settings), tc.UKF(system, settings)
+    start = tc.Gaussian(system.initial_mean[None], system.initial_cov[None])
+    particles, mixture, single = pf.initial(start), gsf.initial(start), start
+    worst_mixture = worst_ukf = 0.0
+    for k, u in enumerate([0.0] * 10 + [0.1] * 10 + [-0.1] * 10):
+        u = torch.tensor([[u]], **F64)
+        x = system.dynamics(x, u[0], k) + torch.randn(2, generator=g, **F64) * system.process_noise.diagonal().sqrt()
+        y = (system.measure(x, k + 1) + math.sqrt(0.5) * torch.randn(1, generator=g, **F64))[None]
+        particles = pf.update(pf.predict(particles, u, k), y, k + 1)
+        mixture = gsf.update(gsf.predict(mixture, u, k), y, k + 1)
+        single = ukf.update(ukf.predict(single, u, k), y, k + 1)
+        reference = float(particles.probability(lambda p: p[..., 0] > 0))
+        worst_mixture = max(worst_mixture, abs(float(mixture.probability(
+            lambda m, c: normal_cdf(m[..., 0] / c[..., 0, 0].sqrt()))) - reference))
+        worst_ukf = max(worst_ukf, abs(float(normal_cdf(single.mean[..., 0] / single.cov[..., 0, 0].sqrt())) - reference))
+    assert worst_mixture < 0.1
+    assert worst_ukf > 0.2 and worst_ukf > 3 * worst_mixture

@@ -1,0 +1,108 @@
+"""The Gaussian-sum UKF: a bank of UKFs, one per hypothesis, with weights, splitting and reduction.
+
+A belief is a ``GaussianMixture`` with K components. ``predict`` moves every
+component with the UKF. ``update`` first splits each component over which the
+measurement function is markedly nonlinear (``UKF.measurement_nonlinearity``,
+the share of the innovation covariance that the statistical linearization
+misses; Huber et al. 2008 and Faubel et al. 2009 split on similar
+nonlinearity measures), then updates every component with the UKF and
+reweights it by its measurement likelihood N(y; y_hat_i, S_i) in the log
+domain, and finally reduces the mixture back to K components (prune,
+Runnalls merge, truncate; ``mixture.reduce``). Everything is batched over
+runs, tree nodes and components.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .gaussian import Gaussian, cholesky_ex
+from .mixture import GaussianMixture, reduce, split
+from .system import System
+from .ukf import UKF, UnscentedSettings
+
+
+@dataclass(frozen=True)
+class GaussianSumSettings:
+    """Settings of the Gaussian-sum UKF."""
+
+    max_components: int = 6
+    """K, the components kept after every update."""
+    split_threshold: float | None = 0.01
+    """Split a component when the nonlinearity measure exceeds this (None: never split)."""
+    prune: float = 1e-4
+    """Drop components lighter than this times the heaviest."""
+    split_along: str = "principal"
+    """"measurement": the state direction most correlated with the measurement; "principal": the largest axis."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.max_components, int) or isinstance(self.max_components, bool) or self.max_components < 1:
+            raise ValueError(f"GaussianSumSettings.max_components: must be an integer >= 1, got {self.max_components!r}")
+        if self.split_threshold is not None and not (isinstance(self.split_threshold, (int, float))
+                                                     and math.isfinite(self.split_threshold) and self.split_threshold > 0):
+            raise ValueError(f"GaussianSumSettings.split_threshold: must be a number > 0 or None, got {self.split_threshold!r}")
+        if self.split_along not in ("measurement", "principal"):
+            raise ValueError(f"GaussianSumSettings.split_along: 'measurement' or 'principal', got {self.split_along!r}")
+        if not (isinstance(self.prune, (int, float)) and 0 <= self.prune < 1):
+            raise ValueError(f"GaussianSumSettings.prune: must be in [0, 1), got {self.prune!r}")
+
+
+def log_likelihood(y: Tensor, mean: Tensor, cov: Tensor) -> Tensor:
+    """log N(y; mean, cov) [...] for y, mean [..., p] and cov [..., p, p]."""
+    factor, _ = cholesky_ex(cov)
+    residual = torch.linalg.solve_triangular(factor, (y - mean).unsqueeze(-1), upper=False).squeeze(-1)
+    log_det = 2.0 * factor.diagonal(dim1=-2, dim2=-1).clamp_min(torch.finfo(cov.dtype).tiny).log().sum(-1)
+    return -0.5 * ((residual**2).sum(-1) + log_det + y.shape[-1] * math.log(2 * math.pi))
+
+
+class GaussianSumUKF:
+    """A Gaussian-sum filter of UKFs for a ``System``.
+
+    Args:
+        system: the model.
+        settings: the unscented transform of every component's UKF.
+        gaussian_sum: component count, splitting and pruning.
+    """
+
+    def __init__(self, system: System, settings: UnscentedSettings | None = None,
+                 gaussian_sum: GaussianSumSettings | None = None):
+        self.ukf = UKF(system, settings)
+        self.system = system
+        self.gaussian_sum = gaussian_sum or GaussianSumSettings()
+
+    def initial(self, belief: Gaussian) -> GaussianMixture:
+        """A Gaussian belief [...] as a mixture with this filter's K slots."""
+        return GaussianMixture.from_gaussian(belief, self.gaussian_sum.max_components)
+
+    def predict(self, belief: GaussianMixture, u: Tensor, k: int) -> GaussianMixture:
+        """Time update of every component. belief [...], u [..., m] -> [...]."""
+        components = self.ukf.predict(belief.component_beliefs(), u.unsqueeze(-2), k)
+        return GaussianMixture(belief.log_weights, components.mean, components.cov,
+                               belief.valid & _used_valid(belief, components.valid))
+
+    def update(self, belief: GaussianMixture, y: Tensor, k: int) -> GaussianMixture:
+        """Split where h is nonlinear, update and reweight every component, reduce to K. y [..., p] -> [...]."""
+        s = self.gaussian_sum
+        if s.split_threshold is not None:
+            prediction, nonlinearity = self.ukf.measurement_nonlinearity(belief.component_beliefs(), k)
+            selected = (nonlinearity > s.split_threshold) & torch.isfinite(belief.log_weights)
+            # "measurement": along the state direction most correlated with y, the cross covariance (first column)
+            directions = prediction.cross[..., 0] if s.split_along == "measurement" else None
+            belief = split(belief, selected, directions)
+        components = belief.component_beliefs()
+        prediction = self.ukf.predict_measurement(components, k)
+        posterior = self.ukf.correct(components, prediction, y.unsqueeze(-2))
+        log_weights = belief.log_weights + log_likelihood(y.unsqueeze(-2), prediction.mean, prediction.cov)
+        log_weights = log_weights - torch.logsumexp(log_weights, -1, keepdim=True)
+        valid = belief.valid & _used_valid(belief, posterior.valid) & torch.isfinite(log_weights).any(-1)
+        updated = GaussianMixture(log_weights, posterior.mean, posterior.cov, valid)
+        return reduce(updated, s.max_components, s.prune)
+
+
+def _used_valid(belief: GaussianMixture, valid: Tensor) -> Tensor:
+    """[...] every used component [..., K] is valid (unused slots do not count)."""
+    return (valid | ~torch.isfinite(belief.log_weights)).all(-1)

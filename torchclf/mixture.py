@@ -1,0 +1,249 @@
+"""Gaussian-mixture beliefs: a fixed number K of Gaussian components per belief, with log-weights.
+
+The components are one more batch dimension: ``means [..., K, n]``,
+``covs [..., K, n, n]``, ``log_weights [..., K]``. An unused component has
+log-weight -inf (weight 0), so shapes stay static and every operation is
+batched over runs, tree nodes and components alike. A ``Gaussian`` is the
+K = 1 case (``GaussianMixture.from_gaussian``).
+
+Two moment-preserving operations keep a mixture small and expressive:
+
+- ``split``: replace a component by three along a direction (a fixed
+  splitting library in the spirit of Huber et al. 2008 and DeMars et al.
+  2013: weights 1/4, 1/2, 1/4 at -1.2, 0, +1.2 standard deviations, the
+  variance along the direction shrunk to 0.28 so that mean and covariance are exact);
+- ``reduce``: prune components below a relative weight, merge pairs greedily by
+  Runnalls' (2007) upper bound on the Kullback-Leibler discrepancy of a
+  moment-matched merge, and keep at most K.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .gaussian import Gaussian, cholesky_ex, symmetrize
+
+SPLIT_WEIGHTS = (0.25, 0.5, 0.25)
+"""Weights of the three children of a split component."""
+SPLIT_OFFSET = 1.2
+"""The outer children sit at +-SPLIT_OFFSET standard deviations along the principal axis."""
+SPLIT_VARIANCE = 1.0 - 2 * 0.25 * SPLIT_OFFSET**2
+"""Variance of each child along the axis, relative to the parent's: 0.28 keeps the covariance exact."""
+
+
+@dataclass(frozen=True, eq=False)
+class GaussianMixture:
+    """A batch of Gaussian mixtures sum_i w_i N(mean_i, cov_i).
+
+    Construction checks shapes only (it is on the hot path). Weights are kept
+    as log-weights that need not be normalized; ``weights`` normalizes them.
+    """
+
+    log_weights: Tensor
+    """[..., K] (unnormalized) log-weights; -inf marks an unused component."""
+    means: Tensor
+    """[..., K, n]"""
+    covs: Tensor
+    """[..., K, n, n]"""
+    valid: Tensor | None = None
+    """[...] bool: False marks a mixture whose update broke down."""
+
+    def __post_init__(self) -> None:
+        lw, means, covs = self.log_weights, self.means, self.covs
+        if lw.ndim < 1 or means.shape[:-1] != lw.shape or covs.shape[:-1] != means.shape \
+                or covs.shape[-1] != means.shape[-1]:
+            raise ValueError(f"GaussianMixture: log_weights [..., K], means [..., K, n] and covs [..., K, n, n] do not "
+                             f"match: {tuple(lw.shape)}, {tuple(means.shape)}, {tuple(covs.shape)}")
+        if not (lw.dtype == means.dtype == covs.dtype):
+            raise ValueError(f"GaussianMixture: dtypes differ: {lw.dtype}, {means.dtype}, {covs.dtype}")
+        valid = self.valid
+        if valid is None:
+            valid = torch.ones(lw.shape[:-1], dtype=torch.bool, device=lw.device)
+        object.__setattr__(self, "valid", valid.expand(lw.shape[:-1]))
+
+    # ------------------------------------------------------------- construction
+    @classmethod
+    def from_gaussian(cls, belief: Gaussian, components: int = 1) -> "GaussianMixture":
+        """The Gaussian [...] as a mixture with ``components`` slots: itself in the first, the others unused."""
+        mean, cov = belief.mean.unsqueeze(-2), belief.cov.unsqueeze(-3)
+        lw = torch.zeros(*belief.batch_shape, 1, dtype=belief.dtype, device=belief.device)
+        mixture = cls(lw, mean, cov, belief.valid)
+        return mixture.padded(components)
+
+    def padded(self, components: int) -> "GaussianMixture":
+        """The same mixture with ``components`` >= K slots (the new ones unused, copies of the first)."""
+        extra = components - self.components
+        if extra < 0:
+            raise ValueError(f"GaussianMixture.padded: has {self.components} components, asked for {components}")
+        if extra == 0:
+            return self
+        def first(t: Tensor, events: int) -> Tensor:  # the first component, repeated ``extra`` times
+            d = t.ndim - 1 - events
+            return t.narrow(d, 0, 1).expand(*t.shape[:d], extra, *t.shape[d + 1:])
+        lw = torch.cat([self.log_weights, torch.full_like(first(self.log_weights, 0), -math.inf)], -1)
+        return GaussianMixture(lw, torch.cat([self.means, first(self.means, 1)], -2),
+                               torch.cat([self.covs, first(self.covs, 2)], -3), self.valid)
+
+    # ------------------------------------------------------------------ views
+    @property
+    def batch_shape(self) -> torch.Size:
+        return self.log_weights.shape[:-1]
+
+    @property
+    def components(self) -> int:
+        return self.log_weights.shape[-1]
+
+    @property
+    def dim(self) -> int:
+        return self.means.shape[-1]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.means.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.means.device
+
+    @property
+    def weights(self) -> Tensor:
+        """[..., K] normalized weights (0 for unused components)."""
+        return torch.softmax(self.log_weights, dim=-1)
+
+    def component_beliefs(self) -> Gaussian:
+        """The components as a Gaussian with batch [..., K]."""
+        return Gaussian(self.means, self.covs, self.valid.unsqueeze(-1).expand(self.log_weights.shape))
+
+    def moments(self) -> Gaussian:
+        """The moment-matched Gaussian [...]: mean sum w_i m_i, covariance sum w_i (P_i + (m_i - m)(m_i - m)')."""
+        mean, cov = moment_match(self.weights, self.means, self.covs)
+        return Gaussian(mean, cov, self.valid)
+
+    def dominant(self) -> Gaussian:
+        """The most probable component [...] (certainty equivalence on a multimodal belief uses it)."""
+        index = self.log_weights.argmax(-1, keepdim=True)
+        mean = self.means.gather(-2, index[..., None].expand(*index.shape, self.dim)).squeeze(-2)
+        cov = self.covs.gather(-3, index[..., None, None].expand(*index.shape, self.dim, self.dim)).squeeze(-3)
+        return Gaussian(mean, cov, self.valid)
+
+    def probability(self, event) -> Tensor:
+        """P(event) [...] for an event given as a function of each component, e.g. the normal tail
+        ``lambda means, covs: Phi(means[..., 0] / covs[..., 0, 0].sqrt())`` for P(x > 0)."""
+        return (self.weights * event(self.means, self.covs)).sum(-1)
+
+    def detach(self) -> "GaussianMixture":
+        return GaussianMixture(self.log_weights.detach(), self.means.detach(), self.covs.detach(), self.valid)
+
+
+def moment_match(weights: Tensor, means: Tensor, covs: Tensor) -> tuple[Tensor, Tensor]:
+    """Mean [..., n] and covariance [..., n, n] of the mixture with weights [..., K] (summing to 1)."""
+    mean = (weights.unsqueeze(-1) * means).sum(-2)
+    offset = means - mean.unsqueeze(-2)
+    spread = offset.unsqueeze(-1) * offset.unsqueeze(-2)
+    return mean, symmetrize((weights[..., None, None] * (covs + spread)).sum(-3))
+
+
+def split(mixture: GaussianMixture, selected: Tensor, directions: Tensor | None = None) -> GaussianMixture:
+    """Split every selected component [..., K] into three along a direction (mean and covariance preserved
+    exactly); an unselected one keeps itself as the middle child and gets two unused siblings.
+
+    ``directions [..., K, n]`` are directions in state space (any length); None means each component's
+    principal axis. A component with covariance P = L L' is split along L a, a the unit vector of
+    L^-1 direction: the children sit at m +- 1.2 L a and share the covariance L (I - 0.72 a a') L'.
+
+    Returns a mixture with 3K components, ordered (left, middle, right) per parent.
+    """
+    covs = symmetrize(mixture.covs)
+    factor, _ = cholesky_ex(covs)
+    if directions is None:
+        _, eigenvectors = torch.linalg.eigh(covs)
+        directions = eigenvectors[..., -1]
+    whitened = torch.linalg.solve_triangular(factor, directions.unsqueeze(-1), upper=False).squeeze(-1)
+    unit = whitened / whitened.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(covs.dtype).tiny)
+    axis = (factor @ unit.unsqueeze(-1)).squeeze(-1)          # L a [..., K, n]: one standard deviation along it
+    chosen = selected.to(mixture.dtype)
+    offsets = torch.tensor([-SPLIT_OFFSET, 0.0, SPLIT_OFFSET], dtype=mixture.dtype, device=mixture.device)
+    means = mixture.means.unsqueeze(-2) + chosen[..., None, None] * offsets[:, None] * axis.unsqueeze(-2)  # [..., K, 3, n]
+    removed = (1.0 - SPLIT_VARIANCE) * (axis.unsqueeze(-1) * axis.unsqueeze(-2))
+    child_cov = mixture.covs - chosen[..., None, None] * removed
+    covs = child_cov.unsqueeze(-3).expand(*child_cov.shape[:-2], 3, *child_cov.shape[-2:])
+    log_split = torch.tensor([math.log(w) for w in SPLIT_WEIGHTS], dtype=mixture.dtype, device=mixture.device)
+    log_keep = torch.tensor([-math.inf, 0.0, -math.inf], dtype=mixture.dtype, device=mixture.device)
+    log_children = torch.where(selected.unsqueeze(-1), log_split, log_keep)  # [..., K, 3]
+    lw = mixture.log_weights.unsqueeze(-1) + log_children
+    flat = lambda t, d: t.flatten(d - 1, d)  # noqa: E731  (K, 3) -> 3K
+    return GaussianMixture(flat(lw, -1), flat(means, -2), flat(covs, -3), mixture.valid)
+
+
+def _component(t: Tensor, index: Tensor, event_dims: int) -> Tensor:
+    """t [..., K, *event] at component index [...] -> [..., *event]."""
+    shape = (*index.shape, 1, *t.shape[t.ndim - event_dims:])
+    picked = t.gather(-1 - event_dims, index.reshape(*index.shape, 1, *([1] * event_dims)).expand(shape))
+    return picked.squeeze(-1 - event_dims)
+
+
+def _log_det(covs: Tensor) -> Tensor:
+    factor, _ = cholesky_ex(covs)
+    return 2.0 * factor.diagonal(dim1=-2, dim2=-1).clamp_min(torch.finfo(covs.dtype).tiny).log().sum(-1)
+
+
+def reduce(mixture: GaussianMixture, components: int, prune: float = 1e-4) -> GaussianMixture:
+    """At most ``components`` components, preserving the mixture's mean and covariance:
+
+    1. prune components whose weight is below ``prune`` times the largest (their weight is
+       renormalized onto the others by the softmax; this is the only step that changes the moments);
+    2. while more than ``components`` are in use, merge the pair with the smallest Runnalls
+       discrepancy B(i, j) = [(w_i + w_j) log det P_ij - w_i log det P_i - w_j log det P_j] / 2,
+       P_ij the moment-matched covariance of the pair (one merge per step, batched over everything);
+    3. keep the ``components`` heaviest slots, in descending weight.
+
+    With ``prune=0`` the moments are preserved exactly.
+    """
+    lw = mixture.log_weights
+    if prune > 0:
+        lw = torch.where(lw >= lw.amax(-1, keepdim=True) + math.log(prune), lw, torch.full_like(lw, -math.inf))
+    means, covs = mixture.means, mixture.covs
+    total = lw.shape[-1]
+    for _ in range(max(total - components, 0)):
+        alive = torch.isfinite(lw)
+        excess = alive.sum(-1) > components  # [...] elements that still need a merge
+        if not bool(excess.any()):
+            break
+        w = torch.softmax(lw, -1)
+        wi, wj = w.unsqueeze(-1), w.unsqueeze(-2)                              # [..., M, 1], [..., 1, M]
+        pair = (wi + wj).clamp_min(torch.finfo(w.dtype).tiny)
+        mi, mj = means.unsqueeze(-2), means.unsqueeze(-3)                      # [..., M, 1, n], [..., 1, M, n]
+        # the moment-matched covariance of every pair (for its log-determinant)
+        merged_mean = (wi[..., None] * mi + wj[..., None] * mj) / pair[..., None]
+        di, dj = mi - merged_mean, mj - merged_mean
+        outer = lambda d: d.unsqueeze(-1) * d.unsqueeze(-2)  # noqa: E731
+        merged_cov = (wi[..., None, None] * (covs.unsqueeze(-3) + outer(di))
+                      + wj[..., None, None] * (covs.unsqueeze(-4) + outer(dj))) / pair[..., None, None]
+        log_det = _log_det(covs)
+        cost = 0.5 * (pair * _log_det(symmetrize(merged_cov)) - wi * log_det.unsqueeze(-1) - wj * log_det.unsqueeze(-2))
+        usable = alive.unsqueeze(-1) & alive.unsqueeze(-2) & ~torch.eye(total, dtype=torch.bool, device=lw.device)
+        cost = torch.where(usable, cost, torch.full_like(cost, math.inf))
+        best = cost.flatten(-2).argmin(-1)                                     # [...]
+        i, j = best // total, best % total
+        w_i, w_j = _component(w, i, 0), _component(w, j, 0)
+        w_pair = w_i + w_j
+        new_mean, new_cov = moment_match(
+            torch.stack([w_i, w_j], -1) / w_pair.clamp_min(torch.finfo(w.dtype).tiny).unsqueeze(-1),
+            torch.stack([_component(means, i, 1), _component(means, j, 1)], -2),
+            torch.stack([_component(covs, i, 2), _component(covs, j, 2)], -3))
+        slot = torch.arange(total, device=lw.device)
+        at_i = (slot == i.unsqueeze(-1)) & excess.unsqueeze(-1)
+        at_j = (slot == j.unsqueeze(-1)) & excess.unsqueeze(-1)
+        log_pair = w_pair.clamp_min(torch.finfo(w.dtype).tiny).log() + torch.logsumexp(lw, -1)
+        lw = torch.where(at_j, torch.full_like(lw, -math.inf), torch.where(at_i, log_pair.unsqueeze(-1), lw))
+        means = torch.where(at_i.unsqueeze(-1), new_mean.unsqueeze(-2), means)
+        covs = torch.where(at_i[..., None, None], new_cov.unsqueeze(-3), covs)
+    order = lw.argsort(-1, descending=True)[..., :components]
+    keep_lw = lw.gather(-1, order)
+    keep_means = means.gather(-2, order[..., None].expand(*order.shape, means.shape[-1]))
+    keep_covs = covs.gather(-3, order[..., None, None].expand(*order.shape, *covs.shape[-2:]))
+    return GaussianMixture(keep_lw, keep_means, keep_covs, mixture.valid)

@@ -1,0 +1,142 @@
+"""A batched bootstrap particle filter: the reference posterior for the Gaussian filters.
+
+Particles ``[..., P, n]`` with log-weights ``[..., P]``, propagated through f
+with process noise, reweighted by the measurement likelihood, and resampled
+systematically where the effective sample size falls below a threshold.
+Seeded: the same seed gives the same particles. ``to_mixture(K)`` fits a
+``GaussianMixture`` by weighted k-means plus moments, so every planner can
+run on it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .gaussian import Gaussian, robust_cholesky
+from .gaussian_sum import log_likelihood
+from .mixture import GaussianMixture
+from .system import System
+
+
+@dataclass(frozen=True, eq=False)
+class ParticleBelief:
+    """A batch [...] of weighted particle sets."""
+
+    particles: Tensor
+    """[..., P, n]"""
+    log_weights: Tensor
+    """[..., P], normalized (logsumexp 0)."""
+
+    @property
+    def weights(self) -> Tensor:
+        return self.log_weights.exp()
+
+    def moments(self) -> Gaussian:
+        """The weighted mean [..., n] and covariance [..., n, n] as a Gaussian."""
+        w = self.weights.unsqueeze(-1)
+        mean = (w * self.particles).sum(-2)
+        offset = self.particles - mean.unsqueeze(-2)
+        return Gaussian(mean, (w * offset).mT @ offset)
+
+    def probability(self, event) -> Tensor:
+        """P(event) [...] for a predicate on particles [..., P, n] -> bool [..., P]."""
+        return (self.weights * event(self.particles).to(self.weights.dtype)).sum(-1)
+
+    def effective_size(self) -> Tensor:
+        """[...] 1 / sum w^2."""
+        return 1.0 / (self.weights**2).sum(-1)
+
+
+class ParticleFilter:
+    """Bootstrap particle filter for a ``System``.
+
+    Args:
+        system: the model; its noise enters as additive Gaussian draws.
+        particles: P per belief.
+        resample_threshold: resample where the effective sample size < threshold * P.
+        seed: seed of the filter's own random numbers (independent of the simulator's).
+    """
+
+    def __init__(self, system: System, particles: int = 2000, resample_threshold: float = 0.5, seed: int = 0):
+        if not isinstance(particles, int) or particles < 2:
+            raise ValueError(f"ParticleFilter.particles: must be an integer >= 2, got {particles!r}")
+        if not 0 < resample_threshold <= 1:
+            raise ValueError(f"ParticleFilter.resample_threshold: must be in (0, 1], got {resample_threshold!r}")
+        self.system, self.count, self.threshold = system, particles, resample_threshold
+        self.generator = torch.Generator(device=system.device).manual_seed(seed)
+
+    def _normal(self, *shape: int) -> Tensor:
+        return torch.randn(*shape, generator=self.generator, dtype=self.system.dtype, device=self.system.device)
+
+    def initial(self, belief: Gaussian) -> ParticleBelief:
+        """P draws from the Gaussian [...], equally weighted."""
+        factor, _ = robust_cholesky(belief.cov)
+        z = self._normal(*belief.batch_shape, self.count, belief.dim)
+        particles = belief.mean.unsqueeze(-2) + z @ factor.mT
+        log_weights = torch.full(particles.shape[:-1], -math.log(self.count), dtype=particles.dtype, device=particles.device)
+        return ParticleBelief(particles, log_weights)
+
+    def predict(self, belief: ParticleBelief, u: Tensor, k: int) -> ParticleBelief:
+        """x' = f(x, u) + w for every particle. u [..., m] broadcasts over the particles."""
+        moved = self.system.dynamics(belief.particles, u.unsqueeze(-2), k)
+        factor, _ = robust_cholesky(self.system.process_cov(moved, k))
+        noise = (factor @ self._normal(*moved.shape).unsqueeze(-1)).squeeze(-1)
+        return ParticleBelief(moved + noise, belief.log_weights)
+
+    def update(self, belief: ParticleBelief, y: Tensor, k: int) -> ParticleBelief:
+        """Reweight by N(y; h(x), R) and resample where the effective sample size is low. y [..., p]."""
+        measured = self.system.measure(belief.particles, k)
+        R = self.system.measurement_cov(belief.particles, k)
+        log_weights = belief.log_weights + log_likelihood(y.unsqueeze(-2), measured, R.expand(*measured.shape, measured.shape[-1]))
+        log_weights = log_weights - torch.logsumexp(log_weights, -1, keepdim=True)
+        updated = ParticleBelief(belief.particles, log_weights)
+        low = updated.effective_size() < self.threshold * self.count
+        if bool(low.any()):
+            resampled = self._systematic(updated)
+            keep = low[..., None]
+            updated = ParticleBelief(torch.where(keep[..., None], resampled.particles, updated.particles),
+                                     torch.where(keep, resampled.log_weights, updated.log_weights))
+        return updated
+
+    def _systematic(self, belief: ParticleBelief) -> ParticleBelief:
+        """Systematic resampling of every set: one uniform offset per set, P evenly spaced positions."""
+        P = self.count
+        cumulative = belief.weights.cumsum(-1)
+        cumulative = cumulative / cumulative[..., -1:]
+        offset = torch.rand(*cumulative.shape[:-1], 1, generator=self.generator, dtype=cumulative.dtype,
+                            device=cumulative.device)
+        positions = (torch.arange(P, dtype=cumulative.dtype, device=cumulative.device) + offset) / P
+        index = torch.searchsorted(cumulative, positions.contiguous()).clamp_max(P - 1)
+        particles = belief.particles.gather(-2, index[..., None].expand(*index.shape, belief.particles.shape[-1]))
+        return ParticleBelief(particles, torch.full_like(belief.log_weights, -math.log(P)))
+
+    def to_mixture(self, belief: ParticleBelief, components: int, iterations: int = 10) -> GaussianMixture:
+        """A K-component GaussianMixture [...] by weighted k-means (started at weighted quantiles of the
+        first principal axis), then the weighted moments of each cluster."""
+        x, w = belief.particles, belief.weights
+        moments = belief.moments()
+        _, vectors = torch.linalg.eigh(moments.cov)
+        axis = vectors[..., -1]                                                   # [..., n]
+        projection = ((x - moments.mean.unsqueeze(-2)) * axis.unsqueeze(-2)).sum(-1)  # [..., P]
+        order = projection.argsort(-1)
+        cumulative = w.gather(-1, order).cumsum(-1)
+        targets = (torch.arange(components, dtype=x.dtype, device=x.device) + 0.5) / components
+        starts = order.gather(-1, torch.searchsorted(cumulative, targets.expand(*cumulative.shape[:-1], components)
+                                                      .contiguous()).clamp_max(x.shape[-2] - 1))
+        centres = x.gather(-2, starts[..., None].expand(*starts.shape, x.shape[-1]))   # [..., K, n]
+        for _ in range(iterations):
+            labels = ((x.unsqueeze(-2) - centres.unsqueeze(-3)) ** 2).sum(-1).argmin(-1)  # [..., P]
+            member = torch.nn.functional.one_hot(labels, components).to(x.dtype) * w.unsqueeze(-1)  # [..., P, K]
+            mass = member.sum(-2)                                                  # [..., K]
+            centres = torch.where(mass.unsqueeze(-1) > 0, (member.mT @ x) / mass.clamp_min(1e-300).unsqueeze(-1), centres)
+        share = member / mass.clamp_min(1e-300).unsqueeze(-2)                      # within-cluster weights
+        offset = x.unsqueeze(-3) - centres.unsqueeze(-2)                          # [..., K, P, n]
+        covs = (share.mT.unsqueeze(-1) * offset).mT @ offset                      # [..., K, n, n]
+        eye = torch.eye(x.shape[-1], dtype=x.dtype, device=x.device)
+        covs = covs + 1e-9 * eye  # a cluster of one particle still gets a usable covariance
+        log_weights = torch.where(mass > 0, mass.clamp_min(1e-300).log(), torch.full_like(mass, -math.inf))
+        return GaussianMixture(log_weights, centres, covs)
