@@ -191,3 +191,51 @@ def test_the_mixture_follows_the_particle_posterior_at_the_tunnel_centre_and_the
         worst_ukf = max(worst_ukf, abs(float(normal_cdf(single.mean[..., 0] / single.cov[..., 0, 0].sqrt())) - reference))
     assert worst_mixture < 0.1
     assert worst_ukf > 0.2 and worst_ukf > 3 * worst_mixture
+
+
+def test_lqg_plans_on_the_most_probable_component_and_tree_planners_refuse_mixtures():
+    from torchclf.planners import LQG, ApproxCLF
+
+    system = tc.systems.tunnel()
+    heavy = tc.Gaussian(torch.tensor([[-3.0, 0.1]], **F64), system.initial_cov[None])
+    light = tc.Gaussian(torch.tensor([[3.0, -0.1]], **F64), system.initial_cov[None])
+    mixture = GaussianMixture(torch.tensor([[0.7, 0.3]], **F64).log(), torch.stack([heavy.mean, light.mean], 1),
+                              torch.stack([heavy.cov, light.cov], 1))
+    torch.testing.assert_close(LQG(system).plan(mixture, 0).input, LQG(system).plan(heavy, 0).input)
+    with pytest.raises(ValueError, match="ApproxCLF: plans on Gaussian beliefs only so far"):
+        ApproxCLF(system).plan(mixture, 0)
+
+
+def test_a_one_component_gaussian_sum_estimator_gives_the_ukf_simulation():
+    from torchclf.planners import LQG
+    from torchclf.simulate import simulate
+
+    system, settings = tc.systems.tunnel(), tc.UnscentedSettings.isas()
+    bank = GaussianSumUKF(system, settings, GaussianSumSettings(max_components=1, split_threshold=None))
+    plain = simulate(system, LQG(system), 5, 12, seed=4, estimator=tc.UKF(system, settings))
+    mixed = simulate(system, LQG(system), 5, 12, seed=4, estimator=bank)
+    for name in ("true_states", "means", "covs", "inputs", "stage_costs"):
+        torch.testing.assert_close(getattr(mixed, name), getattr(plain, name), atol=1e-12, rtol=0, equal_nan=True)
+
+
+def test_estimator_types_from_a_scenario_file_run_end_to_end(tmp_path):
+    from torchclf.config import ConfigError, config_from_dict, tomllib
+    from torchclf.experiment import run_experiment
+
+    text = ('[experiment]\nruns = 3\nsteps = 5\nmethods = ["LQG", "LQG-GM", "LQG-PF"]\n[estimator]\npreset = "isas"\n'
+            '[planners.LQG-GM]\ntype = "LQG"\n[planners.LQG-GM.estimator]\ntype = "gaussian-sum"\nmax_components = 3\n'
+            '[planners.LQG-PF]\ntype = "LQG"\n[planners.LQG-PF.estimator]\ntype = "particle"\nparticles = 500\n')
+    config = config_from_dict(tomllib.loads(text), "b.toml")
+    assert config.filter_of("LQG").type == "ukf" and config.filter_of("LQG-GM").max_components == 3
+    assert config.estimator_of("LQG-PF") == tc.UnscentedSettings.isas()
+    results = run_experiment(config, tmp_path, progress=None)
+    assert [results["methods"][m]["filter"]["type"] for m in ("LQG", "LQG-GM", "LQG-PF")] == ["ukf", "gaussian-sum", "particle"]
+    assert all(r["complete"] and r["summary"]["failed_runs"] == 0 for r in results["methods"].values())
+    record = (tmp_path / "methods" / "LQG-PF" / "seed-0.json").read_text()
+    assert '"filter": {"type": "particle"' in record
+    again = run_experiment(config, tmp_path / "again", progress=None)  # the particle filter is seeded
+    assert again["methods"]["LQG-PF"]["total_costs"] == results["methods"]["LQG-PF"]["total_costs"]
+    bad = config_from_dict(tomllib.loads(text.replace('methods = ["LQG", "LQG-GM", "LQG-PF"]', 'methods = ["ApproxCLF"]')
+                                         + '[planners.ApproxCLF.estimator]\ntype = "gaussian-sum"\n'), "b.toml")
+    with pytest.raises(ConfigError, match=r"\[planners.ApproxCLF\] ApproxCLF plans on Gaussian beliefs only so far"):
+        run_experiment(bad, tmp_path / "bad", progress=None)

@@ -34,6 +34,7 @@ except ModuleNotFoundError:  # Python 3.10
 from .measurements import Expected, GaussHermite, MeasurementRule, NoMeasurement, SigmaPoints
 from .planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings, Oracle
 from .systems import DEFAULT_SYSTEM, SYSTEMS
+from .estimator import FilterSettings
 from .ukf import PRESETS, UnscentedSettings
 
 PLANNER_TYPES = {"LQG": (LQG, LQGSettings), "ApproxCLF": (ApproxCLF, ApproxCLFSettings),
@@ -186,6 +187,10 @@ class Config:
     planner_estimators: dict = field(default_factory=dict)
     """NAME -> UnscentedSettings overriding ``estimator`` for that method ([planners.NAME.estimator])."""
     estimator_sweep: EstimatorSweepSettings | None = None
+    filter: FilterSettings = FilterSettings()
+    """The filter type of the simulator ([estimator] type = ...)."""
+    planner_filters: dict = field(default_factory=dict)
+    """NAME -> FilterSettings overriding ``filter`` for that method."""
     source: str = "<defaults>"
 
     def planner_spec(self, name: str):
@@ -214,6 +219,10 @@ class Config:
         """The unscented settings of a method: its [planners.NAME.estimator], else [estimator]."""
         return self.planner_estimators.get(name, self.estimator)
 
+    def filter_of(self, name: str) -> FilterSettings:
+        """The filter of a method: its [planners.NAME.estimator] type, else [estimator]'s."""
+        return self.planner_filters.get(name, self.filter)
+
     def to_dict(self) -> dict:
         """A JSON-ready record of the whole configuration (rules spelled as in the file)."""
         def settings_dict(settings):
@@ -223,9 +232,10 @@ class Config:
                 out[f.name] = rule_name(value) if isinstance(value, MeasurementRule) else value
             return out
         return {"source": self.source, "experiment": dataclasses.asdict(self.experiment), "system": dict(self.system),
-                "estimator": dataclasses.asdict(self.estimator),
+                "estimator": {**dataclasses.asdict(self.estimator), **_filter_record(self.filter)},
                 "planners": {name: {"type": kind, **settings_dict(settings),
-                                    **({"estimator": dataclasses.asdict(self.planner_estimators[name])}
+                                    **({"estimator": {**dataclasses.asdict(self.planner_estimators[name]),
+                                                      **_filter_record(self.planner_filters[name])}}
                                        if name in self.planner_estimators else {})}
                              for name, (kind, settings) in self.planners.items()},
                 "branching": None if self.branching is None else dataclasses.asdict(self.branching),
@@ -300,14 +310,25 @@ def _build(cls, table: dict, where: str):
         raise ConfigError(f"{where}{' ' + key if key else ''}: {message}") from None
 
 
-def _estimator(table, where: str, base: UnscentedSettings) -> UnscentedSettings:
-    """[estimator]: ``preset = "isas" | "julier" | "merwe"`` and/or alpha, beta, kappa (keys override the preset);
-    keys left out keep ``base``."""
+def _filter_record(settings: FilterSettings) -> dict:
+    """The filter keys of a config record: none for the plain UKF (so UKF records read as before)."""
+    return {} if settings.type == "ukf" else {"filter": dataclasses.asdict(settings)}
+
+
+def _estimator(table, where: str, base: UnscentedSettings, base_filter: FilterSettings | None = None
+               ) -> tuple[UnscentedSettings, FilterSettings]:
+    """[estimator]: the unscented transform (``preset = "isas" | "julier" | "merwe"`` and/or alpha, beta, kappa;
+    keys override the preset) and the filter (``type = "ukf" | "gaussian-sum" | "particle"`` and its keys,
+    see ``FilterSettings``). Keys left out keep ``base`` / ``base_filter``."""
+    base_filter = base_filter or FilterSettings()
     if table is None:
-        return base
+        return base, base_filter
     if not isinstance(table, dict):
         raise ConfigError(f"{where}: expected a table, got {table!r}")
     table = dict(table)
+    filter_keys = {f.name for f in dataclasses.fields(FilterSettings)}
+    filter_table = {key: table.pop(key) for key in list(table) if key in filter_keys}
+    chosen_filter = _build(FilterSettings, {**dataclasses.asdict(base_filter), **filter_table}, where)
     if "preset" in table:
         try:
             base = UnscentedSettings.preset(table.pop("preset"))
@@ -316,7 +337,14 @@ def _estimator(table, where: str, base: UnscentedSettings) -> UnscentedSettings:
     if table.get("kappa") == "3-n":  # TOML has no None: the Merwe/Julier default kappa = 3 - n
         table["kappa"] = None
     merged = {**dataclasses.asdict(base), **table}
-    return _build(UnscentedSettings, merged, where)
+    try:
+        return _build(UnscentedSettings, merged, where), chosen_filter
+    except ConfigError as error:
+        if "unknown key" in str(error):  # name every key the table allows
+            key = str(error).split("unknown key ")[1].split(" ")[0]
+            allowed = sorted({f.name for f in dataclasses.fields(UnscentedSettings)} | filter_keys | {"preset"})
+            raise ConfigError(f"{where}: unknown key {key} (allowed: {', '.join(allowed)})") from None
+        raise
 
 
 def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None = None) -> Config:
@@ -349,12 +377,13 @@ def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None 
         problem = _type_problem(value, _kind_of(default)) if default is not None else None
         if problem:
             raise ConfigError(f"{source}: [system] {key}: {problem}, got {value!r}")
-    estimator = _estimator(data.get("estimator"), f"{source}: [estimator]", UnscentedSettings())
-    planners, planner_estimators = {}, {}
+    estimator, filter_settings = _estimator(data.get("estimator"), f"{source}: [estimator]", UnscentedSettings())
+    planners, planner_estimators, planner_filters = {}, {}, {}
     for name, table in data.get("planners", {}).items():
         table = dict(table)
         if "estimator" in table:
-            planner_estimators[name] = _estimator(table.pop("estimator"), f"{source}: [planners.{name}.estimator]", estimator)
+            planner_estimators[name], planner_filters[name] = _estimator(
+                table.pop("estimator"), f"{source}: [planners.{name}.estimator]", estimator, filter_settings)
         kind = table.pop("type", name)
         if kind not in PLANNER_TYPES:
             raise ConfigError(f"{source}: [planners.{name}] type: unknown planner {kind!r} (known: {sorted(PLANNER_TYPES)})")
@@ -371,7 +400,8 @@ def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None 
     if "estimator_sweep" in data:
         sweep = _build(EstimatorSweepSettings, dict(data["estimator_sweep"]), f"{source}: [estimator_sweep]")
     config = Config(experiment=experiment, system=system, planners=planners, branching=branching, source=source,
-                    estimator=estimator, planner_estimators=planner_estimators, estimator_sweep=sweep)
+                    estimator=estimator, planner_estimators=planner_estimators, estimator_sweep=sweep,
+                    filter=filter_settings, planner_filters=planner_filters)
     for method in experiment.methods:
         config.planner_spec(method)
     return config

@@ -32,6 +32,7 @@ from .planners import ApproxCLFSettings, Planner
 from .results import SCHEMA_VERSION, ResultsError, environment, load_results, write_json_atomic
 from .simulate import SimulationResult, json_ready as _finite, paired_statistics, simulate
 from .system import System
+from .estimator import FilterSettings, make_estimator
 from .ukf import UKF, UnscentedSettings
 
 log = logging.getLogger(__name__)
@@ -46,6 +47,8 @@ class Method:
     settings: object
     estimator: UnscentedSettings = UnscentedSettings()
     """The unscented settings of this method's filter and of its planner's model."""
+    filter: FilterSettings = FilterSettings()
+    """The filter of the simulation: the UKF, the Gaussian-sum UKF or the particle filter."""
     group: str = "main"
     """"main" (Table I), "branching" or "estimators" (the unscented-transform comparison)."""
 
@@ -53,13 +56,20 @@ class Method:
         """The planner on ``model``; tree planners get this method's UKF as their model of the filter."""
         planner = PLANNER_TYPES[self.kind][0](model, self.settings, UKF(model, self.estimator))
         planner.name = self.label
+        if self.filter.mixture and not (planner.accepts_mixtures or planner.perfect_information):
+            raise ValueError(f"{self.kind} plans on Gaussian beliefs only so far; the estimator type "
+                             f"{self.filter.type!r} gives it mixtures (LQG takes them)")
         return planner
+
+    def build_estimator(self, model: System):
+        """This method's filter on ``model``."""
+        return make_estimator(model, self.estimator, self.filter)
 
 
 def methods_of(config: Config, branching: bool, estimator_sweep: bool = False) -> list[Method]:
     """The main methods of the config, then (if asked and configured) the branching comparison and the
     unscented-transform comparison."""
-    methods = [Method(name, *config.planner_spec(name), estimator=config.estimator_of(name))
+    methods = [Method(name, *config.planner_spec(name), estimator=config.estimator_of(name), filter=config.filter_of(name))
                for name in config.experiment.methods]
     if branching:
         if config.branching is None:
@@ -68,10 +78,10 @@ def methods_of(config: Config, branching: bool, estimator_sweep: bool = False) -
         for text in b.rules:
             rule = parse_rule(text)
             settings = ApproxCLFSettings(**{**b.settings, "horizon": b.horizon, "measurement_rule": rule, "policy": "tree"})
-            methods.append(Method(f"ApproxCLF {text}", "ApproxCLF", settings, config.estimator, "branching"))
+            methods.append(Method(f"ApproxCLF {text}", "ApproxCLF", settings, config.estimator, group="branching"))
         if b.olf:
             settings = ApproxCLFSettings(**{**b.settings, "horizon": b.horizon})
-            methods.append(Method("OLF (no anticipation)", "OLF", settings, config.estimator, "branching"))
+            methods.append(Method("OLF (no anticipation)", "OLF", settings, config.estimator, group="branching"))
     if estimator_sweep:
         sweep = config.estimator_sweep or EstimatorSweepSettings()
         names = sweep.methods or tuple(m.label for m in methods if m.group == "main"
@@ -82,7 +92,8 @@ def methods_of(config: Config, branching: bool, estimator_sweep: bool = False) -
                 if name in main and main[name].estimator == UnscentedSettings.preset(preset):
                     continue  # the main run already is this cell; the table reads it from there
                 kind, settings = config.planner_spec(name)
-                methods.append(Method(f"{name} [{preset}]", kind, settings, UnscentedSettings.preset(preset), "estimators"))
+                methods.append(Method(f"{name} [{preset}]", kind, settings, UnscentedSettings.preset(preset),
+                                      config.filter_of(name), "estimators"))
     labels = [m.label for m in methods]
     if len(set(labels)) != len(labels):
         raise ConfigError(f"{config.source}: method names repeat: {labels}")
@@ -131,6 +142,7 @@ def method_record(method: Method, planner: Planner, results: list[SimulationResu
     std = first.covs[..., i, i].clamp_min(0).sqrt()
     return _finite({
         "label": method.label, "settings": _settings_record(method), "estimator": dataclasses.asdict(method.estimator),
+        "filter": dataclasses.asdict(method.filter),
         "dual": planner.dual, "perfect_information": planner.perfect_information, "complete": pooled.complete,
         "wall_time_s": wall_time, "tree_nodes_per_root": planner.tree_nodes(), "branches": planner.branches(),
         "limit_stops": limit_stops(pooled, system), "seeds": [r.seed for r in results],
@@ -182,7 +194,8 @@ def provenance(config: Config, method: Method, seed: int) -> dict:
     from . import __version__
 
     return {"config_hash": config_hash(config), "label": method.label, "settings": _settings_record(method),
-            "estimator": dataclasses.asdict(method.estimator), "seed": seed, "torchclf": __version__}
+            "estimator": dataclasses.asdict(method.estimator), "seed": seed, "torchclf": __version__,
+            **({} if method.filter.type == "ukf" else {"filter": dataclasses.asdict(method.filter)})}
 
 
 def _load_seed(path: Path, expected: dict) -> tuple[SimulationResult | None, float]:
@@ -279,7 +292,7 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, estima
             else:
                 label = method.label if len(seeds) == 1 else f"{method.label} s{seed}"
                 started = time.perf_counter()
-                result = simulate(system, planner, ex.runs, ex.steps, seed, estimator=UKF(model, method.estimator),
+                result = simulate(system, planner, ex.runs, ex.steps, seed, estimator=method.build_estimator(model),
                                   progress=progress(label) if progress else None)
                 elapsed = time.perf_counter() - started
                 write_json_atomic(path, {"schema": SCHEMA_VERSION, "provenance": expected, "label": method.label,

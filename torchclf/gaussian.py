@@ -184,3 +184,9 @@ class Gaussian:
 
     def detach(self) -> "Gaussian":
         return Gaussian(self.mean.detach(), self.cov.detach(), self.valid)
+
+    def where(self, mask: Tensor, other: "Gaussian") -> "Gaussian":
+        """This belief where ``mask`` [...] is True, ``other`` elsewhere."""
+        return Gaussian(torch.where(mask[..., None], self.mean, other.mean),
+                        torch.where(mask[..., None, None], self.cov, other.cov),
+                        torch.where(mask, self.valid, other.valid))

@@ -78,6 +78,17 @@ class GaussianSumUKF:
         """A Gaussian belief [...] as a mixture with this filter's K slots."""
         return GaussianMixture.from_gaussian(belief, self.gaussian_sum.max_components)
 
+    def reset(self) -> None:
+        """Nothing to forget (the estimator interface of ``simulate``)."""
+
+    def estimate(self, belief: GaussianMixture) -> Gaussian:
+        """The moment-matched Gaussian [...] (what the records keep)."""
+        return belief.moments()
+
+    def planning_belief(self, belief: GaussianMixture) -> GaussianMixture:
+        """What a planner sees: the mixture itself."""
+        return belief
+
     def predict(self, belief: GaussianMixture, u: Tensor, k: int) -> GaussianMixture:
         """Time update of every component. belief [...], u [..., m] -> [...]."""
         components = self.ukf.predict(belief.component_beliefs(), u.unsqueeze(-2), k)

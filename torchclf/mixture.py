@@ -135,6 +135,13 @@ class GaussianMixture:
         ``lambda means, covs: Phi(means[..., 0] / covs[..., 0, 0].sqrt())`` for P(x > 0)."""
         return (self.weights * event(self.means, self.covs)).sum(-1)
 
+    def where(self, mask: Tensor, other: "GaussianMixture") -> "GaussianMixture":
+        """This mixture where ``mask`` [...] is True, ``other`` elsewhere."""
+        return GaussianMixture(torch.where(mask[..., None], self.log_weights, other.log_weights),
+                               torch.where(mask[..., None, None], self.means, other.means),
+                               torch.where(mask[..., None, None, None], self.covs, other.covs),
+                               torch.where(mask, self.valid, other.valid))
+
     def detach(self) -> "GaussianMixture":
         return GaussianMixture(self.log_weights.detach(), self.means.detach(), self.covs.detach(), self.valid)
 

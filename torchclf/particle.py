@@ -46,6 +46,11 @@ class ParticleBelief:
         """P(event) [...] for a predicate on particles [..., P, n] -> bool [..., P]."""
         return (self.weights * event(self.particles).to(self.weights.dtype)).sum(-1)
 
+    def where(self, mask: Tensor, other: "ParticleBelief") -> "ParticleBelief":
+        """This particle set where ``mask`` [...] is True, ``other`` elsewhere."""
+        return ParticleBelief(torch.where(mask[..., None, None], self.particles, other.particles),
+                              torch.where(mask[..., None], self.log_weights, other.log_weights))
+
     def effective_size(self) -> Tensor:
         """[...] 1 / sum w^2."""
         return 1.0 / (self.weights**2).sum(-1)
@@ -61,13 +66,28 @@ class ParticleFilter:
         seed: seed of the filter's own random numbers (independent of the simulator's).
     """
 
-    def __init__(self, system: System, particles: int = 2000, resample_threshold: float = 0.5, seed: int = 0):
+    def __init__(self, system: System, particles: int = 2000, resample_threshold: float = 0.5, seed: int = 0,
+                 planning_components: int = 4):
         if not isinstance(particles, int) or particles < 2:
             raise ValueError(f"ParticleFilter.particles: must be an integer >= 2, got {particles!r}")
         if not 0 < resample_threshold <= 1:
             raise ValueError(f"ParticleFilter.resample_threshold: must be in (0, 1], got {resample_threshold!r}")
         self.system, self.count, self.threshold = system, particles, resample_threshold
+        self.planning_components, self.seed = planning_components, seed
         self.generator = torch.Generator(device=system.device).manual_seed(seed)
+
+    # the estimator interface of ``simulate``: initial, predict, update, estimate, planning_belief
+    def reset(self) -> None:
+        """Restart the random numbers (each simulation is reproducible on its own)."""
+        self.generator.manual_seed(self.seed)
+
+    def estimate(self, belief: ParticleBelief) -> Gaussian:
+        """The particles' mean and covariance [...] (what the records keep)."""
+        return belief.moments()
+
+    def planning_belief(self, belief: ParticleBelief) -> GaussianMixture:
+        """What a planner sees: the particles fitted by ``planning_components`` Gaussians."""
+        return self.to_mixture(belief, self.planning_components)
 
     def _normal(self, *shape: int) -> Tensor:
         return torch.randn(*shape, generator=self.generator, dtype=self.system.dtype, device=self.system.device)

@@ -270,7 +270,9 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
     stop_step = torch.full((runs,), -1, dtype=torch.int64)
 
     x = system.initial_mean + _scaled(system.initial_cov, z0)[0]
-    belief = Gaussian(system.initial_mean.expand(runs, n), system.initial_cov.expand(runs, n, n))
+    ukf.reset()
+    belief = ukf.initial(Gaussian(system.initial_mean.expand(runs, n), system.initial_cov.expand(runs, n, n)))
+    estimate = ukf.estimate(belief)
     active = torch.ones(runs, dtype=torch.bool, device=device)
     if system.is_safe is not None:
         unsafe = ~system.is_safe(x)
@@ -282,10 +284,10 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
         for k in range(steps):
             keep = active.unsqueeze(-1)
             true_states[:, k] = torch.where(keep | _stopped_at(stop_step, k, device), x, nan)
-            means[:, k] = torch.where(keep, belief.mean, nan)
-            covs[:, k] = torch.where(keep.unsqueeze(-1), belief.cov, nan)
+            means[:, k] = torch.where(keep, estimate.mean, nan)
+            covs[:, k] = torch.where(keep.unsqueeze(-1), estimate.cov, nan)
             # a perfect-information reference (Oracle) is handed the true state, with zero covariance
-            seen = Gaussian(x, torch.zeros_like(belief.cov)) if planner.perfect_information else belief
+            seen = Gaussian(x, torch.zeros_like(estimate.cov)) if planner.perfect_information else ukf.planning_belief(belief)
             tick = time.perf_counter()
             result = planner.plan(seen, k)
             planning_time[k] = time.perf_counter() - tick
@@ -302,13 +304,14 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
                 noise, noise_ok = _scaled(system.measurement_cov(x_next, k + 1), zv[:, k])
                 y = system.measure(x_next, k + 1) + noise
                 posterior = ukf.update(ukf.predict(belief, u, k), y, k + 1)
-                estimator_valid[:, k] = (posterior.valid | ~active).cpu()
+                posterior_estimate = ukf.estimate(posterior)
+                estimator_valid[:, k] = (posterior_estimate.valid | ~active).cpu()
                 # a run that breaks numerically ends here as a failed run, never as a cheap total
                 causes = [(Failure.PLANNER, ~torch.isfinite(u).all(-1) | ~torch.isfinite(stage_costs[:, k])),
                           (Failure.SYSTEM, ~(torch.isfinite(x_next).all(-1) & torch.isfinite(y).all(-1)
                                              & process_ok & noise_ok)),
-                          (Failure.ESTIMATOR, ~(torch.isfinite(posterior.mean).all(-1) & posterior.valid
-                                                & torch.isfinite(posterior.cov).flatten(-2).all(-1)))]
+                          (Failure.ESTIMATOR, ~(torch.isfinite(posterior_estimate.mean).all(-1) & posterior_estimate.valid
+                                                & torch.isfinite(posterior_estimate.cov).flatten(-2).all(-1)))]
                 for cause, broken in causes:
                     newly = (active & broken).cpu() & (failure == 0)
                     failure[newly] = int(cause)
@@ -316,8 +319,8 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
                 active = active & (failure == 0).to(device)
                 keep = active.unsqueeze(-1)
                 x = torch.where(keep, x_next, x)
-                belief = Gaussian(torch.where(keep, posterior.mean, belief.mean),
-                                  torch.where(keep.unsqueeze(-1), posterior.cov, belief.cov))
+                belief = posterior.where(active, belief)
+                estimate = ukf.estimate(belief)
                 if system.is_safe is not None:
                     crashed = active & ~system.is_safe(x)
                     stop_step[crashed.cpu()] = k + 1
@@ -330,8 +333,8 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
         log.warning("simulation of %s interrupted after %d of %d steps", planner.name, done, steps)
     keep = active.unsqueeze(-1)
     true_states[:, done] = torch.where(keep | _stopped_at(stop_step, done, device), x, nan)
-    means[:, done] = torch.where(keep, belief.mean, nan)
-    covs[:, done] = torch.where(keep.unsqueeze(-1), belief.cov, nan)
+    means[:, done] = torch.where(keep, estimate.mean, nan)
+    covs[:, done] = torch.where(keep.unsqueeze(-1), estimate.cov, nan)
     return SimulationResult(
         method=planner.name, seed=seed, true_states=true_states[:, :done + 1], means=means[:, :done + 1],
         covs=covs[:, :done + 1], inputs=inputs[:, :done], stage_costs=stage_costs[:, :done],

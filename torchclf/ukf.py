@@ -207,6 +207,22 @@ class UKF:
         self.settings.parameters(system.state_dim)  # validates n + lambda > 0 now
         self._maps: dict = {}
 
+    # the estimator interface of ``simulate`` (shared with GaussianSumUKF and ParticleFilter)
+    def initial(self, belief: Gaussian) -> Gaussian:
+        """The filter's belief for a Gaussian prior: the Gaussian itself."""
+        return belief
+
+    def reset(self) -> None:
+        """Nothing to forget."""
+
+    def estimate(self, belief: Gaussian) -> Gaussian:
+        """The Gaussian the records keep: the belief itself."""
+        return belief
+
+    def planning_belief(self, belief: Gaussian) -> Gaussian:
+        """What a planner sees: the belief itself."""
+        return belief
+
     def with_system(self, system: System) -> "UKF":
         """The same filter on another model with the same dimensions (shares the constant maps)."""
         clone = UKF.__new__(UKF)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import TYPE_CHECKING
@@ -10,6 +11,7 @@ import torch
 from torch import Tensor
 
 from ..gaussian import Gaussian, cholesky_ex
+from ..mixture import GaussianMixture
 
 if TYPE_CHECKING:
     from ..system import System
@@ -75,6 +77,8 @@ class Planner:
     """True for planners that anticipate measurements (and so may act to gain information)."""
     perfect_information: bool = False
     """True for a reference that is handed the true state (a zero-covariance belief) instead of the estimate."""
+    accepts_mixtures: bool = False
+    """True for planners that take ``GaussianMixture`` beliefs (LQG: certainty equivalence on the heaviest component)."""
 
     def tree_nodes(self) -> int | None:
         """Belief nodes per root of the planner's tree (all depths), or None if it builds no tree."""
@@ -91,11 +95,19 @@ class Planner:
         """Plan for a belief batch [B] at time step k; the input is always finite and within the bounds."""
         batch = check_belief_batch(belief, self.system.state_dim)
         belief = belief.detach()
-        usable = usable_beliefs(belief, allow_zero_cov=self.perfect_information)
+        mixture = isinstance(belief, GaussianMixture)
+        if mixture and not self.accepts_mixtures:
+            raise ValueError(f"{type(self).__name__}: plans on Gaussian beliefs only so far; give it a Gaussian "
+                             "(e.g. mixture.moments() or mixture.dominant())")
+        usable = usable_beliefs(belief.moments() if mixture else belief, allow_zero_cov=self.perfect_information)
         if not bool(usable.all()):  # plan the others on their own; stand in for the broken ones
-            mean = torch.where(usable[:, None], belief.mean, self.system.initial_mean)
-            cov = torch.where(usable[:, None, None], belief.cov, self.system.initial_cov)
-            belief = Gaussian(mean, cov)
+            stand_in = Gaussian(self.system.initial_mean.expand(batch, -1), self.system.initial_cov.expand(batch, -1, -1))
+            if mixture:
+                stand_in = GaussianMixture.from_gaussian(stand_in, belief.components)
+                belief = GaussianMixture(belief.log_weights.nan_to_num(-math.inf), belief.means, belief.covs).where(
+                    usable, stand_in)
+            else:
+                belief = Gaussian(belief.mean, belief.cov).where(usable, stand_in)
         result = self._plan(belief, k)
         ok = usable & torch.isfinite(result.input).all(-1) & (result.status != int(PlanStatus.NUMERICAL_FAILURE))
         if bool(ok.all()):

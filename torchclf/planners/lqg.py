@@ -8,6 +8,7 @@ import torch
 
 from ..cost import QuadraticCost
 from ..gaussian import Gaussian
+from ..mixture import GaussianMixture
 from ..system import System
 from .base import Planner, PlanResult, PlanStatus, check_belief_batch
 from .linearize import dare_gain, linearize_dynamics, riccati_gains
@@ -40,6 +41,7 @@ class LQG(Planner):
     """
 
     name = "LQG"
+    accepts_mixtures = True
 
     def __init__(self, system: System, settings: LQGSettings | None = None, estimator=None):
         """``estimator`` is accepted for a uniform signature and unused: certainty equivalence needs no filter model."""
@@ -58,7 +60,9 @@ class LQG(Planner):
                                  cost.state_weight, cost.input_weight, cost.terminal_weight)
         return gains[:, 0], P, torch.isfinite(gains[:, 0]).flatten(-2).all(-1)
 
-    def _plan(self, belief: Gaussian, k: int) -> PlanResult:
+    def _plan(self, belief: Gaussian | GaussianMixture, k: int) -> PlanResult:
+        if isinstance(belief, GaussianMixture):  # certainty equivalence on the most probable hypothesis:
+            belief = belief.dominant()            # the moments of a mirror pair sit at the centre, which is useless
         batch = check_belief_batch(belief, self.system.state_dim)
         mean = belief.mean.detach()
         gain, P, ok = self.gain(mean, k)

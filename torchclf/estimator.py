@@ -1,0 +1,64 @@
+"""Which filter a simulation runs: the UKF, the Gaussian-sum UKF or the particle filter.
+
+All three share the estimator interface of ``simulate``: ``initial(Gaussian)``,
+``predict``, ``update``, ``estimate(belief) -> Gaussian`` (what the records
+keep) and ``planning_belief(belief)`` (what the planner sees: the Gaussian, the
+mixture, or a mixture fitted to the particles).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .gaussian_sum import GaussianSumSettings, GaussianSumUKF
+from .particle import ParticleFilter
+from .system import System
+from .ukf import UKF, UnscentedSettings
+
+FILTER_TYPES = ("ukf", "gaussian-sum", "particle")
+
+
+@dataclass(frozen=True)
+class FilterSettings:
+    """The filter of a method ([estimator] type and its keys); the unscented transform is set beside it."""
+
+    type: str = "ukf"
+    """"ukf", "gaussian-sum" (a bank of UKFs) or "particle" (bootstrap particle filter)."""
+    max_components: int = 6
+    """gaussian-sum: components K kept after each update."""
+    split_threshold: float = 0.01
+    """gaussian-sum: split a component when its measurement nonlinearity exceeds this."""
+    prune: float = 1e-4
+    """gaussian-sum: drop components lighter than this times the heaviest."""
+    particles: int = 2000
+    """particle: particles per run."""
+    planning_components: int = 4
+    """particle: components of the mixture fitted to the particles for the planner."""
+    seed: int = 0
+    """particle: seed of the filter's own random numbers."""
+
+    def __post_init__(self) -> None:
+        if self.type not in FILTER_TYPES:
+            raise ValueError(f"FilterSettings.type: expected one of {FILTER_TYPES}, got {self.type!r}")
+        for name in ("max_components", "particles", "planning_components"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"FilterSettings.{name}: must be an integer >= 1, got {value!r}")
+        GaussianSumSettings(self.max_components, self.split_threshold, self.prune)  # validates those keys
+
+    @property
+    def mixture(self) -> bool:
+        """True if the planner sees a GaussianMixture."""
+        return self.type != "ukf"
+
+
+def make_estimator(system: System, unscented: UnscentedSettings, settings: FilterSettings | None = None):
+    """The filter for ``system``: a UKF, GaussianSumUKF or ParticleFilter."""
+    settings = settings or FilterSettings()
+    if settings.type == "gaussian-sum":
+        return GaussianSumUKF(system, unscented, GaussianSumSettings(settings.max_components, settings.split_threshold,
+                                                                     settings.prune))
+    if settings.type == "particle":
+        return ParticleFilter(system, settings.particles, seed=settings.seed,
+                              planning_components=settings.planning_components)
+    return UKF(system, unscented)
