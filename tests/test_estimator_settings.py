@@ -94,7 +94,8 @@ def test_estimator_errors_name_file_table_and_key(table, message):
         config_from_dict(tomllib.loads(table + text if table.startswith("estimator =") else text + table), "e.toml")
 
 
-@pytest.mark.parametrize("name", ["tunnel.toml", "tunnel_quick.toml", "branching.toml", "tunnel_horizon.toml"])
+@pytest.mark.parametrize("name", ["tunnel.toml", "tunnel_quick.toml", "branching.toml", "tunnel_horizon.toml",
+                                  "tunnel_beliefs.toml"])
 def test_tunnel_configs_use_the_paper_groups_ukf(name):
     assert load_config(CONFIGS / name).estimator == tc.UnscentedSettings.isas()
 

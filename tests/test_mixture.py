@@ -239,3 +239,17 @@ def test_estimator_types_from_a_scenario_file_run_end_to_end(tmp_path):
                                          + '[planners.ApproxCLF.estimator]\ntype = "gaussian-sum"\n'), "b.toml")
     with pytest.raises(ConfigError, match=r"\[planners.ApproxCLF\] ApproxCLF plans on Gaussian beliefs only so far"):
         run_experiment(bad, tmp_path / "bad", progress=None)
+
+
+def test_a_tree_planner_can_be_told_to_plan_on_the_most_probable_component():
+    from torchclf.planners import ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings
+
+    system = tc.systems.tunnel()
+    heavy = tc.Gaussian(torch.tensor([[-3.0, 0.1]], **F64), system.initial_cov[None])
+    mixture = GaussianMixture(torch.tensor([[0.7, 0.3]], **F64).log(), torch.stack([heavy.mean, -heavy.mean], 1),
+                              torch.stack([heavy.cov, heavy.cov], 1))
+    for make in (lambda m: ApproxCLF(system, ApproxCLFSettings(horizon=2, iterations=2, mixture=m)),
+                 lambda m: DiscreteCLF(system, DiscreteCLFSettings(horizon=2, mixture=m))):
+        torch.testing.assert_close(make("dominant").plan(mixture, 0).input, make("refuse").plan(heavy, 0).input)
+    with pytest.raises(ValueError, match="ApproxCLFSettings.mixture: expected 'refuse' or 'dominant'"):
+        ApproxCLFSettings(mixture="all")

@@ -56,9 +56,11 @@ class Method:
         """The planner on ``model``; tree planners get this method's UKF as their model of the filter."""
         planner = PLANNER_TYPES[self.kind][0](model, self.settings, UKF(model, self.estimator))
         planner.name = self.label
-        if self.filter.mixture and not (planner.accepts_mixtures or planner.perfect_information):
+        if self.filter.mixture and not (planner.accepts_mixtures or planner.perfect_information
+                                        or planner.mixture_view == "dominant"):
             raise ValueError(f"{self.kind} plans on Gaussian beliefs only so far; the estimator type "
-                             f"{self.filter.type!r} gives it mixtures (LQG takes them)")
+                             f"{self.filter.type!r} gives it mixtures (LQG takes them; set mixture = \"dominant\" "
+                             "to plan on the most probable component)")
         return planner
 
     def build_estimator(self, model: System):

@@ -47,6 +47,9 @@ class ApproxCLFSettings:
     """Representative measurements per step; ``Expected()`` is the paper's configuration."""
     aggregation: str = "mean"
     """"mean" over branches, or "worst" (max)."""
+    mixture: str = "refuse"
+    """Given a GaussianMixture belief: "refuse", or "dominant" (plan on its most probable component; planning
+    over the whole mixture is not built yet)."""
     policy: str = "tree"
     """"tree": a control per node; "sequence": one control per depth, shared by all nodes."""
     continuation_steps: int = 4
@@ -78,6 +81,8 @@ class ApproxCLFSettings:
             raise ValueError(f"ApproxCLFSettings.candidates: must be 1..{len(CANDIDATE_KINDS)}, got {self.candidates!r}")
         if not isinstance(self.measurement_rule, MeasurementRule):
             raise ValueError(f"ApproxCLFSettings.measurement_rule: expected a MeasurementRule, got {self.measurement_rule!r}")
+        if self.mixture not in ("refuse", "dominant"):
+            raise ValueError(f"ApproxCLFSettings.mixture: expected 'refuse' or 'dominant', got {self.mixture!r}")
         if self.aggregation not in AGGREGATIONS:
             raise ValueError(f"ApproxCLFSettings.aggregation: expected one of {AGGREGATIONS}, got {self.aggregation!r}")
         if self.policy not in ("tree", "sequence"):

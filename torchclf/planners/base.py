@@ -80,6 +80,11 @@ class Planner:
     accepts_mixtures: bool = False
     """True for planners that take ``GaussianMixture`` beliefs (LQG: certainty equivalence on the heaviest component)."""
 
+    @property
+    def mixture_view(self) -> str:
+        """How a planner that plans on Gaussians takes a mixture: "refuse", or "dominant" (its heaviest component)."""
+        return getattr(getattr(self, "settings", None), "mixture", "refuse")
+
     def tree_nodes(self) -> int | None:
         """Belief nodes per root of the planner's tree (all depths), or None if it builds no tree."""
         return None
@@ -97,8 +102,10 @@ class Planner:
         belief = belief.detach()
         mixture = isinstance(belief, GaussianMixture)
         if mixture and not self.accepts_mixtures:
-            raise ValueError(f"{type(self).__name__}: plans on Gaussian beliefs only so far; give it a Gaussian "
-                             "(e.g. mixture.moments() or mixture.dominant())")
+            if self.mixture_view != "dominant":
+                raise ValueError(f"{type(self).__name__}: plans on Gaussian beliefs only so far; give it a Gaussian "
+                                 "(e.g. mixture.dominant()), or set mixture = \"dominant\" in its settings")
+            belief, mixture = belief.dominant(), False
         usable = usable_beliefs(belief.moments() if mixture else belief, allow_zero_cov=self.perfect_information)
         if not bool(usable.all()):  # plan the others on their own; stand in for the broken ones
             stand_in = Gaussian(self.system.initial_mean.expand(batch, -1), self.system.initial_cov.expand(batch, -1, -1))

@@ -29,6 +29,9 @@ class DiscreteCLFSettings:
     """Representative measurements per step."""
     aggregation: str = "mean"
     """"mean" over branches, or "worst" (max)."""
+    mixture: str = "refuse"
+    """Given a GaussianMixture belief: "refuse", or "dominant" (plan on its most probable component; planning
+    over the whole mixture is not built yet)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
@@ -38,6 +41,8 @@ class DiscreteCLFSettings:
         if self.inputs is not None and not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
                                                for u in self.inputs for v in u):
             raise ValueError(f"DiscreteCLFSettings.inputs: every value must be a finite number, got {self.inputs!r}")
+        if self.mixture not in ("refuse", "dominant"):
+            raise ValueError(f"DiscreteCLFSettings.mixture: expected 'refuse' or 'dominant', got {self.mixture!r}")
         if self.aggregation not in AGGREGATIONS:
             raise ValueError(f"DiscreteCLFSettings.aggregation: expected one of {AGGREGATIONS}, got {self.aggregation!r}")
         if not isinstance(self.measurement_rule, MeasurementRule):
