@@ -40,11 +40,101 @@ def test_split_and_reduce_preserve_mean_and_covariance(n):
             torch.testing.assert_close(reduced.moments().cov, before.cov, atol=1e-10, rtol=0)
 
 
-def test_reduce_merges_the_closest_pair_first():
-    means = torch.tensor([[[0.0], [0.1], [5.0]]], **F64)
-    mixture = GaussianMixture(torch.zeros(1, 3, **F64), means, torch.ones(1, 3, 1, 1, **F64))
-    reduced = reduce(mixture, 2, prune=0.0)
-    assert sorted(reduced.means[0, :, 0].tolist()) == pytest.approx([0.05, 5.0])
+def runnalls_cost_by_hand(w, m, P, i, j):
+    wi, wj = w[i] / w.sum(), w[j] / w.sum()
+    mean = (wi * m[i] + wj * m[j]) / (wi + wj)
+    cov = (wi * (P[i] + np.outer(m[i] - mean, m[i] - mean)) + wj * (P[j] + np.outer(m[j] - mean, m[j] - mean))) / (wi + wj)
+    logdet = lambda A: np.linalg.slogdet(A)[1]  # noqa: E731
+    return 0.5 * ((wi + wj) * logdet(cov) - wi * logdet(P[i]) - wj * logdet(P[j])), mean, cov
+
+
+def test_reduce_merges_the_pair_of_least_runnalls_cost_by_brute_force():
+    mixture = random_mixture((1,), 4, 2, seed=3)
+    w, m, P = (t[0].numpy() for t in (mixture.weights, mixture.means, mixture.covs))
+    costs = {(i, j): runnalls_cost_by_hand(w, m, P, i, j) for i in range(4) for j in range(i + 1, 4)}
+    (i, j), (_, mean, cov) = min(costs.items(), key=lambda item: item[1][0])
+    reduced = reduce(mixture, 3, prune=0.0)
+    merged = [k for k in range(3) if np.allclose(reduced.means[0, k].numpy(), mean, atol=1e-12)]
+    assert len(merged) == 1 and np.allclose(reduced.covs[0, merged[0]].numpy(), cov, atol=1e-12)
+    assert reduced.weights[0, merged[0]].item() == pytest.approx(w[i] + w[j], abs=1e-12)
+
+
+def test_reduce_is_exact_for_weights_that_underflow_and_prunes_when_asked():
+    mixture = GaussianMixture(torch.tensor([[0.0, -800.0, -801.0, -5.0]], **F64), torch.tensor([[[0.0], [1.0], [2.0], [3.0]]], **F64),
+                              torch.ones(1, 4, 1, 1, **F64))
+    reduced = reduce(mixture, 3, prune=0.0)
+    tiny = reduced.log_weights[0] < -700
+    assert int(tiny.sum()) == 1 and reduced.log_weights[0][tiny].item() == pytest.approx(math.log(math.exp(0) + math.exp(-1)) - 800)
+    assert reduced.means[0][tiny].item() == pytest.approx(1 / (1 + math.exp(-1)) * 1 + (1 - 1 / (1 + math.exp(-1))) * 2)
+    pruned = reduce(mixture, 4, prune=1e-3)
+    assert int(torch.isfinite(pruned.log_weights).sum()) == 2  # the two below 1e-3 of the heaviest are dropped
+
+
+def test_unused_slots_never_leak_into_moments_or_probabilities():
+    mixture = GaussianMixture(torch.tensor([[0.0, -math.inf]], **F64), torch.tensor([[[1.0], [math.nan]]], **F64),
+                              torch.tensor([[[[2.0]], [[math.nan]]]], **F64))
+    assert mixture.moments().mean.item() == 1.0 and mixture.moments().cov.item() == 2.0
+    assert mixture.probability(lambda m, c: (m[..., 0] > 0).to(m.dtype)).item() == 1.0
+
+
+def test_splitting_along_a_direction_the_measurement_does_not_see_falls_back_to_the_principal_axis():
+    mixture = GaussianMixture(torch.zeros(1, 1, **F64), torch.zeros(1, 1, 2, **F64), torch.diag(torch.tensor([1.0, 0.1], **F64))[None, None])
+    children = split(mixture, torch.tensor([[True]]), directions=torch.zeros(1, 1, 2, **F64))
+    assert children.means[0, :, 0].tolist() == pytest.approx([-1.2, 0.0, 1.2])
+
+
+def test_the_nonlinearity_measure_is_zero_for_a_linear_h_and_no_crash_for_a_singular_covariance():
+    system, _ = linear_system()
+    for settings in (tc.UnscentedSettings.isas(), tc.UnscentedSettings.merwe(), tc.UnscentedSettings.julier()):
+        _, ratio = tc.UKF(system, settings).measurement_nonlinearity(tc.Gaussian(system.initial_mean[None], system.initial_cov[None]), 1)
+        assert abs(ratio.item()) < 1e-12
+    tunnel = tc.systems.tunnel()
+    singular = tc.Gaussian(torch.tensor([[0.0, 0.0]], **F64), torch.diag(torch.tensor([0.1, 0.0], **F64))[None])
+    _, ratio = tc.UKF(tunnel).measurement_nonlinearity(singular, 1)
+    assert torch.isfinite(ratio).all()
+    _, at_kink = tc.UKF(tunnel, tc.UnscentedSettings.isas()).measurement_nonlinearity(
+        tc.Gaussian(torch.tensor([[0.0, 0.0]], **F64), tunnel.initial_cov[None]), 1)
+    assert at_kink.item() > 0.1
+
+
+def test_systematic_resampling_keeps_each_particle_in_proportion_to_its_weight():
+    from torchclf.particle import ParticleBelief
+
+    system = tc.systems.tunnel()
+    pf = ParticleFilter(system, 10, seed=0)
+    particles = torch.arange(10, **F64)[:, None].expand(10, 2)[None]
+    weights = torch.tensor([[0.1, 0.2, 0.7] + [0.0] * 7], **F64)
+    resampled = pf._systematic(ParticleBelief(particles, weights.log()))
+    counts = torch.bincount(resampled.particles[0, :, 0].long(), minlength=10)[:3].tolist()
+    assert counts == [1, 2, 7]
+
+
+def test_to_mixture_handles_empty_clusters_in_float32():
+    system = tc.systems.tunnel(dtype=torch.float32)
+    pf = ParticleFilter(system, 1000, seed=0)
+    cloud = torch.cat([torch.full((500, 2), -3.0), torch.full((500, 2), 3.0)])[None] + 1e-3 * torch.randn(1, 1000, 2)
+    from torchclf.particle import ParticleBelief
+    mixture = pf.to_mixture(ParticleBelief(cloud, torch.full((1, 1000), -math.log(1000))), 4)
+    assert torch.isfinite(mixture.moments().mean).all() and torch.isfinite(mixture.moments().cov).all()
+    with pytest.raises(ValueError, match="components and iterations must be integers >= 1"):
+        pf.to_mixture(ParticleBelief(cloud, torch.full((1, 1000), -math.log(1000))), 2, iterations=0)
+
+
+def test_particle_filter_settings_are_validated_and_each_simulation_seed_gets_its_own_noise():
+    from torchclf.estimator import FilterSettings
+
+    system = tc.systems.tunnel()
+    for bad in (dict(particles=1), dict(seed=2**64), dict(type="kalman"), dict(planning_components=0)):
+        with pytest.raises(ValueError, match="FilterSettings"):
+            FilterSettings(**bad)
+    pf = ParticleFilter(system, 100, seed=5)
+    start = tc.Gaussian(system.initial_mean[None], system.initial_cov[None])
+    pf.reset(0)
+    first = pf.initial(start).particles
+    pf.reset(1)
+    other = pf.initial(start).particles
+    pf.reset(0)
+    assert torch.equal(pf.initial(start).particles, first) and not torch.equal(first, other)
 
 
 def test_a_gaussian_is_the_one_component_mixture():

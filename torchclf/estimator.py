@@ -40,10 +40,12 @@ class FilterSettings:
     def __post_init__(self) -> None:
         if self.type not in FILTER_TYPES:
             raise ValueError(f"FilterSettings.type: expected one of {FILTER_TYPES}, got {self.type!r}")
-        for name in ("max_components", "particles", "planning_components"):
+        for name, minimum in (("max_components", 1), ("particles", 2), ("planning_components", 1)):
             value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"FilterSettings.{name}: must be an integer >= 1, got {value!r}")
+            if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+                raise ValueError(f"FilterSettings.{name}: must be an integer >= {minimum}, got {value!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**63:
+            raise ValueError(f"FilterSettings.seed: must be an integer in [0, 2**63), got {self.seed!r}")
         GaussianSumSettings(self.max_components, self.split_threshold, self.prune)  # validates those keys
 
     @property

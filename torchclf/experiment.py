@@ -80,10 +80,12 @@ def methods_of(config: Config, branching: bool, estimator_sweep: bool = False) -
         for text in b.rules:
             rule = parse_rule(text)
             settings = ApproxCLFSettings(**{**b.settings, "horizon": b.horizon, "measurement_rule": rule, "policy": "tree"})
-            methods.append(Method(f"ApproxCLF {text}", "ApproxCLF", settings, config.estimator, group="branching"))
+            methods.append(Method(f"ApproxCLF {text}", "ApproxCLF", settings, config.estimator, config.filter,
+                                  group="branching"))
         if b.olf:
             settings = ApproxCLFSettings(**{**b.settings, "horizon": b.horizon})
-            methods.append(Method("OLF (no anticipation)", "OLF", settings, config.estimator, group="branching"))
+            methods.append(Method("OLF (no anticipation)", "OLF", settings, config.estimator, config.filter,
+                                  group="branching"))
     if estimator_sweep:
         sweep = config.estimator_sweep or EstimatorSweepSettings()
         names = sweep.methods or tuple(m.label for m in methods if m.group == "main"
@@ -271,6 +273,7 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, estima
         try:
             planners[method.label] = method.build(model)
             planners[method.label].check_size(config.experiment.runs)
+            method.build_estimator(model)  # a filter that cannot be built is found now, not mid-run
         except ValueError as error:
             raise ConfigError(f"{config.source}: [planners.{method.label}] {error}") from None
     ex = config.experiment

@@ -78,7 +78,7 @@ class GaussianSumUKF:
         """A Gaussian belief [...] as a mixture with this filter's K slots."""
         return GaussianMixture.from_gaussian(belief, self.gaussian_sum.max_components)
 
-    def reset(self) -> None:
+    def reset(self, seed: int = 0) -> None:
         """Nothing to forget (the estimator interface of ``simulate``)."""
 
     def estimate(self, belief: GaussianMixture) -> Gaussian:

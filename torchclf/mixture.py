@@ -124,7 +124,11 @@ class GaussianMixture:
         return Gaussian(mean, cov, self.valid)
 
     def dominant(self) -> Gaussian:
-        """The most probable component [...] (certainty equivalence on a multimodal belief uses it)."""
+        """The heaviest component [...] (certainty equivalence on a multimodal belief uses it).
+
+        It is one component, not a whole mode: a mode that the filter carries as several nearby
+        components is represented by its heaviest piece (grouping components into hypotheses
+        first is not built yet)."""
         index = self.log_weights.argmax(-1, keepdim=True)
         mean = self.means.gather(-2, index[..., None].expand(*index.shape, self.dim)).squeeze(-2)
         cov = self.covs.gather(-3, index[..., None, None].expand(*index.shape, self.dim, self.dim)).squeeze(-3)
@@ -133,7 +137,8 @@ class GaussianMixture:
     def probability(self, event) -> Tensor:
         """P(event) [...] for an event given as a function of each component, e.g. the normal tail
         ``lambda means, covs: Phi(means[..., 0] / covs[..., 0, 0].sqrt())`` for P(x > 0)."""
-        return (self.weights * event(self.means, self.covs)).sum(-1)
+        weights = self.weights
+        return torch.where(weights > 0, weights * event(self.means, self.covs), torch.zeros_like(weights)).sum(-1)
 
     def where(self, mask: Tensor, other: "GaussianMixture") -> "GaussianMixture":
         """This mixture where ``mask`` [...] is True, ``other`` elsewhere."""
@@ -147,9 +152,13 @@ class GaussianMixture:
 
 
 def moment_match(weights: Tensor, means: Tensor, covs: Tensor) -> tuple[Tensor, Tensor]:
-    """Mean [..., n] and covariance [..., n, n] of the mixture with weights [..., K] (summing to 1)."""
+    """Mean [..., n] and covariance [..., n, n] of the mixture with weights [..., K] (summing to 1).
+    Components of weight 0 do not enter, whatever their means and covariances hold."""
+    used = weights > 0
+    means = torch.where(used[..., None], means, torch.zeros_like(means))
+    covs = torch.where(used[..., None, None], covs, torch.zeros_like(covs))
     mean = (weights.unsqueeze(-1) * means).sum(-2)
-    offset = means - mean.unsqueeze(-2)
+    offset = torch.where(used[..., None], means - mean.unsqueeze(-2), torch.zeros_like(means))
     spread = offset.unsqueeze(-1) * offset.unsqueeze(-2)
     return mean, symmetrize((weights[..., None, None] * (covs + spread)).sum(-3))
 
@@ -170,7 +179,13 @@ def split(mixture: GaussianMixture, selected: Tensor, directions: Tensor | None 
         _, eigenvectors = torch.linalg.eigh(covs)
         directions = eigenvectors[..., -1]
     whitened = torch.linalg.solve_triangular(factor, directions.unsqueeze(-1), upper=False).squeeze(-1)
-    unit = whitened / whitened.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(covs.dtype).tiny)
+    length = whitened.norm(dim=-1, keepdim=True)
+    if not bool((length > 0).all()):  # no direction given (e.g. y does not see the state at a mirror point)
+        _, eigenvectors = torch.linalg.eigh(covs)
+        principal = torch.linalg.solve_triangular(factor, eigenvectors[..., -1:], upper=False).squeeze(-1)
+        whitened = torch.where(length > 1e-12 * length.amax().clamp_min(1e-300), whitened, principal)
+        length = whitened.norm(dim=-1, keepdim=True)
+    unit = whitened / length.clamp_min(torch.finfo(covs.dtype).tiny)
     axis = (factor @ unit.unsqueeze(-1)).squeeze(-1)          # L a [..., K, n]: one standard deviation along it
     chosen = selected.to(mixture.dtype)
     offsets = torch.tensor([-SPLIT_OFFSET, 0.0, SPLIT_OFFSET], dtype=mixture.dtype, device=mixture.device)
@@ -236,16 +251,16 @@ def reduce(mixture: GaussianMixture, components: int, prune: float = 1e-4) -> Ga
         cost = torch.where(usable, cost, torch.full_like(cost, math.inf))
         best = cost.flatten(-2).argmin(-1)                                     # [...]
         i, j = best // total, best % total
-        w_i, w_j = _component(w, i, 0), _component(w, j, 0)
-        w_pair = w_i + w_j
+        lw_i, lw_j = _component(lw, i, 0), _component(lw, j, 0)
+        share_i = torch.sigmoid(lw_i - lw_j)  # w_i / (w_i + w_j) from log-weights: no underflow for tiny weights
         new_mean, new_cov = moment_match(
-            torch.stack([w_i, w_j], -1) / w_pair.clamp_min(torch.finfo(w.dtype).tiny).unsqueeze(-1),
+            torch.stack([share_i, 1.0 - share_i], -1),
             torch.stack([_component(means, i, 1), _component(means, j, 1)], -2),
             torch.stack([_component(covs, i, 2), _component(covs, j, 2)], -3))
         slot = torch.arange(total, device=lw.device)
         at_i = (slot == i.unsqueeze(-1)) & excess.unsqueeze(-1)
         at_j = (slot == j.unsqueeze(-1)) & excess.unsqueeze(-1)
-        log_pair = w_pair.clamp_min(torch.finfo(w.dtype).tiny).log() + torch.logsumexp(lw, -1)
+        log_pair = torch.logaddexp(lw_i, lw_j)
         lw = torch.where(at_j, torch.full_like(lw, -math.inf), torch.where(at_i, log_pair.unsqueeze(-1), lw))
         means = torch.where(at_i.unsqueeze(-1), new_mean.unsqueeze(-2), means)
         covs = torch.where(at_i[..., None, None], new_cov.unsqueeze(-3), covs)

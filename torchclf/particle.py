@@ -72,14 +72,19 @@ class ParticleFilter:
             raise ValueError(f"ParticleFilter.particles: must be an integer >= 2, got {particles!r}")
         if not 0 < resample_threshold <= 1:
             raise ValueError(f"ParticleFilter.resample_threshold: must be in (0, 1], got {resample_threshold!r}")
+        if not isinstance(planning_components, int) or isinstance(planning_components, bool) or planning_components < 1:
+            raise ValueError(f"ParticleFilter.planning_components: must be an integer >= 1, got {planning_components!r}")
+        if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**63:
+            raise ValueError(f"ParticleFilter.seed: must be an integer in [0, 2**63), got {seed!r}")
         self.system, self.count, self.threshold = system, particles, resample_threshold
         self.planning_components, self.seed = planning_components, seed
         self.generator = torch.Generator(device=system.device).manual_seed(seed)
 
     # the estimator interface of ``simulate``: initial, predict, update, estimate, planning_belief
-    def reset(self) -> None:
-        """Restart the random numbers (each simulation is reproducible on its own)."""
-        self.generator.manual_seed(self.seed)
+    def reset(self, seed: int = 0) -> None:
+        """Restart the random numbers for a simulation of ``seed``: each simulation is reproducible on its
+        own, and simulations of different seeds get different filter noise."""
+        self.generator.manual_seed((self.seed * 1_000_003 + seed) % 2**63)
 
     def estimate(self, belief: ParticleBelief) -> Gaussian:
         """The particles' mean and covariance [...] (what the records keep)."""
@@ -137,6 +142,9 @@ class ParticleFilter:
     def to_mixture(self, belief: ParticleBelief, components: int, iterations: int = 10) -> GaussianMixture:
         """A K-component GaussianMixture [...] by weighted k-means (started at weighted quantiles of the
         first principal axis), then the weighted moments of each cluster."""
+        if not isinstance(iterations, int) or iterations < 1 or not isinstance(components, int) or components < 1:
+            raise ValueError(f"ParticleFilter.to_mixture: components and iterations must be integers >= 1, "
+                             f"got {components!r}, {iterations!r}")
         x, w = belief.particles, belief.weights
         moments = belief.moments()
         _, vectors = torch.linalg.eigh(moments.cov)
@@ -152,11 +160,14 @@ class ParticleFilter:
             labels = ((x.unsqueeze(-2) - centres.unsqueeze(-3)) ** 2).sum(-1).argmin(-1)  # [..., P]
             member = torch.nn.functional.one_hot(labels, components).to(x.dtype) * w.unsqueeze(-1)  # [..., P, K]
             mass = member.sum(-2)                                                  # [..., K]
-            centres = torch.where(mass.unsqueeze(-1) > 0, (member.mT @ x) / mass.clamp_min(1e-300).unsqueeze(-1), centres)
-        share = member / mass.clamp_min(1e-300).unsqueeze(-2)                      # within-cluster weights
+            centres = torch.where(mass.unsqueeze(-1) > 0, (member.mT @ x) / mass.clamp_min(
+                torch.finfo(x.dtype).tiny).unsqueeze(-1), centres)
+        tiny = torch.finfo(x.dtype).tiny
+        share = member / mass.clamp_min(tiny).unsqueeze(-2)                        # within-cluster weights
         offset = x.unsqueeze(-3) - centres.unsqueeze(-2)                          # [..., K, P, n]
         covs = (share.mT.unsqueeze(-1) * offset).mT @ offset                      # [..., K, n, n]
         eye = torch.eye(x.shape[-1], dtype=x.dtype, device=x.device)
         covs = covs + 1e-9 * eye  # a cluster of one particle still gets a usable covariance
-        log_weights = torch.where(mass > 0, mass.clamp_min(1e-300).log(), torch.full_like(mass, -math.inf))
+        covs = torch.where((mass > 0)[..., None, None], covs, eye.expand_as(covs))  # an empty cluster is unused
+        log_weights = torch.where(mass > 0, mass.clamp_min(tiny).log(), torch.full_like(mass, -math.inf))
         return GaussianMixture(log_weights, centres, covs)

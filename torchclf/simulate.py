@@ -270,7 +270,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
     stop_step = torch.full((runs,), -1, dtype=torch.int64)
 
     x = system.initial_mean + _scaled(system.initial_cov, z0)[0]
-    ukf.reset()
+    ukf.reset(seed)
     belief = ukf.initial(Gaussian(system.initial_mean.expand(runs, n), system.initial_cov.expand(runs, n, n)))
     estimate = ukf.estimate(belief)
     active = torch.ones(runs, dtype=torch.bool, device=device)

@@ -212,8 +212,8 @@ class UKF:
         """The filter's belief for a Gaussian prior: the Gaussian itself."""
         return belief
 
-    def reset(self) -> None:
-        """Nothing to forget."""
+    def reset(self, seed: int = 0) -> None:
+        """Nothing to forget (a particle filter restarts its random numbers for ``seed`` here)."""
 
     def estimate(self, belief: Gaussian) -> Gaussian:
         """The Gaussian the records keep: the belief itself."""
@@ -293,18 +293,22 @@ class UKF:
         The statistical linear regression of h on the sigma points, h(x) ~ y_hat + H (x - m) with
         H = C' P^-1, leaves residuals e_s; the measure is tr(S^-1 sum_s wc_s e_s e_s'), the share of
         the innovation covariance that the linearization misses (0 for a linear h). It knows nothing
-        of the system: a kink, a mirror symmetry or a saturation inside the belief all raise it.
+        of the system: a kink, a mirror symmetry or a saturation within the sigma points' reach
+        (+-sqrt(n + lambda) standard deviations along the Cholesky columns) raises it; one further out,
+        which no sigma point crosses, does not.
         """
         sigmas, state_deviation, _ = self.points(belief)
         measured = self.system.measure(sigmas, k)
         prediction = self.predict_measurement(belief, k)
         _, deviation, weighted = self._moments(measured)                            # h(x_s) - y_hat, Wc-weighted
-        regression = torch.linalg.solve(belief.cov, prediction.cross).mT           # H [..., p, n]
-        linear = state_deviation @ regression.mT                                     # [..., S, p]
+        regression, info = torch.linalg.solve_ex(belief.cov, prediction.cross)      # H' [..., n, p]
+        linear = state_deviation @ regression                                        # [..., S, p]
         residual = deviation - linear
         missed = residual.mT @ (weighted - linear * self._covariance_weights(belief.mean)[:, None])  # [..., p, p]
-        ratio = torch.linalg.solve(prediction.cov, missed).diagonal(dim1=-2, dim2=-1).sum(-1)
-        return prediction, ratio
+        share, info_s = torch.linalg.solve_ex(prediction.cov, missed)
+        ratio = share.diagonal(dim1=-2, dim2=-1).sum(-1)
+        singular = (info != 0) | (info_s != 0)  # a singular covariance: no verdict, so no split
+        return prediction, torch.where(singular | ~torch.isfinite(ratio), torch.zeros_like(ratio), ratio)
 
     def _covariance_weights(self, like: Tensor) -> Tensor:
         """Wc [2n+1] on ``like``'s dtype and device."""

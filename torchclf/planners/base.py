@@ -111,7 +111,8 @@ class Planner:
             stand_in = Gaussian(self.system.initial_mean.expand(batch, -1), self.system.initial_cov.expand(batch, -1, -1))
             if mixture:
                 stand_in = GaussianMixture.from_gaussian(stand_in, belief.components)
-                belief = GaussianMixture(belief.log_weights.nan_to_num(-math.inf), belief.means, belief.covs).where(
+                belief = GaussianMixture(belief.log_weights.nan_to_num(nan=-math.inf, neginf=-math.inf), belief.means,
+                                         belief.covs).where(
                     usable, stand_in)
             else:
                 belief = Gaussian(belief.mean, belief.cov).where(usable, stand_in)
