@@ -1,7 +1,8 @@
 """torchclf: dual, approximately closed-loop MPC with batched UKF belief trees.
 
-The data flow is ``System -> Gaussian -> UKF -> expand_tree -> planners ->
-simulate``; see the README and DESIGN.md.
+The data flow is ``System -> Gaussian (or GaussianMixture) -> UKF (or a bank of
+UKFs, or a particle filter) -> expand_tree -> planners -> simulate``; see the
+README and DESIGN.md.
 """
 
 from .cost import Cost, QuadraticCost
@@ -13,13 +14,14 @@ from .ukf import UKF, MeasurementPrediction, UnscentedSettings
 from .mixture import GaussianMixture
 from .gaussian_sum import GaussianSumSettings, GaussianSumUKF
 from .particle import ParticleBelief, ParticleFilter
+from .estimator import FilterSettings, make_estimator
 from . import systems
 
 __version__ = "0.1.0"
 
 __all__ = [
     "BeliefTree", "Cost", "Expected", "Gaussian", "GaussHermite", "GaussianMixture", "GaussianSumSettings",
-    "GaussianSumUKF", "MeasurementPrediction", "ParticleBelief", "ParticleFilter",
+    "GaussianSumUKF", "FilterSettings", "MeasurementPrediction", "ParticleBelief", "ParticleFilter",
     "MeasurementRule", "NoMeasurement", "QuadraticCost", "ReferenceResults", "Scenario", "SigmaPoints", "System",
-    "UKF", "UnscentedSettings", "aggregate", "expand_tree", "robust_cholesky", "systems", "tree_control_count", "tree_nodes",
+    "UKF", "UnscentedSettings", "aggregate", "expand_tree", "make_estimator", "robust_cholesky", "systems", "tree_control_count", "tree_nodes",
 ]
