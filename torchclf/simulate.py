@@ -320,7 +320,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
                 keep = active.unsqueeze(-1)
                 x = torch.where(keep, x_next, x)
                 belief = posterior.where(active, belief)
-                estimate = ukf.estimate(belief)
+                estimate = posterior_estimate.where(active, estimate)
                 if system.is_safe is not None:
                     crashed = active & ~system.is_safe(x)
                     stop_step[crashed.cpu()] = k + 1
