@@ -283,7 +283,7 @@ def test_the_mixture_follows_the_particle_posterior_at_the_tunnel_centre_and_the
     assert worst_ukf > 0.2 and worst_ukf > 3 * worst_mixture
 
 
-def test_lqg_plans_on_the_most_probable_component_and_tree_planners_refuse_mixtures():
+def test_lqg_plans_on_the_most_probable_component_and_tree_planners_on_the_whole_mixture():
     from torchclf.planners import LQG, ApproxCLF
 
     system = tc.systems.tunnel()
@@ -292,8 +292,11 @@ def test_lqg_plans_on_the_most_probable_component_and_tree_planners_refuse_mixtu
     mixture = GaussianMixture(torch.tensor([[0.7, 0.3]], **F64).log(), torch.stack([heavy.mean, light.mean], 1),
                               torch.stack([heavy.cov, light.cov], 1))
     torch.testing.assert_close(LQG(system).plan(mixture, 0).input, LQG(system).plan(heavy, 0).input)
-    with pytest.raises(ValueError, match="ApproxCLF: plans on Gaussian beliefs only so far"):
-        ApproxCLF(system).plan(mixture, 0)
+    settings = tc.planners.ApproxCLFSettings(horizon=2, iterations=2)
+    whole = ApproxCLF(system, settings).plan(mixture, 0)
+    assert whole.status.item() != 2 and torch.isfinite(whole.expected_cost).all()
+    # the light hypothesis enters the plan: its expected cost differs from the heavy component's alone
+    assert not torch.allclose(whole.expected_cost, ApproxCLF(system, settings).plan(heavy, 0).expected_cost)
 
 
 def test_a_one_component_gaussian_sum_estimator_gives_the_ukf_simulation():
@@ -325,10 +328,9 @@ def test_estimator_types_from_a_scenario_file_run_end_to_end(tmp_path):
     assert '"filter": {"type": "particle"' in record
     again = run_experiment(config, tmp_path / "again", progress=None)  # the particle filter is seeded
     assert again["methods"]["LQG-PF"]["total_costs"] == results["methods"]["LQG-PF"]["total_costs"]
-    bad = config_from_dict(tomllib.loads(text.replace('methods = ["LQG", "LQG-GM", "LQG-PF"]', 'methods = ["ApproxCLF"]')
-                                         + '[planners.ApproxCLF.estimator]\ntype = "gaussian-sum"\n'), "b.toml")
-    with pytest.raises(ConfigError, match=r"\[planners.ApproxCLF\] ApproxCLF plans on Gaussian beliefs only so far"):
-        run_experiment(bad, tmp_path / "bad", progress=None)
+    bad = text.replace("max_components = 3\n", "max_components = 3\nplanning_components = 4\n")
+    with pytest.raises(ConfigError, match=r"planning_components: must be an integer in 1..max_components \(3\)"):
+        config_from_dict(tomllib.loads(bad), "b.toml")
 
 
 def test_a_tree_planner_can_be_told_to_plan_on_the_most_probable_component():
@@ -340,6 +342,6 @@ def test_a_tree_planner_can_be_told_to_plan_on_the_most_probable_component():
                               torch.stack([heavy.cov, heavy.cov], 1))
     for make in (lambda m: ApproxCLF(system, ApproxCLFSettings(horizon=2, iterations=2, mixture=m)),
                  lambda m: DiscreteCLF(system, DiscreteCLFSettings(horizon=2, mixture=m))):
-        torch.testing.assert_close(make("dominant").plan(mixture, 0).input, make("refuse").plan(heavy, 0).input)
-    with pytest.raises(ValueError, match="ApproxCLFSettings.mixture: expected 'refuse' or 'dominant'"):
+        torch.testing.assert_close(make("dominant").plan(mixture, 0).input, make("whole").plan(heavy, 0).input)
+    with pytest.raises(ValueError, match=r"ApproxCLFSettings.mixture: expected one of \('whole', 'dominant'\)"):
         ApproxCLFSettings(mixture="all")

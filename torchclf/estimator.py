@@ -16,6 +16,8 @@ from .system import System
 from .ukf import UKF, UnscentedSettings
 
 FILTER_TYPES = ("ukf", "gaussian-sum", "particle")
+PARTICLE_PLANNING_COMPONENTS = 4
+"""Gaussians fitted to the particles for the planner, unless ``planning_components`` says otherwise."""
 
 
 @dataclass(frozen=True)
@@ -32,8 +34,9 @@ class FilterSettings:
     """gaussian-sum: drop components lighter than this times the heaviest."""
     particles: int = 2000
     """particle: particles per run."""
-    planning_components: int = 4
-    """particle: components of the mixture fitted to the particles for the planner."""
+    planning_components: int | None = None
+    """The mixture components the planner sees: gaussian-sum: the mixture reduced to this many (None: all
+    max_components); particle: the Gaussians fitted to the particles (None: 4)."""
     seed: int = 0
     """particle: seed of the filter's own random numbers."""
 
@@ -42,11 +45,23 @@ class FilterSettings:
             raise ValueError(f"FilterSettings.type: expected one of {FILTER_TYPES}, got {self.type!r}")
         for name, minimum in (("max_components", 1), ("particles", 2), ("planning_components", 1)):
             value = getattr(self, name)
+            if value is None and name == "planning_components":
+                continue
             if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
                 raise ValueError(f"FilterSettings.{name}: must be an integer >= {minimum}, got {value!r}")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**63:
             raise ValueError(f"FilterSettings.seed: must be an integer in [0, 2**63), got {self.seed!r}")
-        GaussianSumSettings(self.max_components, self.split_threshold, self.prune)  # validates those keys
+        GaussianSumSettings(self.max_components, self.split_threshold, self.prune,
+                            planning_components=self.planning_components if self.type == "gaussian-sum" else None)
+
+    @property
+    def planner_components(self) -> int:
+        """K of the beliefs a planner is handed: 1 for the UKF."""
+        if self.type == "gaussian-sum":
+            return self.planning_components or self.max_components
+        if self.type == "particle":
+            return self.planning_components or PARTICLE_PLANNING_COMPONENTS
+        return 1
 
     @property
     def mixture(self) -> bool:
@@ -59,8 +74,9 @@ def make_estimator(system: System, unscented: UnscentedSettings, settings: Filte
     settings = settings or FilterSettings()
     if settings.type == "gaussian-sum":
         return GaussianSumUKF(system, unscented, GaussianSumSettings(settings.max_components, settings.split_threshold,
-                                                                     settings.prune))
+                                                                     settings.prune,
+                                                                     planning_components=settings.planning_components))
     if settings.type == "particle":
         return ParticleFilter(system, settings.particles, seed=settings.seed,
-                              planning_components=settings.planning_components)
+                              planning_components=settings.planner_components)
     return UKF(system, unscented)

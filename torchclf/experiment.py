@@ -54,13 +54,12 @@ class Method:
 
     def build(self, model: System) -> Planner:
         """The planner on ``model``; tree planners get this method's UKF as their model of the filter."""
-        planner = PLANNER_TYPES[self.kind][0](model, self.settings, UKF(model, self.estimator))
+        planner = PLANNER_TYPES[self.kind][0](model, self.settings, UKF(model, self.estimator),
+                                              components=self.filter.planner_components)
         planner.name = self.label
-        if self.filter.mixture and not (planner.accepts_mixtures or planner.perfect_information
-                                        or planner.mixture_view == "dominant"):
-            raise ValueError(f"{self.kind} plans on Gaussian beliefs only so far; the estimator type "
-                             f"{self.filter.type!r} gives it mixtures (LQG takes them; set mixture = \"dominant\" "
-                             "to plan on the most probable component)")
+        if self.filter.mixture and planner.mixture_view == "refuse" and not planner.perfect_information:
+            raise ValueError(f"{self.kind} plans on Gaussian beliefs only; the estimator type "
+                             f"{self.filter.type!r} gives it mixtures")
         return planner
 
     def build_estimator(self, model: System):

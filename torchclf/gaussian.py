@@ -173,6 +173,11 @@ class Gaussian:
         return Gaussian(self.mean.reshape(*batch_shape, n), self.cov.reshape(*batch_shape, n, n),
                         self.valid.reshape(batch_shape))
 
+    def repeat_interleave(self, repeats: int) -> "Gaussian":
+        """Each element of a batch [B] repeated ``repeats`` times in a row -> [B * repeats]."""
+        return Gaussian(self.mean.repeat_interleave(repeats, 0), self.cov.repeat_interleave(repeats, 0),
+                        self.valid.repeat_interleave(repeats, 0))
+
     def __getitem__(self, index) -> "Gaussian":
         """Index the batch dimensions, e.g. ``belief[2]`` or ``belief[:, 0]``."""
         index = index if isinstance(index, tuple) else (index,)

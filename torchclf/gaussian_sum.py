@@ -23,7 +23,7 @@ from torch import Tensor
 from .gaussian import Gaussian, cholesky_ex
 from .mixture import GaussianMixture, reduce, split
 from .system import System
-from .ukf import UKF, UnscentedSettings
+from .ukf import UKF, MeasurementPrediction, UnscentedSettings
 
 
 @dataclass(frozen=True)
@@ -38,6 +38,8 @@ class GaussianSumSettings:
     """Drop components lighter than this times the heaviest."""
     split_along: str = "principal"
     """"measurement": the state direction most correlated with the measurement; "principal": the largest axis."""
+    planning_components: int | None = None
+    """What a planner sees: the mixture reduced (Runnalls) to this many components; None: all max_components."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.max_components, int) or isinstance(self.max_components, bool) or self.max_components < 1:
@@ -47,6 +49,11 @@ class GaussianSumSettings:
             raise ValueError(f"GaussianSumSettings.split_threshold: must be a number > 0 or None, got {self.split_threshold!r}")
         if self.split_along not in ("measurement", "principal"):
             raise ValueError(f"GaussianSumSettings.split_along: 'measurement' or 'principal', got {self.split_along!r}")
+        if self.planning_components is not None and not (
+                isinstance(self.planning_components, int) and not isinstance(self.planning_components, bool)
+                and 1 <= self.planning_components <= self.max_components):
+            raise ValueError(f"GaussianSumSettings.planning_components: must be an integer in 1..max_components "
+                             f"({self.max_components}) or None, got {self.planning_components!r}")
         if not (isinstance(self.prune, (int, float)) and 0 <= self.prune < 1):
             raise ValueError(f"GaussianSumSettings.prune: must be in [0, 1), got {self.prune!r}")
 
@@ -86,14 +93,55 @@ class GaussianSumUKF:
         return belief.moments()
 
     def planning_belief(self, belief: GaussianMixture) -> GaussianMixture:
-        """What a planner sees: the mixture itself."""
-        return belief
+        """What a planner sees: the mixture, reduced to ``planning_components`` if that is set (moments kept)."""
+        keep = self.gaussian_sum.planning_components
+        if keep is None or keep >= belief.components:
+            return belief
+        return reduce(belief, keep, prune=0.0)
+
+    @classmethod
+    def bank(cls, ukf: UKF) -> "GaussianSumUKF":
+        """The bank of ``ukf``s that the belief tree runs on mixture nodes: predict, predict_measurement,
+        correct_branches and the expected costs, with no splitting and no reduction (K stays fixed
+        along the tree, and every operation is differentiable)."""
+        bank = cls.__new__(cls)
+        bank.ukf, bank.system = ukf, ukf.system
+        bank.gaussian_sum = GaussianSumSettings(split_threshold=None)
+        return bank
 
     def predict(self, belief: GaussianMixture, u: Tensor, k: int) -> GaussianMixture:
-        """Time update of every component. belief [...], u [..., m] -> [...]."""
+        """Time update of every component. belief [...], u [..., m] (broadcasts) -> [...]."""
         components = self.ukf.predict(belief.component_beliefs(), u.unsqueeze(-2), k)
-        return GaussianMixture(belief.log_weights, components.mean, components.cov,
+        log_weights = belief.log_weights.expand(components.mean.shape[:-1])
+        return GaussianMixture(log_weights, components.mean, components.cov,
                                belief.valid & _used_valid(belief, components.valid))
+
+    def predict_measurement(self, belief: GaussianMixture, k: int) -> MeasurementPrediction:
+        """Every component's predicted measurement: batch [..., K] (mean [..., K, p], S [..., K, p, p])."""
+        return self.ukf.predict_measurement(belief.component_beliefs(), k)
+
+    def correct_branches(self, belief: GaussianMixture, prediction: MeasurementPrediction, ys: Tensor) -> GaussianMixture:
+        """One mixture update per representative measurement, without splitting: every component is
+        updated with every y_j and reweighted by N(y_j; y_hat_i, S_i). ys [..., L, p] -> mixtures [..., L]."""
+        per_branch = MeasurementPrediction(prediction.mean.unsqueeze(-3), prediction.cov.unsqueeze(-4),
+                                           prediction.cross.unsqueeze(-4), prediction.valid.unsqueeze(-2))
+        ys = ys.unsqueeze(-2)                                                   # [..., L, 1, p]
+        posterior = self.ukf.correct(belief.component_beliefs().unsqueeze(-2), per_branch, ys)  # [..., L, K]
+        log_weights = belief.log_weights.unsqueeze(-2) + log_likelihood(ys, per_branch.mean, per_branch.cov)
+        log_weights = log_weights - torch.logsumexp(log_weights, -1, keepdim=True)
+        valid = (belief.valid.unsqueeze(-1) & (posterior.valid | ~torch.isfinite(log_weights)).all(-1)
+                 & torch.isfinite(log_weights).any(-1))
+        return GaussianMixture(log_weights, posterior.mean, posterior.cov, valid)
+
+    def expected_stage_cost(self, belief: GaussianMixture, u: Tensor, k: int) -> Tensor:
+        """E{g_k(x, u)} [...] under the mixture: the weighted sum of the components' expected costs
+        (each exact for a quadratic cost, else by sigma points). u [..., m] broadcasts."""
+        costs = self.ukf.expected_stage_cost(belief.component_beliefs(), u.unsqueeze(-2), k)  # [..., K]
+        return (costs * belief.weights).sum(-1)
+
+    def expected_terminal_cost(self, belief: GaussianMixture) -> Tensor:
+        """E{g_N(x)} [...] under the mixture."""
+        return (self.ukf.expected_terminal_cost(belief.component_beliefs()) * belief.weights).sum(-1)
 
     def update(self, belief: GaussianMixture, y: Tensor, k: int) -> GaussianMixture:
         """Split where h is nonlinear, update and reweight every component, reduce to K. y [..., p] -> [...]."""

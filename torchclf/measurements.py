@@ -5,6 +5,18 @@ rule returns points [..., L, p] and weights [L] (summing to 1). The belief
 tree branches on them (paper, Sec. III-A). ``aggregate`` combines the values
 of the L branches: the weighted mean (the expectation) by default, or the
 worst case (max), the paper's "worst measurement realization".
+
+On a ``GaussianMixture`` prior with K components the predicted measurement
+density is a mixture too (one N(y_hat_i, S_i) per component, batch [..., K]),
+and the weights may differ per node ([..., L]):
+
+- ``Expected()`` is the mixture's expected measurement sum_i w_i h(m_i) (L = 1);
+- ``Hypotheses()`` is each component's own h(m_i), weighted by w_i (L = K): "what
+  would I see if hypothesis i were true?" (Platt et al. 2012);
+- ``SigmaPoints`` and ``GaussHermite`` apply per component (L = K x points),
+  each point weighted by w_i times its rule weight.
+
+K = 1 gives the Gaussian rules exactly.
 """
 
 from __future__ import annotations
@@ -19,6 +31,7 @@ import torch
 from torch import Tensor
 
 from .gaussian import Gaussian, robust_cholesky
+from .mixture import GaussianMixture
 from .ukf import UKF, MeasurementPrediction
 
 Aggregation = Literal["mean", "worst"]
@@ -31,13 +44,13 @@ class MeasurementRule:
     updates: bool = True
     """False for a rule that anticipates no measurement at all (OLF)."""
 
-    def branches(self, measurement_dim: int) -> int:
-        """L, the number of points for a p-dimensional measurement."""
+    def branches(self, measurement_dim: int, components: int = 1) -> int:
+        """L, the number of points for a p-dimensional measurement and a prior of ``components`` components."""
         raise NotImplementedError
 
-    def points(self, ukf: UKF, prior: Gaussian, prediction: MeasurementPrediction, k: int
+    def points(self, ukf: UKF, prior: Gaussian | GaussianMixture, prediction: MeasurementPrediction, k: int
                ) -> tuple[Tensor, Tensor]:
-        """prior: predicted belief [...] -> points [..., L, p] and weights [L]."""
+        """prior: predicted belief [...] -> points [..., L, p] and weights [L] (or [..., L] for a mixture prior)."""
         raise NotImplementedError
 
 
@@ -64,24 +77,52 @@ def _unit_rule_tensors(kind: str, parameter: float, p: int, dtype: torch.dtype, 
     return torch.as_tensor(nodes, dtype=dtype, device=device), torch.as_tensor(weights, dtype=dtype, device=device)
 
 
-def _scaled_points(kind: str, parameter: float, prediction: MeasurementPrediction) -> tuple[Tensor, Tensor]:
-    """y_hat + sqrt(S) z for the standard-normal points z of a rule."""
+def _scaled_points(kind: str, parameter: float, prior, prediction: MeasurementPrediction) -> tuple[Tensor, Tensor]:
+    """y_hat + sqrt(S) z for the standard-normal points z of a rule: [..., L, p] and [L]; for a mixture
+    prior, per component, flattened to [..., K*L, p] with weights w_i * rule weight [..., K*L]."""
     mean = prediction.mean
     nodes, weights = _unit_rule_tensors(kind, parameter, mean.shape[-1], mean.dtype, mean.device)
     factor, _ = robust_cholesky(prediction.cov)
-    return mean.unsqueeze(-2) + nodes @ factor.mT, weights
+    points = mean.unsqueeze(-2) + nodes @ factor.mT
+    if isinstance(prior, GaussianMixture):
+        return points.flatten(-3, -2), (prior.weights.unsqueeze(-1) * weights).flatten(-2)
+    return points, weights
+
+
+def _expected_measurement(ukf: UKF, prior, k: int) -> Tensor:
+    """h at the mean [..., p]; for a mixture, sum_i w_i h(m_i)."""
+    if isinstance(prior, GaussianMixture):
+        return (prior.weights.unsqueeze(-1) * ukf.system.measure(prior.means, k)).sum(-2)
+    return ukf.system.measure(prior.mean, k)
 
 
 @dataclass(frozen=True)
 class Expected(MeasurementRule):
-    """L = 1: the paper's expected measurement y_hat = h(E{x}) at the predicted mean."""
+    """L = 1: the paper's expected measurement y_hat = h(E{x}) at the predicted mean
+    (for a mixture, sum_i w_i h(m_i))."""
 
-    def branches(self, measurement_dim: int) -> int:
+    def branches(self, measurement_dim: int, components: int = 1) -> int:
         return 1
 
     def points(self, ukf, prior, prediction, k):
-        y = ukf.system.measure(prior.mean, k).unsqueeze(-2)
+        y = _expected_measurement(ukf, prior, k).unsqueeze(-2)
         return y, torch.ones(1, dtype=y.dtype, device=y.device)
+
+
+@dataclass(frozen=True)
+class Hypotheses(MeasurementRule):
+    """L = K: one branch per mixture component, at that component's own expected measurement h(m_i),
+    with the component's weight w_i as the branch weight (Platt et al. 2012, "Non-Gaussian belief space
+    planning"). The planner asks what it would see if hypothesis i were true. On a Gaussian it is
+    ``Expected()``."""
+
+    def branches(self, measurement_dim: int, components: int = 1) -> int:
+        return components
+
+    def points(self, ukf, prior, prediction, k):
+        if isinstance(prior, GaussianMixture):
+            return ukf.system.measure(prior.means, k), prior.weights
+        return Expected().points(ukf, prior, prediction, k)
 
 
 @dataclass(frozen=True)
@@ -99,13 +140,13 @@ class SigmaPoints(MeasurementRule):
         if self.kappa is not None and not self.kappa >= 0:
             raise ValueError(f"SigmaPoints.kappa: must be >= 0 so that all weights are probabilities, got {self.kappa}")
 
-    def branches(self, measurement_dim: int) -> int:
-        return 2 * measurement_dim + 1
+    def branches(self, measurement_dim: int, components: int = 1) -> int:
+        return (2 * measurement_dim + 1) * components
 
     def points(self, ukf, prior, prediction, k):
         p = prediction.mean.shape[-1]
         kappa = max(3.0 - p, 0.0) if self.kappa is None else float(self.kappa)
-        return _scaled_points("sigma", kappa, prediction)
+        return _scaled_points("sigma", kappa, prior, prediction)
 
 
 @dataclass(frozen=True)
@@ -119,11 +160,11 @@ class GaussHermite(MeasurementRule):
         if not isinstance(self.points_per_dim, int) or self.points_per_dim < 1:
             raise ValueError(f"GaussHermite.points_per_dim: must be an integer >= 1, got {self.points_per_dim!r}")
 
-    def branches(self, measurement_dim: int) -> int:
-        return self.points_per_dim**measurement_dim
+    def branches(self, measurement_dim: int, components: int = 1) -> int:
+        return self.points_per_dim**measurement_dim * components
 
     def points(self, ukf, prior, prediction, k):
-        return _scaled_points("hermite", self.points_per_dim, prediction)
+        return _scaled_points("hermite", self.points_per_dim, prior, prediction)
 
 
 @dataclass(frozen=True)
@@ -132,7 +173,7 @@ class NoMeasurement(MeasurementRule):
 
     updates = False
 
-    def branches(self, measurement_dim: int) -> int:
+    def branches(self, measurement_dim: int, components: int = 1) -> int:
         return 1
 
     def points(self, ukf, prior, prediction, k):
@@ -140,9 +181,12 @@ class NoMeasurement(MeasurementRule):
 
 
 def aggregate(values: Tensor, weights: Tensor, aggregation: Aggregation = "mean") -> Tensor:
-    """Combine branch values [..., L] with weights [L] -> [...]: weighted mean or worst case (max)."""
+    """Combine branch values [..., L] with weights [L] (or per node [..., L]) -> [...]: weighted mean or
+    worst case (max; a branch of weight 0, an unused hypothesis, does not count)."""
     if aggregation == "mean":
-        return values @ weights
+        return values @ weights if weights.ndim == 1 else (values * weights).sum(-1)
     if aggregation == "worst":
-        return values.amax(-1)
+        if weights.ndim == 1:
+            return values.amax(-1)
+        return torch.where(weights > 0, values, torch.full_like(values, -torch.inf)).amax(-1)
     raise ValueError(f"aggregation: expected one of {AGGREGATIONS}, got {aggregation!r}")

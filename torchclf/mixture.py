@@ -114,6 +114,24 @@ class GaussianMixture:
         """[..., K] normalized weights (0 for unused components)."""
         return torch.softmax(self.log_weights, dim=-1)
 
+    def unsqueeze(self, dim: int) -> "GaussianMixture":
+        """Insert a batch dimension of size 1 (``dim`` counts batch dims only)."""
+        if dim < 0:
+            dim += len(self.batch_shape) + 1
+        return GaussianMixture(self.log_weights.unsqueeze(dim), self.means.unsqueeze(dim), self.covs.unsqueeze(dim),
+                               self.valid.unsqueeze(dim))
+
+    def reshape(self, *batch_shape: int) -> "GaussianMixture":
+        """Reshape the batch dimensions."""
+        K, n = self.components, self.dim
+        return GaussianMixture(self.log_weights.reshape(*batch_shape, K), self.means.reshape(*batch_shape, K, n),
+                               self.covs.reshape(*batch_shape, K, n, n), self.valid.reshape(batch_shape))
+
+    def repeat_interleave(self, repeats: int) -> "GaussianMixture":
+        """Each element of a batch [B] repeated ``repeats`` times in a row -> [B * repeats]."""
+        return GaussianMixture(self.log_weights.repeat_interleave(repeats, 0), self.means.repeat_interleave(repeats, 0),
+                               self.covs.repeat_interleave(repeats, 0), self.valid.repeat_interleave(repeats, 0))
+
     def component_beliefs(self) -> Gaussian:
         """The components as a Gaussian with batch [..., K]."""
         return Gaussian(self.means, self.covs, self.valid.unsqueeze(-1).expand(self.log_weights.shape))

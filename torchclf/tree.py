@@ -17,6 +17,13 @@ Three ways to give the controls:
 * an enumerated ``input_set`` ``[M, m]`` tried at every node (C = M), so depth
   d holds ``(M*L)**d`` nodes: the discrete-input tree search.
 
+A ``GaussianMixture`` root (K components per node) runs the same loop on the
+bank of UKFs (``GaussianSumUKF.bank``): every component is predicted, every
+branch measurement updates and reweights every component, and the expected
+costs are the weighted sums over components. The rules then give per-node
+branch weights (``Hypotheses()``: one branch per component), so the path
+weights are per root [B, nodes_d].
+
 The value is computed backwards, V_N = E g_N and
 ``V_d(node) = min_c [E g_d(node, c) + aggregate_j V_{d+1}(child_{c,j})]``;
 with the mean aggregation and C = 1 this equals the sum of all stage and
@@ -32,7 +39,9 @@ import torch
 from torch import Tensor
 
 from .gaussian import Gaussian
+from .gaussian_sum import GaussianSumUKF
 from .measurements import Aggregation, MeasurementRule, aggregate
+from .mixture import GaussianMixture
 from .ukf import UKF
 
 
@@ -50,13 +59,13 @@ def tree_nodes(horizon: int, branches: int, controls_per_node: int = 1) -> list[
 class BeliefTree:
     """A rolled-out belief tree; B roots, depths 0..N, C controls per node."""
 
-    beliefs: list[Gaussian]
-    """Depth d: beliefs with batch [B, nodes_d] (depth 0 is the root)."""
+    beliefs: list[Gaussian | GaussianMixture]
+    """Depth d: beliefs with batch [B, nodes_d] (depth 0 is the root); mixtures for a mixture root."""
     path_weights: list[Tensor]
-    """Depth d: [nodes_d], product of the branch weights along each path.
-    Sums to 1 per depth for C = 1 (to C**d with an input set: 1 per input choice)."""
+    """Depth d: [nodes_d] (or [B, nodes_d] where the branch weights vary per node), product of the
+    branch weights along each path. Sums to 1 per depth for C = 1 (to C**d with an input set)."""
     branch_weights: list[Tensor]
-    """Depth d < N: [L] weights of the representative measurements at that step."""
+    """Depth d < N: [L] weights of the representative measurements at that step (or [B, nodes_d, C, L])."""
     stage_costs: list[Tensor]
     """Depth d < N: [B, nodes_d, C] expected stage cost of each node under each of its controls."""
     terminal_costs: Tensor
@@ -94,18 +103,19 @@ def available_memory(device=None) -> int | None:
 
 
 def check_tree_size(horizon: int, branches: int, roots: int, state_dim: int, dtype: torch.dtype,
-                    controls_per_node: int = 1, budget: int | None = None, device=None) -> int:
+                    controls_per_node: int = 1, budget: int | None = None, device=None, components: int = 1) -> int:
     """Estimate the peak memory of one forward + backward pass over the tree and refuse a tree that
     does not fit, with the numbers. Returns the estimate in bytes.
 
     About ``3 (2n+1)(n + n^2)`` numbers per belief node: the belief, its sigma points and what
     autograd keeps (measured peaks on the tunnel, n = 2, float64: 380-770 bytes per node; the
     estimate, 720, errs on the safe side). ``budget`` defaults to 80% of the memory available now
-    on ``device`` (host memory, or the GPU's free memory for CUDA).
+    on ``device`` (host memory, or the GPU's free memory for CUDA). A mixture node of ``components``
+    components counts that many times.
     """
     nodes = roots * sum(tree_nodes(horizon, branches, controls_per_node))
     itemsize = torch.empty((), dtype=dtype).element_size()
-    estimate = nodes * itemsize * 3 * (2 * state_dim + 1) * (state_dim + state_dim**2)
+    estimate = nodes * components * itemsize * 3 * (2 * state_dim + 1) * (state_dim + state_dim**2)
     if budget is None and estimate < SMALL_TREE_BYTES:
         return estimate  # no need to ask the OS (this runs on every kernel call)
     if budget is None:
@@ -133,7 +143,7 @@ def _controls_per_depth(controls: Tensor, batch: int, horizon: int, branches: in
     return [u.unsqueeze(-2) for u in controls.split(sizes, dim=1)]
 
 
-def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian, horizon: int, *,
+def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixture, horizon: int, *,
                 controls: Tensor | None = None, input_set: Tensor | None = None,
                 start_step: int = 0, aggregation: Aggregation = "mean") -> BeliefTree:
     """Roll out the belief tree of ``horizon`` steps from ``root`` (batch [B]).
@@ -141,7 +151,8 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian, horizon: int, *
     Args:
         ukf: the filter (and through it the system) used at every node.
         rule: representative-measurement rule; ``NoMeasurement()`` never updates.
-        root: beliefs with batch shape [B].
+        root: beliefs with batch shape [B]: Gaussians, or mixtures of K components (then every
+            node is a K-component mixture, run on ``GaussianSumUKF.bank(ukf)``).
         horizon: N >= 1.
         controls: [B, N, m] sequence or [B, T, m] per-node controls (module docstring).
         input_set: [M, m] finite inputs enumerated at every node (instead of controls).
@@ -156,7 +167,10 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian, horizon: int, *
         raise ValueError(f"horizon: must be an integer >= 1, got {horizon!r}")
     if (controls is None) == (input_set is None):
         raise ValueError("expand_tree: pass exactly one of controls and input_set")
-    batch, branches = root.batch_shape[0], rule.branches(p)
+    components = root.components if isinstance(root, GaussianMixture) else 1
+    if isinstance(root, GaussianMixture):
+        ukf = GaussianSumUKF.bank(ukf)
+    batch, branches = root.batch_shape[0], rule.branches(p, components)
     if controls is not None:
         per_depth = _controls_per_depth(controls, batch, horizon, branches, m)
         controls_per_node = 1
@@ -165,7 +179,8 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian, horizon: int, *
             raise ValueError(f"input_set: expected [M, m={m}], got {tuple(input_set.shape)}")
         per_depth = [input_set[None, None]] * horizon
         controls_per_node = input_set.shape[0]
-    check_tree_size(horizon, branches, batch, system.state_dim, root.dtype, controls_per_node, device=root.device)
+    check_tree_size(horizon, branches, batch, system.state_dim, root.dtype, controls_per_node, device=root.device,
+                    components=components)
 
     belief = root.unsqueeze(-1)  # [B, 1]
     one = torch.ones(1, dtype=root.dtype, device=root.device)
@@ -177,20 +192,21 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian, horizon: int, *
         predicted = ukf.predict(node, u, k)  # [B, nodes, C]
         if rule.updates:
             prediction = ukf.predict_measurement(predicted, k + 1)
-            ys, weights = rule.points(ukf, predicted, prediction, k + 1)  # [B, nodes, C, L, p], [L]
+            ys, weights = rule.points(ukf, predicted, prediction, k + 1)  # [B, nodes, C, L, p], [L] or [B, nodes, C, L]
             posterior = ukf.correct_branches(predicted, prediction, ys)  # [B, nodes, C, L]
         else:
             posterior, weights = predicted.unsqueeze(-1), one
         belief = posterior.reshape(batch, -1)
         beliefs.append(belief)
         branch_weights.append(weights)
-        parent = path_weights[-1][:, None, None]
-        path_weights.append((parent * weights).expand(-1, controls_per_node, -1).reshape(-1))
+        paths = path_weights[-1][..., None, None] * weights  # [(B,) nodes, C or 1, L]
+        paths = paths.expand(*paths.shape[:-2], controls_per_node, paths.shape[-1])
+        path_weights.append(paths.reshape(*paths.shape[:-3], -1))
 
     value = ukf.expected_terminal_cost(belief)  # [B, nodes_N]
     terminal_costs, node_values = value, [value]
     for stage, weights in zip(reversed(stage_costs), reversed(branch_weights)):
-        children = value.reshape(*stage.shape, weights.shape[0])  # [B, nodes, C, L]
+        children = value.reshape(*stage.shape, weights.shape[-1])  # [B, nodes, C, L]
         choices = stage + aggregate(children, weights, aggregation)  # [B, nodes, C]
         value = choices.squeeze(-1) if controls_per_node == 1 else choices.amin(-1)
         node_values.append(value)

@@ -16,6 +16,14 @@ One ``plan`` call, for B root beliefs and K multi-start candidates:
 4. Safeguard: a candidate whose optimized gamma = 1 cost is above its own
    starting cost falls back to the start. The cheapest candidate wins.
 5. The root control is applied.
+
+A ``GaussianMixture`` belief (settings ``mixture = "whole"``, the default) is planned over as a whole:
+every tree node is a K-component mixture and the measurement rule branches on it (``Hypotheses()``:
+one branch per component). The LQG start and the homotopy's linearization are taken along the nominal
+trajectory of the mixture's most probable component, not its mean: the mean of a mirror-symmetric
+pair sits between the hypotheses (in the tunnel, at the kink of h), where neither the LQG gain nor the
+linear model describes either hypothesis. The mirrored candidate covers the other hypothesis, and at
+gamma = 1 every component sees the exact model.
 """
 
 from __future__ import annotations
@@ -30,7 +38,8 @@ from ..measurements import AGGREGATIONS, Expected, MeasurementRule, NoMeasuremen
 from ..system import System
 from ..tree import check_tree_size, expand_tree, tree_nodes
 from ..ukf import UKF
-from .base import Planner, PlanResult, PlanStatus, check_belief_batch
+from ..mixture import GaussianMixture
+from .base import MIXTURE_VIEWS, Planner, PlanResult, PlanStatus, check_belief_batch
 from .linearize import linearize_dynamics, linearize_measurement, riccati_gains
 from .lqg import require_quadratic_cost
 
@@ -47,9 +56,9 @@ class ApproxCLFSettings:
     """Representative measurements per step; ``Expected()`` is the paper's configuration."""
     aggregation: str = "mean"
     """"mean" over branches, or "worst" (max)."""
-    mixture: str = "refuse"
-    """Given a GaussianMixture belief: "refuse", or "dominant" (plan on its most probable component; planning
-    over the whole mixture is not built yet)."""
+    mixture: str = "whole"
+    """Given a GaussianMixture belief: "whole" (plan over all its components), or "dominant" (plan on its
+    most probable component alone)."""
     policy: str = "tree"
     """"tree": a control per node; "sequence": one control per depth, shared by all nodes."""
     continuation_steps: int = 4
@@ -81,8 +90,8 @@ class ApproxCLFSettings:
             raise ValueError(f"ApproxCLFSettings.candidates: must be 1..{len(CANDIDATE_KINDS)}, got {self.candidates!r}")
         if not isinstance(self.measurement_rule, MeasurementRule):
             raise ValueError(f"ApproxCLFSettings.measurement_rule: expected a MeasurementRule, got {self.measurement_rule!r}")
-        if self.mixture not in ("refuse", "dominant"):
-            raise ValueError(f"ApproxCLFSettings.mixture: expected 'refuse' or 'dominant', got {self.mixture!r}")
+        if self.mixture not in MIXTURE_VIEWS:
+            raise ValueError(f"ApproxCLFSettings.mixture: expected one of {MIXTURE_VIEWS}, got {self.mixture!r}")
         if self.aggregation not in AGGREGATIONS:
             raise ValueError(f"ApproxCLFSettings.aggregation: expected one of {AGGREGATIONS}, got {self.aggregation!r}")
         if self.policy not in ("tree", "sequence"):
@@ -218,12 +227,14 @@ class ApproxCLF(Planner):
 
     name = "ApproxCLF"
 
-    def __init__(self, system: System, settings: ApproxCLFSettings | None = None, estimator: UKF | None = None):
+    def __init__(self, system: System, settings: ApproxCLFSettings | None = None, estimator: UKF | None = None,
+                 components: int = 1):
         self.system = system
         self.settings = settings or ApproxCLFSettings()
         require_quadratic_cost(system, type(self).__name__)
         self.ukf = estimator.with_system(system) if estimator is not None else UKF(system)
-        self._branches = self.settings.measurement_rule.branches(system.measurement_dim)
+        self.components = self.expected_components(components)
+        self._branches = self.settings.measurement_rule.branches(system.measurement_dim, self.components)
         self._warm: Tensor | None = None  # [B, N, m] previous solution as a sequence
 
     def reset(self) -> None:
@@ -242,7 +253,7 @@ class ApproxCLF(Planner):
 
     def check_size(self, batch: int) -> None:
         check_tree_size(self.settings.horizon, self._branches, batch * self.settings.candidates,
-                        self.system.state_dim, self.system.dtype, device=self.system.device)
+                        self.system.state_dim, self.system.dtype, device=self.system.device, components=self.components)
 
     @property
     def warm_start(self) -> Tensor | None:
@@ -250,10 +261,10 @@ class ApproxCLF(Planner):
         return self._warm
 
     # ------------------------------------------------------------------ pieces
-    def _controls_for(self, sequence: Tensor) -> Tensor:
+    def _controls_for(self, sequence: Tensor, branches: int) -> Tensor:
         if self.settings.policy == "sequence":
             return sequence
-        return sequence_to_tree(sequence, self._branches)
+        return sequence_to_tree(sequence, branches)
 
     def _candidates(self, mean: Tensor, k: int) -> Tensor:
         """Candidate sequences [B, K, N, m]."""
@@ -268,7 +279,7 @@ class ApproxCLF(Planner):
                  "probe+": system.clip_input(zeros + half_range), "probe-": system.clip_input(zeros - half_range)}
         return torch.stack([kinds[name] for name in CANDIDATE_KINDS[:s.candidates]], dim=1)
 
-    def _evaluate(self, ukf: UKF, roots: Gaussian, controls: Tensor, k: int, gradient: bool):
+    def _evaluate(self, ukf: UKF, roots: Gaussian | GaussianMixture, controls: Tensor, k: int, gradient: bool):
         """Expected cost [R], its gradient [R, T, m] (or None), validity [R] and the tree."""
         s = self.settings
         with torch.enable_grad() if gradient else torch.no_grad():
@@ -284,7 +295,7 @@ class ApproxCLF(Planner):
         return cost.detach(), grad, ok, tree
 
     def _control_weights(self, tree) -> Tensor:
-        """[T, 1] path probability of the node each control belongs to ([N, 1] ones for a shared sequence).
+        """[R, T, 1] path probability of the node each control belongs to ([N, 1] ones for a shared sequence).
 
         A node's control only acts on its own subtree, so its gradient carries
         the node's path probability as a factor. Dividing it out (a diagonal
@@ -293,9 +304,11 @@ class ApproxCLF(Planner):
         """
         if self.settings.policy == "sequence":
             return torch.ones(self.settings.horizon, 1, dtype=tree.expected_cost.dtype, device=tree.expected_cost.device)
-        return torch.cat([w.detach() for w in tree.path_weights[:-1]], dim=-1).unsqueeze(-1).clamp_min(1e-12)
+        rows = tree.expected_cost.shape[0]
+        weights = [w.detach().expand(rows, -1) for w in tree.path_weights[:-1]]  # per root where they vary per node
+        return torch.cat(weights, dim=-1).unsqueeze(-1).clamp_min(1e-12)
 
-    def _descend(self, ukf: UKF, roots: Gaussian, controls: Tensor, k: int, node_weights: Tensor,
+    def _descend(self, ukf: UKF, roots: Gaussian | GaussianMixture, controls: Tensor, k: int, node_weights: Tensor,
                  history: list[Tensor]):
         """Projected gradient descent on one blended model (``ukf``). Appends one [R] cost per
         iteration to ``history`` (NaN for elements that did not iterate).
@@ -326,19 +339,22 @@ class ApproxCLF(Planner):
         return controls, cost, ok, iterations, converged
 
     # -------------------------------------------------------------------- plan
-    def _plan(self, belief: Gaussian, k: int) -> PlanResult:
+    def _plan(self, belief: Gaussian | GaussianMixture, k: int) -> PlanResult:
         s, system = self.settings, self.system
         batch = check_belief_batch(belief, system.state_dim)
         belief = belief.detach()
+        mixture = isinstance(belief, GaussianMixture)
+        anchor = belief.dominant().mean if mixture else belief.mean  # where the LQG start is linearized
+        branches = s.measurement_rule.branches(system.measurement_dim, belief.components if mixture else 1)
         K = s.candidates
-        sequences = self._candidates(belief.mean, k)  # [B, K, N, m]
+        sequences = self._candidates(anchor, k)  # [B, K, N, m]
         rows = batch * K
         flat_sequences = sequences.reshape(rows, s.horizon, system.input_dim)
-        roots = Gaussian(belief.mean.repeat_interleave(K, 0), belief.cov.repeat_interleave(K, 0))
-        states = nominal_rollout(system, roots.mean, flat_sequences, k)
+        roots = belief.repeat_interleave(K)
+        states = nominal_rollout(system, anchor.repeat_interleave(K, 0), flat_sequences, k)
         terms = linearize_along(system, states, flat_sequences, k)
 
-        start = self._controls_for(flat_sequences)
+        start = self._controls_for(flat_sequences, branches)
         start_cost, _, start_ok, start_tree = self._evaluate(self.ukf, roots, start, k, gradient=False)
         node_weights = self._control_weights(start_tree)
 
@@ -366,7 +382,7 @@ class ApproxCLF(Planner):
         failed = ~final_ok.view(batch, K).any(-1)
         lqg_input = sequences[:, 0, 0]
         u = torch.where(failed[:, None], lqg_input, chosen[:, 0])
-        sequence = tree_to_sequence(chosen, s.horizon, self._branches)
+        sequence = tree_to_sequence(chosen, s.horizon, branches)
         self._warm = torch.cat([sequence[:, 1:], sequence[:, -1:]], dim=1).detach()  # shifted by one step
 
         status = torch.where(converged[pick], int(PlanStatus.CONVERGED), int(PlanStatus.MAX_ITERATIONS))
@@ -382,6 +398,7 @@ class OLF(ApproxCLF):
 
     name = "OLF"
 
-    def __init__(self, system: System, settings: ApproxCLFSettings | None = None, estimator: UKF | None = None):
+    def __init__(self, system: System, settings: ApproxCLFSettings | None = None, estimator: UKF | None = None,
+                 components: int = 1):
         settings = replace(settings or ApproxCLFSettings(), measurement_rule=NoMeasurement(), policy="sequence")
-        super().__init__(system, settings, estimator)
+        super().__init__(system, settings, estimator, components)

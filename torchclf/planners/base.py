@@ -17,6 +17,10 @@ if TYPE_CHECKING:
     from ..system import System
 
 
+MIXTURE_VIEWS = ("whole", "dominant")
+"""How a tree planner takes a GaussianMixture belief: over all its components, or its heaviest one alone."""
+
+
 class PlanStatus(IntEnum):
     """How planning ended for one batch element."""
 
@@ -78,12 +82,21 @@ class Planner:
     perfect_information: bool = False
     """True for a reference that is handed the true state (a zero-covariance belief) instead of the estimate."""
     accepts_mixtures: bool = False
-    """True for planners that take ``GaussianMixture`` beliefs (LQG: certainty equivalence on the heaviest component)."""
+    """True for planners whose ``_plan`` takes ``GaussianMixture`` beliefs itself (LQG: certainty
+    equivalence on the heaviest component)."""
 
     @property
     def mixture_view(self) -> str:
-        """How a planner that plans on Gaussians takes a mixture: "refuse", or "dominant" (its heaviest component)."""
-        return getattr(getattr(self, "settings", None), "mixture", "refuse")
+        """How the planner takes a mixture: "whole" (``_plan`` gets the mixture), "dominant" (it plans on the
+        heaviest component; a tree planner's ``settings.mixture``), or "refuse"."""
+        return getattr(getattr(self, "settings", None), "mixture", "whole" if self.accepts_mixtures else "refuse")
+
+    def expected_components(self, components: int) -> int:
+        """The mixture components K per belief this planner will plan on (sizes its tree): ``components`` if it
+        plans over whole mixtures, else 1."""
+        if not isinstance(components, int) or isinstance(components, bool) or components < 1:
+            raise ValueError(f"{type(self).__name__}: components must be an integer >= 1, got {components!r}")
+        return components if self.mixture_view == "whole" else 1
 
     def tree_nodes(self) -> int | None:
         """Belief nodes per root of the planner's tree (all depths), or None if it builds no tree."""
@@ -101,10 +114,10 @@ class Planner:
         batch = check_belief_batch(belief, self.system.state_dim)
         belief = belief.detach()
         mixture = isinstance(belief, GaussianMixture)
-        if mixture and not self.accepts_mixtures:
-            if self.mixture_view != "dominant":
-                raise ValueError(f"{type(self).__name__}: plans on Gaussian beliefs only so far; give it a Gaussian "
-                                 "(e.g. mixture.dominant()), or set mixture = \"dominant\" in its settings")
+        if mixture and self.mixture_view == "refuse":
+            raise ValueError(f"{type(self).__name__}: plans on Gaussian beliefs only; give it a Gaussian "
+                             "(e.g. mixture.dominant())")
+        if mixture and self.mixture_view == "dominant":
             belief, mixture = belief.dominant(), False
         usable = usable_beliefs(belief.moments() if mixture else belief, allow_zero_cov=self.perfect_information)
         if not bool(usable.all()):  # plan the others on their own; stand in for the broken ones

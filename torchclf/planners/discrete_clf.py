@@ -9,11 +9,12 @@ from dataclasses import dataclass
 import torch
 
 from ..gaussian import Gaussian
+from ..mixture import GaussianMixture
 from ..measurements import AGGREGATIONS, Expected, MeasurementRule
 from ..system import System
 from ..tree import check_tree_size, expand_tree, tree_nodes
 from ..ukf import UKF
-from .base import Planner, PlanResult, PlanStatus, check_belief_batch
+from .base import MIXTURE_VIEWS, Planner, PlanResult, PlanStatus, check_belief_batch
 
 
 @dataclass(frozen=True)
@@ -29,9 +30,9 @@ class DiscreteCLFSettings:
     """Representative measurements per step."""
     aggregation: str = "mean"
     """"mean" over branches, or "worst" (max)."""
-    mixture: str = "refuse"
-    """Given a GaussianMixture belief: "refuse", or "dominant" (plan on its most probable component; planning
-    over the whole mixture is not built yet)."""
+    mixture: str = "whole"
+    """Given a GaussianMixture belief: "whole" (search over all its components), or "dominant" (its most
+    probable component alone)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
@@ -41,8 +42,8 @@ class DiscreteCLFSettings:
         if self.inputs is not None and not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
                                                for u in self.inputs for v in u):
             raise ValueError(f"DiscreteCLFSettings.inputs: every value must be a finite number, got {self.inputs!r}")
-        if self.mixture not in ("refuse", "dominant"):
-            raise ValueError(f"DiscreteCLFSettings.mixture: expected 'refuse' or 'dominant', got {self.mixture!r}")
+        if self.mixture not in MIXTURE_VIEWS:
+            raise ValueError(f"DiscreteCLFSettings.mixture: expected one of {MIXTURE_VIEWS}, got {self.mixture!r}")
         if self.aggregation not in AGGREGATIONS:
             raise ValueError(f"DiscreteCLFSettings.aggregation: expected one of {AGGREGATIONS}, got {self.aggregation!r}")
         if not isinstance(self.measurement_rule, MeasurementRule):
@@ -69,9 +70,11 @@ class DiscreteCLF(Planner):
     name = "DiscreteCLF"
     dual = True
 
-    def __init__(self, system: System, settings: DiscreteCLFSettings | None = None, estimator: UKF | None = None):
+    def __init__(self, system: System, settings: DiscreteCLFSettings | None = None, estimator: UKF | None = None,
+                 components: int = 1):
         self.system, self.settings = system, settings or DiscreteCLFSettings()
         self.ukf = estimator or UKF(system)
+        self.components = self.expected_components(components)
         inputs = torch.tensor(input_set(system, self.settings.inputs), dtype=system.dtype, device=system.device)
         if inputs.shape[1] != system.input_dim:
             raise ValueError(f"DiscreteCLFSettings.inputs: each input needs {system.input_dim} values, got {inputs.shape[1]}")
@@ -81,16 +84,16 @@ class DiscreteCLF(Planner):
         self.inputs = inputs
 
     def branches(self) -> int:
-        return self.settings.measurement_rule.branches(self.system.measurement_dim)
+        return self.settings.measurement_rule.branches(self.system.measurement_dim, self.components)
 
     def tree_nodes(self) -> int:
         return sum(tree_nodes(self.settings.horizon, self.branches(), self.inputs.shape[0]))
 
     def check_size(self, batch: int) -> None:
         check_tree_size(self.settings.horizon, self.branches(), batch, self.system.state_dim, self.system.dtype,
-                        controls_per_node=self.inputs.shape[0], device=self.system.device)
+                        controls_per_node=self.inputs.shape[0], device=self.system.device, components=self.components)
 
-    def _plan(self, belief: Gaussian, k: int) -> PlanResult:
+    def _plan(self, belief: Gaussian | GaussianMixture, k: int) -> PlanResult:
         s = self.settings
         batch = check_belief_batch(belief, self.system.state_dim)
         with torch.no_grad():

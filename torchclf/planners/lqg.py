@@ -43,8 +43,9 @@ class LQG(Planner):
     name = "LQG"
     accepts_mixtures = True
 
-    def __init__(self, system: System, settings: LQGSettings | None = None, estimator=None):
-        """``estimator`` is accepted for a uniform signature and unused: certainty equivalence needs no filter model."""
+    def __init__(self, system: System, settings: LQGSettings | None = None, estimator=None, components: int = 1):
+        """``estimator`` and ``components`` are accepted for a uniform signature and unused: certainty
+        equivalence needs no filter model, and plans on one component."""
         self.system, self.settings = system, settings or LQGSettings()
         self.cost = require_quadratic_cost(system, "LQG")
 

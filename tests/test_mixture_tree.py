@@ -1,0 +1,168 @@
+"""The belief tree over Gaussian mixtures against a naive per-component, per-branch recursion."""
+
+import math
+
+import pytest
+import torch
+
+import torchclf as tc
+from torchclf.gaussian_sum import GaussianSumSettings, GaussianSumUKF
+from torchclf.measurements import Expected, GaussHermite, Hypotheses, SigmaPoints, aggregate
+from torchclf.mixture import GaussianMixture
+from torchclf.tree import check_tree_size, expand_tree
+
+F64 = dict(dtype=torch.float64)
+
+
+def two_hypotheses(system, batch=1, x=3.0, phi=0.1, weight=0.7):
+    """The tunnel's mirror pair (x, phi) and (-x, -phi) with weights weight and 1 - weight, batch [B]."""
+    means = torch.tensor([[x, phi], [-x, -phi]], **F64).expand(batch, 2, 2)
+    covs = system.initial_cov.expand(batch, 2, 2, 2)
+    log_weights = torch.tensor([weight, 1 - weight], **F64).log().expand(batch, 2)
+    return GaussianMixture(log_weights.clone(), means.clone(), covs.clone())
+
+
+def log_normal(y, mean, cov):
+    return float(torch.distributions.MultivariateNormal(mean, cov).log_prob(y))
+
+
+def naive_value(ukf, weights, components, depth, horizon, start, controls=None, inputs=None):
+    """Hypotheses() by recursion: a list of (weight, Gaussian) per node, one UKF call per component and branch.
+    ``controls [N, m]``: one input per depth; ``inputs [M, m]``: the min over them at every node."""
+    if depth == horizon:
+        return sum(w * float(ukf.expected_terminal_cost(c)) for w, c in zip(weights, components))
+    k = start + depth
+    choices = [controls[depth]] if inputs is None else list(inputs)
+    values = []
+    for u in choices:
+        stage = sum(w * float(ukf.expected_stage_cost(c, u, k)) for w, c in zip(weights, components))
+        predicted = [ukf.predict(c, u, k) for c in components]
+        future = 0.0
+        for w_branch, hypothesis in zip(weights, predicted):
+            y = ukf.system.measure(hypothesis.mean, k + 1)
+            posts, logs = [], []
+            for w, c in zip(weights, predicted):
+                prediction = ukf.predict_measurement(c, k + 1)
+                posts.append(ukf.correct(c, prediction, y))
+                logs.append(math.log(w) + log_normal(y, prediction.mean, prediction.cov))
+            top = max(logs)
+            new = [math.exp(v - top) for v in logs]
+            new = [v / sum(new) for v in new]
+            future += w_branch * naive_value(ukf, new, posts, depth + 1, horizon, start, controls, inputs)
+        values.append(stage + future)
+    return min(values)
+
+
+def test_hypotheses_on_two_components_builds_the_tree_that_brute_force_builds():
+    system = tc.systems.tunnel()
+    ukf = tc.UKF(system, tc.UnscentedSettings.isas())
+    mixture = two_hypotheses(system)
+    controls = torch.tensor([[[0.3], [-0.2], [0.1]]], **F64)
+    tree = expand_tree(ukf, Hypotheses(), mixture, 3, controls=controls, start_step=2)
+    components = [tc.Gaussian(mixture.means[0, i], mixture.covs[0, i]) for i in range(2)]
+    reference = naive_value(ukf, [0.7, 0.3], components, 0, 3, 2, controls=controls[0])
+    assert tree.path_weights[2].shape == (1, 4) and tree.beliefs[3].batch_shape == (1, 8)
+    assert abs(float(tree.expected_cost) - reference) < 1e-10 * abs(reference)
+    # the discrete search over the same tree: min over inputs at every node
+    inputs = torch.tensor([[-0.5], [0.0], [0.5]], **F64)
+    search = expand_tree(ukf, Hypotheses(), mixture, 2, input_set=inputs, start_step=2)
+    reference = naive_value(ukf, [0.7, 0.3], components, 0, 2, 2, inputs=inputs)
+    assert abs(float(search.expected_cost) - reference) < 1e-10 * abs(reference)
+
+
+@pytest.mark.parametrize("rule", [Expected(), Hypotheses(), SigmaPoints(), GaussHermite(3)])
+def test_a_one_component_mixture_tree_is_the_gaussian_tree(rule):
+    system = tc.systems.tunnel()
+    ukf = tc.UKF(system, tc.UnscentedSettings.isas())
+    gaussian = tc.Gaussian(torch.tensor([[2.0, 0.1], [-1.0, 0.0]], **F64), system.initial_cov.expand(2, 2, 2))
+    controls = torch.tensor([[[0.2], [0.1], [0.0]], [[-0.3], [0.0], [0.4]]], **F64)
+    for kwargs in (dict(controls=controls), dict(input_set=torch.tensor([[-0.4], [0.4]], **F64))):
+        plain = expand_tree(ukf, rule, gaussian, 3, **kwargs)
+        mixed = expand_tree(ukf, rule, GaussianMixture.from_gaussian(gaussian), 3, **kwargs)
+        torch.testing.assert_close(mixed.expected_cost, plain.expected_cost, rtol=1e-12, atol=0)
+        for a, b in zip(mixed.beliefs, plain.beliefs):
+            torch.testing.assert_close(a.means[..., 0, :], b.mean, rtol=1e-12, atol=1e-12)
+            torch.testing.assert_close(a.covs[..., 0, :, :], b.cov, rtol=1e-12, atol=1e-12)
+
+
+def test_a_quadratic_costs_expectation_over_a_mixture_is_that_of_its_moments():
+    system = tc.systems.tunnel()
+    bank = GaussianSumUKF.bank(tc.UKF(system))
+    mixture = two_hypotheses(system, batch=3)
+    u = torch.tensor([[0.3], [0.0], [-0.2]], **F64)
+    moments = mixture.moments()
+    torch.testing.assert_close(bank.expected_stage_cost(mixture, u, 0), bank.ukf.expected_stage_cost(moments, u, 0))
+    torch.testing.assert_close(bank.expected_terminal_cost(mixture), bank.ukf.expected_terminal_cost(moments))
+
+
+@pytest.mark.parametrize("rule", [Hypotheses(), SigmaPoints(), GaussHermite(2)])
+def test_per_component_rules_weigh_each_point_by_its_component(rule):
+    system = tc.systems.tunnel()
+    ukf = tc.UKF(system)
+    mixture = two_hypotheses(system, batch=2, weight=0.8)
+    bank = GaussianSumUKF.bank(ukf)
+    prediction = bank.predict_measurement(mixture, 1)
+    points, weights = rule.points(ukf, mixture, prediction, 1)
+    L = rule.branches(1, 2)
+    assert points.shape == (2, L, 1) and weights.shape == (2, L)
+    torch.testing.assert_close(weights.sum(-1), torch.ones(2, **F64))
+    per_component = weights.view(2, 2, -1).sum(-1)
+    torch.testing.assert_close(per_component, torch.tensor([[0.8, 0.2]] * 2, **F64))
+
+
+def test_gradients_through_the_mixture_tree_pass_gradcheck():
+    system = tc.systems.tunnel()
+    ukf = tc.UKF(system, tc.UnscentedSettings.isas())
+    mixture = two_hypotheses(system, x=2.0, phi=0.2)
+    controls = torch.tensor([[[0.2], [-0.1], [0.3]]], **F64, requires_grad=True)  # T = 1 + 2 for N = 2, L = 2
+
+    def cost(u):
+        return expand_tree(ukf, Hypotheses(), mixture, 2, controls=u).expected_cost
+
+    assert torch.autograd.gradcheck(cost, (controls,), eps=1e-6, atol=1e-7)
+
+
+def test_worst_case_aggregation_ignores_hypotheses_of_weight_zero():
+    values = torch.tensor([[1.0, 5.0, 3.0]], **F64)
+    weights = torch.tensor([[0.5, 0.0, 0.5]], **F64)
+    assert float(aggregate(values, weights, "worst")) == 3.0
+    assert float(aggregate(values, weights, "mean")) == 2.0
+
+
+def test_the_tree_size_estimate_counts_every_component():
+    one = check_tree_size(4, 2, 10, 2, torch.float64)
+    assert check_tree_size(4, 2, 10, 2, torch.float64, components=3) == 3 * one
+    with pytest.raises(ValueError, match="belief tree too large"):
+        check_tree_size(4, 2, 10, 2, torch.float64, budget=2 * one, components=3)
+
+
+def test_the_planning_belief_is_reduced_to_planning_components_with_the_moments_kept():
+    system = tc.systems.tunnel()
+    means = torch.tensor([[[3.0, 0.1], [2.5, 0.0], [-3.0, -0.1], [-2.0, 0.1]]], **F64)
+    mixture = GaussianMixture(torch.tensor([[0.3, 0.2, 0.4, 0.1]], **F64).log(), means,
+                              system.initial_cov.expand(1, 4, 2, 2).clone())
+    bank = GaussianSumUKF(system, gaussian_sum=GaussianSumSettings(max_components=4, planning_components=2))
+    seen = bank.planning_belief(mixture)
+    assert seen.components == 2
+    torch.testing.assert_close(seen.moments().mean, mixture.moments().mean, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(seen.moments().cov, mixture.moments().cov, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="planning_components: must be an integer in 1..max_components"):
+        GaussianSumSettings(max_components=2, planning_components=3)
+
+
+def test_tree_planners_plan_over_the_whole_mixture_and_size_their_tree_for_it():
+    from torchclf.planners import ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings
+
+    system = tc.systems.tunnel()
+    mixture = two_hypotheses(system, batch=2)
+    approx = ApproxCLF(system, ApproxCLFSettings(horizon=3, measurement_rule=Hypotheses(), iterations=3), components=2)
+    assert approx.branches() == 2 and approx.tree_nodes() == 1 + 2 + 4 + 8
+    result = approx.plan(mixture, 0)
+    assert (result.status != 2).all() and torch.isfinite(result.expected_cost).all()
+    discrete = DiscreteCLF(system, DiscreteCLFSettings(horizon=2, measurement_rule=Hypotheses()), components=2)
+    assert discrete.tree_nodes() == sum((5 * 2) ** d for d in range(3))
+    searched = discrete.plan(mixture, 0)
+    tree = expand_tree(discrete.ukf, Hypotheses(), mixture, 2, input_set=discrete.inputs)
+    torch.testing.assert_close(searched.input, discrete.inputs[tree.root_values.argmin(-1)])
+    with pytest.raises(ValueError, match="components must be an integer >= 1"):
+        ApproxCLF(system, components=0)
