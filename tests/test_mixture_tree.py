@@ -166,3 +166,40 @@ def test_tree_planners_plan_over_the_whole_mixture_and_size_their_tree_for_it():
     torch.testing.assert_close(searched.input, discrete.inputs[tree.root_values.argmin(-1)])
     with pytest.raises(ValueError, match="components must be an integer >= 1"):
         ApproxCLF(system, components=0)
+
+
+def test_simulation_records_keep_the_mixture_and_the_figures_draw_its_components(tmp_path):
+    from torchclf.planners import LQG
+    from torchclf.simulate import SimulationResult, simulate
+
+    system = tc.systems.tunnel()
+    bank = GaussianSumUKF(system, tc.UnscentedSettings.isas(), GaussianSumSettings(max_components=3))
+    result = simulate(system, LQG(system), 4, 6, seed=1, estimator=bank)
+    assert result.mixture_weights.shape == (4, 6, 3) and result.mixture_covs.shape == (4, 6, 3, 2, 2)
+    active = ~torch.isnan(result.mixture_weights[..., 0])
+    torch.testing.assert_close(result.mixture_weights.sum(-1)[active], torch.ones(int(active.sum()), **F64))
+    # the recorded moments are those of the recorded mixture
+    mixture = GaussianMixture(result.mixture_weights[:, 2].log(), result.mixture_means[:, 2], result.mixture_covs[:, 2])
+    torch.testing.assert_close(mixture.moments().mean, result.means[:, 2])
+    again = SimulationResult.from_dict(result.to_dict())
+    torch.testing.assert_close(again.mixture_means, result.mixture_means, equal_nan=True, rtol=0, atol=0)
+    pooled = SimulationResult.concatenate([result, result])
+    assert pooled.mixture_weights.shape == (8, 6, 3)
+    assert simulate(system, LQG(system), 2, 3, seed=1).mixture_weights is None  # a Gaussian estimator has none
+
+
+def test_an_experiment_on_a_mixture_estimator_plots_its_components(tmp_path):
+    from torchclf.config import config_from_dict, tomllib
+    from torchclf.experiment import run_experiment
+    from torchclf.plots import fig4_trajectories
+
+    text = ('[experiment]\nruns = 2\nsteps = 4\nmethods = ["ApproxCLF-GM", "LQG"]\n[estimator]\npreset = "isas"\n'
+            'type = "gaussian-sum"\nmax_components = 3\nplanning_components = 2\n'
+            '[planners.ApproxCLF-GM]\ntype = "ApproxCLF"\nhorizon = 2\niterations = 2\nmeasurement_rule = "hypotheses"\n'
+            '[planners.LQG.estimator]\ntype = "ukf"\n')
+    results = run_experiment(config_from_dict(tomllib.loads(text), "m.toml"), tmp_path, progress=None)
+    record = results["methods"]["ApproxCLF-GM"]
+    assert record["branches"] == 2 and record["tree_nodes_per_root"] == 1 + 2 + 4
+    mixture = record["trajectories"]["mixture"]
+    assert len(mixture["weights"][0][0]) == 3 and "mixture" not in results["methods"]["LQG"]["trajectories"]
+    assert fig4_trajectories(results, tmp_path / "fig4.png").stat().st_size > 0

@@ -135,11 +135,16 @@ def test_seed_on_the_command_line_replaces_the_files_seeds():
 
 def test_simulation_records_round_trip_through_json_bit_for_bit():
     system = tc.systems.tunnel()
-    result = simulate(system, LQG(system), 5, 6, seed=2)
-    back = SimulationResult.from_dict(json.loads(json.dumps(result.to_dict())))
-    for name in SimulationResult.FIELDS:
-        a, b = getattr(result, name), getattr(back, name)
-        assert a.dtype == b.dtype and torch.equal(a.nan_to_num(-7.0), b.nan_to_num(-7.0)), name
+    bank = tc.GaussianSumUKF(system, gaussian_sum=tc.GaussianSumSettings(max_components=3))
+    for estimator in (None, bank):  # a Gaussian-sum filter adds the mixture records
+        result = simulate(system, LQG(system), 5, 6, seed=2, estimator=estimator)
+        back = SimulationResult.from_dict(json.loads(json.dumps(result.to_dict())))
+        for name in SimulationResult.FIELDS:
+            a, b = getattr(result, name), getattr(back, name)
+            if a is None:
+                assert b is None and estimator is None and name.startswith("mixture_"), name
+                continue
+            assert a.dtype == b.dtype and torch.equal(a.nan_to_num(-7.0), b.nan_to_num(-7.0)), name
 
 
 def test_simulate_records_invalid_estimator_updates():

@@ -7,7 +7,7 @@ README and DESIGN.md.
 
 from .cost import Cost, QuadraticCost
 from .gaussian import Gaussian, robust_cholesky
-from .measurements import Expected, GaussHermite, MeasurementRule, NoMeasurement, SigmaPoints, aggregate
+from .measurements import Expected, GaussHermite, Hypotheses, MeasurementRule, NoMeasurement, SigmaPoints, aggregate
 from .system import ReferenceResults, Scenario, System
 from .tree import BeliefTree, expand_tree, tree_control_count, tree_nodes
 from .ukf import UKF, MeasurementPrediction, UnscentedSettings
@@ -21,7 +21,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BeliefTree", "Cost", "Expected", "Gaussian", "GaussHermite", "GaussianMixture", "GaussianSumSettings",
-    "GaussianSumUKF", "FilterSettings", "MeasurementPrediction", "ParticleBelief", "ParticleFilter",
+    "GaussianSumUKF", "FilterSettings", "Hypotheses", "MeasurementPrediction", "ParticleBelief", "ParticleFilter",
     "MeasurementRule", "NoMeasurement", "QuadraticCost", "ReferenceResults", "Scenario", "SigmaPoints", "System",
     "UKF", "UnscentedSettings", "aggregate", "expand_tree", "make_estimator", "robust_cholesky", "systems", "tree_control_count", "tree_nodes",
 ]

@@ -31,7 +31,7 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-from .measurements import Expected, GaussHermite, MeasurementRule, NoMeasurement, SigmaPoints
+from .measurements import Expected, GaussHermite, Hypotheses, MeasurementRule, NoMeasurement, SigmaPoints
 from .planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings, Oracle
 from .systems import DEFAULT_SYSTEM, SYSTEMS
 from .estimator import FilterSettings
@@ -77,23 +77,23 @@ class ConfigError(ValueError):
 
 
 def parse_rule(text: str) -> MeasurementRule:
-    """"expected" | "sigma-points" | "gauss-hermite-Q" | "none" -> a MeasurementRule."""
+    """"expected" | "hypotheses" | "sigma-points" | "gauss-hermite-Q" | "none" -> a MeasurementRule."""
     if isinstance(text, MeasurementRule):
         return text
-    fixed = {"expected": Expected(), "sigma-points": SigmaPoints(), "none": NoMeasurement()}
+    fixed = {"expected": Expected(), "hypotheses": Hypotheses(), "sigma-points": SigmaPoints(), "none": NoMeasurement()}
     if text in fixed:
         return fixed[text]
     match = re.fullmatch(r"gauss-hermite-(\d+)", str(text))
     if match:
         return GaussHermite(int(match.group(1)))
-    raise ValueError(f"unknown measurement rule {text!r}; use 'expected', 'sigma-points', 'gauss-hermite-Q' or 'none'")
+    raise ValueError(f"unknown measurement rule {text!r}; use 'expected', 'hypotheses', 'sigma-points', 'gauss-hermite-Q' or 'none'")
 
 
 def rule_name(rule: MeasurementRule) -> str:
     """The config spelling of a rule (inverse of ``parse_rule``)."""
     if isinstance(rule, GaussHermite):
         return f"gauss-hermite-{rule.points_per_dim}"
-    return {Expected: "expected", SigmaPoints: "sigma-points", NoMeasurement: "none"}[type(rule)]
+    return {Expected: "expected", Hypotheses: "hypotheses", SigmaPoints: "sigma-points", NoMeasurement: "none"}[type(rule)]
 
 
 @dataclass(frozen=True)

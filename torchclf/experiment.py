@@ -153,7 +153,10 @@ def method_record(method: Method, planner: Planner, results: list[SimulationResu
         "total_costs": pooled.total_cost.tolist(), "stop_steps": pooled.stop_step.tolist(),
         "trajectories": {"seed": first.seed, "true_state": first.true_states[..., i].tolist(),
                          "estimate": first.means[..., i].tolist(), "estimate_std": std.tolist(),
-                         "input": first.inputs[..., system.scenario.plotted_input].tolist()},
+                         "input": first.inputs[..., system.scenario.plotted_input].tolist(),
+                         **({} if first.mixture_weights is None else {"mixture": {
+                             "weights": first.mixture_weights.tolist(), "means": first.mixture_means[..., i].tolist(),
+                             "stds": first.mixture_covs[..., i, i].clamp_min(0).sqrt().tolist()}})},
     })
 
 

@@ -28,10 +28,11 @@ def _array(nested) -> np.ndarray:
 
 
 def _color(label: str, index: int) -> str:
-    for key, color in COLORS.items():
-        if label.startswith(key):
-            return color
-    return f"C{index % 10}"
+    """The planner family's colour for its plain label (e.g. "LQG"); variants ("LQG-GM") and others get C0-C9."""
+    if label in COLORS:
+        return COLORS[label]
+    palette = [f"C{i}" for i in range(10) if f"C{i}" not in ("C0", "C1", "C2", "C3")] + ["C0", "C1", "C2", "C3"]
+    return palette[index % len(palette)]
 
 
 def _main(results: dict) -> dict:
@@ -99,17 +100,34 @@ def fig4_trajectories(results: dict, path: Path, run: int = 0) -> Path:
         bottom.plot(steps, mean + 3 * std, color=color, ls="--", lw=0.7)
         bottom.plot(steps, mean - 3 * std, color=color, ls="--", lw=0.7)
         bottom.fill_between(steps, mean - 3 * std, mean + 3 * std, color=color, alpha=0.15)
+        if "mixture" in t:
+            _draw_components(bottom, t["mixture"], run, color)
     for ax in (top, bottom):
         _decorate(ax, scenario)
         ax.legend(fontsize=8, loc="upper right")
     top.set_title(f"(a) true system, run {run}", fontsize=9)
-    bottom.set_title("(b) state estimate: mean, +-3 sigma (the Oracle uses the true state, so it has none here)",
-                     fontsize=9)
+    mixtures = any("mixture" in record["trajectories"] for record in methods.values())
+    bottom.set_title("(b) state estimate: mean, +-3 sigma" + ("\ndots: mixture components (opacity = weight, "
+                                                               "bars +-1 sigma)" if mixtures else "")
+                     + "; the Oracle uses the true state, so it has none", fontsize=9)
     bottom.set_xlabel("time step k")
     fig.suptitle("Fig. 4: one example run per method, common random numbers", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     return path
+
+def _draw_components(ax, mixture: dict, run: int, color: str) -> None:
+    """The mixture's components of one run over time: a dot at each component mean with +-1 sigma bars,
+    opacity its weight (unused slots, of weight 0, are invisible)."""
+    from matplotlib.colors import to_rgba
+
+    weights, means, stds = (np.array(mixture[key][run], dtype=float) for key in ("weights", "means", "stds"))
+    steps = np.broadcast_to(np.arange(weights.shape[0])[:, None], weights.shape)
+    shown = np.isfinite(weights) & (weights > 1e-3)
+    rgba = np.array([to_rgba(color, float(w)) for w in weights[shown]]).reshape(-1, 4)
+    ax.scatter(steps[shown], means[shown], s=9, c=rgba, edgecolors="none")
+    ax.vlines(steps[shown], means[shown] - stds[shown], means[shown] + stds[shown], colors=rgba, lw=0.8)
+
 
 def fig5_covariance(results: dict, path: Path) -> Path:
     """Mean det(estimate covariance) over time, per method, log scale."""

@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from .gaussian import Gaussian, robust_cholesky
+from .mixture import GaussianMixture
 from .planners.base import Planner, PlanStatus
 from .system import System
 from .ukf import UKF
@@ -62,9 +63,18 @@ class SimulationResult:
     part that produced NaN or inf (the true system, the estimator or the planner). None: no failures."""
     failed_step: Tensor | None = None
     """[runs] int64: the step at which a failed run was stopped, -1 if it did not fail."""
+    mixture_weights: Tensor | None = None
+    """[runs, steps, K] for a mixture estimator: the normalized component weights at step k (0 for an
+    unused slot) of the Gaussian-sum filter's own mixture, or of the mixture a particle filter's particles
+    were fitted by for the planner; None for a Gaussian estimator. ``means`` and ``covs`` are its moments."""
+    mixture_means: Tensor | None = None
+    """[runs, steps, K, n] the component means."""
+    mixture_covs: Tensor | None = None
+    """[runs, steps, K, n, n] the component covariances."""
 
     FIELDS = ("true_states", "means", "covs", "inputs", "stage_costs", "expected_costs", "statuses",
-              "planning_time", "stop_step", "estimator_valid", "failure", "failed_step")
+              "planning_time", "stop_step", "estimator_valid", "failure", "failed_step",
+              "mixture_weights", "mixture_means", "mixture_covs")
 
     @property
     def failed(self) -> Tensor:
@@ -111,7 +121,9 @@ class SimulationResult:
             means=cat("means"), covs=cat("covs"), inputs=cat("inputs"), stage_costs=cat("stage_costs"),
             expected_costs=cat("expected_costs"), statuses=cat("statuses"), planning_time=cat("planning_time"),
             stop_step=cat("stop_step"), complete=all(r.complete for r in results),
-            estimator_valid=optional("estimator_valid"), failure=optional("failure"), failed_step=optional("failed_step"))
+            estimator_valid=optional("estimator_valid"), failure=optional("failure"), failed_step=optional("failed_step"),
+            mixture_weights=optional("mixture_weights"), mixture_means=optional("mixture_means"),
+            mixture_covs=optional("mixture_covs"))
 
     @property
     def runs(self) -> int:
@@ -268,6 +280,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
     failed_step = torch.full((runs,), -1, dtype=torch.int64)
     planning_time = torch.full((steps,), nan, dtype=torch.float64)
     stop_step = torch.full((runs,), -1, dtype=torch.int64)
+    mixtures: dict[str, Tensor] = {}  # the mixture records, allocated at the first step that has one
 
     x = system.initial_mean + _scaled(system.initial_cov, z0)[0]
     ukf.reset(seed)
@@ -288,6 +301,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
             covs[:, k] = torch.where(keep.unsqueeze(-1), estimate.cov, nan)
             # a perfect-information reference (Oracle) is handed the true state, with zero covariance
             seen = Gaussian(x, torch.zeros_like(estimate.cov)) if planner.perfect_information else ukf.planning_belief(belief)
+            _record_mixture(mixtures, belief if isinstance(belief, GaussianMixture) else seen, k, steps, active)
             tick = time.perf_counter()
             result = planner.plan(seen, k)
             planning_time[k] = time.perf_counter() - tick
@@ -340,4 +354,18 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
         covs=covs[:, :done + 1], inputs=inputs[:, :done], stage_costs=stage_costs[:, :done],
         expected_costs=expected_costs[:, :done], statuses=statuses[:, :done], planning_time=planning_time[:done],
         stop_step=stop_step, complete=complete, estimator_valid=estimator_valid[:, :done], failure=failure,
-        failed_step=failed_step)
+        failed_step=failed_step, **{f"mixture_{name}": value[:, :done] for name, value in mixtures.items()})
+
+
+def _record_mixture(records: dict[str, Tensor], belief, k: int, steps: int, active: Tensor) -> None:
+    """Keep the mixture of step k (weights, means, covariances; NaN for stopped runs), if ``belief`` is one."""
+    if not isinstance(belief, GaussianMixture):
+        return
+    with torch.no_grad():
+        values = {"weights": belief.weights, "means": belief.means, "covs": belief.covs}
+        for name, value in values.items():
+            if name not in records:
+                records[name] = torch.full((value.shape[0], steps, *value.shape[1:]), float("nan"), dtype=value.dtype,
+                                           device=value.device)
+            mask = active.reshape(-1, *([1] * (value.ndim - 1)))
+            records[name][:, k] = torch.where(mask, value, float("nan"))
