@@ -203,3 +203,58 @@ def test_an_experiment_on_a_mixture_estimator_plots_its_components(tmp_path):
     mixture = record["trajectories"]["mixture"]
     assert len(mixture["weights"][0][0]) == 3 and "mixture" not in results["methods"]["LQG"]["trajectories"]
     assert fig4_trajectories(results, tmp_path / "fig4.png").stat().st_size > 0
+
+
+def test_whatever_an_unused_slot_holds_never_reaches_the_plan():
+    from torchclf.planners import ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings
+
+    system = tc.systems.tunnel()
+    gaussian = tc.Gaussian(torch.tensor([[2.0, 0.1]], **F64), system.initial_cov[None])
+    padded = GaussianMixture.from_gaussian(gaussian, 3)
+    poisoned = GaussianMixture(padded.log_weights, padded.means.clone(), padded.covs.clone())
+    poisoned.means[0, 1:] = float("nan")
+    poisoned.covs[0, 2] = float("nan")
+    for rule in (Expected(), Hypotheses(), SigmaPoints()):
+        controls = torch.full((1, tc.tree_control_count(2, rule.branches(1, 3)), 1), 0.1, **F64)
+        clean = expand_tree(tc.UKF(system), rule, padded, 2, controls=controls)
+        dirty = expand_tree(tc.UKF(system), rule, poisoned, 2, controls=controls)
+        assert bool(dirty.valid.all())
+        torch.testing.assert_close(dirty.expected_cost, clean.expected_cost, rtol=0, atol=0)
+    for planner in (ApproxCLF(system, ApproxCLFSettings(horizon=2, iterations=2), components=3),
+                    DiscreteCLF(system, DiscreteCLFSettings(horizon=2), components=3)):
+        torch.testing.assert_close(planner.plan(poisoned, 0).input, planner.plan(gaussian, 0).input)
+        assert int(planner.plan(poisoned, 0).status) != 2
+
+
+@pytest.mark.parametrize("rule", [Hypotheses(), SigmaPoints()])
+def test_per_root_path_weights_sum_to_one_and_weigh_the_costs_to_the_expected_cost(rule):
+    system = tc.systems.tunnel()
+    mixture = two_hypotheses(system, batch=2, x=2.0, phi=0.3)
+    L = rule.branches(1, 2)
+    controls = torch.randn(2, tc.tree_control_count(3, L), 1, generator=torch.Generator().manual_seed(0), **F64) * 0.2
+    tree = expand_tree(tc.UKF(system), rule, mixture, 3, controls=controls)
+    assert all(w.shape == (2, L**d) for d, w in enumerate(tree.path_weights))
+    for w in tree.path_weights:
+        torch.testing.assert_close(w.sum(-1), torch.ones(2, **F64))
+    total = sum((cost[..., 0] * w).sum(-1) for cost, w in zip(tree.stage_costs, tree.path_weights))
+    total = total + (tree.terminal_costs * tree.path_weights[-1]).sum(-1)
+    torch.testing.assert_close(total, tree.expected_cost)
+
+
+def test_planning_over_a_mixture_with_a_negligible_second_component_is_planning_on_the_first():
+    from torchclf.planners import OLF, ApproxCLF, ApproxCLFSettings
+
+    system = tc.systems.tunnel()
+    gaussian = tc.Gaussian(torch.tensor([[3.0, 0.1], [-2.0, 0.0]], **F64), system.initial_cov.expand(2, 2, 2))
+    mixture = GaussianMixture(torch.tensor([[0.0, -40.0]] * 2, **F64), torch.stack([gaussian.mean, -gaussian.mean], 1),
+                              torch.stack([gaussian.cov, gaussian.cov], 1))
+    for planner in (ApproxCLF(system, ApproxCLFSettings(horizon=3, iterations=4)),
+                    ApproxCLF(system, ApproxCLFSettings(horizon=3, iterations=4, policy="sequence")),
+                    ApproxCLF(system, ApproxCLFSettings(horizon=3, iterations=4, measurement_rule=Hypotheses()),
+                              components=2),
+                    OLF(system, ApproxCLFSettings(horizon=3, iterations=4))):
+        on_mixture = planner.plan(mixture, 0)
+        planner.reset()
+        on_gaussian = planner.plan(gaussian, 0)
+        torch.testing.assert_close(on_mixture.input, on_gaussian.input, rtol=0, atol=1e-6)
+        torch.testing.assert_close(on_mixture.expected_cost, on_gaussian.expected_cost, rtol=1e-6, atol=0)

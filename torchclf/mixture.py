@@ -152,6 +152,16 @@ class GaussianMixture:
         cov = self.covs.gather(-3, index[..., None, None].expand(*index.shape, self.dim, self.dim)).squeeze(-3)
         return Gaussian(mean, cov, self.valid)
 
+    def with_unused_filled(self) -> "GaussianMixture":
+        """The same mixture with every unused slot (weight 0) holding a copy of the heaviest component, so
+        that nothing an unused slot held (NaN, a stale component) can reach a cost, a gradient or a branch."""
+        used = torch.isfinite(self.log_weights) & (self.log_weights > -math.inf)
+        heaviest = self.dominant()
+        means = torch.where(used[..., None], self.means, heaviest.mean.unsqueeze(-2))
+        covs = torch.where(used[..., None, None], self.covs, heaviest.cov.unsqueeze(-3))
+        log_weights = torch.where(used, self.log_weights, torch.full_like(self.log_weights, -math.inf))
+        return GaussianMixture(log_weights, means, covs, self.valid)
+
     def probability(self, event) -> Tensor:
         """P(event) [...] for an event given as a function of each component, e.g. the normal tail
         ``lambda means, covs: Phi(means[..., 0] / covs[..., 0, 0].sqrt())`` for P(x > 0)."""

@@ -169,7 +169,7 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
         raise ValueError("expand_tree: pass exactly one of controls and input_set")
     components = root.components if isinstance(root, GaussianMixture) else 1
     if isinstance(root, GaussianMixture):
-        ukf = GaussianSumUKF.bank(ukf)
+        ukf, root = GaussianSumUKF.bank(ukf), root.with_unused_filled()  # whatever unused slots hold stays out
     batch, branches = root.batch_shape[0], rule.branches(p, components)
     if controls is not None:
         per_depth = _controls_per_depth(controls, batch, horizon, branches, m)
@@ -211,7 +211,10 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
         value = choices.squeeze(-1) if controls_per_node == 1 else choices.amin(-1)
         node_values.append(value)
     node_values.reverse()
+    if any(w.ndim == 2 for w in path_weights):  # per-node branch weights: every depth per root, [B, nodes_d]
+        path_weights = [w.expand(batch, -1) for w in path_weights]
+    # a leaf that cannot be reached (path weight 0: an impossible hypothesis) does not invalidate its root
+    reachable = belief.valid.reshape(batch, -1) | (path_weights[-1] == 0)
     return BeliefTree(beliefs=beliefs, path_weights=path_weights, branch_weights=branch_weights,
                       stage_costs=stage_costs, terminal_costs=terminal_costs, node_values=node_values,
-                      root_values=choices[:, 0], expected_cost=value[:, 0],
-                      valid=belief.valid.reshape(batch, -1).all(-1))
+                      root_values=choices[:, 0], expected_cost=value[:, 0], valid=reachable.all(-1))

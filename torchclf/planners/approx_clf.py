@@ -308,15 +308,16 @@ class ApproxCLF(Planner):
         weights = [w.detach().expand(rows, -1) for w in tree.path_weights[:-1]]  # per root where they vary per node
         return torch.cat(weights, dim=-1).unsqueeze(-1).clamp_min(1e-12)
 
-    def _descend(self, ukf: UKF, roots: Gaussian | GaussianMixture, controls: Tensor, k: int, node_weights: Tensor,
-                 history: list[Tensor]):
+    def _descend(self, ukf: UKF, roots: Gaussian | GaussianMixture, controls: Tensor, k: int, history: list[Tensor]):
         """Projected gradient descent on one blended model (``ukf``). Appends one [R] cost per
         iteration to ``history`` (NaN for elements that did not iterate).
         Returns controls, cost, ok, iterations, converged."""
         s, system = self.settings, self.system
         lower, upper = system.input_lower, system.input_upper
         project = lambda u: torch.maximum(torch.minimum(u, upper), lower)  # noqa: E731
-        cost, grad, ok, _ = self._evaluate(ukf, roots, controls, k, gradient=s.iterations > 0)
+        cost, grad, ok, tree = self._evaluate(ukf, roots, controls, k, gradient=s.iterations > 0)
+        # the preconditioner of this gamma: on a mixture the path weights depend on the controls and the model
+        node_weights = self._control_weights(tree)
         step = torch.full_like(cost, s.step_size)
         active = ok.clone()
         iterations = torch.zeros_like(cost, dtype=torch.int64)
@@ -355,8 +356,7 @@ class ApproxCLF(Planner):
         terms = linearize_along(system, states, flat_sequences, k)
 
         start = self._controls_for(flat_sequences, branches)
-        start_cost, _, start_ok, start_tree = self._evaluate(self.ukf, roots, start, k, gradient=False)
-        node_weights = self._control_weights(start_tree)
+        start_cost, _, start_ok, _ = self._evaluate(self.ukf, roots, start, k, gradient=False)
 
         controls, history, history_gamma = start, [], []
         total_iterations = torch.zeros(rows, dtype=torch.int64, device=belief.device)
@@ -364,7 +364,7 @@ class ApproxCLF(Planner):
             model = HomotopyModel(system, terms, k, gamma)
             ukf = self.ukf if gamma == 1.0 else self.ukf.with_system(model.system())
             columns = len(history)
-            controls, cost, ok, iterations, converged = self._descend(ukf, roots, controls, k, node_weights, history)
+            controls, cost, ok, iterations, converged = self._descend(ukf, roots, controls, k, history)
             history_gamma += [gamma] * (len(history) - columns)
             total_iterations = total_iterations + iterations
         final_cost, final_ok = cost, ok
