@@ -41,9 +41,11 @@ from ..ukf import UKF
 from ..mixture import GaussianMixture
 from .base import MIXTURE_VIEWS, Planner, PlanResult, PlanStatus, check_belief_batch
 from .linearize import linearize_dynamics, linearize_measurement, riccati_gains
+from .newton import SecondOrder, hessian_from_stencil, newton_continuation, stencil
 from .lqg import require_quadratic_cost
 
 CANDIDATE_KINDS = ("lqg", "warm", "mirrored", "probe+", "probe-")
+OPTIMIZERS = ("gradient", "newton")
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,15 @@ class ApproxCLFSettings:
     """Multi-start candidates, taken in the order of ``CANDIDATE_KINDS``."""
     linearization_passes: int = 2
     """Successive-linearization passes of the initial LQG solution."""
+    optimizer: str = "gradient"
+    """"gradient": projected gradient descent (``iterations`` per gamma, the paper's); "newton": projected
+    Newton with finite-difference Hessians and the tangent predictor between gammas (``planners/newton.py``)."""
+    newton_iterations: int = 3
+    """optimizer = "newton": Newton iterations per gamma."""
+    hessian_step: float = 1e-5
+    """optimizer = "newton": the central-difference step of the Hessian (and of d/dgamma), in input units."""
+    predictor: bool = True
+    """optimizer = "newton": predict the next gamma's solution along the tangent du/dgamma."""
 
     def __post_init__(self) -> None:
         def positive_int(name, value, minimum=1):
@@ -86,6 +97,11 @@ class ApproxCLFSettings:
         positive_int("continuation_steps", self.continuation_steps, 0)
         positive_int("iterations", self.iterations, 0)
         positive_int("linearization_passes", self.linearization_passes)
+        positive_int("newton_iterations", self.newton_iterations, 0)
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"ApproxCLFSettings.optimizer: expected one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if not isinstance(self.predictor, bool):
+            raise ValueError(f"ApproxCLFSettings.predictor: must be true or false, got {self.predictor!r}")
         if not isinstance(self.candidates, int) or not 1 <= self.candidates <= len(CANDIDATE_KINDS):
             raise ValueError(f"ApproxCLFSettings.candidates: must be 1..{len(CANDIDATE_KINDS)}, got {self.candidates!r}")
         if not isinstance(self.measurement_rule, MeasurementRule):
@@ -96,7 +112,7 @@ class ApproxCLFSettings:
             raise ValueError(f"ApproxCLFSettings.aggregation: expected one of {AGGREGATIONS}, got {self.aggregation!r}")
         if self.policy not in ("tree", "sequence"):
             raise ValueError(f"ApproxCLFSettings.policy: expected 'tree' or 'sequence', got {self.policy!r}")
-        for name in ("step_size", "tolerance"):
+        for name in ("step_size", "tolerance", "hessian_step"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ApproxCLFSettings.{name}: must be > 0, got {getattr(self, name)!r}")
         if not 0 <= self.armijo < 1:
@@ -129,19 +145,24 @@ class HomotopyModel:
     """``linearize_along`` output: x [R, N+1, n], u [R, N, m], f0, A, B, h0, H per depth."""
     start: int
     """The time step k of the roots."""
-    gamma: float
-    """The continuation parameter in [0, 1]; 1 is the exact model."""
+    gamma: float | Tensor
+    """The continuation parameter in [0, 1]; 1 is the exact model. A tensor [R] gives every root its own."""
 
     def system(self) -> System:
         """The blended model as a System (no re-validation: its functions are tied to these R roots)."""
         return self.base.with_functions(dynamics=self.dynamics, measure=self.measure)
 
     def _blend(self, exact, linear):
-        if self.gamma == 1.0:
+        gamma = self.gamma
+        if isinstance(gamma, Tensor):
+            e, l = exact(), linear()
+            gamma = gamma.reshape(gamma.shape[0], *([1] * (e.ndim - 1)))
+            return gamma * e + (1.0 - gamma) * l
+        if gamma == 1.0:
             return exact()
-        if self.gamma == 0.0:
+        if gamma == 0.0:
             return linear()
-        return self.gamma * exact() + (1.0 - self.gamma) * linear()
+        return gamma * exact() + (1.0 - gamma) * linear()
 
     def _term(self, name: str, index: int, like: Tensor) -> Tensor:
         """Per-root term ``terms[name][:, index]`` [R, *event], shaped to broadcast against ``like`` [R, ..., n]."""
@@ -339,6 +360,55 @@ class ApproxCLF(Planner):
         converged = ok & ~active
         return controls, cost, ok, iterations, converged
 
+    def _model_ukf(self, terms: dict, k: int, gamma: float | Tensor, copies: int) -> UKF:
+        """The filter on the blended model for roots repeated ``copies`` times each (the exact one at gamma = 1)."""
+        if not isinstance(gamma, Tensor) and gamma == 1.0:
+            return self.ukf
+        if copies > 1:
+            terms = {name: value.repeat_interleave(copies, 0) for name, value in terms.items()}
+        return self.ukf.with_system(HomotopyModel(self.system, terms, k, gamma).system())
+
+    def _newton(self, roots, start: Tensor, k: int, terms: dict | None):
+        """``newton_continuation`` on the kernel, from the start controls [R, T, m]."""
+        s, system = self.settings, self.system
+        evaluate, evaluate_cost = self.second_order_problem(roots, k, terms)
+        return newton_continuation(evaluate, evaluate_cost, start, s.schedule(), s.newton_iterations, s.tolerance,
+                                   s.armijo, system.input_lower, system.input_upper, s.predictor)
+
+    def second_order_problem(self, roots, k: int, terms: dict | None):
+        """The two evaluations the Newton optimizer needs, for R roots (repeated per candidate) at step k:
+        ``evaluate(controls [R, T, m], gamma, tangent) -> SecondOrder`` (a stencil of 2 T m + 1 copies, plus
+        two at gamma +- step for d/dgamma) and ``evaluate_cost(controls [R, A, T, m], gamma) -> cost, ok [R, A]``.
+        ``terms`` is the homotopy's linearization (``linearize_along``); None if only gamma = 1 is asked."""
+        step = self.settings.hessian_step
+
+        def evaluate(controls: Tensor, gamma: float, tangent: bool) -> SecondOrder:
+            R, T, m = controls.shape
+            points = stencil(controls, step)                                   # [R, 1 + 2D, T, m]
+            gammas = torch.full(points.shape[:2], gamma, dtype=controls.dtype, device=controls.device)
+            if tangent:  # two more copies at the controls themselves, at gamma +- step
+                points = torch.cat([points, controls.unsqueeze(1).expand(-1, 2, -1, -1)], 1)
+                gammas = torch.cat([gammas, gamma + step * torch.tensor([[1.0, -1.0]], dtype=controls.dtype,
+                                                                        device=controls.device).expand(R, -1)], 1)
+            copies = points.shape[1]
+            ukf = self._model_ukf(terms, k, gammas.reshape(-1) if tangent or gamma != 1.0 else 1.0, copies)
+            cost, grad, ok, _ = self._evaluate(ukf, roots.repeat_interleave(copies), points.reshape(R * copies, T, m),
+                                               k, gradient=True)
+            grad, ok = grad.view(R, copies, T, m), ok.view(R, copies).all(-1)
+            D = T * m
+            return SecondOrder(cost=cost.view(R, copies)[:, 0], grad=grad[:, 0],
+                               hess=hessian_from_stencil(grad[:, :2 * D + 1], step), ok=ok,
+                               grad_gamma=(grad[:, -2] - grad[:, -1]) / (2 * step) if tangent else None)
+
+        def evaluate_cost(controls: Tensor, gamma: float):
+            R, A, T, m = controls.shape
+            ukf = self._model_ukf(terms, k, gamma, A)
+            cost, _, ok, _ = self._evaluate(ukf, roots.repeat_interleave(A), controls.reshape(R * A, T, m), k,
+                                            gradient=False)
+            return cost.view(R, A), ok.view(R, A)
+
+        return evaluate, evaluate_cost
+
     # -------------------------------------------------------------------- plan
     def _plan(self, belief: Gaussian | GaussianMixture, k: int) -> PlanResult:
         s, system = self.settings, self.system
@@ -352,21 +422,27 @@ class ApproxCLF(Planner):
         rows = batch * K
         flat_sequences = sequences.reshape(rows, s.horizon, system.input_dim)
         roots = belief.repeat_interleave(K)
-        states = nominal_rollout(system, anchor.repeat_interleave(K, 0), flat_sequences, k)
-        terms = linearize_along(system, states, flat_sequences, k)
+        terms = None  # the homotopy's linearization, needed only for gamma < 1
+        if any(gamma != 1.0 for gamma in s.schedule()):
+            states = nominal_rollout(system, anchor.repeat_interleave(K, 0), flat_sequences, k)
+            terms = linearize_along(system, states, flat_sequences, k)
 
         start = self._controls_for(flat_sequences, branches)
         start_cost, _, start_ok, _ = self._evaluate(self.ukf, roots, start, k, gradient=False)
 
-        controls, history, history_gamma = start, [], []
-        total_iterations = torch.zeros(rows, dtype=torch.int64, device=belief.device)
-        for gamma in s.schedule():
-            model = HomotopyModel(system, terms, k, gamma)
-            ukf = self.ukf if gamma == 1.0 else self.ukf.with_system(model.system())
-            columns = len(history)
-            controls, cost, ok, iterations, converged = self._descend(ukf, roots, controls, k, history)
-            history_gamma += [gamma] * (len(history) - columns)
-            total_iterations = total_iterations + iterations
+        if s.optimizer == "newton":
+            controls, cost, ok, total_iterations, converged, history, history_gamma = self._newton(
+                roots, start, k, terms)
+        else:
+            controls, history, history_gamma = start, [], []
+            total_iterations = torch.zeros(rows, dtype=torch.int64, device=belief.device)
+            for gamma in s.schedule():
+                model = HomotopyModel(system, terms, k, gamma)
+                ukf = self.ukf if gamma == 1.0 else self.ukf.with_system(model.system())
+                columns = len(history)
+                controls, cost, ok, iterations, converged = self._descend(ukf, roots, controls, k, history)
+                history_gamma += [gamma] * (len(history) - columns)
+                total_iterations = total_iterations + iterations
         final_cost, final_ok = cost, ok
         if s.schedule()[-1] == 1.0:  # safeguard; with gamma < 1 the optimized model is a different one
             keep_start = start_ok & (~final_ok | (start_cost < final_cost))

@@ -1,0 +1,130 @@
+"""ApproxCLF's Newton optimizer: closed-form optimum, KKT conditions, the tangent predictor, reproducibility."""
+
+import numpy as np
+import pytest
+import torch
+
+import torchclf as tc
+from torchclf.planners import LQG, ApproxCLF, ApproxCLFSettings, LQGSettings
+from torchclf.planners.approx_clf import linearize_along, nominal_rollout, sequence_to_tree, successive_lqg
+from torchclf.planners.newton import (hessian_from_stencil, newton_continuation, newton_direction,
+                                      projected_gradient_norm, stencil)
+
+from test_planners import beliefs, linear_system
+
+F64 = dict(dtype=torch.float64)
+
+
+@pytest.mark.parametrize("rule", [tc.Expected(), tc.GaussHermite(3)])
+def test_newton_and_gradient_reach_the_closed_form_optimum_of_a_linear_quadratic_problem(rule):
+    system = linear_system()
+    belief = beliefs(system, [[1.0, -0.5], [-2.0, 1.0]])
+    lqg = LQG(system, LQGSettings(horizon=4)).plan(belief, 0).input  # the closed-form optimum's first input
+    common = dict(horizon=4, measurement_rule=rule, continuation_steps=0, candidates=1, tolerance=1e-10)
+    newton = ApproxCLF(system, ApproxCLFSettings(**common, optimizer="newton", newton_iterations=3)).plan(belief, 0)
+    gradient = ApproxCLF(system, ApproxCLFSettings(**common, iterations=2000)).plan(belief, 0)
+    assert (newton.input - lqg).abs().max() <= 1e-6
+    assert (newton.input - gradient.input).abs().max() <= 1e-6
+    assert (newton.expected_cost - gradient.expected_cost).abs().max() <= 1e-9 * gradient.expected_cost.abs().max()
+
+
+def test_the_finite_difference_hessian_matches_double_backward():
+    system = tc.systems.tunnel()
+    belief = beliefs(system, [[2.0, 0.1]])
+    planner = ApproxCLF(system, ApproxCLFSettings(horizon=3, measurement_rule=tc.GaussHermite(2)))
+    controls = torch.tensor([[[0.05], [0.1], [-0.1], [0.02], [0.0], [0.1], [-0.05]]], **F64)  # T = 1 + 2 + 4
+    evaluate, _ = planner.second_order_problem(belief, 0, None)
+    second = evaluate(controls, 1.0, False)
+
+    def cost(u):
+        return tc.expand_tree(planner.ukf, planner.settings.measurement_rule, belief, 3, controls=u).expected_cost.sum()
+
+    exact = torch.autograd.functional.hessian(cost, controls).reshape(7, 7)
+    torch.testing.assert_close(second.hess[0], exact, rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(second.grad, torch.autograd.functional.jacobian(cost, controls), rtol=1e-12, atol=1e-14)
+
+
+def test_the_newton_solution_meets_the_kkt_conditions_with_active_bounds():
+    system = tc.systems.tunnel(input_bound=0.05)  # tight bounds: several controls end on them
+    belief = beliefs(system, [[6.0, 0.0], [-3.0, 0.1], [0.5, -0.02]])
+    settings = ApproxCLFSettings(horizon=5, measurement_rule=tc.GaussHermite(2), optimizer="newton",
+                                 newton_iterations=30, continuation_steps=0, candidates=1, tolerance=1e-9)
+    planner = ApproxCLF(system, settings)
+    zeros = torch.zeros(3, 5, 1, **F64)
+    start = sequence_to_tree(successive_lqg(system, belief.mean, zeros, 0, 2), 2)
+    evaluate, evaluate_cost = planner.second_order_problem(belief, 0, None)
+    lower, upper = system.input_lower, system.input_upper
+    controls, cost, ok, iterations, converged, _, _ = newton_continuation(
+        evaluate, evaluate_cost, start, [1.0], 30, 1e-9, 1e-4, lower, upper)
+    assert bool(ok.all()) and bool(converged.all())
+    grad = evaluate(controls, 1.0, False).grad
+    at_lower, at_upper = controls <= lower, controls >= upper
+    assert int((at_lower | at_upper).sum()) >= 3  # the bounds are active
+    interior = ~(at_lower | at_upper)
+    assert grad[interior].abs().max() <= 1e-7
+    assert (grad[at_lower] >= -1e-9).all() and (grad[at_upper] <= 1e-9).all()  # multipliers of the right sign
+    assert projected_gradient_norm(controls, grad, lower, upper).max() <= 1e-9
+
+
+def test_the_tangent_predictor_matches_finite_differences_in_gamma():
+    system = tc.systems.tunnel(input_bound=1.0)  # wide bounds: the optimum is interior
+    belief = beliefs(system, [[1.5, 0.05]])
+    settings = ApproxCLFSettings(horizon=4, optimizer="newton", candidates=1, tolerance=1e-12)
+    planner = ApproxCLF(system, settings)
+    sequence = successive_lqg(system, belief.mean, torch.zeros(1, 4, 1, **F64), 0, 2)
+    terms = linearize_along(system, nominal_rollout(system, belief.mean, sequence, 0), sequence, 0)
+    evaluate, evaluate_cost = planner.second_order_problem(belief, 0, terms)
+    lower, upper = system.input_lower, system.input_upper
+
+    def solve(gamma):
+        controls, *_ = newton_continuation(evaluate, evaluate_cost, sequence, [gamma], 25, 1e-12, 1e-4, lower, upper)
+        return controls
+
+    gamma, delta = 0.5, 1e-3
+    optimum = solve(gamma)
+    assert (optimum.abs() < 1.0 - 1e-3).all()  # interior, so the tangent is the implicit-function derivative
+    second = evaluate(optimum, gamma, True)
+    tangent = newton_direction(second.grad_gamma, second.hess, torch.ones_like(optimum, dtype=torch.bool))
+    finite = (solve(gamma + delta) - solve(gamma - delta)) / (2 * delta)
+    assert finite.abs().max() > 1e-3  # the solution does move with gamma
+    torch.testing.assert_close(tangent, finite, rtol=1e-4, atol=1e-6)
+
+
+def test_stencil_and_hessian_shapes_and_symmetry():
+    controls = torch.zeros(2, 3, 1, **F64)
+    points = stencil(controls, 0.1)
+    assert points.shape == (2, 7, 3, 1)
+    quadratic = torch.tensor([[2.0, 0.5, 0.0], [0.5, 1.0, 0.2], [0.0, 0.2, 3.0]], **F64)
+    grads = (points.reshape(2, 7, 3) @ quadratic).reshape(2, 7, 3, 1)
+    torch.testing.assert_close(hessian_from_stencil(grads, 0.1), quadratic.expand(2, 3, 3))
+
+
+def test_newton_direction_descends_on_an_indefinite_hessian_and_holds_fixed_variables():
+    grad = torch.tensor([[[1.0], [-2.0], [0.5]]], **F64)
+    hess = torch.tensor([[[1.0, 0.0, 0.0], [0.0, -4.0, 0.0], [0.0, 0.0, 2.0]]], **F64)
+    free = torch.tensor([[[True], [True], [False]]])
+    direction = newton_direction(grad, hess, free)
+    assert float((direction * grad).sum()) < 0 and float(direction[0, 2, 0]) == 0.0
+    torch.testing.assert_close(direction[0, :2, 0], torch.tensor([-1.0, 0.5], **F64))
+
+
+def test_newton_plans_are_bit_identical_on_a_rerun_and_not_worse_than_their_start():
+    system = tc.systems.tunnel()
+    belief = beliefs(system, [[5.0, 0.0], [0.3, -0.05], [0.0, 0.0], [-4.0, 0.2]])
+    settings = ApproxCLFSettings(horizon=6, optimizer="newton", continuation_steps=2, newton_iterations=2)
+    first, second = ApproxCLF(system, settings).plan(belief, 0), ApproxCLF(system, settings).plan(belief, 0)
+    for name in ("input", "expected_cost", "iterations", "status", "history"):
+        assert torch.equal(getattr(first, name).nan_to_num(-1.0), getattr(second, name).nan_to_num(-1.0)), name
+    gradient = ApproxCLF(system, ApproxCLFSettings(horizon=6)).plan(belief, 0)
+    assert (first.expected_cost <= gradient.expected_cost * (1 + 1e-3)).all()
+    assert first.history_gamma.tolist() == sorted(first.history_gamma.tolist())
+
+
+def test_optimizer_settings_are_validated():
+    with pytest.raises(ValueError, match="ApproxCLFSettings.optimizer: expected one of"):
+        ApproxCLFSettings(optimizer="bfgs")
+    with pytest.raises(ValueError, match="ApproxCLFSettings.hessian_step: must be > 0"):
+        ApproxCLFSettings(hessian_step=0.0)
+    with pytest.raises(ValueError, match="ApproxCLFSettings.newton_iterations: must be an integer >= 0"):
+        ApproxCLFSettings(newton_iterations=-1)
+    assert np.isfinite(ApproxCLFSettings(optimizer="newton").hessian_step)
