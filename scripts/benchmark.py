@@ -9,6 +9,7 @@
     python scripts/benchmark.py --config FILE   # any scenario file
     python scripts/benchmark.py --resume DIR    # continue an interrupted run
     python scripts/benchmark.py --kernel        # time the belief-tree kernel against a per-node loop
+    python scripts/benchmark.py --planners      # latency and optimum quality of every planner (configs/planners.toml)
 
 Results go to --out (default results/<timestamp>): results.json (config, seeds,
 versions, machine, pooled and per-seed summaries, per-run totals and stops),
@@ -211,6 +212,8 @@ def main(argv=None) -> int:
     parser.add_argument("--paper", action="store_true", help="the paper's setup: configs/tunnel.toml with branching")
     parser.add_argument("--config", type=Path, help="a TOML scenario file (default configs/tunnel_quick.toml)")
     parser.add_argument("--kernel", action="store_true", help="time the rollout kernel instead")
+    parser.add_argument("--planners", action="store_true",
+                        help="time every planner of the config (default configs/planners.toml) and compare optimizers")
     parser.add_argument("--horizons", type=int, nargs="+", default=[3, 5, 7], help="--kernel: horizons")
     parser.add_argument("--branches", type=int, nargs="+", default=[1, 3, 5], help="--kernel: branch counts")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 50], help="--kernel: root batches")
@@ -222,6 +225,15 @@ def main(argv=None) -> int:
     if args.kernel:
         return kernel_job(args)
     configs = ROOT / "configs"
+    if args.planners:
+        from planner_benchmark import planner_job
+
+        out = args.out or Path("results") / datetime.now().strftime("%Y%m%d-%H%M%S")
+
+        def job():
+            planner_job(args.config or configs / "planners.toml", out, args.methods)
+            print(f"wrote {out / 'planners.json'} and {out / 'planners.md'}")
+        return exit_code("benchmark", job)
     config = args.config or (configs / "tunnel.toml" if args.paper else configs / "tunnel_quick.toml")
     return exit_code("benchmark", lambda: run_from_args(config, args, branching=args.branching or args.paper))
 

@@ -34,7 +34,7 @@ def test_the_finite_difference_hessian_matches_double_backward():
     planner = ApproxCLF(system, ApproxCLFSettings(horizon=3, measurement_rule=tc.GaussHermite(2)))
     controls = torch.tensor([[[0.05], [0.1], [-0.1], [0.02], [0.0], [0.1], [-0.05]]], **F64)  # T = 1 + 2 + 4
     evaluate, _ = planner.second_order_problem(belief, 0, None)
-    second = evaluate(controls, 1.0, False)
+    second = evaluate(controls, 1.0, False, torch.arange(1))
 
     def cost(u):
         return tc.expand_tree(planner.ukf, planner.settings.measurement_rule, belief, 3, controls=u).expected_cost.sum()
@@ -57,7 +57,7 @@ def test_the_newton_solution_meets_the_kkt_conditions_with_active_bounds():
     controls, cost, ok, iterations, converged, _, _ = newton_continuation(
         evaluate, evaluate_cost, start, [1.0], 30, 1e-9, 1e-4, lower, upper)
     assert bool(ok.all()) and bool(converged.all())
-    grad = evaluate(controls, 1.0, False).grad
+    grad = evaluate(controls, 1.0, False, torch.arange(3)).grad
     at_lower, at_upper = controls <= lower, controls >= upper
     assert int((at_lower | at_upper).sum()) >= 3  # the bounds are active
     interior = ~(at_lower | at_upper)
@@ -83,7 +83,7 @@ def test_the_tangent_predictor_matches_finite_differences_in_gamma():
     gamma, delta = 0.5, 1e-3
     optimum = solve(gamma)
     assert (optimum.abs() < 1.0 - 1e-3).all()  # interior, so the tangent is the implicit-function derivative
-    second = evaluate(optimum, gamma, True)
+    second = evaluate(optimum, gamma, True, torch.arange(1))
     tangent = newton_direction(second.grad_gamma, second.hess, torch.ones_like(optimum, dtype=torch.bool))
     finite = (solve(gamma + delta) - solve(gamma - delta)) / (2 * delta)
     assert finite.abs().max() > 1e-3  # the solution does move with gamma
@@ -111,7 +111,8 @@ def test_newton_direction_descends_on_an_indefinite_hessian_and_holds_fixed_vari
 def test_newton_plans_are_bit_identical_on_a_rerun_and_not_worse_than_their_start():
     system = tc.systems.tunnel()
     belief = beliefs(system, [[5.0, 0.0], [0.3, -0.05], [0.0, 0.0], [-4.0, 0.2]])
-    settings = ApproxCLFSettings(horizon=6, optimizer="newton", continuation_steps=2, newton_iterations=2)
+    settings = ApproxCLFSettings(horizon=6, optimizer="newton")
+    assert settings.schedule() == [1.0] and ApproxCLFSettings().schedule() == [0.0, 0.25, 0.5, 0.75, 1.0]
     first, second = ApproxCLF(system, settings).plan(belief, 0), ApproxCLF(system, settings).plan(belief, 0)
     for name in ("input", "expected_cost", "iterations", "status", "history"):
         assert torch.equal(getattr(first, name).nan_to_num(-1.0), getattr(second, name).nan_to_num(-1.0)), name
@@ -128,3 +129,62 @@ def test_optimizer_settings_are_validated():
     with pytest.raises(ValueError, match="ApproxCLFSettings.newton_iterations: must be an integer >= 0"):
         ApproxCLFSettings(newton_iterations=-1)
     assert np.isfinite(ApproxCLFSettings(optimizer="newton").hessian_step)
+
+
+def box_qp_by_enumeration(g, H, u, lower, upper):
+    """min g'd + d'Hd/2 subject to lower <= u + d <= upper, by trying every active set (D small, H > 0)."""
+    import itertools
+
+    D = len(g)
+    best, best_value = None, np.inf
+    for pattern in itertools.product((None, "lower", "upper"), repeat=D):
+        d = np.zeros(D)
+        fixed = [i for i, p in enumerate(pattern) if p is not None]
+        for i in fixed:
+            d[i] = (lower if pattern[i] == "lower" else upper) - u[i]
+        free = [i for i in range(D) if pattern[i] is None]
+        if free:
+            rhs = -(g[free] + H[np.ix_(free, fixed)] @ d[fixed]) if fixed else -g[free]
+            d[free] = np.linalg.solve(H[np.ix_(free, free)], rhs)
+        if np.all(u + d >= lower - 1e-12) and np.all(u + d <= upper + 1e-12):
+            value = g @ d + 0.5 * d @ H @ d
+            if value < best_value:
+                best, best_value = d, value
+    return best
+
+
+def test_a_step_that_crosses_a_bound_is_resolved_on_its_face():
+    """On a convex quadratic with coupled variables, the face step equals the exact box-constrained minimizer."""
+    H = np.array([[4.0, 1.5, 0.5], [1.5, 3.0, 1.0], [0.5, 1.0, 2.0]])
+    g = np.array([-3.0, 0.5, 0.2])
+    u = np.zeros(3)
+    lower, upper = -0.5, 0.5
+    exact = box_qp_by_enumeration(g, H, u, lower, upper)
+    direction = newton_direction(torch.tensor(g).view(1, 3, 1), torch.tensor(H)[None], torch.ones(1, 3, 1, dtype=torch.bool),
+                                 torch.zeros(1, 3, 1, **F64), torch.tensor([lower], **F64), torch.tensor([upper], **F64))
+    plain = newton_direction(torch.tensor(g).view(1, 3, 1), torch.tensor(H)[None], torch.ones(1, 3, 1, dtype=torch.bool))
+    assert np.abs(np.clip(plain.flatten().numpy(), lower, upper) - exact).max() > 1e-3  # projecting is not enough
+    np.testing.assert_allclose(direction.flatten().numpy(), exact, atol=1e-12)
+
+
+def test_dominated_and_duplicate_candidates_stop_iterating():
+    # two candidates of one robot on f(u) = (u - 1)^2 summed: the second starts far worse
+    target = torch.ones(1, 1, 1, **F64)
+
+    def evaluate(controls, gamma, tangent, rows):
+        from torchclf.planners.newton import SecondOrder
+        diff = controls - target
+        R = controls.shape[0]
+        return SecondOrder(cost=(diff**2).flatten(1).sum(-1), grad=2 * diff, hess=2 * torch.eye(1, **F64).expand(R, 1, 1),
+                           ok=torch.ones(R, dtype=torch.bool))
+
+    def evaluate_cost(controls, gamma, rows):
+        return ((controls - target)**2).flatten(2).sum(-1), torch.ones(controls.shape[:2], dtype=torch.bool)
+
+    start = torch.tensor([[[0.9]], [[-5.0]], [[0.9]]], **F64)
+    bounds = torch.tensor([-10.0], **F64), torch.tensor([0.95], **F64)
+    _, cost, ok, iterations, *_ = newton_continuation(
+        evaluate, evaluate_cost, start, [1.0], 5, 1e-12, 1e-4, *bounds, groups=torch.zeros(3, dtype=torch.int64),
+        margin=0.5, skip=torch.tensor([False, False, True]))
+    assert iterations.tolist() == [1, 1, 0]  # row 1 is dominated after one step (its cost 35 > 1.5 x 0.0025)
+    torch.testing.assert_close(cost[0], torch.tensor(0.0025, **F64))

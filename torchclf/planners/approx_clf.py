@@ -63,8 +63,10 @@ class ApproxCLFSettings:
     most probable component alone)."""
     policy: str = "tree"
     """"tree": a control per node; "sequence": one control per depth, shared by all nodes."""
-    continuation_steps: int = 4
-    """Gamma takes continuation_steps + 1 values 0, 1/s, ..., 1 (0 steps: gamma = 1 only)."""
+    continuation_steps: int | None = None
+    """Gamma takes continuation_steps + 1 values 0, 1/s, ..., 1 (0 steps: gamma = 1 only). None: 4 for the
+    gradient optimizer, 0 for Newton (which needs no continuation to reach the gradient path's optima: see
+    the README's performance section)."""
     gammas: tuple[float, ...] | None = None
     """An explicit gamma schedule in [0, 1], overriding ``continuation_steps``."""
     iterations: int = 10
@@ -82,19 +84,23 @@ class ApproxCLFSettings:
     optimizer: str = "gradient"
     """"gradient": projected gradient descent (``iterations`` per gamma, the paper's); "newton": projected
     Newton with finite-difference Hessians and the tangent predictor between gammas (``planners/newton.py``)."""
-    newton_iterations: int = 3
+    newton_iterations: int = 6
     """optimizer = "newton": Newton iterations per gamma."""
     hessian_step: float = 1e-5
     """optimizer = "newton": the central-difference step of the Hessian (and of d/dgamma), in input units."""
     predictor: bool = True
     """optimizer = "newton": predict the next gamma's solution along the tangent du/dgamma."""
+    dominance_margin: float | None = None
+    """optimizer = "newton": a candidate more than this fraction above its robot's best candidate stops iterating
+    (None: every candidate iterates to the end)."""
 
     def __post_init__(self) -> None:
         def positive_int(name, value, minimum=1):
             if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
                 raise ValueError(f"ApproxCLFSettings.{name}: must be an integer >= {minimum}, got {value!r}")
         positive_int("horizon", self.horizon)
-        positive_int("continuation_steps", self.continuation_steps, 0)
+        if self.continuation_steps is not None:
+            positive_int("continuation_steps", self.continuation_steps, 0)
         positive_int("iterations", self.iterations, 0)
         positive_int("linearization_passes", self.linearization_passes)
         positive_int("newton_iterations", self.newton_iterations, 0)
@@ -112,6 +118,8 @@ class ApproxCLFSettings:
             raise ValueError(f"ApproxCLFSettings.aggregation: expected one of {AGGREGATIONS}, got {self.aggregation!r}")
         if self.policy not in ("tree", "sequence"):
             raise ValueError(f"ApproxCLFSettings.policy: expected 'tree' or 'sequence', got {self.policy!r}")
+        if self.dominance_margin is not None and not self.dominance_margin >= 0:
+            raise ValueError(f"ApproxCLFSettings.dominance_margin: must be >= 0 or None, got {self.dominance_margin!r}")
         for name in ("step_size", "tolerance", "hessian_step"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ApproxCLFSettings.{name}: must be > 0, got {getattr(self, name)!r}")
@@ -126,6 +134,8 @@ class ApproxCLFSettings:
         if self.gammas is not None:
             return [float(g) for g in self.gammas]
         steps = self.continuation_steps
+        if steps is None:
+            steps = 0 if self.optimizer == "newton" else 4
         return [1.0] if steps == 0 else [i / steps for i in range(steps + 1)]
 
 
@@ -241,6 +251,17 @@ def tree_to_sequence(controls: Tensor, horizon: int, branches: int) -> Tensor:
         return controls
     parts = controls.split([branches**d for d in range(horizon)], dim=1)
     return torch.stack([part.mean(1) for part in parts], dim=1)
+
+
+def _take(value, rows: Tensor):
+    """Rows [r] of a belief batch [R] or of a linearization dict (None stays None)."""
+    if value is None:
+        return None
+    if isinstance(value, dict):
+        return {name: t[rows] for name, t in value.items()}
+    if isinstance(value, GaussianMixture):
+        return GaussianMixture(value.log_weights[rows], value.means[rows], value.covs[rows], value.valid[rows])
+    return Gaussian(value.mean[rows], value.cov[rows], value.valid[rows])
 
 
 class ApproxCLF(Planner):
@@ -372,8 +393,13 @@ class ApproxCLF(Planner):
         """``newton_continuation`` on the kernel, from the start controls [R, T, m]."""
         s, system = self.settings, self.system
         evaluate, evaluate_cost = self.second_order_problem(roots, k, terms)
+        robots = torch.arange(start.shape[0], device=start.device) // s.candidates
+        per_robot = start.view(-1, s.candidates, *start.shape[1:])
+        same = (per_robot.unsqueeze(1) == per_robot.unsqueeze(2)).flatten(3).all(-1)  # [B, K, K]
+        duplicate = (same & torch.ones_like(same).tril(-1)).any(-1).reshape(-1)  # equals an earlier candidate
         return newton_continuation(evaluate, evaluate_cost, start, s.schedule(), s.newton_iterations, s.tolerance,
-                                   s.armijo, system.input_lower, system.input_upper, s.predictor)
+                                   s.armijo, system.input_lower, system.input_upper, s.predictor, robots,
+                                   s.dominance_margin, skip=duplicate)
 
     def second_order_problem(self, roots, k: int, terms: dict | None):
         """The two evaluations the Newton optimizer needs, for R roots (repeated per candidate) at step k:
@@ -382,7 +408,7 @@ class ApproxCLF(Planner):
         ``terms`` is the homotopy's linearization (``linearize_along``); None if only gamma = 1 is asked."""
         step = self.settings.hessian_step
 
-        def evaluate(controls: Tensor, gamma: float, tangent: bool) -> SecondOrder:
+        def evaluate(controls: Tensor, gamma: float, tangent: bool, rows: Tensor) -> SecondOrder:
             R, T, m = controls.shape
             points = stencil(controls, step)                                   # [R, 1 + 2D, T, m]
             gammas = torch.full(points.shape[:2], gamma, dtype=controls.dtype, device=controls.device)
@@ -391,20 +417,20 @@ class ApproxCLF(Planner):
                 gammas = torch.cat([gammas, gamma + step * torch.tensor([[1.0, -1.0]], dtype=controls.dtype,
                                                                         device=controls.device).expand(R, -1)], 1)
             copies = points.shape[1]
-            ukf = self._model_ukf(terms, k, gammas.reshape(-1) if tangent or gamma != 1.0 else 1.0, copies)
-            cost, grad, ok, _ = self._evaluate(ukf, roots.repeat_interleave(copies), points.reshape(R * copies, T, m),
-                                               k, gradient=True)
+            ukf = self._model_ukf(_take(terms, rows), k, gammas.reshape(-1) if tangent or gamma != 1.0 else 1.0, copies)
+            cost, grad, ok, _ = self._evaluate(ukf, _take(roots, rows).repeat_interleave(copies),
+                                               points.reshape(R * copies, T, m), k, gradient=True)
             grad, ok = grad.view(R, copies, T, m), ok.view(R, copies).all(-1)
             D = T * m
             return SecondOrder(cost=cost.view(R, copies)[:, 0], grad=grad[:, 0],
                                hess=hessian_from_stencil(grad[:, :2 * D + 1], step), ok=ok,
                                grad_gamma=(grad[:, -2] - grad[:, -1]) / (2 * step) if tangent else None)
 
-        def evaluate_cost(controls: Tensor, gamma: float):
+        def evaluate_cost(controls: Tensor, gamma: float, rows: Tensor):
             R, A, T, m = controls.shape
-            ukf = self._model_ukf(terms, k, gamma, A)
-            cost, _, ok, _ = self._evaluate(ukf, roots.repeat_interleave(A), controls.reshape(R * A, T, m), k,
-                                            gradient=False)
+            ukf = self._model_ukf(_take(terms, rows), k, gamma, A)
+            cost, _, ok, _ = self._evaluate(ukf, _take(roots, rows).repeat_interleave(A), controls.reshape(R * A, T, m),
+                                            k, gradient=False)
             return cost.view(R, A), ok.view(R, A)
 
         return evaluate, evaluate_cost

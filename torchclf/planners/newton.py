@@ -12,12 +12,14 @@ One Newton iteration, for all candidates at once:
 
 1. the free variables: those not held at a bound by their gradient
    (Bertsekas' projected Newton, with an exact active set at the bounds);
-2. the direction d = -|H_FF|^-1 g_F on them (|H| takes the absolute value of
-   each eigenvalue and floors the small ones, so an indefinite Hessian still
-   gives a descent direction; the held variables do not move);
-3. a batched backtracking line search on the projected path
-   u(alpha) = P(u + alpha d), alpha in ``LINE_SEARCH``, one forward pass,
-   with the Armijo test.
+2. the step d minimizing the quadratic model g'd + d'|H|d/2 over the box,
+   on them (|H| takes the absolute value of each eigenvalue and floors the
+   small ones, so an indefinite Hessian still gives a descent direction; a
+   small primal active set holds the variables the step would push across
+   a bound; the held variables do not move);
+3. the full step u + d is evaluated with the next stencil; where it fails
+   the Armijo test, a batched backtracking line search on the projected path
+   u(alpha) = P(u + alpha d), alpha in ``LINE_SEARCH``, takes one forward pass.
 
 Between gammas the tangent of the solution path, du/dgamma = -H^-1 dg/dgamma
 (on the free variables), predicts the next solution; the prediction is kept
@@ -79,18 +81,59 @@ def free_variables(controls: Tensor, grad: Tensor, lower: Tensor, upper: Tensor)
     return ~(at_lower | at_upper)
 
 
-def newton_direction(vector: Tensor, hess: Tensor, free: Tensor) -> Tensor:
-    """-|H_FF|^-1 v_F on the free variables, 0 on the others. vector, free [R, T, m], hess [R, D, D]."""
-    R = vector.shape[0]
-    f = free.reshape(R, -1)
-    v = torch.where(f, vector.reshape(R, -1), torch.zeros_like(vector.reshape(R, -1)))
-    both = f.unsqueeze(-1) & f.unsqueeze(-2)
-    reduced = torch.where(both, hess, torch.zeros_like(hess)) + torch.diag_embed((~f).to(hess.dtype))
-    values, vectors = torch.linalg.eigh(reduced)
+def absolute_hessian(hess: Tensor) -> Tensor:
+    """|H| [R, D, D]: H with each eigenvalue replaced by its absolute value, the small ones floored; positive definite."""
+    values, vectors = torch.linalg.eigh(hess)
     size = values.abs()
     size = size.clamp_min(EIGENVALUE_FLOOR * size.amax(-1, keepdim=True).clamp_min(torch.finfo(hess.dtype).tiny))
-    direction = -(vectors @ ((vectors.mT @ v.unsqueeze(-1)) / size.unsqueeze(-1))).squeeze(-1)
-    return torch.where(f, direction, torch.zeros_like(direction)).view_as(vector)
+    return (vectors * size.unsqueeze(-2)) @ vectors.mT
+
+
+def _solve_free(vector: Tensor, matrix: Tensor, free: Tensor) -> Tensor:
+    """-M_FF^-1 v_F on the free variables, 0 elsewhere; vector, free [R, D], matrix [R, D, D] positive definite."""
+    v = torch.where(free, vector, torch.zeros_like(vector))
+    both = free.unsqueeze(-1) & free.unsqueeze(-2)
+    reduced = torch.where(both, matrix, torch.zeros_like(matrix)) + torch.diag_embed((~free).to(matrix.dtype))
+    factor, _ = torch.linalg.cholesky_ex(reduced)
+    direction = -torch.cholesky_solve(v.unsqueeze(-1), factor).squeeze(-1)
+    return torch.where(free, direction, torch.zeros_like(direction))
+
+
+FACE_PASSES = 8
+"""Active-set passes of the step's box-constrained quadratic model (hold crossing variables, release held ones)."""
+
+
+def newton_direction(vector: Tensor, hess: Tensor, free: Tensor, controls: Tensor | None = None,
+                     lower: Tensor | None = None, upper: Tensor | None = None) -> Tensor:
+    """The Newton step on the free variables, 0 on the others. vector, free [R, T, m], hess [R, D, D].
+
+    Without bounds: -|H_FF|^-1 v_F. With ``controls`` and the bounds, the step minimizes the quadratic
+    model v'd + d'|H|d/2 over the box by a primal active set (up to ``FACE_PASSES`` passes): variables
+    whose step would cross a bound are held at it, and a held variable whose model gradient points back
+    inside is released. So the projection does not spoil the step where bounds couple the variables.
+    """
+    shape, R = vector.shape, vector.shape[0]
+    v, f = vector.reshape(R, -1), free.reshape(R, -1)
+    matrix = absolute_hessian(hess)
+    direction = _solve_free(v, matrix, f)
+    if controls is None:
+        return direction.view(shape)
+    u = controls.reshape(R, -1)
+    low, up = lower.expand_as(controls).reshape(R, -1) - u, upper.expand_as(controls).reshape(R, -1) - u
+    at_low, at_up = torch.zeros_like(f), torch.zeros_like(f)  # variables held at their lower / upper bound
+    for _ in range(FACE_PASSES):
+        crossing_low = f & ~at_low & ~at_up & (direction < low)
+        crossing_up = f & ~at_low & ~at_up & (direction > up)
+        slope = v + (matrix @ direction.unsqueeze(-1)).squeeze(-1)  # the model's gradient at the step
+        release = (at_low & (slope < 0)) | (at_up & (slope > 0))  # it pushes the variable back inside
+        if not bool((crossing_low | crossing_up | release).any()):
+            break
+        at_low, at_up = (at_low | crossing_low) & ~release, (at_up | crossing_up) & ~release
+        held = at_low | at_up
+        held_step = torch.where(at_low, low, torch.where(at_up, up, torch.zeros_like(u)))
+        coupled = (matrix @ held_step.unsqueeze(-1)).squeeze(-1)
+        direction = torch.where(held, held_step, _solve_free(v + coupled, matrix, f & ~held))
+    return direction.view(shape)
 
 
 def projected_gradient_norm(controls: Tensor, grad: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
@@ -99,58 +142,95 @@ def projected_gradient_norm(controls: Tensor, grad: Tensor, lower: Tensor, upper
     return (controls - projected).flatten(1).norm(dim=-1)
 
 
-Evaluate = Callable[[Tensor, float, bool], SecondOrder]
-"""(controls [R, T, m], gamma, with d/dgamma) -> SecondOrder."""
-EvaluateCost = Callable[[Tensor, float], tuple[Tensor, Tensor]]
-"""(controls [R, A, T, m], gamma) -> cost [R, A], ok [R, A] (forward only)."""
+Evaluate = Callable[[Tensor, float, bool, Tensor], SecondOrder]
+"""(controls [r, T, m], gamma, with d/dgamma, rows [r]) -> SecondOrder of those rows."""
+EvaluateCost = Callable[[Tensor, float, Tensor], tuple[Tensor, Tensor]]
+"""(controls [r, A, T, m], gamma, rows [r]) -> cost [r, A], ok [r, A] (forward only)."""
+
+
+def _scatter(full: SecondOrder, rows: Tensor, part: SecondOrder) -> SecondOrder:
+    """``full`` with the evaluation of ``rows`` [r] (indices) replaced by ``part``."""
+    def put(x, y):
+        if x is None or y is None:
+            return None
+        x = x.clone()
+        x[rows] = y
+        return x
+    return SecondOrder(*(put(getattr(full, f), getattr(part, f)) for f in ("cost", "grad", "hess", "ok", "grad_gamma")))
 
 
 def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, controls: Tensor, schedule: list[float],
                         iterations: int, tolerance: float, armijo: float, lower: Tensor, upper: Tensor,
-                        predictor: bool = True):
+                        predictor: bool = True, groups: Tensor | None = None, margin: float | None = None,
+                        skip: Tensor | None = None):
     """Projected Newton at each gamma of ``schedule``, with the tangent predictor between gammas.
 
-    Returns controls [R, T, m], cost [R] (at the last gamma), ok [R], Newton iterations [R], converged [R],
-    the cost history (one [R] tensor per iteration, NaN where an element did not iterate) and its gammas.
+    Only the rows still iterating are evaluated. With ``groups [R]`` (the robot of each candidate row) and a
+    ``margin``, a candidate whose cost exceeds its robot's best by more than ``margin`` times that cost stops
+    iterating after each iteration (multi-start candidates that are dominated drop out). Rows marked in
+    ``skip [R]`` (e.g. a candidate that duplicates another) never iterate. Each iteration evaluates the stencil at the full Newton
+    step u + d; the rows where that step fails the Armijo test try the shorter steps of ``LINE_SEARCH``
+    in one forward pass and are evaluated again where they land.
+
+    ``evaluate(controls [r, T, m], gamma, tangent, rows [r])`` and ``evaluate_cost(controls [r, A, T, m], gamma,
+    rows [r])`` evaluate the candidates ``rows`` (indices into the R rows). Returns controls [R, T, m], cost [R]
+    (at the last gamma), ok [R], Newton iterations [R], converged [R], the cost history (one [R] tensor per
+    iteration, NaN where an element did not iterate) and its gammas.
     """
     project = lambda u: torch.maximum(torch.minimum(u, upper), lower)  # noqa: E731
     R = controls.shape[0]
-    steps = torch.tensor(LINE_SEARCH, dtype=controls.dtype, device=controls.device)
+    everyone = torch.arange(R, device=controls.device)
+    shorter = torch.tensor(LINE_SEARCH[1:], dtype=controls.dtype, device=controls.device)
     total = torch.zeros(R, dtype=torch.int64, device=controls.device)
     history, history_gamma = [], []
-    cost = ok = converged = None
+    last = None
     for index, gamma in enumerate(schedule):
         next_gamma = schedule[index + 1] if index + 1 < len(schedule) else None
         tangent = predictor and next_gamma is not None
-        active = torch.ones(R, dtype=torch.bool, device=controls.device)
-        for _ in range(max(iterations, 1)):
-            last = evaluate(controls, gamma, tangent)
-            cost, ok = last.cost, last.ok
-            small = projected_gradient_norm(controls, last.grad, lower, upper) <= tolerance
-            converged = ok & small  # at the point just evaluated; a step taken below clears it
-            active = active & ok & ~small
-            if iterations == 0 or not bool(active.any()):
+        last = evaluate(controls, gamma, tangent, everyone)
+        active = last.ok.clone() if skip is None else last.ok & ~skip
+        for _ in range(iterations):
+            active = active & (projected_gradient_norm(controls, last.grad, lower, upper) > tolerance)
+            if not bool(active.any()):
                 break
-            free = free_variables(controls, last.grad, lower, upper)
-            direction = newton_direction(last.grad, last.hess, free)
-            trials = project(controls.unsqueeze(1) + steps[:, None, None] * direction.unsqueeze(1))  # [R, A, T, m]
-            trial_cost, trial_ok = evaluate_cost(trials, gamma)
-            decrease = (last.grad.unsqueeze(1) * (trials - controls.unsqueeze(1))).flatten(2).sum(-1)  # [R, A], <= 0
-            accept = trial_ok & (trial_cost <= cost.unsqueeze(1) + armijo * decrease) & active.unsqueeze(1)
-            moved = accept.any(-1)
-            first = torch.where(moved, accept.to(torch.int64).argmax(-1), torch.zeros_like(total))  # the longest step
-            chosen = trials[torch.arange(R, device=controls.device), first]
-            controls = torch.where(moved[:, None, None], chosen, controls)
-            cost = torch.where(moved, trial_cost.gather(1, first[:, None]).squeeze(1), cost)
-            converged = converged & ~moved
+            rows = torch.nonzero(active).flatten()
+            u, grad, cost = controls[rows], last.grad[rows], last.cost[rows]
+            direction = newton_direction(grad, last.hess[rows], free_variables(u, grad, lower, upper), u, lower, upper)
+            full = project(u + direction)
+            trial = evaluate(full, gamma, tangent, rows)
+            accept = trial.ok & (trial.cost <= cost + armijo * (grad * (full - u)).flatten(1).sum(-1))
+            new = torch.where(accept[:, None, None], full, u)
+            moved = accept.clone()
+            if not bool(accept.all()):  # backtrack along the projected path for the rows that failed
+                back = torch.nonzero(~accept).flatten()
+                trials = project(u[back].unsqueeze(1) + shorter[:, None, None] * direction[back].unsqueeze(1))
+                trial_cost, trial_ok = evaluate_cost(trials, gamma, rows[back])
+                decrease = (grad[back].unsqueeze(1) * (trials - u[back].unsqueeze(1))).flatten(2).sum(-1)
+                short = trial_ok & (trial_cost <= cost[back].unsqueeze(1) + armijo * decrease)
+                took = short.any(-1)
+                if bool(took.any()):
+                    landed = back[took]
+                    new[landed] = trials[took, short[took].to(torch.int64).argmax(-1)]
+                    moved[landed] = True
+                    trial = _scatter(trial, landed, evaluate(new[landed], gamma, tangent, rows[landed]))
+            stepped = rows[moved]
+            last = _scatter(last, stepped, SecondOrder(*(None if v is None else v[moved] for v in (
+                trial.cost, trial.grad, trial.hess, trial.ok, trial.grad_gamma))))
+            controls = controls.clone()
+            controls[stepped] = new[moved]
             total = total + active.long()
-            history.append(torch.where(active, cost, torch.full_like(cost, float("nan"))))
+            history.append(torch.where(active, last.cost, torch.full_like(last.cost, float("nan"))))
             history_gamma.append(gamma)
-            active = active & moved  # a row that found no descent stops
+            active[rows[~moved]] = False  # a row that found no descent stops
+            if groups is not None and margin is not None:
+                best = torch.full((int(groups.max()) + 1,), float("inf"), dtype=last.cost.dtype, device=groups.device)
+                best = best.scatter_reduce(0, groups, torch.where(last.ok, last.cost, torch.inf), "amin")
+                active = active & (last.cost <= best[groups] + margin * best[groups].abs())
         if tangent:  # predict the solution at the next gamma; keep it where it lowers that gamma's cost
             slope = newton_direction(last.grad_gamma, last.hess, free_variables(controls, last.grad, lower, upper))
             predicted = project(controls + (next_gamma - gamma) * slope)
-            pair_cost, pair_ok = evaluate_cost(torch.stack([controls, predicted], 1), next_gamma)
+            pair_cost, pair_ok = evaluate_cost(torch.stack([controls, predicted], 1), next_gamma, everyone)
             better = pair_ok[:, 1] & (~pair_ok[:, 0] | (pair_cost[:, 1] < pair_cost[:, 0]))
             controls = torch.where(better[:, None, None], predicted, controls)
-    return controls, cost, ok, total, converged, history, history_gamma
+    converged = last.ok & (projected_gradient_norm(controls, last.grad, lower, upper) <= tolerance)
+    return controls, last.cost, last.ok, total, converged, history, history_gamma

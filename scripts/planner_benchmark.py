@@ -1,0 +1,199 @@
+"""``scripts/benchmark.py --planners``: latency and optimum quality of every planner of a configuration.
+
+Beliefs come from closed-loop runs (LQG on each method's own filter, the
+config's seeds pooled, 50 runs), taken at a few time steps, half of them near
+the centre of the plotted state (|estimate| < ``NEAR``) and half away from it.
+Each tree-optimizing planner (ApproxCLF, OLF) is then run with its reference
+optimizer (the configured one), with "gradient, 40 iterations per gamma", and
+with the Newton optimizer, all on the same beliefs from a cold start:
+
+- latency: the median plan time for one robot (one belief per call) and for
+  ``BATCH`` robots batched;
+- quality: the final objective (the planner's own expected cost at gamma = 1)
+  relative to the reference, J / J_ref - 1, per belief: its mean, its worst,
+  and the share of beliefs where it is no higher than the reference.
+
+Planners without an optimizer (LQG, DiscreteCLF, the Oracle) get their latency.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+import torchclf as tc
+from torchclf.config import Config, load_config
+from torchclf.experiment import Method, methods_of
+from torchclf.mixture import GaussianMixture
+from torchclf.planners import LQG
+from torchclf.results import environment, write_json_atomic
+from torchclf.simulate import simulate
+
+STEPS = (5, 15, 25, 35)
+"""Time steps at which beliefs are taken from the closed-loop runs."""
+PER_STEP = 18
+"""Beliefs per seed and time step (half near the centre, half away from it)."""
+NEAR = 2.0
+"""|estimate of the plotted state| below this counts as near the centre."""
+BATCH = 50
+"""Robots of the batched latency measurement."""
+SINGLE = 10
+"""One-robot plan calls timed (the median is reported)."""
+RELATIVE_TIE = 1e-9
+"""Objectives within this relative distance of the reference count as equal."""
+
+
+def variants(method: Method) -> list[tuple[str, Method]]:
+    """The optimizer variants of a tree-optimizing method; the first is the reference."""
+    settings = method.settings
+    if not hasattr(settings, "optimizer"):
+        return [("as configured", method)]
+    other = "newton" if settings.optimizer == "gradient" else "gradient"
+    chosen = [("reference: " + settings.optimizer, method),
+              ("gradient, 40 iterations per gamma", dataclasses.replace(
+                  method, settings=dataclasses.replace(settings, optimizer="gradient", iterations=40))),
+              (other, dataclasses.replace(method, settings=dataclasses.replace(settings, optimizer=other)))]
+    return chosen
+
+
+def sample_beliefs(config: Config, method: Method, truth: tc.System, system: tc.System) -> list[tuple[int, object]]:
+    """[(k, planning beliefs [b])]: closed-loop beliefs of ``method``'s filter (on the planning model ``system``,
+    the true system ``truth``), grouped by time step."""
+    estimator = method.build_estimator(system)
+    index = system.scenario.plotted_state
+    groups: dict[int, list] = {k: [] for k in STEPS}
+    generator = torch.Generator().manual_seed(0)
+    for seed in config.experiment.seed_list:
+        result = simulate(truth, LQG(system), BATCH, max(STEPS) + 1, seed=seed, estimator=estimator)
+        for k in STEPS:
+            alive = torch.isfinite(result.means[:, k, index])
+            near = alive & (result.means[:, k, index].abs() < NEAR)
+            picks = []
+            for pool in (near, alive & ~near):
+                runs = torch.nonzero(pool).flatten()
+                picks.append(runs[torch.randperm(len(runs), generator=generator)[:PER_STEP // 2]])
+            runs = torch.cat(picks)
+            if result.mixture_weights is None:
+                belief = tc.Gaussian(result.means[runs, k], result.covs[runs, k])
+            else:
+                belief = estimator.planning_belief(GaussianMixture(
+                    result.mixture_weights[runs, k].log(), result.mixture_means[runs, k], result.mixture_covs[runs, k]))
+            groups[k].append(belief)
+    return [(k, _cat(parts)) for k, parts in groups.items()]
+
+
+def _cat(parts):
+    if isinstance(parts[0], GaussianMixture):
+        return GaussianMixture(*(torch.cat([getattr(p, f) for p in parts]) for f in ("log_weights", "means", "covs")))
+    return tc.Gaussian(torch.cat([p.mean for p in parts]), torch.cat([p.cov for p in parts]))
+
+
+def _rows(belief, rows: torch.Tensor):
+    if isinstance(belief, GaussianMixture):
+        return GaussianMixture(belief.log_weights[rows], belief.means[rows], belief.covs[rows])
+    return tc.Gaussian(belief.mean[rows], belief.cov[rows])
+
+
+def measure(planner, groups) -> dict:
+    """Objectives on every belief (cold starts), one-robot and batched latency."""
+    objectives, statuses = [], []
+    for k, belief in groups:
+        planner.reset()
+        result = planner.plan(belief, k)
+        objectives.append(result.expected_cost)
+        statuses.append(result.status)
+    single = []
+    k, belief = groups[0]
+    for row in range(min(SINGLE, belief.batch_shape[0])):
+        planner.reset()
+        one = _rows(belief, torch.tensor([row]))
+        tick = time.perf_counter()
+        planner.plan(one, k)
+        single.append(time.perf_counter() - tick)
+    batched = []
+    pooled = _cat([belief for _, belief in groups])
+    batch = _rows(pooled, torch.arange(min(BATCH, pooled.batch_shape[0])))
+    for _ in range(3):
+        planner.reset()
+        tick = time.perf_counter()
+        planner.plan(batch, k)
+        batched.append(time.perf_counter() - tick)
+    return {"objectives": torch.cat(objectives), "statuses": torch.cat(statuses),
+            "single_ms": 1e3 * statistics.median(single), "batch_ms": 1e3 * statistics.median(batched)}
+
+
+def quality(objectives: torch.Tensor, reference: torch.Tensor) -> dict:
+    change = objectives / reference - 1.0
+    return {"mean_change": float(change.mean()), "worst_change": float(change.max()), "best_change": float(change.min()),
+            "quantiles_change": [float(q) for q in torch.quantile(change, torch.tensor([0.01, 0.1, 0.5, 0.9, 0.99],
+                                                                                      dtype=change.dtype))],
+            "share_not_higher": float((change <= RELATIVE_TIE).double().mean())}
+
+
+def planner_job(config_path: Path, out: Path, method_names=None) -> dict:
+    config = load_config(config_path)
+    truth = config.make_system()
+    system = truth.model
+    methods = [m for m in methods_of(config, branching=False)
+               if method_names is None or m.label in method_names]
+    started = time.perf_counter()
+    rows = []
+    for method in methods:
+        groups = sample_beliefs(config, method, truth, system)
+        reference = None
+        for name, variant in variants(method):
+            planner = variant.build(system)
+            measured = measure(planner, groups)
+            row = {"method": method.label, "optimizer": name, "beliefs": int(measured["objectives"].numel()),
+                   "single_robot_ms": measured["single_ms"], f"batch_{BATCH}_ms": measured["batch_ms"]}
+            if reference is None:
+                reference = measured
+            else:
+                row.update(quality(measured["objectives"], reference["objectives"]))
+                row["latency_ratio_single"] = measured["single_ms"] / reference["single_ms"]
+                row["latency_ratio_batch"] = measured["batch_ms"] / reference["batch_ms"]
+            rows.append(row)
+            print(_line(row), flush=True)
+    result = {"job": "planners", "config": config.to_dict(), "config_file": str(config_path),
+              "seeds": list(config.experiment.seed_list), "steps": list(STEPS), "per_step": PER_STEP, "near": NEAR,
+              "environment": environment(), "wall_time_s": time.perf_counter() - started, "rows": rows}
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "planners.json", result)
+    (out / "planners.md").write_text(markdown(result))
+    return result
+
+
+def _line(row: dict) -> str:
+    text = f"{row['method']:18s} {row['optimizer']:36s} one robot {row['single_robot_ms']:8.1f} ms   " \
+           f"B={BATCH} {row[f'batch_{BATCH}_ms']:8.1f} ms"
+    if "mean_change" in row:
+        text += (f"   objective vs reference: mean {row['mean_change']:+.2e}, worst {row['worst_change']:+.2e}, "
+                 f"not higher on {100 * row['share_not_higher']:.1f}%")
+    return text
+
+
+def markdown(result: dict) -> str:
+    lines = [f"# Planner latency and optimum quality ({result['config_file']})", "",
+             f"{result['rows'][0]['beliefs'] if result['rows'] else 0} beliefs per method from closed-loop LQG runs on "
+             f"each method's filter (seeds {', '.join(map(str, result['seeds']))}; steps "
+             f"{', '.join(map(str, result['steps']))}; half with |estimate| < {result['near']}), cold starts. "
+             "Objective: the planner's expected cost at gamma = 1, relative to the reference optimizer (J / J_ref - 1).",
+             "", f"| method | optimizer | one robot (ms) | B = {BATCH} (ms) | ratio one / batch | mean change | worst | "
+             "1% / 50% / 99% | not higher |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        ratio = (f"{r['latency_ratio_single']:.2f} / {r['latency_ratio_batch']:.2f}" if "latency_ratio_single" in r
+                 else "1 / 1" if "share_not_higher" in r or r["optimizer"].startswith("reference") else "-")
+        if "mean_change" in r:
+            q = r["quantiles_change"]
+            quality_cells = (f"{r['mean_change']:+.2e} | {r['worst_change']:+.2e} | {q[0]:+.1e} / {q[2]:+.1e} / "
+                             f"{q[4]:+.1e} | {100 * r['share_not_higher']:.1f}%")
+        else:
+            quality_cells = "- | - | - | -"
+        lines.append(f"| {r['method']} | {r['optimizer']} | {r['single_robot_ms']:.1f} | {r[f'batch_{BATCH}_ms']:.1f} "
+                     f"| {ratio} | {quality_cells} |")
+    lines += ["", f"Wall time {result['wall_time_s']:.0f} s. Machine: {result['environment'].get('machine', '')}."]
+    return "\n".join(lines) + "\n"
