@@ -146,7 +146,12 @@ def planner_job(config_path: Path, out: Path, method_names=None) -> dict:
         groups = sample_beliefs(config, method, truth, system)
         reference = None
         for name, variant in variants(method):
-            planner = variant.build(system)
+            try:
+                planner = variant.build(system)
+            except ValueError as error:  # e.g. a tree too large for Newton's Hessian
+                rows.append({"method": method.label, "optimizer": name, "not_applicable": str(error)})
+                print(f"{method.label:18s} {name:36s} not applicable: {error}", flush=True)
+                continue
             measured = measure(planner, groups)
             row = {"method": method.label, "optimizer": name, "beliefs": int(measured["objectives"].numel()),
                    "single_robot_ms": measured["single_ms"], f"batch_{BATCH}_ms": measured["batch_ms"]}
@@ -178,13 +183,16 @@ def _line(row: dict) -> str:
 
 def markdown(result: dict) -> str:
     lines = [f"# Planner latency and optimum quality ({result['config_file']})", "",
-             f"{result['rows'][0]['beliefs'] if result['rows'] else 0} beliefs per method from closed-loop LQG runs on "
+             f"{next((r['beliefs'] for r in result['rows'] if 'beliefs' in r), 0)} beliefs per method from closed-loop LQG runs on "
              f"each method's filter (seeds {', '.join(map(str, result['seeds']))}; steps "
              f"{', '.join(map(str, result['steps']))}; half with |estimate| < {result['near']}), cold starts. "
              "Objective: the planner's expected cost at gamma = 1, relative to the reference optimizer (J / J_ref - 1).",
              "", f"| method | optimizer | one robot (ms) | B = {BATCH} (ms) | ratio one / batch | mean change | worst | "
              "1% / 50% / 99% | not higher |", "|---|---|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
+        if "not_applicable" in r:
+            lines.append(f"| {r['method']} | {r['optimizer']} | not applicable: {r['not_applicable']} | | | | | | |")
+            continue
         ratio = (f"{r['latency_ratio_single']:.2f} / {r['latency_ratio_batch']:.2f}" if "latency_ratio_single" in r
                  else "1 / 1" if "share_not_higher" in r or r["optimizer"].startswith("reference") else "-")
         if "mean_change" in r:

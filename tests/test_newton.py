@@ -188,3 +188,11 @@ def test_dominated_and_duplicate_candidates_stop_iterating():
         margin=0.5, skip=torch.tensor([False, False, True]))
     assert iterations.tolist() == [1, 1, 0]  # row 1 is dominated after one step (its cost 35 > 1.5 x 0.0025)
     torch.testing.assert_close(cost[0], torch.tensor(0.0025, **F64))
+
+
+def test_newton_refuses_a_tree_whose_hessian_is_too_large_with_the_numbers():
+    system = tc.systems.tunnel()
+    with pytest.raises(ValueError, match=r"needs a 121 x 121 Hessian per candidate.*newton_max_variables = 64"):
+        ApproxCLF(system, ApproxCLFSettings(horizon=5, measurement_rule=tc.GaussHermite(3), optimizer="newton"))
+    ApproxCLF(system, ApproxCLFSettings(horizon=5, measurement_rule=tc.GaussHermite(3), optimizer="newton",
+                                        newton_max_variables=121))  # the limit is a setting

@@ -36,7 +36,7 @@ from torch import Tensor
 from ..gaussian import Gaussian
 from ..measurements import AGGREGATIONS, Expected, MeasurementRule, NoMeasurement
 from ..system import System
-from ..tree import check_tree_size, expand_tree, tree_nodes
+from ..tree import check_tree_size, expand_tree, tree_control_count, tree_nodes
 from ..ukf import UKF
 from ..mixture import GaussianMixture
 from .base import MIXTURE_VIEWS, Planner, PlanResult, PlanStatus, check_belief_batch
@@ -90,6 +90,9 @@ class ApproxCLFSettings:
     """optimizer = "newton": the central-difference step of the Hessian (and of d/dgamma), in input units."""
     predictor: bool = True
     """optimizer = "newton": predict the next gamma's solution along the tangent du/dgamma."""
+    newton_max_variables: int = 64
+    """optimizer = "newton": the most tree controls T*m per candidate it accepts (its Hessian is T*m x T*m, and the
+    stencil evaluates 2 T*m + 1 copies of every candidate's tree)."""
     dominance_margin: float | None = None
     """optimizer = "newton": a candidate more than this fraction above its robot's best candidate stops iterating
     (None: every candidate iterates to the end)."""
@@ -104,6 +107,7 @@ class ApproxCLFSettings:
         positive_int("iterations", self.iterations, 0)
         positive_int("linearization_passes", self.linearization_passes)
         positive_int("newton_iterations", self.newton_iterations, 0)
+        positive_int("newton_max_variables", self.newton_max_variables)
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"ApproxCLFSettings.optimizer: expected one of {OPTIMIZERS}, got {self.optimizer!r}")
         if not isinstance(self.predictor, bool):
@@ -278,6 +282,21 @@ class ApproxCLF(Planner):
         self.components = self.expected_components(components)
         self._branches = self.settings.measurement_rule.branches(system.measurement_dim, self.components)
         self._warm: Tensor | None = None  # [B, N, m] previous solution as a sequence
+        self._check_newton_size(self._branches)
+
+    def _variables(self, branches: int) -> int:
+        """T*m, the controls of one candidate's tree."""
+        per_node = self.settings.horizon if self.settings.policy == "sequence" else \
+            tree_control_count(self.settings.horizon, branches)
+        return per_node * self.system.input_dim
+
+    def _check_newton_size(self, branches: int) -> None:
+        s = self.settings
+        if s.optimizer == "newton" and self._variables(branches) > s.newton_max_variables:
+            raise ValueError(f"ApproxCLFSettings: optimizer = \"newton\" needs a {self._variables(branches)} x "
+                             f"{self._variables(branches)} Hessian per candidate here (horizon {s.horizon}, {branches} "
+                             f"branches), more than newton_max_variables = {s.newton_max_variables}; use optimizer = "
+                             "\"gradient\", a smaller tree, or raise the limit")
 
     def reset(self) -> None:
         self._warm = None
@@ -294,7 +313,8 @@ class ApproxCLF(Planner):
         return sum(tree_nodes(self.settings.horizon, self._branches))
 
     def check_size(self, batch: int) -> None:
-        check_tree_size(self.settings.horizon, self._branches, batch * self.settings.candidates,
+        copies = 2 * self._variables(self._branches) + 3 if self.settings.optimizer == "newton" else 1  # the stencil
+        check_tree_size(self.settings.horizon, self._branches, batch * self.settings.candidates * copies,
                         self.system.state_dim, self.system.dtype, device=self.system.device, components=self.components)
 
     @property
@@ -443,6 +463,7 @@ class ApproxCLF(Planner):
         mixture = isinstance(belief, GaussianMixture)
         anchor = belief.dominant().mean if mixture else belief.mean  # where the LQG start is linearized
         branches = s.measurement_rule.branches(system.measurement_dim, belief.components if mixture else 1)
+        self._check_newton_size(branches)
         K = s.candidates
         sequences = self._candidates(anchor, k)  # [B, K, N, m]
         rows = batch * K
