@@ -36,7 +36,7 @@ from torchclf.simulate import simulate
 STEPS = (5, 15, 25, 35)
 """Time steps at which beliefs are taken from the closed-loop runs."""
 PER_STEP = 18
-"""Beliefs per seed and time step (half near the centre, half away from it)."""
+"""Beliefs per seed and time step (half near the centre, half away from it, as far as the runs allow)."""
 NEAR = 2.0
 """|estimate of the plotted state| below this counts as near the centre."""
 BATCH = 50
@@ -72,11 +72,11 @@ def sample_beliefs(config: Config, method: Method, truth: tc.System, system: tc.
         for k in STEPS:
             alive = torch.isfinite(result.means[:, k, index])
             near = alive & (result.means[:, k, index].abs() < NEAR)
-            picks = []
-            for pool in (near, alive & ~near):
-                runs = torch.nonzero(pool).flatten()
-                picks.append(runs[torch.randperm(len(runs), generator=generator)[:PER_STEP // 2]])
-            runs = torch.cat(picks)
+            pools = [torch.nonzero(pool).flatten() for pool in (near, alive & ~near)]
+            pools = [pool[torch.randperm(len(pool), generator=generator)] for pool in pools]
+            # half near the centre and half away from it; a short pool is filled from the other
+            take_near = min(len(pools[0]), max(PER_STEP // 2, PER_STEP - len(pools[1])))
+            runs = torch.cat([pools[0][:take_near], pools[1][:PER_STEP - take_near]])
             if result.mixture_weights is None:
                 belief = tc.Gaussian(result.means[runs, k], result.covs[runs, k])
             else:
@@ -127,6 +127,10 @@ def measure(planner, groups) -> dict:
 
 
 def quality(objectives: torch.Tensor, reference: torch.Tensor) -> dict:
+    """The relative change J / J_ref - 1 [beliefs] summarized; both objectives on the same beliefs."""
+    if objectives.shape != reference.shape:
+        raise ValueError(f"quality: objectives {tuple(objectives.shape)} and reference {tuple(reference.shape)} "
+                         "are not on the same beliefs")
     change = objectives / reference - 1.0
     return {"mean_change": float(change.mean()), "worst_change": float(change.max()), "best_change": float(change.min()),
             "quantiles_change": [float(q) for q in torch.quantile(change, torch.tensor([0.01, 0.1, 0.5, 0.9, 0.99],

@@ -1,0 +1,75 @@
+"""scripts/benchmark.py --planners on a tiny configuration: beliefs, rows, files."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+
+import planner_benchmark  # noqa: E402
+
+CONFIG = """
+[experiment]
+seeds = [0, 1]
+methods = ["ApproxCLF", "LQG", "Big"]
+[estimator]
+preset = "isas"
+[system]
+name = "tunnel"
+[planners.ApproxCLF]
+horizon = 3
+iterations = 2
+continuation_steps = 1
+[planners.Big]
+type = "ApproxCLF"
+horizon = 5
+measurement_rule = "gauss-hermite-3"
+[planners.LQG]
+"""
+
+
+def test_the_planner_job_compares_optimizers_on_closed_loop_beliefs(tmp_path, monkeypatch):
+    monkeypatch.setattr(planner_benchmark, "STEPS", (3, 6))
+    monkeypatch.setattr(planner_benchmark, "PER_STEP", 4)
+    monkeypatch.setattr(planner_benchmark, "BATCH", 6)
+    monkeypatch.setattr(planner_benchmark, "SINGLE", 2)
+    config = tmp_path / "p.toml"
+    config.write_text(CONFIG)
+    original = planner_benchmark.variants
+    monkeypatch.setattr(planner_benchmark, "variants",  # keep the test quick: skip the 40-iteration variant for Big
+                        lambda m: [v for v in original(m) if m.label != "Big" or "40" not in v[0]])
+    result = planner_benchmark.planner_job(config, tmp_path / "out", ["ApproxCLF", "LQG", "Big"])
+    rows = {(r["method"], r["optimizer"]): r for r in result["rows"]}
+    assert set(rows) == {("ApproxCLF", "reference: gradient"), ("ApproxCLF", "gradient, 40 iterations per gamma"),
+                         ("ApproxCLF", "newton"), ("LQG", "as configured"), ("Big", "reference: gradient"),
+                         ("Big", "newton")}
+    newton = rows[("ApproxCLF", "newton")]
+    assert newton["beliefs"] == 2 * 2 * 4  # seeds x steps x per step
+    assert 0.0 <= newton["share_not_higher"] <= 1.0 and newton["worst_change"] >= newton["best_change"]
+    assert newton["single_robot_ms"] > 0 and newton["latency_ratio_single"] > 0
+    assert "not_applicable" in rows[("Big", "newton")] and "121 x 121" in rows[("Big", "newton")]["not_applicable"]
+    saved = json.loads((tmp_path / "out" / "planners.json").read_text())
+    assert saved["seeds"] == [0, 1] and saved["environment"]["torch"]
+    table = (tmp_path / "out" / "planners.md").read_text()
+    assert "| ApproxCLF | newton |" in table and "not applicable" in table
+
+
+def test_the_sampled_beliefs_are_half_near_the_centre(monkeypatch):
+    import torchclf as tc
+    from torchclf.config import load_config
+    from torchclf.experiment import methods_of
+
+    monkeypatch.setattr(planner_benchmark, "STEPS", (10,))
+    monkeypatch.setattr(planner_benchmark, "PER_STEP", 10)
+    config = load_config(ROOT / "configs" / "planners.toml")
+    truth = config.make_system()
+    method = next(m for m in methods_of(config, branching=False) if m.label == "ApproxCLF-GM")
+    (k, belief), = planner_benchmark.sample_beliefs(config, method, truth, truth.model)
+    assert k == 10 and isinstance(belief, tc.GaussianMixture) and belief.components == 2
+    means = belief.moments().mean[:, 0].abs()
+    assert belief.batch_shape[0] == 3 * 10 and int((means < planner_benchmark.NEAR).sum()) >= 3 * 5
+    with pytest.raises(ValueError):
+        planner_benchmark.quality(__import__("torch").ones(2), __import__("torch").ones(3))
