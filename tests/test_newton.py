@@ -31,17 +31,19 @@ def test_newton_and_gradient_reach_the_closed_form_optimum_of_a_linear_quadratic
 def test_the_finite_difference_hessian_matches_double_backward():
     system = tc.systems.tunnel()
     belief = beliefs(system, [[2.0, 0.1]])
-    planner = ApproxCLF(system, ApproxCLFSettings(horizon=3, measurement_rule=tc.GaussHermite(2)))
     controls = torch.tensor([[[0.05], [0.1], [-0.1], [0.02], [0.0], [0.1], [-0.05]]], **F64)  # T = 1 + 2 + 4
-    evaluate, _ = planner.second_order_problem(belief, 0, None)
-    second = evaluate(controls, 1.0, False, torch.arange(1))
+    for differences, tolerance in (("central", 1e-6), ("forward", 1e-4)):
+        settings = ApproxCLFSettings(horizon=3, measurement_rule=tc.GaussHermite(2), hessian_differences=differences)
+        planner = ApproxCLF(system, settings)
+        evaluate, _ = planner.second_order_problem(belief, 0, None)
+        second = evaluate(controls, 1.0, False, torch.arange(1))
 
-    def cost(u):
-        return tc.expand_tree(planner.ukf, planner.settings.measurement_rule, belief, 3, controls=u).expected_cost.sum()
+        def cost(u):
+            return tc.expand_tree(planner.ukf, settings.measurement_rule, belief, 3, controls=u).expected_cost.sum()
 
-    exact = torch.autograd.functional.hessian(cost, controls).reshape(7, 7)
-    torch.testing.assert_close(second.hess[0], exact, rtol=1e-6, atol=1e-7)
-    torch.testing.assert_close(second.grad, torch.autograd.functional.jacobian(cost, controls), rtol=1e-12, atol=1e-14)
+        exact = torch.autograd.functional.hessian(cost, controls).reshape(7, 7)
+        torch.testing.assert_close(second.hess[0], exact, rtol=tolerance, atol=tolerance / 10)
+        torch.testing.assert_close(second.grad, torch.autograd.functional.jacobian(cost, controls), rtol=1e-12, atol=1e-14)
 
 
 def test_the_newton_solution_meets_the_kkt_conditions_with_active_bounds():
@@ -92,11 +94,12 @@ def test_the_tangent_predictor_matches_finite_differences_in_gamma():
 
 def test_stencil_and_hessian_shapes_and_symmetry():
     controls = torch.zeros(2, 3, 1, **F64)
-    points = stencil(controls, 0.1)
-    assert points.shape == (2, 7, 3, 1)
     quadratic = torch.tensor([[2.0, 0.5, 0.0], [0.5, 1.0, 0.2], [0.0, 0.2, 3.0]], **F64)
-    grads = (points.reshape(2, 7, 3) @ quadratic).reshape(2, 7, 3, 1)
-    torch.testing.assert_close(hessian_from_stencil(grads, 0.1), quadratic.expand(2, 3, 3))
+    for differences, copies in (("central", 7), ("forward", 4)):
+        points = stencil(controls, 0.1, differences)
+        assert points.shape == (2, copies, 3, 1)
+        grads = (points.reshape(2, copies, 3) @ quadratic).reshape(2, copies, 3, 1)
+        torch.testing.assert_close(hessian_from_stencil(grads, 0.1, differences), quadratic.expand(2, 3, 3))
 
 
 def test_newton_direction_descends_on_an_indefinite_hessian_and_holds_fixed_variables():
@@ -126,6 +129,8 @@ def test_optimizer_settings_are_validated():
         ApproxCLFSettings(optimizer="bfgs")
     with pytest.raises(ValueError, match="ApproxCLFSettings.hessian_step: must be > 0"):
         ApproxCLFSettings(hessian_step=0.0)
+    with pytest.raises(ValueError, match="ApproxCLFSettings.hessian_differences: expected one of"):
+        ApproxCLFSettings(hessian_differences="backward")
     with pytest.raises(ValueError, match="ApproxCLFSettings.newton_iterations: must be an integer >= 0"):
         ApproxCLFSettings(newton_iterations=-1)
     assert np.isfinite(ApproxCLFSettings(optimizer="newton").hessian_step)

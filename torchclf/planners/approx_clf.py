@@ -41,7 +41,7 @@ from ..ukf import UKF
 from ..mixture import GaussianMixture
 from .base import MIXTURE_VIEWS, Planner, PlanResult, PlanStatus, check_belief_batch
 from .linearize import linearize_dynamics, linearize_measurement, riccati_gains
-from .newton import SecondOrder, hessian_from_stencil, newton_continuation, stencil
+from .newton import DIFFERENCES, SecondOrder, hessian_from_stencil, newton_continuation, stencil, stencil_size
 from .lqg import require_quadratic_cost
 
 CANDIDATE_KINDS = ("lqg", "warm", "mirrored", "probe+", "probe-")
@@ -87,7 +87,10 @@ class ApproxCLFSettings:
     newton_iterations: int = 6
     """optimizer = "newton": Newton iterations per gamma."""
     hessian_step: float = 1e-5
-    """optimizer = "newton": the central-difference step of the Hessian (and of d/dgamma), in input units."""
+    """optimizer = "newton": the finite-difference step of the Hessian (and of d/dgamma), in input units."""
+    hessian_differences: str = "forward"
+    """optimizer = "newton": "central" (2 T*m + 1 copies per candidate) or "forward" (T*m + 1, half the work)
+    differences of the exact gradient."""
     predictor: bool = True
     """optimizer = "newton": predict the next gamma's solution along the tangent du/dgamma."""
     newton_max_variables: int = 64
@@ -110,6 +113,9 @@ class ApproxCLFSettings:
         positive_int("newton_max_variables", self.newton_max_variables)
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"ApproxCLFSettings.optimizer: expected one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if self.hessian_differences not in DIFFERENCES:
+            raise ValueError(f"ApproxCLFSettings.hessian_differences: expected one of {DIFFERENCES}, "
+                             f"got {self.hessian_differences!r}")
         if not isinstance(self.predictor, bool):
             raise ValueError(f"ApproxCLFSettings.predictor: must be true or false, got {self.predictor!r}")
         if not isinstance(self.candidates, int) or not 1 <= self.candidates <= len(CANDIDATE_KINDS):
@@ -313,7 +319,8 @@ class ApproxCLF(Planner):
         return sum(tree_nodes(self.settings.horizon, self._branches))
 
     def check_size(self, batch: int) -> None:
-        copies = 2 * self._variables(self._branches) + 3 if self.settings.optimizer == "newton" else 1  # the stencil
+        copies = stencil_size(self._variables(self._branches), self.settings.hessian_differences) + 2 \
+            if self.settings.optimizer == "newton" else 1  # the stencil's copies of every candidate
         check_tree_size(self.settings.horizon, self._branches, batch * self.settings.candidates * copies,
                         self.system.state_dim, self.system.dtype, device=self.system.device, components=self.components)
 
@@ -423,14 +430,14 @@ class ApproxCLF(Planner):
 
     def second_order_problem(self, roots, k: int, terms: dict | None):
         """The two evaluations the Newton optimizer needs, for R roots (repeated per candidate) at step k:
-        ``evaluate(controls [R, T, m], gamma, tangent) -> SecondOrder`` (a stencil of 2 T m + 1 copies, plus
+        ``evaluate(controls [R, T, m], gamma, tangent) -> SecondOrder`` (a stencil of 2 T m + 1 or T m + 1 copies, plus
         two at gamma +- step for d/dgamma) and ``evaluate_cost(controls [R, A, T, m], gamma) -> cost, ok [R, A]``.
         ``terms`` is the homotopy's linearization (``linearize_along``); None if only gamma = 1 is asked."""
-        step = self.settings.hessian_step
+        step, differences = self.settings.hessian_step, self.settings.hessian_differences
 
         def evaluate(controls: Tensor, gamma: float, tangent: bool, rows: Tensor) -> SecondOrder:
             R, T, m = controls.shape
-            points = stencil(controls, step)                                   # [R, 1 + 2D, T, m]
+            points = stencil(controls, step, differences)                      # [R, S, T, m]
             gammas = torch.full(points.shape[:2], gamma, dtype=controls.dtype, device=controls.device)
             if tangent:  # two more copies at the controls themselves, at gamma +- step
                 points = torch.cat([points, controls.unsqueeze(1).expand(-1, 2, -1, -1)], 1)
@@ -443,7 +450,8 @@ class ApproxCLF(Planner):
             grad, ok = grad.view(R, copies, T, m), ok.view(R, copies).all(-1)
             D = T * m
             return SecondOrder(cost=cost.view(R, copies)[:, 0], grad=grad[:, 0],
-                               hess=hessian_from_stencil(grad[:, :2 * D + 1], step), ok=ok,
+                               hess=hessian_from_stencil(grad[:, :stencil_size(D, differences)], step, differences),
+                               ok=ok,
                                grad_gamma=(grad[:, -2] - grad[:, -1]) / (2 * step) if tangent else None)
 
         def evaluate_cost(controls: Tensor, gamma: float, rows: Tensor):

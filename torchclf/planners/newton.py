@@ -57,20 +57,33 @@ class SecondOrder:
     """[R, T, m] d(gradient)/d(gamma), if asked for."""
 
 
-def stencil(controls: Tensor, step: float) -> Tensor:
-    """The controls [R, T, m] and their 2*D perturbations +-step along each coordinate -> [R, 1 + 2D, T, m]."""
+DIFFERENCES = ("central", "forward")
+
+
+def stencil(controls: Tensor, step: float, differences: str = "central") -> Tensor:
+    """The controls [R, T, m] and their perturbations by +step (and, for central differences, -step) along each
+    coordinate -> [R, 1 + 2D, T, m] (central) or [R, 1 + D, T, m] (forward)."""
     R, T, m = controls.shape
     eye = step * torch.eye(T * m, dtype=controls.dtype, device=controls.device).view(T * m, T, m)
-    offsets = torch.cat([torch.zeros_like(eye[:1]), eye, -eye])
-    return controls.unsqueeze(1) + offsets
+    parts = [torch.zeros_like(eye[:1]), eye] + ([-eye] if differences == "central" else [])
+    return controls.unsqueeze(1) + torch.cat(parts)
 
 
-def hessian_from_stencil(grads: Tensor, step: float) -> Tensor:
-    """Gradients at the stencil points [R, 1 + 2D, T, m] -> symmetric Hessian [R, D, D]."""
+def stencil_size(variables: int, differences: str = "central") -> int:
+    """Copies per candidate of ``stencil``: 1 + 2D or 1 + D."""
+    return 1 + (2 if differences == "central" else 1) * variables
+
+
+def hessian_from_stencil(grads: Tensor, step: float, differences: str = "central") -> Tensor:
+    """Gradients at the stencil points [R, stencil_size, T, m] -> symmetric Hessian [R, D, D]: central differences
+    (error O(step^2)) or forward differences (O(step), half the copies)."""
     R, S, T, m = grads.shape
     D = T * m
-    plus, minus = grads[:, 1:D + 1].reshape(R, D, D), grads[:, D + 1:2 * D + 1].reshape(R, D, D)
-    hess = (plus - minus) / (2.0 * step)  # row j: d(grad)/d(u_j)
+    plus = grads[:, 1:D + 1].reshape(R, D, D)
+    if differences == "central":
+        hess = (plus - grads[:, D + 1:2 * D + 1].reshape(R, D, D)) / (2.0 * step)  # row j: d(grad)/d(u_j)
+    else:
+        hess = (plus - grads[:, :1].reshape(R, 1, D)) / step
     return 0.5 * (hess + hess.mT)
 
 
