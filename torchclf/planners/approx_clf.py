@@ -65,8 +65,8 @@ class ApproxCLFSettings:
     """"tree": a control per node; "sequence": one control per depth, shared by all nodes."""
     continuation_steps: int | None = None
     """Gamma takes continuation_steps + 1 values 0, 1/s, ..., 1 (0 steps: gamma = 1 only). None: 4 for the
-    gradient optimizer, 0 for Newton (which needs no continuation to reach the gradient path's optima: see
-    the README's performance section)."""
+    gradient optimizer; for Newton 0 on a Gaussian belief and 1 (gamma 0, then 1) on a mixture, where gamma = 1
+    alone more often ends in a worse local optimum (the README's performance section)."""
     gammas: tuple[float, ...] | None = None
     """An explicit gamma schedule in [0, 1], overriding ``continuation_steps``."""
     iterations: int = 10
@@ -140,12 +140,13 @@ class ApproxCLFSettings:
                 raise ValueError(f"ApproxCLFSettings.gammas: must be a non-empty, non-decreasing schedule in [0, 1], "
                                  f"got {self.gammas!r}")
 
-    def schedule(self) -> list[float]:
+    def schedule(self, mixture: bool = False) -> list[float]:
+        """The gamma values of the continuation (for a mixture belief if ``mixture``)."""
         if self.gammas is not None:
             return [float(g) for g in self.gammas]
         steps = self.continuation_steps
         if steps is None:
-            steps = 0 if self.optimizer == "newton" else 4
+            steps = (1 if mixture else 0) if self.optimizer == "newton" else 4
         return [1.0] if steps == 0 else [i / steps for i in range(steps + 1)]
 
 
@@ -416,7 +417,7 @@ class ApproxCLF(Planner):
             terms = {name: value.repeat_interleave(copies, 0) for name, value in terms.items()}
         return self.ukf.with_system(HomotopyModel(self.system, terms, k, gamma).system())
 
-    def _newton(self, roots, start: Tensor, k: int, terms: dict | None):
+    def _newton(self, roots, start: Tensor, k: int, terms: dict | None, schedule: list[float]):
         """``newton_continuation`` on the kernel, from the start controls [R, T, m]."""
         s, system = self.settings, self.system
         evaluate, evaluate_cost = self.second_order_problem(roots, k, terms)
@@ -424,7 +425,7 @@ class ApproxCLF(Planner):
         per_robot = start.view(-1, s.candidates, *start.shape[1:])
         same = (per_robot.unsqueeze(1) == per_robot.unsqueeze(2)).flatten(3).all(-1)  # [B, K, K]
         duplicate = (same & torch.ones_like(same).tril(-1)).any(-1).reshape(-1)  # equals an earlier candidate
-        return newton_continuation(evaluate, evaluate_cost, start, s.schedule(), s.newton_iterations, s.tolerance,
+        return newton_continuation(evaluate, evaluate_cost, start, schedule, s.newton_iterations, s.tolerance,
                                    s.armijo, system.input_lower, system.input_upper, s.predictor, robots,
                                    s.dominance_margin, skip=duplicate)
 
@@ -478,7 +479,8 @@ class ApproxCLF(Planner):
         flat_sequences = sequences.reshape(rows, s.horizon, system.input_dim)
         roots = belief.repeat_interleave(K)
         terms = None  # the homotopy's linearization, needed only for gamma < 1
-        if any(gamma != 1.0 for gamma in s.schedule()):
+        schedule = s.schedule(mixture)
+        if any(gamma != 1.0 for gamma in schedule):
             states = nominal_rollout(system, anchor.repeat_interleave(K, 0), flat_sequences, k)
             terms = linearize_along(system, states, flat_sequences, k)
 
@@ -487,11 +489,11 @@ class ApproxCLF(Planner):
 
         if s.optimizer == "newton":
             controls, cost, ok, total_iterations, converged, history, history_gamma = self._newton(
-                roots, start, k, terms)
+                roots, start, k, terms, schedule)
         else:
             controls, history, history_gamma = start, [], []
             total_iterations = torch.zeros(rows, dtype=torch.int64, device=belief.device)
-            for gamma in s.schedule():
+            for gamma in schedule:
                 model = HomotopyModel(system, terms, k, gamma)
                 ukf = self.ukf if gamma == 1.0 else self.ukf.with_system(model.system())
                 columns = len(history)
@@ -499,7 +501,7 @@ class ApproxCLF(Planner):
                 history_gamma += [gamma] * (len(history) - columns)
                 total_iterations = total_iterations + iterations
         final_cost, final_ok = cost, ok
-        if s.schedule()[-1] == 1.0:  # safeguard; with gamma < 1 the optimized model is a different one
+        if schedule[-1] == 1.0:  # safeguard; with gamma < 1 the optimized model is a different one
             keep_start = start_ok & (~final_ok | (start_cost < final_cost))
             controls = torch.where(keep_start[:, None, None], start, controls)
             final_cost = torch.where(keep_start, start_cost, final_cost)
