@@ -131,7 +131,15 @@ def quality(objectives: torch.Tensor, reference: torch.Tensor) -> dict:
     if objectives.shape != reference.shape:
         raise ValueError(f"quality: objectives {tuple(objectives.shape)} and reference {tuple(reference.shape)} "
                          "are not on the same beliefs")
-    change = objectives / reference - 1.0
+    finite = torch.isfinite(objectives) & torch.isfinite(reference)
+    change = (objectives / reference - 1.0)[finite]  # a failed plan on either side is counted, not averaged
+    return {"failed_plans": int((~finite).sum()), **_summary(change)}
+
+
+def _summary(change: torch.Tensor) -> dict:
+    if change.numel() == 0:
+        return {"mean_change": float("nan"), "worst_change": float("nan"), "best_change": float("nan"),
+                "quantiles_change": [], "share_not_higher": float("nan")}
     return {"mean_change": float(change.mean()), "worst_change": float(change.max()), "best_change": float(change.min()),
             "quantiles_change": [float(q) for q in torch.quantile(change, torch.tensor([0.01, 0.1, 0.5, 0.9, 0.99],
                                                                                       dtype=change.dtype))],
@@ -149,12 +157,14 @@ def planner_job(config_path: Path, out: Path, method_names=None) -> dict:
     for method in methods:
         groups = sample_beliefs(config, method, truth, system)
         reference = None
-        for name, variant in variants(method):
+        for position, (name, variant) in enumerate(variants(method)):
             try:
                 planner = variant.build(system)
             except ValueError as error:  # e.g. a tree too large for Newton's Hessian
                 rows.append({"method": method.label, "optimizer": name, "not_applicable": str(error)})
                 print(f"{method.label:18s} {name:36s} not applicable: {error}", flush=True)
+                if position == 0:
+                    break  # no reference: the other variants would have nothing to be compared with
                 continue
             measured = measure(planner, groups)
             row = {"method": method.label, "optimizer": name, "beliefs": int(measured["objectives"].numel()),

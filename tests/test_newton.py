@@ -1,5 +1,7 @@
 """ApproxCLF's Newton optimizer: closed-form optimum, KKT conditions, the tangent predictor, reproducibility."""
 
+from dataclasses import replace as dataclasses_replace
+
 import numpy as np
 import pytest
 import torch
@@ -134,7 +136,65 @@ def test_optimizer_settings_are_validated():
         ApproxCLFSettings(hessian_differences="backward")
     with pytest.raises(ValueError, match="ApproxCLFSettings.newton_iterations: must be an integer >= 0"):
         ApproxCLFSettings(newton_iterations=-1)
-    assert np.isfinite(ApproxCLFSettings(optimizer="newton").hessian_step)
+    ApproxCLF(tc.systems.tunnel(), ApproxCLFSettings(optimizer="newton", gammas=(1.0, 1.0))).plan(
+        beliefs(tc.systems.tunnel(), [[1.0, 0.0]]), 0)  # a repeated gamma needs no tangent (and no linearization)
+
+
+def test_the_box_step_stays_inside_and_is_never_worse_on_the_model_than_projecting():
+    generator = torch.Generator().manual_seed(0)
+    for D in (4, 8, 16):
+        factor = torch.randn(200, D, D, generator=generator, **F64)
+        H = factor @ factor.mT + 0.1 * torch.eye(D, **F64)
+        g = torch.randn(200, D, 1, generator=generator, **F64) * 3
+        u = torch.rand(200, D, 1, generator=generator, **F64) * 0.4 - 0.2
+        lower, upper = torch.tensor([-0.2], **F64), torch.tensor([0.2], **F64)
+        free = torch.ones_like(u, dtype=torch.bool)
+        d = newton_direction(g, H, free, u, lower, upper)
+        assert ((u + d) >= lower - 1e-12).all() and ((u + d) <= upper + 1e-12).all()
+        plain = (u + newton_direction(g, H, free)).clamp(-0.2, 0.2) - u
+        model = lambda x: (g * x).sum((-2, -1)) + 0.5 * (x.mT @ H @ x).squeeze(-1).squeeze(-1)  # noqa: E731
+        assert (model(d) <= model(plain) + 1e-12).all()
+
+
+def test_a_per_root_gamma_tensor_is_the_float_gamma():
+    system = tc.systems.tunnel()
+    belief = beliefs(system, [[1.5, 0.05], [-2.0, 0.1]])
+    planner = ApproxCLF(system, ApproxCLFSettings(horizon=3, optimizer="newton"))
+    sequence = successive_lqg(system, belief.mean, torch.zeros(2, 3, 1, **F64), 0, 2)
+    terms = linearize_along(system, nominal_rollout(system, belief.mean, sequence, 0), sequence, 0)
+    for gamma in (0.0, 0.3, 1.0):
+        as_float = planner._model_ukf(terms, 0, gamma, 1)
+        as_tensor = planner._model_ukf(terms, 0, torch.full((2,), gamma, **F64), 1)
+        a = tc.expand_tree(as_float, tc.Expected(), belief, 3, controls=sequence).expected_cost
+        b = tc.expand_tree(as_tensor, tc.Expected(), belief, 3, controls=sequence).expected_cost
+        torch.testing.assert_close(a, b, rtol=1e-14, atol=0)
+
+
+def test_newton_plans_mixtures_in_float32_and_counts_its_stencil_in_the_size_check():
+    from torchclf.mixture import GaussianMixture
+
+    system = tc.systems.tunnel()
+    means = torch.tensor([[[3.0, 0.1], [-3.0, -0.1]]], **F64)
+    mixture = GaussianMixture(torch.tensor([[0.7, 0.3]], **F64).log(), means, system.initial_cov.expand(1, 2, 2, 2))
+    settings = ApproxCLFSettings(horizon=4)
+    newton = ApproxCLF(system, dataclasses_replace(settings, optimizer="newton")).plan(mixture, 0)
+    gradient = ApproxCLF(system, settings).plan(mixture, 0)
+    assert float(newton.expected_cost) <= float(gradient.expected_cost) * (1 + 1e-6)
+    small = tc.systems.tunnel(dtype=torch.float32)
+    single = tc.Gaussian(torch.tensor([[2.0, 0.1]]), small.initial_cov[None])
+    result = ApproxCLF(small, ApproxCLFSettings(horizon=4, optimizer="newton")).plan(single, 0)
+    reference = ApproxCLF(system, ApproxCLFSettings(horizon=4, optimizer="newton")).plan(beliefs(system, [[2.0, 0.1]]), 0)
+    assert result.input.dtype == torch.float32 and abs(float(result.input) - float(reference.input)) < 1e-3
+    captured = {}
+    import torchclf.planners.approx_clf as module
+    original = module.check_tree_size
+    module.check_tree_size = lambda *a, **k: captured.setdefault("roots", a[2])
+    try:
+        ApproxCLF(system, ApproxCLFSettings(horizon=4, optimizer="newton")).check_size(10)
+        ApproxCLF(system, ApproxCLFSettings(horizon=4)).check_size(1)
+    finally:
+        module.check_tree_size = original
+    assert captured["roots"] == 10 * 5 * (4 + 1 + 2)  # robots x candidates x (forward stencil + 2 gamma copies)
 
 
 def box_qp_by_enumeration(g, H, u, lower, upper):

@@ -73,3 +73,10 @@ def test_the_sampled_beliefs_are_half_near_the_centre(monkeypatch):
     assert belief.batch_shape[0] == 3 * 10 and int((means < planner_benchmark.NEAR).sum()) >= 3 * 5
     with pytest.raises(ValueError):
         planner_benchmark.quality(__import__("torch").ones(2), __import__("torch").ones(3))
+
+
+def test_quality_counts_failed_plans_instead_of_averaging_them():
+    import torch
+
+    summary = planner_benchmark.quality(torch.tensor([1.0, float("nan"), 2.0]), torch.tensor([1.0, 1.0, 4.0]))
+    assert summary["failed_plans"] == 1 and summary["mean_change"] == -0.25 and summary["share_not_higher"] == 1.0

@@ -86,8 +86,9 @@ class ApproxCLFSettings:
     Newton with finite-difference Hessians and the tangent predictor between gammas (``planners/newton.py``)."""
     newton_iterations: int = 6
     """optimizer = "newton": Newton iterations per gamma."""
-    hessian_step: float = 1e-5
-    """optimizer = "newton": the finite-difference step of the Hessian (and of d/dgamma), in input units."""
+    hessian_step: float | None = None
+    """optimizer = "newton": the finite-difference step of the Hessian (and of d/dgamma), in input units; None:
+    1e-5 in float64, and in float32 3e-4 (forward) or 3e-3 (central differences)."""
     hessian_differences: str = "forward"
     """optimizer = "newton": "central" (2 T*m + 1 copies per candidate) or "forward" (T*m + 1, half the work)
     differences of the exact gradient."""
@@ -130,7 +131,9 @@ class ApproxCLFSettings:
             raise ValueError(f"ApproxCLFSettings.policy: expected 'tree' or 'sequence', got {self.policy!r}")
         if self.dominance_margin is not None and not self.dominance_margin >= 0:
             raise ValueError(f"ApproxCLFSettings.dominance_margin: must be >= 0 or None, got {self.dominance_margin!r}")
-        for name in ("step_size", "tolerance", "hessian_step"):
+        if self.hessian_step is not None and not self.hessian_step > 0:
+            raise ValueError(f"ApproxCLFSettings.hessian_step: must be > 0 or None, got {self.hessian_step!r}")
+        for name in ("step_size", "tolerance"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ApproxCLFSettings.{name}: must be > 0, got {getattr(self, name)!r}")
         if not 0 <= self.armijo < 1:
@@ -178,7 +181,7 @@ class HomotopyModel:
         if isinstance(gamma, Tensor):
             e, l = exact(), linear()
             gamma = gamma.reshape(gamma.shape[0], *([1] * (e.ndim - 1)))
-            return gamma * e + (1.0 - gamma) * l
+            return torch.where(gamma == 0, l, gamma * e + (1.0 - gamma) * l)  # gamma 0: the linear model alone
         if gamma == 1.0:
             return exact()
         if gamma == 0.0:
@@ -409,10 +412,12 @@ class ApproxCLF(Planner):
         converged = ok & ~active
         return controls, cost, ok, iterations, converged
 
-    def _model_ukf(self, terms: dict, k: int, gamma: float | Tensor, copies: int) -> UKF:
+    def _model_ukf(self, terms: dict | None, k: int, gamma: float | Tensor, copies: int) -> UKF:
         """The filter on the blended model for roots repeated ``copies`` times each (the exact one at gamma = 1)."""
         if not isinstance(gamma, Tensor) and gamma == 1.0:
             return self.ukf
+        if terms is None:
+            raise ValueError("ApproxCLF: a gamma below 1 needs the homotopy's linearization (terms), none was given")
         if copies > 1:
             terms = {name: value.repeat_interleave(copies, 0) for name, value in terms.items()}
         return self.ukf.with_system(HomotopyModel(self.system, terms, k, gamma).system())
@@ -435,6 +440,8 @@ class ApproxCLF(Planner):
         two at gamma +- step for d/dgamma) and ``evaluate_cost(controls [R, A, T, m], gamma) -> cost, ok [R, A]``.
         ``terms`` is the homotopy's linearization (``linearize_along``); None if only gamma = 1 is asked."""
         step, differences = self.settings.hessian_step, self.settings.hessian_differences
+        if step is None:
+            step = 1e-5 if self.system.dtype == torch.float64 else (3e-4 if differences == "forward" else 3e-3)
 
         def evaluate(controls: Tensor, gamma: float, tangent: bool, rows: Tensor) -> SecondOrder:
             R, T, m = controls.shape
@@ -448,11 +455,11 @@ class ApproxCLF(Planner):
             ukf = self._model_ukf(_take(terms, rows), k, gammas.reshape(-1) if tangent or gamma != 1.0 else 1.0, copies)
             cost, grad, ok, _ = self._evaluate(ukf, _take(roots, rows).repeat_interleave(copies),
                                                points.reshape(R * copies, T, m), k, gradient=True)
-            grad, ok = grad.view(R, copies, T, m), ok.view(R, copies).all(-1)
+            grad, ok = grad.view(R, copies, T, m), ok.view(R, copies)
             D = T * m
             return SecondOrder(cost=cost.view(R, copies)[:, 0], grad=grad[:, 0],
                                hess=hessian_from_stencil(grad[:, :stencil_size(D, differences)], step, differences),
-                               ok=ok,
+                               ok=ok[:, 0], hess_ok=ok.all(-1),
                                grad_gamma=(grad[:, -2] - grad[:, -1]) / (2 * step) if tangent else None)
 
         def evaluate_cost(controls: Tensor, gamma: float, rows: Tensor):

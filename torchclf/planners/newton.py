@@ -52,12 +52,17 @@ class SecondOrder:
     hess: Tensor
     """[R, D, D] Hessian, D = T*m (central differences of the gradient, symmetrized)."""
     ok: Tensor
-    """[R] bool: every copy of the candidate evaluated to finite numbers."""
+    """[R] bool: the candidate itself (the stencil's centre) evaluated to finite numbers."""
     grad_gamma: Tensor | None = None
     """[R, T, m] d(gradient)/d(gamma), if asked for."""
+    hess_ok: Tensor | None = None
+    """[R] bool: every copy of the stencil evaluated to finite numbers (the Hessian is usable); None: as ``ok``."""
 
 
 DIFFERENCES = ("central", "forward")
+
+
+FIELDS = ("cost", "grad", "hess", "ok", "grad_gamma", "hess_ok")
 
 
 def stencil(controls: Tensor, step: float, differences: str = "central") -> Tensor:
@@ -146,6 +151,13 @@ def newton_direction(vector: Tensor, hess: Tensor, free: Tensor, controls: Tenso
         held_step = torch.where(at_low, low, torch.where(at_up, up, torch.zeros_like(u)))
         coupled = (matrix @ held_step.unsqueeze(-1)).squeeze(-1)
         direction = torch.where(held, held_step, _solve_free(v + coupled, matrix, f & ~held))
+    # the passes may not settle (they add every crossing variable at once): keep the step inside the box, and
+    # never worse on the model than the plain projected step
+    def model(d):
+        return (v * d).sum(-1) + 0.5 * (d * (matrix @ d.unsqueeze(-1)).squeeze(-1)).sum(-1)
+    inside = torch.maximum(torch.minimum(direction, up), low)
+    projected = torch.maximum(torch.minimum(_solve_free(v, matrix, f), up), low)
+    direction = torch.where((model(inside) <= model(projected)).unsqueeze(-1), inside, projected)
     return direction.view(shape)
 
 
@@ -169,7 +181,7 @@ def _scatter(full: SecondOrder, rows: Tensor, part: SecondOrder) -> SecondOrder:
         x = x.clone()
         x[rows] = y
         return x
-    return SecondOrder(*(put(getattr(full, f), getattr(part, f)) for f in ("cost", "grad", "hess", "ok", "grad_gamma")))
+    return SecondOrder(*(put(getattr(full, f), getattr(part, f)) for f in FIELDS))
 
 
 def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, controls: Tensor, schedule: list[float],
@@ -199,11 +211,12 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
     last = None
     for index, gamma in enumerate(schedule):
         next_gamma = schedule[index + 1] if index + 1 < len(schedule) else None
-        tangent = predictor and next_gamma is not None
+        tangent = predictor and next_gamma is not None and next_gamma != gamma
         last = evaluate(controls, gamma, tangent, everyone)
         active = last.ok.clone() if skip is None else last.ok & ~skip
         for _ in range(iterations):
-            active = active & (projected_gradient_norm(controls, last.grad, lower, upper) > tolerance)
+            hess_ok = last.ok if last.hess_ok is None else last.hess_ok
+            active = active & last.ok & hess_ok & (projected_gradient_norm(controls, last.grad, lower, upper) > tolerance)
             if not bool(active.any()):
                 break
             rows = torch.nonzero(active).flatten()
@@ -211,7 +224,8 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
             direction = newton_direction(grad, last.hess[rows], free_variables(u, grad, lower, upper), u, lower, upper)
             full = project(u + direction)
             trial = evaluate(full, gamma, tangent, rows)
-            accept = trial.ok & (trial.cost <= cost + armijo * (grad * (full - u)).flatten(1).sum(-1))
+            predicted = (grad * (full - u)).flatten(1).sum(-1)
+            accept = trial.ok & (predicted < 0) & (trial.cost <= cost + armijo * predicted)
             new = torch.where(accept[:, None, None], full, u)
             moved = accept.clone()
             if not bool(accept.all()):  # backtrack along the projected path for the rows that failed
@@ -219,7 +233,7 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
                 trials = project(u[back].unsqueeze(1) + shorter[:, None, None] * direction[back].unsqueeze(1))
                 trial_cost, trial_ok = evaluate_cost(trials, gamma, rows[back])
                 decrease = (grad[back].unsqueeze(1) * (trials - u[back].unsqueeze(1))).flatten(2).sum(-1)
-                short = trial_ok & (trial_cost <= cost[back].unsqueeze(1) + armijo * decrease)
+                short = trial_ok & (decrease < 0) & (trial_cost <= cost[back].unsqueeze(1) + armijo * decrease)
                 took = short.any(-1)
                 if bool(took.any()):
                     landed = back[took]
@@ -227,8 +241,8 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
                     moved[landed] = True
                     trial = _scatter(trial, landed, evaluate(new[landed], gamma, tangent, rows[landed]))
             stepped = rows[moved]
-            last = _scatter(last, stepped, SecondOrder(*(None if v is None else v[moved] for v in (
-                trial.cost, trial.grad, trial.hess, trial.ok, trial.grad_gamma))))
+            last = _scatter(last, stepped, SecondOrder(*(None if getattr(trial, f) is None else getattr(trial, f)[moved]
+                                                         for f in FIELDS)))
             controls = controls.clone()
             controls[stepped] = new[moved]
             total = total + active.long()
