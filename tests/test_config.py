@@ -75,3 +75,17 @@ def test_config_record_is_json_ready():
     config = config_from_dict({"planners": {"ApproxCLF": {"measurement_rule": "gauss-hermite-2"}}}, "x.toml")
     record = json.loads(json.dumps(config.to_dict()))
     assert record["planners"]["ApproxCLF"]["measurement_rule"] == "gauss-hermite-2"
+
+
+@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.toml")), ids=lambda p: p.name)
+def test_every_shipped_config_builds_all_its_planners_and_filters(path):
+    from torchclf.experiment import methods_of
+
+    config = load_config(path)
+    system = config.make_system()
+    methods = methods_of(config, branching=config.branching is not None)
+    assert methods
+    for method in methods:
+        planner = method.build(system.model)
+        method.build_estimator(system.model)
+        planner.check_size(config.experiment.runs)
