@@ -48,7 +48,8 @@ RELATIVE_TIE = 1e-9
 
 
 def variants(method: Method) -> list[tuple[str, Method]]:
-    """The optimizer variants of a tree-optimizing method; the first is the reference."""
+    """The optimizer variants of a tree-optimizing method; the first is the reference. The other optimizer runs
+    with its own default gamma schedule (a configured schedule was chosen for the configured optimizer)."""
     settings = method.settings
     if not hasattr(settings, "optimizer"):
         return [("as configured", method)]
@@ -56,7 +57,8 @@ def variants(method: Method) -> list[tuple[str, Method]]:
     chosen = [("reference: " + settings.optimizer, method),
               ("gradient, 40 iterations per gamma", dataclasses.replace(
                   method, settings=dataclasses.replace(settings, optimizer="gradient", iterations=40))),
-              (other, dataclasses.replace(method, settings=dataclasses.replace(settings, optimizer=other)))]
+              (other, dataclasses.replace(method, settings=dataclasses.replace(
+                  settings, optimizer=other, continuation_steps=None, gammas=None)))]  # its own default schedule
     return chosen
 
 
