@@ -94,12 +94,6 @@ def _cat(parts):
     return tc.Gaussian(torch.cat([p.mean for p in parts]), torch.cat([p.cov for p in parts]))
 
 
-def _rows(belief, rows: torch.Tensor):
-    if isinstance(belief, GaussianMixture):
-        return GaussianMixture(belief.log_weights[rows], belief.means[rows], belief.covs[rows])
-    return tc.Gaussian(belief.mean[rows], belief.cov[rows])
-
-
 def measure(planner, groups) -> dict:
     """Objectives on every belief (cold starts), one-robot and batched latency."""
     objectives, statuses = [], []
@@ -112,13 +106,13 @@ def measure(planner, groups) -> dict:
     k, belief = groups[0]
     for row in range(min(SINGLE, belief.batch_shape[0])):
         planner.reset()
-        one = _rows(belief, torch.tensor([row]))
+        one = belief[torch.tensor([row])]
         tick = time.perf_counter()
         planner.plan(one, k)
         single.append(time.perf_counter() - tick)
     batched = []
     pooled = _cat([belief for _, belief in groups])
-    batch = _rows(pooled, torch.arange(min(BATCH, pooled.batch_shape[0])))
+    batch = pooled[torch.arange(min(BATCH, pooled.batch_shape[0]))]
     for _ in range(3):
         planner.reset()
         tick = time.perf_counter()

@@ -127,6 +127,11 @@ class GaussianMixture:
         return GaussianMixture(self.log_weights.reshape(*batch_shape, K), self.means.reshape(*batch_shape, K, n),
                                self.covs.reshape(*batch_shape, K, n, n), self.valid.reshape(batch_shape))
 
+    def __getitem__(self, index) -> "GaussianMixture":
+        """Index the batch dimensions, e.g. ``mixture[rows]`` or ``mixture[:, 0]`` (as ``Gaussian`` does)."""
+        index = index if isinstance(index, tuple) else (index,)
+        return GaussianMixture(self.log_weights[index], self.means[index], self.covs[index], self.valid[index])
+
     def repeat_interleave(self, repeats: int) -> "GaussianMixture":
         """Each element of a batch [B] repeated ``repeats`` times in a row -> [B * repeats]."""
         return GaussianMixture(self.log_weights.repeat_interleave(repeats, 0), self.means.repeat_interleave(repeats, 0),
@@ -155,7 +160,7 @@ class GaussianMixture:
     def with_unused_filled(self) -> "GaussianMixture":
         """The same mixture with every unused slot (weight 0) holding a copy of the heaviest component, so
         that nothing an unused slot held (NaN, a stale component) can reach a cost, a gradient or a branch."""
-        used = torch.isfinite(self.log_weights) & (self.log_weights > -math.inf)
+        used = torch.isfinite(self.log_weights)
         heaviest = self.dominant()
         means = torch.where(used[..., None], self.means, heaviest.mean.unsqueeze(-2))
         covs = torch.where(used[..., None, None], self.covs, heaviest.cov.unsqueeze(-3))

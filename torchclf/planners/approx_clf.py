@@ -273,9 +273,7 @@ def _take(value, rows: Tensor):
         return None
     if isinstance(value, dict):
         return {name: t[rows] for name, t in value.items()}
-    if isinstance(value, GaussianMixture):
-        return GaussianMixture(value.log_weights[rows], value.means[rows], value.covs[rows], value.valid[rows])
-    return Gaussian(value.mean[rows], value.cov[rows], value.valid[rows])
+    return value[rows]
 
 
 class ApproxCLF(Planner):
