@@ -5,7 +5,6 @@
     python scripts/benchmark.py --paper         # configs/tunnel.toml: 50 x 50 on seed 0, all methods + branching
     python scripts/benchmark.py --paper --seeds 0 1 2   # the same on three seeds, pooled
     python scripts/benchmark.py --branching     # add the branching comparison to the chosen config
-    python scripts/benchmark.py --estimator-sweep   # add the unscented-transform comparison
     python scripts/benchmark.py --config FILE   # any scenario file
     python scripts/benchmark.py --resume DIR    # continue an interrupted run
     python scripts/benchmark.py --kernel        # time the belief-tree kernel against a per-node loop
@@ -14,8 +13,8 @@
 Results go to --out (default results/<timestamp>): results.json (config, seeds,
 versions, machine, pooled and per-seed summaries, per-run totals and stops),
 table.md, fig3_runs.png, fig4_trajectories.png, fig5_covariance.png, with the
-branching comparison branching.md and branching.png, with the estimator sweep
-estimators.md. Each (method, seed) simulation is written as soon as it finishes.
+branching comparison branching.md and branching.png. Each (method, seed) simulation is
+written as soon as it finishes. Sweeps over settings and seeds: ``torchclf sweep`` (configs/sweeps/).
 """
 
 from __future__ import annotations

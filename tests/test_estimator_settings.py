@@ -86,7 +86,7 @@ def test_a_partial_override_keeps_the_other_keys_of_the_file_estimator():
     ("[estimator]\nbeta = \"two\"\n", r"e.toml: \[estimator\] beta: expected a finite number, got 'two'"),
     ("[planners.LQG.estimator]\nkappa = nan\n", r"\[planners.LQG.estimator\] kappa"),
     ("estimator = 3\n", r"\[estimator\]: expected a table"),
-    ("[estimator_sweep]\npresets = [\"isas\", \"x\"]\n", r"\[estimator_sweep\] presets"),
+    ("[estimator_sweep]\npresets = [\"isas\"]\n", r"\[estimator_sweep\] is gone.*configs/sweeps/ut.toml"),
 ])
 def test_estimator_errors_name_file_table_and_key(table, message):
     text = BASE.replace(', "ApproxCLF", "Wide"', "")
@@ -94,15 +94,7 @@ def test_estimator_errors_name_file_table_and_key(table, message):
         config_from_dict(tomllib.loads(table + text if table.startswith("estimator =") else text + table), "e.toml")
 
 
-@pytest.mark.parametrize("name", ["tunnel.toml", "tunnel_quick.toml", "branching.toml", "tunnel_horizon.toml",
+@pytest.mark.parametrize("name", ["tunnel.toml", "tunnel_quick.toml", "branching.toml",
                                   "tunnel_beliefs.toml"])
 def test_tunnel_configs_use_the_paper_groups_ukf(name):
     assert load_config(CONFIGS / name).estimator == tc.UnscentedSettings.isas()
-
-
-def test_estimator_sweep_runs_the_methods_under_each_preset():
-    config = config_from_dict(tomllib.loads(BASE.replace(', "ApproxCLF", "Wide"', ', "Oracle"')), "e.toml")
-    sweep = [m for m in methods_of(config, branching=False, estimator_sweep=True) if m.group == "estimators"]
-    # the Oracle uses no estimate, and the main LQG already runs the file's estimator (here Merwe)
-    assert [m.label for m in sweep] == ["LQG [isas]", "LQG [julier]"]
-    assert [m.estimator for m in sweep] == [tc.UnscentedSettings.preset(p) for p in ("isas", "julier")]

@@ -349,14 +349,12 @@ def test_labels_that_would_share_or_escape_a_result_folder(tmp_path):
 
 
 def test_carriage_returns_and_failures_are_marked_in_every_table(tmp_path):
-    from torchclf.results import branching_markdown, estimators_markdown, table_markdown
+    from torchclf.results import branching_markdown, table_markdown
 
     text = SMALL.replace('methods = ["LQG", "OLF"]', 'methods = ["a\\rb"]') + '[planners."a\\rb"]\ntype = "LQG"\n'
     results = run_experiment(config_from_dict(tomllib.loads(text), "s.toml"), tmp_path, progress=None)
     assert "| a b |" in table_markdown(results)
     record = results["methods"]["a\rb"]
     record["summary"]["failed_runs"] = 2
-    results["methods"] = {"x [isas]": {**record, "settings": {**record["settings"], "group": "estimators"}},
-                          "y": {**record, "settings": {**record["settings"], "group": "branching"}}}
-    assert "2 failed (out of the cost)" in estimators_markdown(results)
+    results["methods"] = {"y": {**record, "settings": {**record["settings"], "group": "branching"}}}
     assert "failed runs (out of the cost)" in branching_markdown(results) and "| 0 of 3 | 2 |" in branching_markdown(results)

@@ -243,16 +243,6 @@ def test_ctrl_c_in_a_later_seed_keeps_the_finished_seeds_and_resume_completes(tm
     assert resumed["complete"] and resumed["total_costs"] == fresh["total_costs"] and resumed["wall_time_s"] > 0
 
 
-def test_estimator_sweep_does_not_rerun_the_main_setting_and_the_table_reads_it_from_there(tmp_path):
-    config = config_from_dict(tomllib.loads(SMALL.replace('"LQG", "ApproxCLF", "Oracle"', '"LQG", "Oracle"')), "s.toml")
-    results = run_experiment(config, tmp_path, estimator_sweep=True, progress=None)
-    assert [k for k, v in results["methods"].items() if v["settings"]["group"] == "estimators"] == ["LQG [julier]", "LQG [merwe]"]
-    cli.write_report(tmp_path)
-    row = next(line for line in (tmp_path / "estimators.md").read_text().splitlines() if line.startswith("| LQG |"))
-    s = results["methods"]["LQG"]["summary"]
-    assert row.split(" | ")[1].startswith(f"{s['total_cost_mean']:.2f}") and row.count(" of 8") == 3
-
-
 @pytest.mark.parametrize("field, value, message", [
     ("plotted_state", 2, r"Scenario.plotted_state: must be an index in 0..1"),
     ("plotted_input", 1, r"Scenario.plotted_input: must be an index in 0..0"),

@@ -1,8 +1,10 @@
 """The ``torchclf`` command line: run a scenario, redraw its figures, print its table.
 
     torchclf run CONFIG.toml [--runs N] [--steps N] [--seed S | --seeds S1 S2 ...] [--methods A B] [--branching]
-                             [--estimator-sweep] [--out DIR] [--resume DIR]
-    torchclf plot RESULTS_DIR
+                             [--out DIR] [--resume DIR]
+    torchclf sweep SWEEP.toml [--backend serial|ray] [--address ADDR] [--workers N] [--out DIR] [--resume DIR]
+                              [--runs N] [--steps N] [--seeds S1 S2 ...]
+    torchclf plot RESULTS_DIR      (a run's folder, or a sweep's)
     torchclf table RESULTS_DIR
 """
 
@@ -36,8 +38,6 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="shorthand for --system robot=VALUE (the tunnel walker: closed form, or the URDF body "
                              "with footprint-based safety stops)")
     parser.add_argument("--branching", action="store_true", help="also run the measurement-branching comparison")
-    parser.add_argument("--estimator-sweep", action="store_true",
-                        help="also run the methods under several unscented settings (ISAS, Julier, Merwe)")
     parser.add_argument("--out", type=Path, help="output folder (default results/<timestamp>)")
     parser.add_argument("--resume", type=Path, metavar="DIR", help="continue an interrupted run in DIR")
 
@@ -69,11 +69,17 @@ def system_overrides(pairs: list[str]) -> dict:
 
 
 def write_report(out: Path) -> list[Path]:
-    """table.md, the figures and (with a branching comparison) branching.md, from OUT/results.json."""
+    """table.md, the figures and (with a branching comparison) branching.md, from OUT/results.json;
+    for a sweep folder sweep.json, sweep.md and sweep.png from its task files."""
     from . import plots
-    from .results import branching_markdown, estimators_markdown, load_results, table_markdown
+    from .results import branching_markdown, load_results, table_markdown
 
     out = Path(out)
+    if (out / "sweep.json").exists():
+        from .sweeps import write_sweep_report
+
+        write_sweep_report(out)
+        return [out / "sweep.json", out / "sweep.md", out / "sweep.png"]
     results_path = out / "results.json"
     if not results_path.exists():
         raise ConfigError(f"{out}: no results.json (run `torchclf run` first)")
@@ -84,9 +90,6 @@ def write_report(out: Path) -> list[Path]:
         if results.get("branching"):
             (out / "branching.md").write_text(branching_markdown(results, results.get("information_accounting")))
             written.append(out / "branching.md")
-        if results.get("estimator_sweep"):
-            (out / "estimators.md").write_text(estimators_markdown(results))
-            written.append(out / "estimators.md")
     except ResultsError as error:
         raise ConfigError(str(error)) from None
     except (KeyError, TypeError, ValueError, IndexError, AttributeError, ZeroDivisionError) as error:  # still malformed
@@ -102,13 +105,36 @@ def run_from_args(config_path: Path, args, branching: bool | None = None) -> Pat
     out = args.resume or args.out or Path("results") / datetime.now().strftime("%Y%m%d-%H%M%S")
     started = time.perf_counter()
     run_experiment(config, out, branching=args.branching if branching is None else branching,
-                   estimator_sweep=args.estimator_sweep, resume=args.resume is not None)
+                   resume=args.resume is not None)
     written = write_report(out)
-    for name in ("table.md", "branching.md", "estimators.md"):
+    for name in ("table.md", "branching.md"):
         if (out / name).exists():
             print((out / name).read_text())
     print(f"wall time {time.perf_counter() - started:.0f} s; wrote " + ", ".join(str(p) for p in [out / "results.json", *written]))
     return out
+
+
+def sweep_from_args(args) -> Path:
+    """Validate the sweep file (every cell), run its tasks, write and print the report; return the folder."""
+    from .sweeps import load_sweep, run_sweep
+
+    sweep = load_sweep(args.sweep, runs=args.runs, steps=args.steps, seeds=tuple(args.seeds) if args.seeds else None)
+    out = args.resume or args.out or Path("results") / datetime.now().strftime("sweep-%Y%m%d-%H%M%S")
+    backend = "ray" if args.address else args.backend
+    started = time.perf_counter()
+    summary = run_sweep(sweep, out, backend=backend, workers=args.workers, address=args.address,
+                        resume=args.resume is not None)
+    print((out / "sweep.md").read_text())
+    print(f"wall time {time.perf_counter() - started:.0f} s ({backend}); wrote {out / 'sweep.json'}, "
+          f"{out / 'sweep.md'}, {out / 'sweep.png'} and {summary['status']['done']} task files under {out / 'tasks'}")
+    if summary["status"]["failed"]:
+        raise SweepFailed(f"{summary['status']['failed']} task(s) failed; see {out / 'sweep.md'} and rerun with "
+                          f"--resume {out}")
+    return out
+
+
+class SweepFailed(RuntimeError):
+    """Some tasks of a sweep raised (the others completed and are written)."""
 
 
 def main(argv=None) -> int:
@@ -117,6 +143,16 @@ def main(argv=None) -> int:
     run = commands.add_parser("run", help="run a scenario file")
     run.add_argument("config", type=Path)
     add_run_arguments(run)
+    sweep = commands.add_parser("sweep", help="run a sweep file: axes x methods x seeds, serially or on Ray")
+    sweep.add_argument("sweep", type=Path)
+    sweep.add_argument("--backend", choices=["serial", "ray"], default="serial")
+    sweep.add_argument("--address", help="an existing Ray cluster (e.g. auto or ray://HOST:10001); implies --backend ray")
+    sweep.add_argument("--workers", type=int, help="CPUs of the local Ray instance (default: all)")
+    sweep.add_argument("--out", type=Path, help="output folder (default results/sweep-<timestamp>)")
+    sweep.add_argument("--resume", type=Path, metavar="DIR", help="continue an interrupted sweep in DIR")
+    sweep.add_argument("--runs", type=int, help="Monte Carlo runs per task (overrides the sweep's)")
+    sweep.add_argument("--steps", type=int, help="time steps per run")
+    sweep.add_argument("--seeds", type=int, nargs="+", help="seeds (overrides [sweep] seeds)")
     for name, text in [("plot", "redraw the figures of a results folder"), ("table", "print the table of a results folder")]:
         commands.add_parser(name, help=text).add_argument("results", type=Path)
     args = parser.parse_args(argv)
@@ -125,12 +161,15 @@ def main(argv=None) -> int:
     def command() -> None:
         if args.command == "run":
             run_from_args(args.config, args)
+        elif args.command == "sweep":
+            sweep_from_args(args)
         elif args.command == "plot":
             for path in write_report(args.results):
                 print(path)
         else:
             write_report(args.results)
-            print((args.results / "table.md").read_text())
+            table = "sweep.md" if (args.results / "sweep.json").exists() else "table.md"
+            print((args.results / table).read_text())
     return exit_code("torchclf", command)
 
 
@@ -141,6 +180,9 @@ def exit_code(program: str, command) -> int:
     except (ConfigError, ResultsError) as error:
         print(f"{program}: {error}", file=sys.stderr)
         return 2
+    except SweepFailed as error:
+        print(f"{program}: {error}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt as interrupt:
         print(f"\n{program}: {interrupt or 'interrupted'}; rerun with --resume DIR to continue", file=sys.stderr)
         return 130

@@ -8,7 +8,6 @@ A file has up to four tables::
     [planners.NAME]       # the settings dataclass of the planner NAME (or of `type`)
     [planners.NAME.estimator]  # this method's own UnscentedSettings (filter and planner model)
     [branching]           # BranchingSettings; [branching.settings] holds ApproxCLFSettings fields
-    [estimator_sweep]     # EstimatorSweepSettings: the same methods under several unscented settings
 
 Measurement rules are written as strings: "expected", "sigma-points",
 "gauss-hermite-Q" (Q points per dimension) and "none". An unknown key or a
@@ -35,7 +34,7 @@ from .measurements import Expected, GaussHermite, Hypotheses, MeasurementRule, N
 from .planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings, Oracle
 from .systems import DEFAULT_SYSTEM, SYSTEMS
 from .estimator import FilterSettings
-from .ukf import PRESETS, UnscentedSettings
+from .ukf import UnscentedSettings
 
 PLANNER_TYPES = {"LQG": (LQG, LQGSettings), "ApproxCLF": (ApproxCLF, ApproxCLFSettings),
                  "DiscreteCLF": (DiscreteCLF, DiscreteCLFSettings), "OLF": (OLF, ApproxCLFSettings),
@@ -139,21 +138,6 @@ class ExperimentSettings:
 
 
 @dataclass(frozen=True)
-class EstimatorSweepSettings:
-    """The unscented-transform comparison: the same methods under several ``UnscentedSettings`` presets."""
-
-    presets: tuple[str, ...] = PRESETS
-    """Names of ``UnscentedSettings`` presets: "isas", "julier", "merwe"."""
-    methods: tuple[str, ...] | None = None
-    """Methods to compare; None: the main methods that use an estimator (all but perfect-information ones)."""
-
-    def __post_init__(self) -> None:
-        unknown = [p for p in self.presets if p not in PRESETS]
-        if not self.presets or unknown:
-            raise ValueError(f"presets must name some of {PRESETS}, got {self.presets!r}")
-
-
-@dataclass(frozen=True)
 class BranchingSettings:
     """The measurement-branching comparison: ApproxCLF per rule (tree controls), plus OLF."""
 
@@ -186,7 +170,6 @@ class Config:
     """The UKF of the simulator and of every planner ([estimator])."""
     planner_estimators: dict = field(default_factory=dict)
     """NAME -> UnscentedSettings overriding ``estimator`` for that method ([planners.NAME.estimator])."""
-    estimator_sweep: EstimatorSweepSettings | None = None
     filter: FilterSettings = FilterSettings()
     """The filter type of the simulator ([estimator] type = ...)."""
     planner_filters: dict = field(default_factory=dict)
@@ -238,8 +221,7 @@ class Config:
                                                       **_filter_record(self.planner_filters[name])}}
                                        if name in self.planner_estimators else {})}
                              for name, (kind, settings) in self.planners.items()},
-                "branching": None if self.branching is None else dataclasses.asdict(self.branching),
-                "estimator_sweep": None if self.estimator_sweep is None else dataclasses.asdict(self.estimator_sweep)}
+                "branching": None if self.branching is None else dataclasses.asdict(self.branching)}
 
 
 def _describe(hint) -> str:
@@ -349,8 +331,11 @@ def _estimator(table, where: str, base: UnscentedSettings, base_filter: FilterSe
 
 def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None = None) -> Config:
     """Validate a parsed TOML document (plus command-line overrides of [experiment])."""
-    allowed = {"experiment", "system", "planners", "branching", "estimator", "estimator_sweep"}
+    allowed = {"experiment", "system", "planners", "branching", "estimator"}
     unknown = sorted(set(data) - allowed)
+    if "estimator_sweep" in unknown:
+        raise ConfigError(f"{source}: [estimator_sweep] is gone: the unscented-transform comparison is a sweep now "
+                          "(torchclf sweep configs/sweeps/ut.toml)")
     if unknown:
         raise ConfigError(f"{source}: unknown table [{unknown[0]}] (allowed: {', '.join(sorted(allowed))})")
     overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
@@ -396,11 +381,8 @@ def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None 
             raise ConfigError(f"{source}: [branching.settings]: horizon and measurement_rule are set by [branching]")
         _build(ApproxCLFSettings, shared, f"{source}: [branching.settings]")  # validates the keys early
         branching = _build(BranchingSettings, {**table, "settings": shared}, f"{source}: [branching]")
-    sweep = None
-    if "estimator_sweep" in data:
-        sweep = _build(EstimatorSweepSettings, dict(data["estimator_sweep"]), f"{source}: [estimator_sweep]")
     config = Config(experiment=experiment, system=system, planners=planners, branching=branching, source=source,
-                    estimator=estimator, planner_estimators=planner_estimators, estimator_sweep=sweep,
+                    estimator=estimator, planner_estimators=planner_estimators,
                     filter=filter_settings, planner_filters=planner_filters)
     for method in experiment.methods:
         config.planner_spec(method)

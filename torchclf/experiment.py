@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from .config import PLANNER_TYPES, Config, ConfigError, EstimatorSweepSettings, parse_rule, rule_name
+from .config import PLANNER_TYPES, Config, ConfigError, parse_rule, rule_name
 from .planners import ApproxCLFSettings, Planner
 from .results import SCHEMA_VERSION, ResultsError, environment, load_results, write_json_atomic
 from .simulate import SimulationResult, json_ready as _finite, paired_statistics, simulate
@@ -50,7 +50,7 @@ class Method:
     filter: FilterSettings = FilterSettings()
     """The filter of the simulation: the UKF, the Gaussian-sum UKF or the particle filter."""
     group: str = "main"
-    """"main" (Table I), "branching" or "estimators" (the unscented-transform comparison)."""
+    """"main" (Table I) or "branching"."""
 
     def build(self, model: System) -> Planner:
         """The planner on ``model``; tree planners get this method's UKF as their model of the filter."""
@@ -67,9 +67,8 @@ class Method:
         return make_estimator(model, self.estimator, self.filter)
 
 
-def methods_of(config: Config, branching: bool, estimator_sweep: bool = False) -> list[Method]:
-    """The main methods of the config, then (if asked and configured) the branching comparison and the
-    unscented-transform comparison."""
+def methods_of(config: Config, branching: bool) -> list[Method]:
+    """The main methods of the config, then (if asked and configured) the branching comparison."""
     methods = [Method(name, *config.planner_spec(name), estimator=config.estimator_of(name), filter=config.filter_of(name))
                for name in config.experiment.methods]
     if branching:
@@ -85,18 +84,6 @@ def methods_of(config: Config, branching: bool, estimator_sweep: bool = False) -
             settings = ApproxCLFSettings(**{**b.settings, "horizon": b.horizon})
             methods.append(Method("OLF (no anticipation)", "OLF", settings, config.estimator, config.filter,
                                   group="branching"))
-    if estimator_sweep:
-        sweep = config.estimator_sweep or EstimatorSweepSettings()
-        names = sweep.methods or tuple(m.label for m in methods if m.group == "main"
-                                       and not PLANNER_TYPES[m.kind][0].perfect_information)
-        main = {m.label: m for m in methods if m.group == "main"}
-        for preset in sweep.presets:
-            for name in names:
-                if name in main and main[name].estimator == UnscentedSettings.preset(preset):
-                    continue  # the main run already is this cell; the table reads it from there
-                kind, settings = config.planner_spec(name)
-                methods.append(Method(f"{name} [{preset}]", kind, settings, UnscentedSettings.preset(preset),
-                                      config.filter_of(name), "estimators"))
     labels = [m.label for m in methods]
     if len(set(labels)) != len(labels):
         raise ConfigError(f"{config.source}: method names repeat: {labels}")
@@ -245,17 +232,17 @@ def _prepare_output(out: Path, resume: bool) -> None:
         raise ConfigError(f"--out {out}: cannot write there ({error.strerror or error})") from None
 
 
-def run_experiment(config: Config, out: Path, *, branching: bool = False, estimator_sweep: bool = False,
-                   resume: bool = False, progress: Callable[[str], Callable] | None = ProgressLine) -> dict:
+def run_experiment(config: Config, out: Path, *, branching: bool = False, resume: bool = False,
+                   progress: Callable[[str], Callable] | None = ProgressLine) -> dict:
     """Simulate every method of the config on every seed (common random numbers) and write the results.
     Returns results.json's content."""
     out = Path(out)
-    methods = methods_of(config, branching, estimator_sweep)
+    methods = methods_of(config, branching)
     system = config.make_system()
     model = system.model
     seeds = config.experiment.seed_list
     header = {"schema": SCHEMA_VERSION, "config": config.to_dict(), "seed": seeds[0], "seeds": list(seeds), "environment": environment(),
-              "branching": branching, "estimator_sweep": estimator_sweep, "scenario": system.scenario.to_dict(),
+              "branching": branching, "scenario": system.scenario.to_dict(),
               "information_accounting": information_accounting(config) if branching else None}
     results_path = out / "results.json"
     if resume and results_path.exists():
@@ -263,8 +250,7 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, estima
             previous = load_results(results_path)
         except ResultsError as error:
             raise ConfigError(f"--resume {out}: {error}; start again with a new --out folder") from None
-        same = (previous.get("config") == json.loads(json.dumps(header["config"])) and previous.get("branching") == branching
-                and previous.get("estimator_sweep", False) == estimator_sweep)
+        same = previous.get("config") == json.loads(json.dumps(header["config"])) and previous.get("branching") == branching
         if not same:
             raise ConfigError(f"--resume {out}: its config differs from the one given now")
     elif resume:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import platform
@@ -13,7 +12,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .ukf import PRESETS, UnscentedSettings
 
 
 def environment() -> dict:
@@ -252,40 +250,6 @@ def table_markdown(results: dict) -> str:
                 f"{reference['runs']} ({example(label)})" for label in differing) + ".")
             lines.append("")
     return "\n".join(lines)
-
-
-def estimators_markdown(results: dict) -> str:
-    """The unscented-transform comparison: each method's pooled cost and stops under each preset."""
-    sweep = results["config"].get("estimator_sweep") or {}
-    presets = list(sweep.get("presets") or PRESETS)
-    described = {p: dataclasses.asdict(UnscentedSettings.preset(p)) for p in presets}
-    rows: dict[str, dict[str, dict]] = {}
-    for label, record in results["methods"].items():
-        if record["settings"]["group"] == "estimators":
-            name, preset = label.rsplit(" [", 1)
-            rows.setdefault(name, {})[preset.rstrip("]")] = record
-    for name, row in rows.items():  # a cell equal to the main run is not run twice: read it from there
-        main = results["methods"].get(name)
-        for preset in presets:
-            if preset not in row and main is not None and main.get("estimator") == described[preset]:
-                row[preset] = main
-    lines = [f"# Unscented transform comparison ({_seeds_text(results)})", "",
-             "Total realized cost (mean, 95% CI) and safety stops of each method with its filter and its planner's "
-             "model on the same unscented settings:", "",
-             "| method | " + " | ".join(f"{p} (alpha {e['alpha']:g}, beta {e['beta']:g}, kappa "
-                                       f"{'3-n' if e['kappa'] is None else format(e['kappa'], 'g')})"
-                                       for p, e in described.items()) + " |",
-             "|---|" + "---|" * len(presets)]
-    for name, row in rows.items():
-        lines.append(f"| {_escape(name)} | " + " | ".join(f"{_ci(row[p]['summary'])}, {_stops(row[p])}{_failed_note(row[p])}"
-                                                          if p in row else "-" for p in presets) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def _failed_note(record: dict) -> str:
-    """", 2 failed (out of the cost)" for a method with failed runs, else ""."""
-    failed = record["summary"].get("failed_runs") or 0
-    return f", {failed} failed (out of the cost)" if failed else ""
 
 
 def branching_markdown(results: dict, accounting: list[dict] | None = None) -> str:

@@ -1,0 +1,194 @@
+"""A sweep folder's report: the task records pooled per cell and per axis value, sweep.md and sweep.png.
+
+Pooling follows the scenario tables: a method's cost is the mean over all runs of the pooled seeds
+(and, in an axis table of a grid with several axes, of the other axes' cells), with a 95% CI; paired
+differences against the reference method are formed run by run within each (cell, seed), on the
+same noise, and then pooled the same way. Everything is read back from the task files, in the
+sweep's task order, so the report does not depend on the backend or on the order tasks finished.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import torch
+
+from ..config import ConfigError
+from ..results import SCHEMA_VERSION, write_json_atomic
+from ..simulate import json_ready, paired_statistics
+
+
+def _load(out: Path) -> tuple[dict, dict, list]:
+    """sweep.json's definition, the finished records by (cell, method, seed) and the failures."""
+    try:
+        definition = json.loads((out / "sweep.json").read_text())["sweep"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise ConfigError(f"{out}: no readable sweep.json (run `torchclf sweep` first)") from None
+    records, failures = {}, []
+    for path in sorted((out / "tasks").glob("cell-*/*/seed-*.json")):
+        try:
+            content = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue  # unreadable: reported as missing
+        task = content.get("task", {})
+        key = (task.get("cell"), task.get("method"), task.get("seed"))
+        if path.name.endswith(".failed.json"):
+            failures.append({**task, "error": content.get("error"), "file": str(path.relative_to(out))})
+        else:
+            records[key] = content
+    return definition, records, failures
+
+
+def _totals(records: list[dict]) -> torch.Tensor:
+    return torch.tensor([math.nan if v is None else v for r in records for v in r["total_costs"]], dtype=torch.float64)
+
+
+def _pool(definition: dict, records: dict, cells: list[int]) -> dict:
+    """Per method: cost mean and CI, stops, runs and tasks over ``cells`` x seeds; paired against the reference."""
+    reference = definition["reference"]
+    out = {}
+    for method in definition["methods"]:
+        keys = [(c, method, s) for c in cells for s in definition["seeds"]]
+        done = [records[k] for k in keys if k in records]
+        totals = _totals(done)
+        finite = totals[torch.isfinite(totals)]
+        n = finite.shape[0]
+        mean = float(finite.mean()) if n else math.nan
+        half = 1.96 * float(finite.std()) / math.sqrt(n) if n > 1 else math.nan
+        row = {"tasks": len(keys), "tasks_done": len(done), "runs": int(totals.shape[0]),
+               "cost_mean": mean, "cost_ci95": [mean - half, mean + half],
+               "stops": sum(r["summary"]["safety_stops"] for r in done)}
+        if method != reference:
+            pairs = [(records[(c, method, s)], records[(c, reference, s)]) for c in cells for s in definition["seeds"]
+                     if (c, method, s) in records and (c, reference, s) in records]
+            if pairs:
+                row["paired_vs_reference"] = paired_statistics(_totals([a for a, _ in pairs]), _totals([b for _, b in pairs]))
+        out[method] = row
+    return out
+
+
+def summarize(out: str | Path) -> dict:
+    """sweep.json's content: the definition, the task status, the pooled results per cell and per axis value."""
+    out = Path(out)
+    definition, records, failures = _load(out)
+    cells = definition["cells"]
+    total = len(cells) * len(definition["methods"]) * len(definition["seeds"])
+    failed_keys = {(f.get("cell"), f.get("method"), f.get("seed")) for f in failures}
+    axes = {}
+    for axis, values in definition["axes"].items():
+        axes[axis] = [{"value": value, "methods": _pool(definition, records, [
+            c["index"] for c in cells if json.dumps(c["values"][axis]) == json.dumps(value)])} for value in values]
+    return json_ready({
+        "schema": SCHEMA_VERSION, "kind": "sweep", "sweep": definition,
+        "status": {"tasks": total, "done": len(records), "failed": len(failed_keys - set(records)),
+                   "missing": total - len(records) - len(failed_keys - set(records))},
+        "cells": [{**c, "methods": _pool(definition, records, [c["index"]])} for c in cells],
+        "axes": axes,
+        "failures": [f for f in failures if (f.get("cell"), f.get("method"), f.get("seed")) not in records],
+    })
+
+
+def _cost(row: dict) -> str:
+    if not row["tasks_done"]:
+        return "-"
+    low, high = row["cost_ci95"]
+    ci = "" if low is None or high is None else f" [{low:.2f}, {high:.2f}]"
+    return f"{row['cost_mean']:.2f}{ci}"
+
+
+def _paired(row: dict) -> str:
+    paired = row.get("paired_vs_reference")
+    if not paired or paired["mean"] is None:
+        return ""
+    se = "" if paired["se"] is None else f" ({paired['se']:.2f})"
+    return f"{paired['mean']:+.2f}{se}{' *' if paired['significant'] else ''}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header), *("| " + " | ".join(r) + " |" for r in rows)]
+
+
+def _rows(entries: list[tuple[list[str], dict]]) -> list[list[str]]:
+    return [[*labels, method, _cost(row), f"{row['stops']} of {row['runs']}", f"{row['tasks_done']}/{row['tasks']}",
+             _paired(row)] for labels, methods in entries for method, row in methods.items()]
+
+
+def sweep_markdown(summary: dict) -> str:
+    """sweep.md: the status, one table per axis (a table of the cells too, with several axes), the failures."""
+    d, status = summary["sweep"], summary["status"]
+    reference = d["reference"]
+    lines = [f"# Sweep {d['path']}", "",
+             f"Base scenario `{d['base']}`, mode {d['mode']}, {len(d['cells'])} cells x {len(d['methods'])} methods x "
+             f"{len(d['seeds'])} seeds (seeds {', '.join(map(str, d['seeds']))}).", "",
+             f"Tasks: {status['tasks']}; **{status['done']} done, {status['failed']} failed, {status['missing']} "
+             "not run**.", "",
+             "Cost: mean total realized cost over the pooled runs, with its 95% CI; stops: safety stops. "
+             f"Paired: method - {reference}, run by run on the same noise within each cell and seed, pooled "
+             "(standard error; * where the 95% CI excludes 0).", ""]
+    columns = ["method", "cost [95% CI]", "stops", "tasks", f"paired vs {reference} (SE)"]
+    several = len(d["axes"]) > 1
+    if d["mode"] == "grid":
+        for axis, entries in summary["axes"].items():
+            pooled = " (pooled over the seeds and the other axes)" if several else " (pooled over the seeds)"
+            lines += [f"## {axis}{pooled}", "", *_table([axis, *columns], _rows(
+                [([json.dumps(e["value"])], e["methods"]) for e in entries])), ""]
+    if several or d["mode"] == "zip" or not d["axes"]:
+        lines += ["## Cells", "", *_table(["cell", *d["axes"], *columns], _rows(
+            [([f"{c['index']}", *(json.dumps(c["values"][a]) for a in d["axes"])], c["methods"])
+             for c in summary["cells"]])), ""]
+    if summary["failures"]:
+        lines += ["## Failed tasks", "", *_table(["cell", "method", "seed", "error", "file"], [
+            [str(f.get("cell")), str(f.get("method")), str(f.get("seed")), str(f.get("error")).splitlines()[0]
+             if f.get("error") else "", f"`{f['file']}`"] for f in summary["failures"]]), ""]
+    return "\n".join(lines)
+
+
+def sweep_figure(summary: dict, path: Path) -> Path:
+    """sweep.png: per axis, the pooled cost with its 95% CI (top) and the stops (bottom) against the value
+    (a sweep without axes: the methods side by side)."""
+    import numpy as np
+    from matplotlib.figure import Figure
+
+    methods = summary["sweep"]["methods"]
+    axes = summary["axes"] or {"method": [{"value": m, "methods": {m: summary["cells"][0]["methods"][m]}}
+                                          for m in methods]}
+    figure = Figure(figsize=(4.2 * len(axes), 6.0), layout="constrained")
+    grid = figure.subplots(2, len(axes), squeeze=False)
+    for column, (axis, entries) in enumerate(axes.items()):
+        values = [e["value"] for e in entries]
+        numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+        x = np.array(values, dtype=float) if numeric else np.arange(len(values), dtype=float)
+        width = np.ptp(x) if len(x) > 1 and numeric else 1.0
+        for index, method in enumerate(methods):
+            points = [(x[i], e["methods"][method]) for i, e in enumerate(entries) if method in e["methods"]]
+            at = np.array([p for p, _ in points]) + (index - (len(methods) - 1) / 2) * 0.03 * width
+            number = lambda v: np.nan if v is None else v  # noqa: E731
+            mean = np.array([number(r["cost_mean"]) for _, r in points])
+            low = np.array([number(r["cost_ci95"][0]) for _, r in points])
+            high = np.array([number(r["cost_ci95"][1]) for _, r in points])
+            grid[0, column].errorbar(at, mean, yerr=[mean - low, high - mean], marker="o", capsize=3, label=method,
+                                     color=f"C{index}")
+            grid[1, column].plot(at, [r["stops"] for _, r in points], marker="o", color=f"C{index}")
+        for row in (0, 1):
+            grid[row, column].set_xticks(x, [f"{v:g}" if numeric else str(v) for v in values])
+            grid[row, column].grid(alpha=0.3)
+        grid[1, column].yaxis.get_major_locator().set_params(integer=True)
+        grid[0, column].set_title(axis, fontsize=9)
+        grid[0, column].set_ylabel("total cost (mean, 95% CI)")
+        grid[1, column].set_ylabel("safety stops")
+        grid[1, column].set_xlabel(axis)
+    grid[0, 0].legend(fontsize=8)
+    figure.savefig(path, dpi=110)
+    return path
+
+
+def write_sweep_report(out: str | Path) -> dict:
+    """Rewrite sweep.json's results, sweep.md and sweep.png from the task files; returns sweep.json's content."""
+    out = Path(out)
+    summary = summarize(out)
+    write_json_atomic(out / "sweep.json", summary)
+    (out / "sweep.md").write_text(sweep_markdown(summary))
+    sweep_figure(summary, out / "sweep.png")
+    return summary

@@ -1,0 +1,221 @@
+"""Running a sweep: every task one simulation, on the serial backend (in-process) or on Ray.
+
+The output folder::
+
+    sweep.json                              the sweep's definition, and the results pooled per cell and method
+    tasks/cell-<i>/<method>/seed-<s>.json   one task's record, written atomically as soon as it returns
+    tasks/cell-<i>/<method>/seed-<s>.failed.json   or its error and traceback
+    timing.json                             backend, workers, wall times (kept apart: they differ per run)
+    sweep.md, sweep.png                     the report (``report.py``)
+
+A task is a pure function of its ``Task`` (document, method, seed) run with one torch thread, and
+its record holds no timing, so its file is the same bit for bit whichever backend ran it and in
+whatever order the tasks finished. Workers return records; only the driver writes files, so a Ray
+cluster needs no shared file system.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Callable, Iterator
+
+from ..config import ConfigError, config_from_dict
+from ..experiment import method_record, methods_of
+from ..results import SCHEMA_VERSION, environment, write_json_atomic
+from .spec import Sweep, Task
+
+log = logging.getLogger(__name__)
+
+BACKENDS = ("serial", "ray")
+TIMING_KEYS = ("wall_time_s", "median_planning_time_s")
+"""Record entries that differ from run to run: they go to timing.json, not into the task's file."""
+
+
+def run_task(task: Task) -> dict:
+    """Simulate one task with one torch thread -> {"record": ..., "timing": ...}, or {"error", "traceback"}
+    if it raised (an interrupt is not caught)."""
+    import torch
+
+    from ..simulate import simulate
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        started = time.perf_counter()
+        config = config_from_dict(task.document, task.source, {"seed": task.seed, "methods": (task.method,)})
+        system = config.make_system()
+        model = system.model
+        method = methods_of(config, branching=False)[0]
+        planner = method.build(model)
+        ex = config.experiment
+        result = simulate(system, planner, ex.runs, ex.steps, task.seed, estimator=method.build_estimator(model))
+        wall = time.perf_counter() - started
+        record = method_record(method, planner, [result], wall, system)
+        record.pop("trajectories")  # the figures of a sweep are its axes, not runs
+        timing = {"wall_time_s": record.pop("wall_time_s"),
+                  "median_planning_time_s": record["summary"].pop("median_planning_time_s")}
+        for seed_summary in record["per_seed"]:
+            seed_summary.pop("median_planning_time_s", None)
+        return {"record": {"schema": SCHEMA_VERSION, "task": task_header(task), "provenance": task.provenance(),
+                           "config": config.to_dict(), "environment": environment(), **record},
+                "timing": timing}
+    except Exception as error:  # noqa: BLE001 - a failing task is recorded, the sweep goes on
+        return {"error": f"{type(error).__name__}: {error}", "traceback": traceback.format_exc(),
+                "task": task_header(task), "provenance": task.provenance()}
+    finally:
+        torch.set_num_threads(threads)
+
+
+def task_header(task: Task) -> dict:
+    return {"cell": task.cell, "values": task.values, "method": task.method, "seed": task.seed}
+
+
+def finished(out: Path, task: Task) -> bool:
+    """True if the task's result file is there, readable, and from exactly this task."""
+    path = out / task.relative_path()
+    try:
+        return json.loads(path.read_text()).get("provenance") == json.loads(json.dumps(task.provenance()))
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+# ------------------------------------------------------------------ backends
+def serial_outcomes(tasks: list[Task], **_) -> Iterator[tuple[Task, dict]]:
+    """Run the tasks one after the other in this process."""
+    for task in tasks:
+        yield task, run_task(task)
+
+
+def ray_outcomes(tasks: list[Task], workers: int | None = None, address: str | None = None,
+                 started: Callable[[float], None] | None = None) -> Iterator[tuple[Task, dict]]:
+    """Run every task as a Ray task (``num_cpus=1``), yielding them as they finish. Without ``address`` a local
+    Ray instance with ``workers`` CPUs (default: all) is started for the sweep and stopped after it."""
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("--backend ray needs Ray: pip install -e \".[ray]\"") from None
+    tick = time.perf_counter()
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:
+        ray.init(num_cpus=workers or os.cpu_count(), include_dashboard=False, log_to_driver=False)
+    if started:
+        started(time.perf_counter() - tick)
+    pending = {}
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=0)(run_task)
+        pending = {remote.remote(task): task for task in tasks}
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                task = pending.pop(ref)
+                try:
+                    outcome = ray.get(ref)
+                except Exception as error:  # noqa: BLE001 - a worker that died: recorded like a raising task
+                    outcome = {"error": f"{type(error).__name__}: {error}", "traceback": traceback.format_exc(),
+                               "task": task_header(task), "provenance": task.provenance()}
+                yield task, outcome
+    finally:
+        for ref in pending:  # interrupted: the tasks in flight are lost, the finished ones are written
+            ray.cancel(ref, force=True)
+        ray.shutdown()
+
+
+# ------------------------------------------------------------------ driver
+class SweepProgress:
+    """A progress line on stderr: tasks done, failed and running, and the elapsed time."""
+
+    def __init__(self, total: int, running: int, stream=sys.stderr, width: int = 30):
+        self.total, self.running, self.stream, self.width = total, running, stream, width
+        self.done = self.failed = 0
+        self.start = time.perf_counter()
+
+    def __call__(self, task: Task, failed: bool) -> None:
+        self.done += not failed
+        self.failed += failed
+        finished = self.done + self.failed
+        running = min(self.running, self.total - finished)
+        filled = int(self.width * finished / max(self.total, 1))
+        line = (f"sweep [{'#' * filled}{'.' * (self.width - filled)}] {finished:>4}/{self.total} tasks  "
+                f"{self.done} done  {self.failed} failed  {running} running  {time.perf_counter() - self.start:7.1f}s"
+                f"  (last: {task.method}, cell {task.cell}, seed {task.seed}{', FAILED' if failed else ''})")
+        interactive = getattr(self.stream, "isatty", lambda: False)()
+        self.stream.write(f"\r{line}" + ("\n" if finished == self.total else "") if interactive else line + "\n")
+        self.stream.flush()
+
+
+def _prepare(out: Path, sweep: Sweep, resume: bool) -> None:
+    """Refuse a non-empty --out (that is --resume's job) and a --resume folder of another sweep."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: is a file, not a folder")
+    contents = sorted(p.name for p in out.iterdir()) if out.exists() else []
+    if not resume and contents:
+        raise ConfigError(f"--out {out}: the folder is not empty; continue it with --resume {out}, or choose a new folder")
+    if resume:
+        try:
+            previous = json.loads((out / "sweep.json").read_text())["sweep"]
+        except (OSError, ValueError, KeyError, TypeError):
+            raise ConfigError(f"--resume {out}: no readable sweep.json there; it is not a torchclf sweep folder") from None
+        if previous != json.loads(json.dumps(sweep.to_dict())):
+            differing = sorted(k for k, v in sweep.to_dict().items() if previous.get(k) != json.loads(json.dumps(v)))
+            raise ConfigError(f"--resume {out}: that sweep differs from this one in {', '.join(differing)}")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise ConfigError(f"--out {out}: cannot write there ({error.strerror or error})") from None
+
+
+def run_sweep(sweep: Sweep, out: str | Path, backend: str = "serial", workers: int | None = None,
+              address: str | None = None, resume: bool = False, progress: bool = True) -> dict:
+    """Run every task of ``sweep`` not already finished in ``out`` and write the report; returns sweep.json's
+    content. An interrupt keeps every finished task (rerun with ``resume=True``)."""
+    from .report import write_sweep_report
+
+    if backend not in BACKENDS:
+        raise ConfigError(f"--backend: expected one of {BACKENDS}, got {backend!r}")
+    if workers is not None and workers < 1:
+        raise ConfigError(f"--workers: must be >= 1, got {workers}")
+    out = Path(out)
+    _prepare(out, sweep, resume)
+    tasks = sweep.tasks()
+    todo = [task for task in tasks if not (resume and finished(out, task))]
+    if resume:
+        log.info("resume: %d of %d tasks already finished", len(tasks) - len(todo), len(tasks))
+    write_json_atomic(out / "sweep.json", {"schema": SCHEMA_VERSION, "kind": "sweep", "sweep": sweep.to_dict()})
+    timing_path = out / "timing.json"
+    timing = json.loads(timing_path.read_text()) if resume and timing_path.exists() else {"runs": [], "tasks": {}}
+    run = {"backend": backend, "workers": workers, "address": address, "tasks": len(todo), "startup_s": None}
+    timing["runs"].append(run)
+    capacity = 1 if backend == "serial" else (workers or os.cpu_count() or 1)
+    bar = SweepProgress(len(todo), capacity) if progress and todo else None
+    started = time.perf_counter()
+    outcomes = serial_outcomes(todo) if backend == "serial" else ray_outcomes(
+        todo, workers, address, started=lambda seconds: run.update(startup_s=seconds))
+    try:
+        for task, outcome in outcomes:
+            failed = "error" in outcome
+            result, failure = out / task.relative_path(), out / task.relative_path(".failed.json")
+            if failed:
+                write_json_atomic(failure, outcome)
+            else:
+                write_json_atomic(result, outcome["record"])
+                failure.unlink(missing_ok=True)
+                timing["tasks"]["/".join(map(str, task.key))] = outcome["timing"]
+            run["wall_time_s"] = time.perf_counter() - started
+            write_json_atomic(timing_path, timing)
+            if bar:
+                bar(task, failed)
+    except KeyboardInterrupt:
+        write_sweep_report(out)  # the report of what finished; the tasks in flight are lost
+        raise KeyboardInterrupt(f"sweep interrupted; {out} keeps every finished task") from None
+    finally:
+        run["wall_time_s"] = time.perf_counter() - started
+        write_json_atomic(timing_path, timing)
+        outcomes.close()
+    return write_sweep_report(out)
