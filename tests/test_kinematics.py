@@ -46,7 +46,7 @@ def test_offset_sensor_follows_the_rotation(rng):
 def test_footprint_safety_on_hand_made_poses(pose, safe):
     robot = walker()
     assert robot.is_safe(torch.tensor([pose], dtype=torch.float64)).tolist() == [safe]
-    centre_based = tc.systems.tunnel().is_safe(torch.tensor([pose], dtype=torch.float64)).item()
+    centre_based = tc.systems.tunnel().safe(torch.tensor([pose], dtype=torch.float64), 0).item()
     if abs(pose[1]) < 1e-12:
         assert centre_based == safe  # without rotation both checks agree
 

@@ -271,3 +271,12 @@ def test_a_sweep_without_axes_runs_the_base_methods_over_the_seeds(tmp_path):
     summary = run_sweep(sweep, tmp_path / "out", progress=False)
     assert summary["status"]["done"] == 4 and "## Cells" in (tmp_path / "out" / "sweep.md").read_text()
     assert (tmp_path / "out" / "sweep.png").stat().st_size > 10_000
+
+
+def test_resume_accepts_the_same_sweep_under_another_path_spelling(serial_sweep, tmp_path):
+    path, serial = serial_sweep
+    copy = tmp_path / "copy"
+    subprocess.run(["cp", "-r", str(serial), str(copy)], check=True)
+    respelled = os.path.relpath(path)  # relative to the working directory, where the sweep was given absolute
+    assert main(["sweep", str(respelled), "--resume", str(copy)]) == 0
+    assert json.loads((copy / "sweep.json").read_text())["status"]["done"] == 8

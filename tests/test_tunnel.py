@@ -25,7 +25,7 @@ def test_model_equations():
     nxt = system.dynamics(x, u, 0)
     assert math.isclose(nxt[0, 0].item(), 3.0 + math.sin(0.3)) and math.isclose(nxt[1, 1].item(), -0.15)
     assert system.measure(x, 0)[:, 0].tolist() == [14.0, 13.0]
-    assert system.is_safe(torch.tensor([[11.9, 0.0], [-12.1, 0.0], [12.0, 1.0]])).tolist() == [True, False, True]
+    assert system.safe(torch.tensor([[11.9, 0.0], [-12.1, 0.0], [12.0, 1.0]], dtype=torch.float64), 0).tolist() == [True, False, True]
 
 
 def test_overrides():

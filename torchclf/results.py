@@ -203,6 +203,20 @@ def table_markdown(results: dict) -> str:
                      f"({causes.get('system', 0)} / {causes.get('estimator', 0)} / {causes.get('planner', 0)}) "
                      f"| {_failed_runs(record) or '-'} | {counts.get('CONVERGED', '-')} | {counts.get('MAX_ITERATIONS', '-')} "
                      f"| {counts.get('NUMERICAL_FAILURE', '-')} | {s.get('invalid_estimator_updates', '-')} |")
+    constrained = {label: r for label, r in main.items() if r["summary"].get("violation_rate_per_step") is not None}
+    if constrained:
+        lines += ["", "Realized state-constraint violations (the true state outside the system's state_constraints), "
+                  "beside the safety stops: the rate per step is over the runs still going at that step:", "",
+                  "| method | safety stops | runs with a violation | largest rate per step (at step) | mean rate per step |",
+                  "|---|---|---|---|---|"]
+        for label, record in constrained.items():
+            s = record["summary"]
+            rates = [v for v in s["violation_rate_per_step"] if v is not None]
+            peak = max(range(len(s["violation_rate_per_step"])),
+                       key=lambda i: -1.0 if s["violation_rate_per_step"][i] is None else s["violation_rate_per_step"][i])
+            mean = sum(rates) / len(rates) if rates else float("nan")
+            lines.append(f"| {_escape(label)} | {_stops(record)} | {s['runs_with_violation']} of {s['runs']} | "
+                         f"{s['violation_rate_max']:.4f} ({peak}) | {mean:.4f} |")
     if len(seeds) > 1:
         lines += ["", "Per seed (total cost mean [95% CI], safety stops):", "",
                   "| method | " + " | ".join(f"seed {v}" for v in seeds) + " |", "|---|" + "---|" * len(seeds)]

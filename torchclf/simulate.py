@@ -71,10 +71,13 @@ class SimulationResult:
     """[runs, steps, K, n] the component means."""
     mixture_covs: Tensor | None = None
     """[runs, steps, K, n, n] the component covariances."""
+    violations: Tensor | None = None
+    """[runs, steps+1] float64: 1 where the true state x_k violates the system's state constraints, 0 where
+    it keeps them, NaN once the run has stopped; None for a system without state constraints."""
 
     FIELDS = ("true_states", "means", "covs", "inputs", "stage_costs", "expected_costs", "statuses",
               "planning_time", "stop_step", "estimator_valid", "failure", "failed_step",
-              "mixture_weights", "mixture_means", "mixture_covs")
+              "mixture_weights", "mixture_means", "mixture_covs", "violations")
 
     @property
     def failed(self) -> Tensor:
@@ -97,7 +100,8 @@ class SimulationResult:
         """Rebuild the tensors written by ``to_dict`` (bit for bit)."""
         dtype = getattr(torch, data["dtype"])
         kinds = {"statuses": torch.int64, "stop_step": torch.int64, "estimator_valid": torch.bool,
-                 "planning_time": torch.float64, "failure": torch.int64, "failed_step": torch.int64}
+                 "planning_time": torch.float64, "failure": torch.int64, "failed_step": torch.int64,
+                 "violations": torch.float64}
         values = {}
         for name in cls.FIELDS:
             raw = data.get(name)
@@ -123,7 +127,7 @@ class SimulationResult:
             stop_step=cat("stop_step"), complete=all(r.complete for r in results),
             estimator_valid=optional("estimator_valid"), failure=optional("failure"), failed_step=optional("failed_step"),
             mixture_weights=optional("mixture_weights"), mixture_means=optional("mixture_means"),
-            mixture_covs=optional("mixture_covs"))
+            mixture_covs=optional("mixture_covs"), violations=optional("violations"))
 
     @property
     def runs(self) -> int:
@@ -179,7 +183,18 @@ class SimulationResult:
             "invalid_estimator_updates": None if self.estimator_valid is None else int((~self.estimator_valid).sum()),
             "runs_with_invalid_estimator_update": None if self.estimator_valid is None
             else int((~self.estimator_valid).any(-1).sum()),
+            **self._violation_summary(),
         }
+
+    def _violation_summary(self) -> dict:
+        """The realized constraint violations: the rate per step (over the runs still going at step k), its
+        largest value, and the runs that violated at some step. Nothing for a system without constraints."""
+        if self.violations is None:
+            return {}
+        rate = self.violations.nanmean(0)
+        return {"violation_rate_per_step": rate.tolist(),
+                "violation_rate_max": float(rate.nan_to_num(0.0).max()) if rate.numel() else 0.0,
+                "runs_with_violation": int((self.violations.nan_to_num(0.0) > 0).any(-1).sum())}
 
 
 class Failure(IntEnum):
@@ -256,7 +271,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
 
     Each step: plan on the current estimate; apply the input to the true
     system with process noise; measure with measurement noise; UKF predict and
-    update. A run whose true state fails ``system.is_safe`` stops there; the
+    update. A run whose true state fails ``system.safe`` (``is_safe``, else the state constraints) stops there; the
     others go on. Ctrl-C returns the steps completed, marked incomplete.
 
     A planner with ``perfect_information`` (the Oracle) plans on the true state;
@@ -287,8 +302,9 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
     belief = ukf.initial(Gaussian(system.initial_mean.expand(runs, n), system.initial_cov.expand(runs, n, n)))
     estimate = ukf.estimate(belief)
     active = torch.ones(runs, dtype=torch.bool, device=device)
-    if system.is_safe is not None:
-        unsafe = ~system.is_safe(x)
+    violations = None if system.state_constraints is None else torch.full((runs, steps + 1), nan, dtype=torch.float64)
+    if system.has_safety_check:
+        unsafe = ~system.safe(x, 0)
         stop_step[unsafe.cpu()] = 0
         active = active & ~unsafe
     planner.reset()
@@ -296,6 +312,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
     try:
         for k in range(steps):
             keep = active.unsqueeze(-1)
+            _record_violations(violations, system, x, k, active | _stopped_at(stop_step, k, device).squeeze(-1))
             true_states[:, k] = torch.where(keep | _stopped_at(stop_step, k, device), x, nan)
             means[:, k] = torch.where(keep, estimate.mean, nan)
             covs[:, k] = torch.where(keep.unsqueeze(-1), estimate.cov, nan)
@@ -335,8 +352,8 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
                 x = torch.where(keep, x_next, x)
                 belief = posterior.where(active, belief)
                 estimate = posterior_estimate.where(active, estimate)
-                if system.is_safe is not None:
-                    crashed = active & ~system.is_safe(x)
+                if system.has_safety_check:
+                    crashed = active & ~system.safe(x, k + 1)
                     stop_step[crashed.cpu()] = k + 1
                     active = active & ~crashed
             done = k + 1
@@ -346,6 +363,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
         complete = False
         log.warning("simulation of %s interrupted after %d of %d steps", planner.name, done, steps)
     keep = active.unsqueeze(-1)
+    _record_violations(violations, system, x, done, active | _stopped_at(stop_step, done, device).squeeze(-1))
     true_states[:, done] = torch.where(keep | _stopped_at(stop_step, done, device), x, nan)
     means[:, done] = torch.where(keep, estimate.mean, nan)
     covs[:, done] = torch.where(keep.unsqueeze(-1), estimate.cov, nan)
@@ -354,7 +372,17 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
         covs=covs[:, :done + 1], inputs=inputs[:, :done], stage_costs=stage_costs[:, :done],
         expected_costs=expected_costs[:, :done], statuses=statuses[:, :done], planning_time=planning_time[:done],
         stop_step=stop_step, complete=complete, estimator_valid=estimator_valid[:, :done], failure=failure,
-        failed_step=failed_step, **{f"mixture_{name}": value[:, :done] for name, value in mixtures.items()})
+        failed_step=failed_step, **{f"mixture_{name}": value[:, :done] for name, value in mixtures.items()},
+        violations=None if violations is None else violations[:, :done + 1])
+
+
+def _record_violations(records: Tensor | None, system: System, x: Tensor, k: int, alive: Tensor) -> None:
+    """records[:, k] = 1 where x [runs, n] violates the state constraints at step k, 0 where not; NaN where not alive."""
+    if records is None:
+        return
+    with torch.no_grad():
+        violated = system.violates(x, k).to(torch.float64)
+        records[:, k] = torch.where(alive.cpu(), violated.cpu(), float("nan"))
 
 
 def _record_mixture(records: dict[str, Tensor], belief, k: int, steps: int, active: Tensor) -> None:

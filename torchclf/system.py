@@ -97,6 +97,71 @@ class Scenario:
         return out
 
 
+ConstraintFunction = Callable[[int], tuple]               # k -> (A [c, n], b [c])
+
+
+@dataclass(frozen=True, eq=False)
+class StateConstraints:
+    """Linear half-spaces on the state, ``A x <= b``: ``A [c, n]`` and ``b [c]``, fixed or time-variant.
+
+    Give ``A`` and ``b``, or ``function(k) -> (A, b)`` (its shapes are checked at k = 0 when the system is
+    built). ``System`` builds this from ``state_constraints=(A, b)`` or ``state_constraints=function``.
+    """
+
+    A: Tensor | None = None
+    """[c, n] the half-spaces' normals (rows), for time-invariant constraints."""
+    b: Tensor | None = None
+    """[c] their offsets."""
+    function: ConstraintFunction | None = None
+    """k -> (A [c, n], b [c]), for time-variant constraints."""
+
+    @classmethod
+    def build(cls, value, n: int, dtype: torch.dtype, device=None) -> "StateConstraints":
+        """From ``(A, b)``, a callable or a ``StateConstraints``, checked against the state dimension n."""
+        if isinstance(value, StateConstraints):
+            value = value.function or (value.A, value.b)
+        if isinstance(value, dict):  # a scenario file's inline table {A = [[...]], b = [...]}
+            if set(value) != {"A", "b"}:
+                raise ValueError(f"System.state_constraints: a table needs exactly the keys A and b, got {sorted(value)}")
+            value = (value["A"], value["b"])
+        if callable(value):
+            constraints = cls(function=value)
+            constraints.at(0, n, dtype, device)  # the shapes, once, now
+            return constraints
+        if not isinstance(value, (tuple, list)) or len(value) != 2:
+            raise ValueError("System.state_constraints: expected (A [c, n], b [c]) or a callable k -> (A, b), "
+                             f"got {type(value).__name__}")
+        A, b = cls._checked(*value, n, dtype, device, "System.state_constraints")
+        return cls(A=A, b=b)
+
+    @staticmethod
+    def _checked(A, b, n: int, dtype, device, name: str) -> tuple[Tensor, Tensor]:
+        A, b = as_tensor(A, f"{name} A", dtype, device), as_tensor(b, f"{name} b", dtype, device)
+        if A.ndim != 2 or A.shape[1] != n or A.shape[0] < 1:
+            raise ValueError(f"{name}: A must be [c, n={n}] with c >= 1, got {tuple(A.shape)}")
+        check_shape(b, (A.shape[0],), f"{name} b")
+        check_finite(A, f"{name} A")
+        check_finite(b, f"{name} b")
+        if (A.abs().sum(-1) == 0).any():
+            raise ValueError(f"{name}: a row of A is zero (no half-space): {A.tolist()}")
+        return A, b
+
+    def at(self, k: int, n: int | None = None, dtype=None, device=None) -> tuple[Tensor, Tensor]:
+        """(A [c, n], b [c]) at step k (with ``n``: the function's output checked against the state dimension)."""
+        if self.function is None:
+            return self.A, self.b
+        A, b = self.function(k)
+        if n is not None:
+            return self._checked(A, b, n, dtype, device, f"System.state_constraints({k})")
+        return torch.as_tensor(A, dtype=dtype or torch.float64), torch.as_tensor(b, dtype=dtype or torch.float64)
+
+    def satisfied(self, x: Tensor, k: int) -> Tensor:
+        """x [..., n] -> bool [...]: every half-space holds (A x <= b)."""
+        A, b = self.at(k)
+        A, b = A.to(dtype=x.dtype, device=x.device), b.to(dtype=x.dtype, device=x.device)
+        return ((x @ A.mT) <= b).all(-1)
+
+
 @dataclass(frozen=True, eq=False)
 class System:
     """A stochastic nonlinear system with additive Gaussian noise.
@@ -128,7 +193,11 @@ class System:
     initial_cov: Tensor
     """Covariance of f_0 [n, n]."""
     is_safe: Callable[[Tensor], Tensor] | None = None
-    """Optional safety predicate on true states: x [..., n] -> bool [...]."""
+    """Optional safety predicate on true states: x [..., n] -> bool [...]. None: the state constraints (if any)."""
+    state_constraints: StateConstraints | tuple | ConstraintFunction | None = None
+    """Linear half-spaces A x <= b that the state should keep: ``(A [c, n], b [c])``, a callable
+    k -> (A, b), or a ``StateConstraints``. Chance-constrained planners keep P(violation) <= epsilon; the
+    simulator records realized violations; ``safe`` falls back on them when ``is_safe`` is None."""
     name: str = "system"
     """Label used in results."""
     scenario: Scenario = Scenario()
@@ -183,6 +252,8 @@ class System:
             raise ValueError(f"System.cost: expected a torchclf.Cost, got {type(self.cost).__name__}")
         self.cost.check_dimensions(n, m)
         self._probe_cost(mean, u0)
+        if self.state_constraints is not None:
+            set_("state_constraints", StateConstraints.build(self.state_constraints, n, dtype, device))
         if self.is_safe is not None:
             with torch.no_grad():
                 safe = torch.as_tensor(self.is_safe(mean.expand(3, n)))
@@ -274,6 +345,23 @@ class System:
         """The model planners and the estimator use: ``scenario.planning_model`` or this system."""
         return self.scenario.planning_model or self
 
+    @property
+    def has_safety_check(self) -> bool:
+        """True if ``safe`` can say anything (an ``is_safe`` predicate or state constraints)."""
+        return self.is_safe is not None or self.state_constraints is not None
+
+    def safe(self, x: Tensor, k: int) -> Tensor:
+        """x [..., n] -> bool [...]: ``is_safe(x)`` if given, else the state constraints at step k, else True."""
+        if self.is_safe is not None:
+            return self.is_safe(x)
+        if self.state_constraints is not None:
+            return self.state_constraints.satisfied(x, k)
+        return torch.ones(x.shape[:-1], dtype=torch.bool, device=x.device)
+
+    def violates(self, x: Tensor, k: int) -> Tensor | None:
+        """x [..., n] -> bool [...]: some state constraint fails at step k; None without constraints."""
+        return None if self.state_constraints is None else ~self.state_constraints.satisfied(x, k)
+
     def clip_input(self, u: Tensor) -> Tensor:
         """Project u [..., m] onto the input bounds."""
         return torch.maximum(torch.minimum(u, self.input_upper), self.input_lower)
@@ -308,4 +396,10 @@ class System:
             self, scenario=scenario, process_noise=move(self.process_noise), measurement_noise=move(self.measurement_noise),
             input_lower=move(self.input_lower), input_upper=move(self.input_upper),
             cost=self.cost.to(dtype=dtype, device=device), initial_mean=move(self.initial_mean),
-            initial_cov=move(self.initial_cov))
+            initial_cov=move(self.initial_cov), state_constraints=self._constraints_to(dtype, device))
+
+    def _constraints_to(self, dtype, device):
+        c = self.state_constraints
+        if c is None or c.function is not None:
+            return c
+        return (c.A.to(dtype=dtype, device=device), c.b.to(dtype=dtype, device=device))

@@ -38,6 +38,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from typing import Callable
+
 from .gaussian import Gaussian
 from .gaussian_sum import GaussianSumUKF
 from .measurements import Aggregation, MeasurementRule, aggregate
@@ -78,6 +80,10 @@ class BeliefTree:
     """[B] V_0: the total expected cost of each root."""
     valid: Tensor
     """[B] bool: False if any belief of that root's tree lost positive definiteness."""
+    predicted: list = None
+    """Depth d < N: the predicted beliefs [B, nodes_d, C] (the state at depth d + 1 before its measurement)."""
+    penalties: list | None = None
+    """Depth d < N: [B, nodes_d, C] the ``stage_penalty`` part of each stage cost; None without one."""
 
     @property
     def horizon(self) -> int:
@@ -145,7 +151,8 @@ def _controls_per_depth(controls: Tensor, batch: int, horizon: int, branches: in
 
 def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixture, horizon: int, *,
                 controls: Tensor | None = None, input_set: Tensor | None = None,
-                start_step: int = 0, aggregation: Aggregation = "mean") -> BeliefTree:
+                start_step: int = 0, aggregation: Aggregation = "mean",
+                stage_penalty: Callable[[object, int, int], Tensor] | None = None) -> BeliefTree:
     """Roll out the belief tree of ``horizon`` steps from ``root`` (batch [B]).
 
     Args:
@@ -158,6 +165,9 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
         input_set: [M, m] finite inputs enumerated at every node (instead of controls).
         start_step: time index k of the root; depth d is at time k + d.
         aggregation: "mean" (expectation over branches) or "worst" (max over branches).
+        stage_penalty: ``penalty(predicted [B, nodes_d, C], d, k + d + 1) -> [B, nodes_d, C]``, added to the
+            stage cost of each node and control (e.g. ``chance.ChancePenalty``: a chance constraint on the
+            predicted state); it then counts with the node's path probability like every cost.
     """
     system = ukf.system
     m, p = system.input_dim, system.measurement_dim
@@ -185,11 +195,17 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
     belief = root.unsqueeze(-1)  # [B, 1]
     one = torch.ones(1, dtype=root.dtype, device=root.device)
     beliefs, path_weights, branch_weights, stage_costs = [belief], [one], [], []
+    predicted_beliefs, penalties = [], []
     for depth, u in enumerate(per_depth):
         k = start_step + depth
         node = belief.unsqueeze(-1)  # [B, nodes, 1]: broadcasts against the C controls
-        stage_costs.append(ukf.expected_stage_cost(node, u, k).expand(batch, -1, controls_per_node))
+        stage = ukf.expected_stage_cost(node, u, k).expand(batch, -1, controls_per_node)
         predicted = ukf.predict(node, u, k)  # [B, nodes, C]
+        predicted_beliefs.append(predicted)
+        if stage_penalty is not None:
+            penalties.append(stage_penalty(predicted, depth, k + 1).expand(batch, -1, controls_per_node))
+            stage = stage + penalties[-1]
+        stage_costs.append(stage)
         if rule.updates:
             prediction = ukf.predict_measurement(predicted, k + 1)
             ys, weights = rule.points(ukf, predicted, prediction, k + 1)  # [B, nodes, C, L, p], [L] or [B, nodes, C, L]
@@ -217,4 +233,5 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
     reachable = belief.valid.reshape(batch, -1) | (path_weights[-1] == 0)
     return BeliefTree(beliefs=beliefs, path_weights=path_weights, branch_weights=branch_weights,
                       stage_costs=stage_costs, terminal_costs=terminal_costs, node_values=node_values,
-                      root_values=choices[:, 0], expected_cost=value[:, 0], valid=reachable.all(-1))
+                      root_values=choices[:, 0], expected_cost=value[:, 0], valid=reachable.all(-1),
+                      predicted=predicted_beliefs, penalties=penalties if stage_penalty is not None else None)

@@ -17,6 +17,10 @@ One ``plan`` call, for B root beliefs and K multi-start candidates:
    starting cost falls back to the start. The cheapest candidate wins.
 5. The root control is applied.
 
+With ``chance_epsilon`` every evaluation adds the chance-constraint penalty of ``chance.py`` at each
+node's predicted belief; the augmented Lagrangian then updates one multiplier per node
+``constraint_iterations`` times after step 3, each update followed by a solve at gamma = 1.
+
 A ``GaussianMixture`` belief (settings ``mixture = "whole"``, the default) is planned over as a whole:
 every tree node is a K-component mixture and the measurement rule branches on it (``Hypotheses()``:
 one branch per component). The LQG start and the homotopy's linearization are taken along the nominal
@@ -33,6 +37,7 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor
 
+from ..chance import ChancePenalty
 from ..gaussian import Gaussian
 from ..measurements import AGGREGATIONS, Expected, MeasurementRule, NoMeasurement
 from ..system import System
@@ -100,6 +105,19 @@ class ApproxCLFSettings:
     dominance_margin: float | None = None
     """optimizer = "newton": a candidate more than this fraction above its robot's best candidate stops iterating
     (None: every candidate iterates to the end)."""
+    chance_epsilon: float | None = None
+    """A chance constraint: P(the predicted state violates the system's ``state_constraints``) <= epsilon at every
+    tree node, in the path-weighted sense of ``chance.py`` (the plan's ``expected_cost`` then includes the
+    penalty); None: none."""
+    constraint_method: str = "augmented-lagrangian"
+    """"penalty" (rho/2 max(0, P - epsilon)^2 per node) or "augmented-lagrangian" (a multiplier per node,
+    updated ``constraint_iterations`` times, each followed by a solve at gamma = 1)."""
+    constraint_weight: float = 1e3
+    """rho, in cost units per squared probability."""
+    constraint_bound: str = "union"
+    """Several half-spaces: "union" (Boole's bound, conservative) or "max"."""
+    constraint_iterations: int = 3
+    """constraint_method = "augmented-lagrangian": multiplier updates."""
 
     def __post_init__(self) -> None:
         def positive_int(name, value, minimum=1):
@@ -131,6 +149,8 @@ class ApproxCLFSettings:
             raise ValueError(f"ApproxCLFSettings.policy: expected 'tree' or 'sequence', got {self.policy!r}")
         if self.dominance_margin is not None and not self.dominance_margin >= 0:
             raise ValueError(f"ApproxCLFSettings.dominance_margin: must be >= 0 or None, got {self.dominance_margin!r}")
+        ChancePenalty.check_settings(self, ("augmented-lagrangian", "penalty"))
+        positive_int("constraint_iterations", self.constraint_iterations, 0)
         if self.hessian_step is not None and not self.hessian_step > 0:
             raise ValueError(f"ApproxCLFSettings.hessian_step: must be > 0 or None, got {self.hessian_step!r}")
         for name in ("step_size", "tolerance"):
@@ -291,6 +311,13 @@ class ApproxCLF(Planner):
         self._branches = self.settings.measurement_rule.branches(system.measurement_dim, self.components)
         self._warm: Tensor | None = None  # [B, N, m] previous solution as a sequence
         self._check_newton_size(self._branches)
+        s = self.settings
+        if s.chance_epsilon is not None and system.state_constraints is None:
+            raise ValueError(f"{type(self).__name__}: chance_epsilon = {s.chance_epsilon} needs a system with "
+                             "state_constraints (A x <= b)")
+        self._chance = None if s.chance_epsilon is None else ChancePenalty(
+            system.state_constraints, s.chance_epsilon, s.constraint_weight, s.constraint_method, s.constraint_bound)
+        self._multipliers: tuple[Tensor, ...] | None = None  # the augmented Lagrangian's, per depth, of this plan call
 
     def _variables(self, branches: int) -> int:
         """T*m, the controls of one candidate's tree."""
@@ -350,13 +377,23 @@ class ApproxCLF(Planner):
                  "probe+": system.clip_input(zeros + half_range), "probe-": system.clip_input(zeros - half_range)}
         return torch.stack([kinds[name] for name in CANDIDATE_KINDS[:s.candidates]], dim=1)
 
-    def _evaluate(self, ukf: UKF, roots: Gaussian | GaussianMixture, controls: Tensor, k: int, gradient: bool):
-        """Expected cost [R], its gradient [R, T, m] (or None), validity [R] and the tree."""
+    def _penalty(self, rows: Tensor | None = None, copies: int = 1) -> ChancePenalty | None:
+        """The chance-constraint penalty for the candidate ``rows`` [r] (all: None), each repeated ``copies``
+        times, with their multipliers; None without a chance constraint."""
+        if self._chance is None or self._multipliers is None:
+            return self._chance
+        chosen = [m if rows is None else m[rows] for m in self._multipliers]
+        return replace(self._chance, multipliers=tuple(m.repeat_interleave(copies, 0) for m in chosen))
+
+    def _evaluate(self, ukf: UKF, roots: Gaussian | GaussianMixture, controls: Tensor, k: int, gradient: bool,
+                  penalty: ChancePenalty | None = None):
+        """Expected cost [R] (with the chance-constraint ``penalty``, if any), its gradient [R, T, m] (or None),
+        validity [R] and the tree."""
         s = self.settings
         with torch.enable_grad() if gradient else torch.no_grad():
             leaf = controls.detach().requires_grad_(gradient)
             tree = expand_tree(ukf, s.measurement_rule, roots, s.horizon, controls=leaf, start_step=k,
-                               aggregation=s.aggregation)
+                               aggregation=s.aggregation, stage_penalty=penalty)
             cost = tree.expected_cost
             ok = tree.valid & torch.isfinite(cost)
             grad = torch.autograd.grad(cost.sum(), leaf)[0] if gradient else None
@@ -379,14 +416,15 @@ class ApproxCLF(Planner):
         weights = [w.detach().expand(rows, -1) for w in tree.path_weights[:-1]]  # per root where they vary per node
         return torch.cat(weights, dim=-1).unsqueeze(-1).clamp_min(1e-12)
 
-    def _descend(self, ukf: UKF, roots: Gaussian | GaussianMixture, controls: Tensor, k: int, history: list[Tensor]):
+    def _descend(self, ukf: UKF, roots: Gaussian | GaussianMixture, controls: Tensor, k: int, history: list[Tensor],
+                 penalty: ChancePenalty | None = None):
         """Projected gradient descent on one blended model (``ukf``). Appends one [R] cost per
         iteration to ``history`` (NaN for elements that did not iterate).
         Returns controls, cost, ok, iterations, converged."""
         s, system = self.settings, self.system
         lower, upper = system.input_lower, system.input_upper
         project = lambda u: torch.maximum(torch.minimum(u, upper), lower)  # noqa: E731
-        cost, grad, ok, tree = self._evaluate(ukf, roots, controls, k, gradient=s.iterations > 0)
+        cost, grad, ok, tree = self._evaluate(ukf, roots, controls, k, gradient=s.iterations > 0, penalty=penalty)
         # the preconditioner of this gamma: on a mixture the path weights depend on the controls and the model
         node_weights = self._control_weights(tree)
         step = torch.full_like(cost, s.step_size)
@@ -396,7 +434,7 @@ class ApproxCLF(Planner):
             if not bool(active.any()):
                 break
             trial = project(controls - step[:, None, None] * grad / node_weights)
-            trial_cost, trial_grad, trial_ok, _ = self._evaluate(ukf, roots, trial, k, gradient=True)
+            trial_cost, trial_grad, trial_ok, _ = self._evaluate(ukf, roots, trial, k, gradient=True, penalty=penalty)
             predicted = (grad * (trial - controls)).flatten(1).sum(-1)  # <= 0 for a projected descent step
             accept = active & trial_ok & (trial_cost <= cost + s.armijo * predicted)
             controls = torch.where(accept[:, None, None], trial, controls)
@@ -452,7 +490,8 @@ class ApproxCLF(Planner):
             copies = points.shape[1]
             ukf = self._model_ukf(_take(terms, rows), k, gammas.reshape(-1) if tangent or gamma != 1.0 else 1.0, copies)
             cost, grad, ok, _ = self._evaluate(ukf, _take(roots, rows).repeat_interleave(copies),
-                                               points.reshape(R * copies, T, m), k, gradient=True)
+                                               points.reshape(R * copies, T, m), k, gradient=True,
+                                               penalty=self._penalty(rows, copies))
             grad, ok = grad.view(R, copies, T, m), ok.view(R, copies)
             D = T * m
             return SecondOrder(cost=cost.view(R, copies)[:, 0], grad=grad[:, 0],
@@ -464,10 +503,41 @@ class ApproxCLF(Planner):
             R, A, T, m = controls.shape
             ukf = self._model_ukf(_take(terms, rows), k, gamma, A)
             cost, _, ok, _ = self._evaluate(ukf, _take(roots, rows).repeat_interleave(A), controls.reshape(R * A, T, m),
-                                            k, gradient=False)
+                                            k, gradient=False, penalty=self._penalty(rows, A))
             return cost.view(R, A), ok.view(R, A)
 
         return evaluate, evaluate_cost
+
+    def _augmented_lagrangian(self, roots, controls: Tensor, k: int, history: list, history_gamma: list):
+        """``constraint_iterations`` multiplier updates lambda <- max(0, lambda + rho g) at the node excesses g of
+        the current controls [R, T, m], each followed by a solve at gamma = 1. Returns controls, cost, ok,
+        converged and the iterations taken."""
+        s = self.settings
+        total = torch.zeros(controls.shape[0], dtype=torch.int64, device=controls.device)
+        for _ in range(s.constraint_iterations):
+            penalty = self._penalty()
+            tree = self._evaluate(self.ukf, roots, controls, k, gradient=False, penalty=penalty)[3]
+            excess = [penalty.excess(belief, k + d + 1) for d, belief in enumerate(tree.predicted)]
+            self._multipliers = penalty.updated_multipliers(excess)
+            if s.optimizer == "newton":
+                controls, cost, ok, iterations, converged, more, more_gamma = self._newton(roots, controls, k, None, [1.0])
+                history += more
+                history_gamma += more_gamma
+            else:
+                columns = len(history)
+                controls, cost, ok, iterations, converged = self._descend(self.ukf, roots, controls, k, history,
+                                                                          self._penalty())
+                history_gamma += [1.0] * (len(history) - columns)
+            total = total + iterations
+        return controls, cost, ok, converged, total
+
+    def violation_probabilities(self, belief, controls: Tensor, k: int) -> list[Tensor]:
+        """P(violation) of every node's predicted belief [B, nodes_d] (d = 0..N-1) under the tree controls
+        [B, T, m] (or a sequence [B, N, m]) from ``belief`` [B] at step k; needs a chance constraint."""
+        if self._chance is None:
+            raise ValueError(f"{type(self).__name__}: violation_probabilities needs chance_epsilon")
+        tree = self._evaluate(self.ukf, belief, controls, k, gradient=False)[3]
+        return [self._chance.probability(p, k + d + 1).squeeze(-1) for d, p in enumerate(tree.predicted)]
 
     # -------------------------------------------------------------------- plan
     def _plan(self, belief: Gaussian | GaussianMixture, k: int) -> PlanResult:
@@ -490,7 +560,8 @@ class ApproxCLF(Planner):
             terms = linearize_along(system, states, flat_sequences, k)
 
         start = self._controls_for(flat_sequences, branches)
-        start_cost, _, start_ok, _ = self._evaluate(self.ukf, roots, start, k, gradient=False)
+        self._multipliers = None
+        start_cost, _, start_ok, _ = self._evaluate(self.ukf, roots, start, k, gradient=False, penalty=self._penalty())
 
         if s.optimizer == "newton":
             controls, cost, ok, total_iterations, converged, history, history_gamma = self._newton(
@@ -502,9 +573,15 @@ class ApproxCLF(Planner):
                 model = HomotopyModel(system, terms, k, gamma)
                 ukf = self.ukf if gamma == 1.0 else self.ukf.with_system(model.system())
                 columns = len(history)
-                controls, cost, ok, iterations, converged = self._descend(ukf, roots, controls, k, history)
+                controls, cost, ok, iterations, converged = self._descend(ukf, roots, controls, k, history,
+                                                                          self._penalty())
                 history_gamma += [gamma] * (len(history) - columns)
                 total_iterations = total_iterations + iterations
+        if self._chance is not None and s.constraint_method == "augmented-lagrangian" and s.constraint_iterations:
+            controls, cost, ok, converged, more = self._augmented_lagrangian(roots, controls, k, history, history_gamma)
+            total_iterations = total_iterations + more
+            start_cost, _, start_ok, _ = self._evaluate(self.ukf, roots, start, k, gradient=False,
+                                                        penalty=self._penalty())  # the same objective as the solution
         final_cost, final_ok = cost, ok
         if schedule[-1] == 1.0:  # safeguard; with gamma < 1 the optimized model is a different one
             keep_start = start_ok & (~final_ok | (start_cost < final_cost))

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..chance import ChancePenalty
 from ..gaussian import Gaussian
 from ..mixture import GaussianMixture
 from ..measurements import AGGREGATIONS, Expected, MeasurementRule
@@ -33,6 +34,16 @@ class DiscreteCLFSettings:
     mixture: str = "whole"
     """Given a GaussianMixture belief: "whole" (search over all its components), or "dominant" (its most
     probable component alone)."""
+    chance_epsilon: float | None = None
+    """A chance constraint: P(the predicted state violates the system's ``state_constraints``) <= epsilon for the
+    child of every (node, input) (``chance.py``); None: none."""
+    constraint_method: str = "prune"
+    """"prune": an input whose child violates costs ``chance.PRUNE_COST`` (so it is chosen only where every input
+    violates); "penalty": rho/2 max(0, P - epsilon)^2."""
+    constraint_weight: float = 1e3
+    """rho of the "penalty" method, in cost units per squared probability."""
+    constraint_bound: str = "union"
+    """Several half-spaces: "union" (Boole's bound) or "max"."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
@@ -48,6 +59,7 @@ class DiscreteCLFSettings:
             raise ValueError(f"DiscreteCLFSettings.aggregation: expected one of {AGGREGATIONS}, got {self.aggregation!r}")
         if not isinstance(self.measurement_rule, MeasurementRule):
             raise ValueError(f"DiscreteCLFSettings.measurement_rule: expected a MeasurementRule, got {self.measurement_rule!r}")
+        ChancePenalty.check_settings(self, ("prune", "penalty"))
 
 
 def input_set(system: System, inputs=None, levels: int = 5) -> tuple[tuple[float, ...], ...]:
@@ -82,6 +94,11 @@ class DiscreteCLF(Planner):
         if outside.any():
             raise ValueError(f"DiscreteCLFSettings.inputs: {inputs[outside.any(-1)].tolist()} lie outside the input bounds")
         self.inputs = inputs
+        s = self.settings
+        if s.chance_epsilon is not None and system.state_constraints is None:
+            raise ValueError(f"DiscreteCLF: chance_epsilon = {s.chance_epsilon} needs a system with state_constraints")
+        self.penalty = None if s.chance_epsilon is None else ChancePenalty(
+            system.state_constraints, s.chance_epsilon, s.constraint_weight, s.constraint_method, s.constraint_bound)
 
     def branches(self) -> int:
         return self.settings.measurement_rule.branches(self.system.measurement_dim, self.components)
@@ -98,7 +115,7 @@ class DiscreteCLF(Planner):
         batch = check_belief_batch(belief, self.system.state_dim)
         with torch.no_grad():
             tree = expand_tree(self.ukf, s.measurement_rule, belief.detach(), s.horizon, input_set=self.inputs,
-                               start_step=k, aggregation=s.aggregation)
+                               start_step=k, aggregation=s.aggregation, stage_penalty=self.penalty)
         values = torch.where(torch.isfinite(tree.root_values), tree.root_values, torch.full_like(tree.root_values, float("inf")))
         best = values.argmin(-1)
         ok = tree.valid & torch.isfinite(values.amin(-1))

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from torch import Tensor
 
 from ..cost import QuadraticCost
 from ..gaussian import Gaussian
@@ -20,8 +21,15 @@ class LQGSettings:
 
     horizon: int | None = None
     """Finite Riccati horizon N, or None for the infinite-horizon gain (DARE)."""
+    chance_epsilon: float | None = None
+    """Constraint tightening: the input is corrected (least change, on the dynamics linearized at the estimate)
+    so that the next predicted mean keeps every half-space of the system's ``state_constraints`` backed off by
+    z_{1-epsilon} sqrt(a' P_pred a), i.e. P(a'x > b) <= epsilon per half-space for the predicted Gaussian;
+    None: plain certainty equivalence."""
 
     def __post_init__(self) -> None:
+        if self.chance_epsilon is not None and not 0 < self.chance_epsilon < 1:
+            raise ValueError(f"LQGSettings.chance_epsilon: must be in (0, 1), got {self.chance_epsilon!r}")
         if self.horizon is not None and (not isinstance(self.horizon, int) or isinstance(self.horizon, bool)
                                          or self.horizon < 1):
             raise ValueError(f"LQGSettings.horizon: must be None or an integer >= 1, got {self.horizon!r}")
@@ -48,6 +56,8 @@ class LQG(Planner):
         equivalence needs no filter model, and plans on one component."""
         self.system, self.settings = system, settings or LQGSettings()
         self.cost = require_quadratic_cost(system, "LQG")
+        if self.settings.chance_epsilon is not None and system.state_constraints is None:
+            raise ValueError(f"LQG: chance_epsilon = {self.settings.chance_epsilon} needs a system with state_constraints")
 
     def gain(self, mean, k: int):
         """Linearized LQR gain at the means [B, n]: K [B, m, n], cost-to-go P [B, n, n], ok [B]."""
@@ -70,10 +80,38 @@ class LQG(Planner):
         offset = mean - self.cost.target
         u = self.system.clip_input(-(gain @ offset.unsqueeze(-1)).squeeze(-1))
         u = torch.where(ok.unsqueeze(-1), u, self.system.clip_input(torch.zeros_like(u)))
+        if self.settings.chance_epsilon is not None and not self.perfect_information:
+            u = self.tightened(belief, u, k)
         value = ((offset.unsqueeze(-2) @ P).squeeze(-2) * offset).sum(-1) + (P * belief.cov.detach()).sum((-2, -1))
         status = torch.where(ok, int(PlanStatus.CONVERGED), int(PlanStatus.NUMERICAL_FAILURE))
         return PlanResult(input=u, status=status, iterations=torch.zeros(batch, dtype=torch.int64, device=belief.device),
                           expected_cost=value)
+
+
+    def tightened(self, belief: Gaussian, u: Tensor, k: int) -> Tensor:
+        """The input u [B, m] corrected so that the predicted mean keeps A x <= b - z_{1-eps} sqrt(a'P_pred a).
+
+        On f linearized at (mean, u): x+ ~ f0 + B du, P_pred = A P A' + Q. Each half-space the prediction would
+        cross is met by the least-norm du (one pass over the half-spaces), then clipped to the input bounds.
+        """
+        system = self.system
+        mean, cov = belief.mean.detach(), belief.cov.detach()
+        f0, A, B = linearize_dynamics(system, mean, u, k)
+        predicted_cov = A @ cov @ A.mT + system.process_cov(f0, k)
+        normals, offsets = system.state_constraints.at(k + 1)
+        normals, offsets = normals.to(mean), offsets.to(mean)
+        z = -float(torch.special.ndtri(torch.tensor(self.settings.chance_epsilon, dtype=torch.float64)))
+        spread = ((normals @ predicted_cov) * normals).sum(-1).clamp_min(0.0).sqrt()   # [B, c]
+        limits = offsets - z * spread
+        du = torch.zeros_like(u)
+        for j in range(normals.shape[0]):  # c half-spaces: a few, a Python loop over them is fine
+            direction = (normals[j] @ B)                                           # a'B [B, m]
+            excess = (f0 @ normals[j]) + (direction * du).sum(-1) - limits[:, j]   # a'(f0 + B du) - limit [B]
+            size = (direction * direction).sum(-1)
+            step = torch.where((excess > 0) & (size > 0), excess / size.clamp_min(torch.finfo(u.dtype).tiny),
+                               torch.zeros_like(excess))
+            du = du - step.unsqueeze(-1) * direction
+        return system.clip_input(u + du)
 
 
 class Oracle(LQG):

@@ -33,8 +33,8 @@ from .spec import Sweep, Task
 log = logging.getLogger(__name__)
 
 BACKENDS = ("serial", "ray")
-TIMING_KEYS = ("wall_time_s", "median_planning_time_s")
-"""Record entries that differ from run to run: they go to timing.json, not into the task's file."""
+LOCATION_KEYS = ("path", "base")
+"""Entries of a sweep's definition that say where its files lie, not what it runs (``--resume`` ignores them)."""
 
 
 def run_task(task: Task) -> dict:
@@ -162,8 +162,9 @@ def _prepare(out: Path, sweep: Sweep, resume: bool) -> None:
             previous = json.loads((out / "sweep.json").read_text())["sweep"]
         except (OSError, ValueError, KeyError, TypeError):
             raise ConfigError(f"--resume {out}: no readable sweep.json there; it is not a torchclf sweep folder") from None
-        if previous != json.loads(json.dumps(sweep.to_dict())):
-            differing = sorted(k for k, v in sweep.to_dict().items() if previous.get(k) != json.loads(json.dumps(v)))
+        now = json.loads(json.dumps(sweep.to_dict()))
+        differing = sorted(k for k, v in now.items() if k not in LOCATION_KEYS and previous.get(k) != v)
+        if differing:  # where the files lie may differ (another spelling of the path); their content may not
             raise ConfigError(f"--resume {out}: that sweep differs from this one in {', '.join(differing)}")
     try:
         out.mkdir(parents=True, exist_ok=True)

@@ -44,7 +44,8 @@ def tunnel(*, wall: float = 17.0, crash_limit: float = 12.0, input_bound: float 
            process_noise=((0.3, 0.0), (0.0, 0.001)), measurement_noise: float = 0.5,
            initial_mean=(5.0, 0.0), initial_cov=((0.1, 0.0), (0.0, 0.03)),
            state_weight=((0.1, 0.0), (0.0, 1.0)), input_weight: float = 1.0, robot: str = "closed-form",
-           sensor_offset=(0.0, 0.0), dtype: torch.dtype = torch.float64, device=None) -> System:
+           sensor_offset=(0.0, 0.0), state_constraints=None, dtype: torch.dtype = torch.float64,
+           device=None) -> System:
     """The tunnel walker with every constant as in the paper; any can be overridden.
 
     Args:
@@ -58,6 +59,8 @@ def tunnel(*, wall: float = 17.0, crash_limit: float = 12.0, input_bound: float 
             "urdf" (the packaged six-legged walker through pytorch-kinematics: the sensor's
             distance to the nearest wall, and a safety check on the rotated footprint).
         sensor_offset: with robot="urdf", the sensor mount in the body frame (cm).
+        state_constraints: the half-spaces A x <= b the chance-constrained planners keep (``System``); None:
+            |x| <= crash_limit, two half-spaces, which are then also the safety stop of the closed-form robot.
     """
     if not crash_limit < wall:
         raise ValueError(f"tunnel: crash_limit ({crash_limit}) must be smaller than wall ({wall})")
@@ -74,9 +77,6 @@ def tunnel(*, wall: float = 17.0, crash_limit: float = 12.0, input_bound: float 
         position, _ = x.unbind(-1)
         return (wall - position.abs()).unsqueeze(-1)
 
-    def is_safe(x: Tensor) -> Tensor:
-        return x[..., 0].abs() <= crash_limit
-
     levels = (-1.0, -0.5, 0.0, 0.5, 1.0)
     scenario = Scenario(
         plotted_state=0, state_label="x (cm)", safety_limits=(-crash_limit, crash_limit), walls=(-wall, wall),
@@ -89,7 +89,10 @@ def tunnel(*, wall: float = 17.0, crash_limit: float = 12.0, input_bound: float 
         process_noise=process_noise, measurement_noise=measurement_noise,
         input_lower=[-input_bound], input_upper=[input_bound],
         cost=QuadraticCost(state_weight, input_weight, dtype=dtype, device=device),
-        initial_mean=mean, initial_cov=initial_cov, is_safe=is_safe, name="tunnel", scenario=scenario)
+        initial_mean=mean, initial_cov=initial_cov, name="tunnel", scenario=scenario,
+        # no is_safe: the safety stop is the state constraints, by default |x| <= crash_limit as two half-spaces
+        state_constraints=([[1.0, 0.0], [-1.0, 0.0]], [crash_limit, crash_limit]) if state_constraints is None
+        else state_constraints)
     if robot == "closed-form":
         return closed_form
 

@@ -24,7 +24,8 @@ from ..system import Scenario, System
 def unknown_gain(*, gain: float = 0.5, gain_variance: float = 0.25, gain_drift: float = 0.01,
                  position: float = 2.0, position_variance: float = 0.5, process_noise: float = 0.05,
                  measurement_noise: float = 0.1, input_bound: float = 2.0, position_weight: float = 1.0,
-                 input_weight: float = 0.1, limit: float = 10.0, dtype: torch.dtype = torch.float64,
+                 input_weight: float = 0.1, limit: float = 10.0, state_constraints=None,
+                 dtype: torch.dtype = torch.float64,
                  device=None) -> System:
     """The integrator with unknown, drifting gain. State [x, b], input [u], measurement [y = x + v].
 
@@ -36,6 +37,7 @@ def unknown_gain(*, gain: float = 0.5, gain_variance: float = 0.25, gain_drift: 
         input_bound: |u| <= input_bound.
         position_weight, input_weight: the cost q x^2 + r u^2 (b is not penalized).
         limit: |x| beyond which a run makes a safety stop (the loop is lost).
+        state_constraints: the half-spaces A x <= b (``System``); None: |x| <= limit, also the safety stop.
     """
     if not limit > 0 or not input_bound > 0:
         raise ValueError(f"unknown_gain: limit and input_bound must be > 0, got {limit}, {input_bound}")
@@ -47,9 +49,6 @@ def unknown_gain(*, gain: float = 0.5, gain_variance: float = 0.25, gain_drift: 
 
     def measure(x: Tensor, k: int) -> Tensor:
         return x[..., :1]
-
-    def is_safe(x: Tensor) -> Tensor:
-        return x[..., 0].abs() <= limit
 
     scenario = Scenario(
         plotted_state=0, state_label="x", safety_limits=(-limit, limit),
@@ -64,5 +63,7 @@ def unknown_gain(*, gain: float = 0.5, gain_variance: float = 0.25, gain_drift: 
         input_lower=[-input_bound], input_upper=[input_bound],
         cost=QuadraticCost([[position_weight, 0.0], [0.0, 0.0]], input_weight, dtype=dtype, device=device),
         initial_mean=torch.tensor([position, gain], dtype=dtype, device=device),
-        initial_cov=[[position_variance, 0.0], [0.0, gain_variance]], is_safe=is_safe, name="unknown_gain",
+        initial_cov=[[position_variance, 0.0], [0.0, gain_variance]], name="unknown_gain",
+        state_constraints=([[1.0, 0.0], [-1.0, 0.0]], [limit, limit]) if state_constraints is None
+        else state_constraints,  # |x| <= limit, also the safety stop
         scenario=scenario)

@@ -1,0 +1,314 @@
+"""Chance constraints: violation probabilities (scipy, Monte Carlo, gradcheck), the constrained planners
+(closed form on a linear-Gaussian system, brute force for DiscreteCLF), constraints on the system, records."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from scipy.stats import norm
+
+import torchclf as tc
+from torchclf.chance import PRUNE_COST, ChancePenalty, violation_log_probability, violation_probability
+from torchclf.config import ConfigError, config_from_dict, tomllib
+from torchclf.planners import LQG, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings
+from torchclf.simulate import SimulationResult, simulate
+
+import brute_force
+
+F64 = dict(dtype=torch.float64)
+
+
+def gaussian(mean, cov):
+    return tc.Gaussian(torch.tensor(mean, **F64), torch.tensor(cov, **F64))
+
+
+def integrator(lower_limit: float = 2.0, x0: float = 3.0) -> tc.System:
+    """x+ = x + u + w, y = x + v, cost x^2 + 0.1 u^2, state constraint x >= lower_limit (-x <= -lower_limit)."""
+    return tc.System(dynamics=lambda x, u, k: x + u, measure=lambda x, k: x, process_noise=[[0.1]],
+                     measurement_noise=[[0.1]], input_lower=[-10.0], input_upper=[10.0],
+                     cost=tc.QuadraticCost([[1.0]], [[0.1]], **F64), initial_mean=torch.tensor([x0], **F64),
+                     initial_cov=[[0.5]], state_constraints=([[-1.0]], [-lower_limit]))
+
+
+# ------------------------------------------------------------------ probabilities
+@pytest.mark.parametrize("sigmas", [-9.0, -8.0, -3.0, -0.5, 0.0, 0.7, 2.5, 8.5, 12.0])
+def test_the_tail_probability_matches_scipy_far_into_the_tails(sigmas):
+    # a'x <= b with a = (1, 2), x ~ N(m, P); the margin b - a'm is `-sigmas` standard deviations of a'x
+    P = torch.tensor([[2.0, 0.3], [0.3, 0.5]], **F64)
+    a = torch.tensor([1.0, 2.0], **F64)
+    std = float((a @ P @ a).sqrt())
+    m = torch.tensor([0.5, -0.25], **F64)
+    b = float(a @ m) - sigmas * std
+    p = violation_probability(tc.Gaussian(m[None], P[None]), a[None], torch.tensor([b], **F64))[0]
+    expected = norm.sf((b - float(a @ m)) / std)
+    assert float(p) == pytest.approx(expected, rel=1e-12, abs=0.0)
+    log_p = violation_log_probability(tc.Gaussian(m[None], P[None]), a[None], torch.tensor([b], **F64))[0]
+    assert float(log_p) == pytest.approx(norm.logsf((b - float(a @ m)) / std), rel=1e-12)
+
+
+def test_several_half_spaces_under_the_union_and_the_max_bound():
+    belief = gaussian([[1.0, 0.0]], [[[4.0, 0.0], [0.0, 1.0]]])
+    A = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], **F64)
+    b = torch.tensor([3.0, 2.0], **F64)
+    upper, lower = norm.sf((3.0 - 1.0) / 2.0), norm.cdf((-2.0 - 1.0) / 2.0)
+    assert float(violation_probability(belief, A, b, "union")[0]) == pytest.approx(upper + lower, rel=1e-12)
+    assert float(violation_probability(belief, A, b, "max")[0]) == pytest.approx(max(upper, lower), rel=1e-12)
+    overlapping = torch.tensor([[1.0, 0.0], [0.0, 1.0]], **F64)  # both almost surely violated: Boole's bound caps at 1
+    assert float(violation_probability(belief, overlapping, torch.tensor([-9.0, -9.0], **F64), "union")[0]) == 1.0
+    with pytest.raises(ValueError, match="violation bound"):
+        violation_probability(belief, A, b, "mean")
+
+
+def test_the_mixture_probability_matches_monte_carlo():
+    mixture = tc.GaussianMixture(torch.log(torch.tensor([[0.3, 0.7]], **F64)),
+                                 torch.tensor([[[4.0, 0.0], [-4.0, 0.5]]], **F64),
+                                 torch.tensor([[[[9.0, 1.0], [1.0, 1.0]], [[4.0, 0.0], [0.0, 2.0]]]], **F64))
+    A = torch.tensor([[1.0, 0.5], [-1.0, 0.0]], **F64)
+    b = torch.tensor([8.0, 7.0], **F64)
+    generator = torch.Generator().manual_seed(0)
+    samples = 400_000
+    pick = torch.rand(samples, generator=generator, **F64) < 0.3
+    z = torch.randn(samples, 2, generator=generator, **F64)
+    factors = torch.linalg.cholesky(mixture.covs[0])
+    x = torch.where(pick[:, None], mixture.means[0, 0] + z @ factors[0].mT, mixture.means[0, 1] + z @ factors[1].mT)
+    for bound in ("union", "max"):
+        per_halfspace = (x @ A.mT > b).double().mean(0)
+        estimate = per_halfspace.sum() if bound == "union" else per_halfspace.max()
+        exact = violation_probability(mixture, A, b, bound)[0]
+        se = math.sqrt(float(exact) * (1 - float(exact)) / samples) * 2
+        assert abs(float(exact) - float(estimate)) <= 4 * se, bound
+    # one half-space: the weighted sum of the components' probabilities, exactly
+    assert float(violation_probability(mixture, A[:1], b[:1])[0]) == pytest.approx(
+        0.3 * float(violation_probability(tc.Gaussian(mixture.means[:, 0], mixture.covs[:, 0]), A[:1], b[:1])[0])
+        + 0.7 * float(violation_probability(tc.Gaussian(mixture.means[:, 1], mixture.covs[:, 1]), A[:1], b[:1])[0]),
+        rel=1e-12)
+
+
+def test_a_zero_variance_belief_violates_only_outside_and_keeps_finite_gradients():
+    mean = torch.tensor([[1.0, 0.0], [3.0, 0.0], [2.0, 0.0]], **F64, requires_grad=True)
+    cov = torch.zeros(3, 2, 2, **F64)
+    p = violation_probability(tc.Gaussian(mean, cov), torch.tensor([[1.0, 0.0]], **F64), torch.tensor([2.0], **F64))
+    assert p.tolist() == [0.0, 1.0, 0.0]  # inside, outside, on the boundary
+    p.sum().backward()
+    assert torch.isfinite(mean.grad).all()
+
+
+def test_the_probability_gradients_match_finite_differences():
+    A = torch.tensor([[1.0, 0.5], [-1.0, 0.2]], **F64)
+    b = torch.tensor([1.5, 2.0], **F64)
+    mean = torch.tensor([[0.3, -0.2], [1.0, 0.4]], **F64, requires_grad=True)
+    root = torch.tensor([[[0.8, 0.0], [0.2, 0.5]], [[1.2, 0.0], [-0.3, 0.4]]], **F64, requires_grad=True)
+
+    def probability(mean, root, bound):
+        cov = root @ root.mT + 0.1 * torch.eye(2, **F64)
+        return violation_probability(tc.Gaussian(mean, cov), A, b, bound)
+
+    for bound in ("union", "max"):
+        assert torch.autograd.gradcheck(lambda m, r: probability(m, r, bound), (mean, root))
+    weights = torch.tensor([[0.2, 0.8]], **F64, requires_grad=True)
+
+    def mixture(log_w, means):
+        return violation_probability(tc.GaussianMixture(log_w, means, torch.eye(2, **F64).expand(1, 2, 2, 2)), A, b)
+
+    assert torch.autograd.gradcheck(mixture, (weights.log().detach().requires_grad_(), mean[None].detach().requires_grad_()))
+
+
+# ------------------------------------------------------------------ the system's constraints
+def test_state_constraints_are_validated_and_drive_the_safety_check():
+    system = integrator()
+    assert system.is_safe is None and system.has_safety_check
+    x = torch.tensor([[2.5], [1.5], [2.0]], **F64)
+    assert system.safe(x, 0).tolist() == [True, False, True]
+    assert system.violates(x, 0).tolist() == [False, True, False]
+    varying = system.replace(state_constraints=lambda k: ([[-1.0]], [-2.0 - k]))
+    assert varying.safe(x, 1).tolist() == [False, False, False] and varying.safe(x, 0).tolist() == [True, False, True]
+    for bad, message in [(([[1.0, 0.0]], [1.0]), r"A must be \[c, n=1\]"), (([[1.0]], [1.0, 2.0]), "b: expected shape"),
+                         (([[float("nan")]], [1.0]), "contains NaN"), (([[0.0]], [1.0]), "a row of A is zero"),
+                         ("x <= 1", "expected \\(A \\[c, n\\], b \\[c\\]\\)"),
+                         (lambda k: ([[1.0, 1.0]], [1.0]), r"state_constraints\(0\): A must be"),
+                         ({"A": [[1.0]]}, "exactly the keys A and b")]:
+        with pytest.raises(ValueError, match=message):
+            system.replace(state_constraints=bad)
+    explicit = system.replace(is_safe=lambda x: x[..., 0] < 100.0)  # an explicit is_safe wins over the constraints
+    assert explicit.safe(x, 0).all() and explicit.violates(x, 0).tolist() == [False, True, False]
+
+
+def test_the_tunnel_declares_its_crash_limit_as_two_half_spaces():
+    system = tc.systems.tunnel()
+    A, b = system.state_constraints.at(0)
+    assert A.tolist() == [[1.0, 0.0], [-1.0, 0.0]] and b.tolist() == [12.0, 12.0] and system.is_safe is None
+    urdf = tc.systems.tunnel(robot="urdf")
+    assert urdf.is_safe is not None and urdf.state_constraints.at(0)[1].tolist() == [12.0, 12.0]
+    narrow = tc.systems.tunnel(state_constraints={"A": [[1.0, 0.0]], "b": [5.0]})
+    assert narrow.safe(torch.tensor([[6.0, 0.0], [-14.0, 0.0]], **F64), 0).tolist() == [False, True]
+
+
+def test_simulations_record_realized_violations_beside_the_stops():
+    system = integrator(lower_limit=2.5, x0=3.0)
+    result = simulate(system, LQG(system), 20, 6, seed=0)
+    v = result.violations
+    assert v.shape == (20, 7)
+    stopped = result.stop_step >= 0
+    assert stopped.any()
+    for run in range(20):  # a violation is the stop step's state, then NaN; no violation before it
+        k = int(result.stop_step[run])
+        if k >= 0:
+            assert v[run, k] == 1.0 and torch.isnan(v[run, k + 1:]).all() and (v[run, :k] == 0).all()
+        else:
+            assert (v[run] == 0).all()
+    summary = result.summary()
+    assert summary["runs_with_violation"] == int(stopped.sum())
+    assert summary["violation_rate_max"] == max(r for r in summary["violation_rate_per_step"] if r == r)
+    again = SimulationResult.from_dict(result.to_dict())
+    assert torch.equal(again.violations.nan_to_num(-1), v.nan_to_num(-1))
+    pooled = SimulationResult.concatenate([result, result])
+    assert pooled.violations.shape == (40, 7)
+
+
+# ------------------------------------------------------------------ the kernel's stage penalty
+def test_the_tree_adds_the_penalty_with_each_nodes_path_probability():
+    system = tc.systems.tunnel()
+    ukf = tc.UKF(system, tc.UnscentedSettings.isas())
+    root = gaussian([[10.5, 0.1], [-11.0, 0.0]], [[[2.0, 0.1], [0.1, 0.03]]] * 2)  # near the walls
+    penalty = ChancePenalty(system.state_constraints, 1e-3, 10.0)
+    controls = torch.full((2, 1 + 3 + 9, 1), 0.1, **F64)
+    plain = tc.expand_tree(ukf, tc.GaussHermite(3), root, 3, controls=controls)
+    penalized = tc.expand_tree(ukf, tc.GaussHermite(3), root, 3, controls=controls, stage_penalty=penalty)
+    added = sum((w * p.squeeze(-1)).sum(-1) for w, p in zip(plain.path_weights[:-1], penalized.penalties))
+    assert torch.allclose(penalized.expected_cost - plain.expected_cost, added, rtol=1e-12, atol=1e-14)
+    assert all(p.shape == (2, 3 ** d, 1) for d, p in enumerate(penalized.penalties)) and float(added.min()) > 0
+    assert len(plain.predicted) == 3 and plain.penalties is None
+
+
+# ------------------------------------------------------------------ ApproxCLF
+def test_the_constrained_optimum_keeps_the_violation_probability_at_epsilon_when_active():
+    system, epsilon = integrator(lower_limit=2.0), 0.05
+    belief = gaussian([[3.0]], [[[0.5]]])
+    settings = ApproxCLFSettings(horizon=1, candidates=1, continuation_steps=0, optimizer="newton", tolerance=1e-12,
+                                 chance_epsilon=epsilon, constraint_method="augmented-lagrangian",
+                                 constraint_weight=1e3, constraint_iterations=40, newton_iterations=20)
+    planner = ApproxCLF(system, settings)
+    u = planner.plan(belief, 0).input
+    # closed form: x1 ~ N(3 + u, 0.5 + 0.1); P(x1 < 2) = epsilon  <=>  3 + u = 2 + z_{1-eps} sqrt(0.6)
+    expected = 2.0 + norm.isf(epsilon) * math.sqrt(0.6) - 3.0
+    probability = planner.violation_probabilities(belief, u[:, None], 0)[0]
+    assert abs(float(probability) - epsilon) <= 1e-6
+    assert float(u) == pytest.approx(expected, abs=1e-5)
+    # the unconstrained optimum would take x far below 2
+    free = ApproxCLF(system, ApproxCLFSettings(horizon=1, candidates=1, continuation_steps=0, optimizer="newton",
+                                               tolerance=1e-12)).plan(belief, 0).input
+    assert float(free) < expected - 0.5
+
+
+@pytest.mark.parametrize("method", ["penalty", "augmented-lagrangian"])
+def test_an_inactive_constraint_changes_nothing(method):
+    system = integrator(lower_limit=-5.0)
+    belief = gaussian([[3.0]], [[[0.5]]])
+    common = dict(horizon=3, candidates=2, continuation_steps=1, iterations=30, tolerance=1e-10)
+    free = ApproxCLF(system, ApproxCLFSettings(**common)).plan(belief, 0)
+    constrained = ApproxCLF(system, ApproxCLFSettings(**common, chance_epsilon=0.01, constraint_method=method)
+                            ).plan(belief, 0)
+    assert torch.allclose(constrained.input, free.input, atol=1e-9)
+    assert torch.allclose(constrained.expected_cost, free.expected_cost, rtol=1e-12)
+
+
+def test_the_penalty_method_lowers_the_violation_and_the_gradient_optimizer_agrees():
+    system, epsilon = integrator(lower_limit=2.0), 0.05
+    belief = gaussian([[3.0]], [[[0.5]]])
+    common = dict(horizon=2, candidates=1, continuation_steps=0, tolerance=1e-10, chance_epsilon=epsilon)
+    free = ApproxCLF(system, ApproxCLFSettings(horizon=2, candidates=1, continuation_steps=0, tolerance=1e-10))
+    penalty = ApproxCLF(system, ApproxCLFSettings(**common, constraint_method="penalty", iterations=200))
+    lagrangian = ApproxCLF(system, ApproxCLFSettings(**common, optimizer="newton", constraint_iterations=40,
+                                                     newton_iterations=20))
+    gradient = ApproxCLF(system, ApproxCLFSettings(**common, constraint_iterations=40, iterations=60))
+    first_step = lambda planner, u: float(planner.violation_probabilities(belief, u[:, None].expand(1, 2, 1), 0)[0])  # noqa: E731
+    assert first_step(penalty, free.plan(belief, 0).input) > 0.3
+    inputs = {name: planner.plan(belief, 0).input for name, planner in
+              [("penalty", penalty), ("newton", lagrangian), ("gradient", gradient)]}
+    assert epsilon < first_step(penalty, inputs["penalty"]) < 0.1  # a penalty leaves some violation (rho = 1e3)
+    for name in ("newton", "gradient"):
+        assert abs(first_step(lagrangian, inputs[name]) - epsilon) <= 1e-6, name
+    assert float((inputs["newton"] - inputs["gradient"]).abs()) <= 1e-6
+
+
+def test_chance_settings_are_validated():
+    for changes, message in [(dict(chance_epsilon=0.0), "chance_epsilon: must be in"),
+                             (dict(chance_epsilon=1.5), "chance_epsilon: must be in"),
+                             (dict(chance_epsilon=0.1, constraint_weight=0.0), "constraint_weight"),
+                             (dict(chance_epsilon=0.1, constraint_method="barrier"), "constraint_method"),
+                             (dict(chance_epsilon=0.1, constraint_method="prune"), "expected one of.*augmented"),
+                             (dict(chance_epsilon=0.1, constraint_bound="mean"), "constraint_bound"),
+                             (dict(constraint_iterations=-1), "constraint_iterations")]:
+        with pytest.raises(ValueError, match=message):
+            ApproxCLFSettings(**changes)
+    plain = tc.System(dynamics=lambda x, u, k: x + u, measure=lambda x, k: x, process_noise=[[0.1]],
+                      measurement_noise=[[0.1]], input_lower=[-1.0], input_upper=[1.0],
+                      cost=tc.QuadraticCost([[1.0]], [[0.1]], **F64), initial_mean=torch.tensor([1.0], **F64),
+                      initial_cov=[[0.5]])
+    for build in (lambda: ApproxCLF(plain, ApproxCLFSettings(chance_epsilon=0.1)),
+                  lambda: DiscreteCLF(plain, DiscreteCLFSettings(chance_epsilon=0.1, inputs=((0.0,),))),
+                  lambda: LQG(plain, LQGSettings(chance_epsilon=0.1))):
+        with pytest.raises(ValueError, match="needs a system with state_constraints"):
+            build()
+    with pytest.raises(ValueError, match=r"DiscreteCLFSettings.constraint_method: expected one of \('prune', 'penalty'\)"):
+        DiscreteCLFSettings(chance_epsilon=0.1, constraint_method="augmented-lagrangian")
+
+
+# ------------------------------------------------------------------ DiscreteCLF
+@pytest.mark.parametrize("method", ["prune", "penalty"])
+def test_discrete_clf_with_constraints_matches_brute_force(method):
+    system = tc.systems.tunnel()
+    ukf = tc.UKF(system, tc.UnscentedSettings.isas())
+    settings = DiscreteCLFSettings(horizon=2, measurement_rule=tc.GaussHermite(2), chance_epsilon=0.02,
+                                   constraint_method=method, constraint_weight=50.0)
+    planner = DiscreteCLF(system, settings, ukf)
+    belief = gaussian([[9.5, 0.15], [-10.0, -0.1], [0.5, 0.0]], [[[1.5, 0.05], [0.05, 0.03]]] * 3)
+    result = planner.plan(belief, 0)
+    q = brute_force.q_values(ukf, tc.GaussHermite(2), planner.inputs, belief, 0, 2, penalty=planner.penalty)
+    assert torch.allclose(result.expected_cost, q.amin(-1), rtol=1e-10)
+    assert torch.equal(result.input, planner.inputs[q.argmin(-1)])
+    unconstrained = DiscreteCLF(system, DiscreteCLFSettings(horizon=2, measurement_rule=tc.GaussHermite(2)), ukf)
+    free_q = brute_force.q_values(ukf, tc.GaussHermite(2), planner.inputs, belief, 0, 2)
+    assert torch.allclose(unconstrained.plan(belief, 0).expected_cost, free_q.amin(-1), rtol=1e-10)
+    assert (q >= free_q - 1e-12).all() and (q > free_q).any()  # the constraint binds somewhere near the walls
+    if method == "prune":
+        assert float(q.max()) >= PRUNE_COST
+
+
+# ------------------------------------------------------------------ LQG
+def test_lqg_tightening_backs_the_predicted_mean_off_the_constraint():
+    system, epsilon = integrator(lower_limit=2.0), 0.05
+    belief = gaussian([[3.0], [9.0]], [[[0.5]], [[0.5]]])
+    plain = LQG(system).plan(belief, 0).input
+    tight = LQG(system, LQGSettings(chance_epsilon=epsilon)).plan(belief, 0).input
+    predicted = gaussian((belief.mean + tight).tolist(), [[[0.6]], [[0.6]]])  # x+ ~ N(x + u, 0.5 + 0.1)
+    p = violation_probability(predicted, torch.tensor([[-1.0]], **F64), torch.tensor([-2.0], **F64))
+    assert torch.allclose(p, torch.full_like(p, epsilon), rtol=1e-12)  # LQG's step toward 0 would cross x = 2
+    assert (tight > plain).all()
+    loose = integrator(lower_limit=-20.0)  # far away: the tightened input is LQG's
+    assert torch.equal(LQG(loose, LQGSettings(chance_epsilon=epsilon)).plan(belief, 0).input, LQG(loose).plan(belief, 0).input)
+
+
+# ------------------------------------------------------------------ scenario files
+def test_scenario_files_take_state_constraints_and_chance_epsilon():
+    text = """
+[experiment]
+methods = ["Safe"]
+[system]
+name = "tunnel"
+state_constraints = { A = [[1.0, 0.0], [-1.0, 0.0]], b = [10.0, 10.0] }
+[planners.Safe]
+type = "ApproxCLF"
+horizon = 3
+chance_epsilon = 0.05
+constraint_method = "penalty"
+"""
+    config = config_from_dict(tomllib.loads(text), "c.toml")
+    assert config.make_system().state_constraints.at(0)[1].tolist() == [10.0, 10.0]
+    assert config.planners["Safe"][1].chance_epsilon == 0.05
+    with pytest.raises(ConfigError, match=r"c.toml: \[system\] System.state_constraints"):
+        config_from_dict(tomllib.loads(text.replace("b = [10.0, 10.0]", "b = [10.0]")), "c.toml").make_system()
+    with pytest.raises(ConfigError, match=r"\[planners.Safe\] chance_epsilon"):
+        config_from_dict(tomllib.loads(text.replace("chance_epsilon = 0.05", "chance_epsilon = 2.0")), "c.toml")

@@ -1,0 +1,144 @@
+"""Chance constraints: how likely a belief violates the state constraints A x <= b, and the penalty tree planners pay.
+
+For one half-space a'x <= b and a Gaussian N(m, P) the violation probability is exact:
+
+    P(a'x > b) = Phi((a'm - b) / sqrt(a'Pa)),
+
+and for a mixture it is the weighted sum over the components. Both are computed in log space with
+``torch.special.log_ndtr``, so they stay accurate (and differentiable) far into the tails: at 8 standard
+deviations inside, 6.2e-16, where 1 - Phi would round to 0. A belief with zero variance along a (the
+Oracle's) violates with probability 1 outside the half-space and 0 on or inside it.
+
+Several half-spaces: ``bound = "union"`` gives Boole's bound min(1, sum_j P_j), an upper bound on P(some
+half-space violated); ``"max"`` gives max_j P_j, a lower bound. The two agree when one half-space dominates,
+as the two walls of the tunnel do everywhere but at its centre.
+
+The planners add, at every tree node, a penalty on the node's predicted belief (the state one step after
+the node, before its measurement), g = P(violation) - epsilon:
+
+- ``"penalty"``: rho/2 max(0, g)^2;
+- ``"augmented-lagrangian"``: (max(0, lambda + rho g)^2 - lambda^2) / (2 rho), with one multiplier lambda per
+  node, updated lambda <- max(0, lambda + rho g) between solves (Powell-Hestenes-Rockafellar);
+- ``"prune"`` (DiscreteCLF): a fixed cost ``PRUNE_COST`` wherever g > 0.
+
+The tree adds the penalty to the node's stage cost, so the planner's objective weighs each node's penalty
+with the node's path probability: that is the path-weighted sense of "P(violation) <= epsilon at every
+node". A node that cannot be reached (path weight 0) constrains nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .gaussian import Gaussian
+from .mixture import GaussianMixture
+from .system import StateConstraints
+
+BOUNDS = ("union", "max")
+PENALTY_METHODS = ("penalty", "augmented-lagrangian", "prune")
+PRUNE_COST = 1e6
+"""The cost of a violating node for DiscreteCLF's ``"prune"``: above any plan that keeps the constraints."""
+
+
+def halfspace_log_probabilities(mean: Tensor, cov: Tensor, A: Tensor, b: Tensor) -> Tensor:
+    """log P(a_j'x > b_j) for x ~ N(mean [..., n], cov [..., n, n]) and each row of A [c, n], b [c] -> [..., c]."""
+    A, b = A.to(dtype=mean.dtype, device=mean.device), b.to(dtype=mean.dtype, device=mean.device)
+    margin = mean @ A.mT - b                                    # a'm - b [..., c]
+    variance = ((A @ cov) * A).sum(-1)                          # a'Pa [..., c]
+    degenerate = variance <= 0
+    std = torch.where(degenerate, torch.ones_like(variance), variance).sqrt()  # a safe divisor: no NaN gradient
+    log_p = torch.special.log_ndtr(margin / std)
+    outside = torch.where(margin > 0, torch.zeros_like(margin), torch.full_like(margin, -math.inf))
+    return torch.where(degenerate, outside, log_p)
+
+
+def violation_log_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: Tensor, bound: str = "union") -> Tensor:
+    """log P(the belief [...] violates A x <= b) -> [...], under ``bound`` for several half-spaces."""
+    if bound not in BOUNDS:
+        raise ValueError(f"violation bound: expected one of {BOUNDS}, got {bound!r}")
+    if isinstance(belief, GaussianMixture):
+        per_component = halfspace_log_probabilities(belief.means, belief.covs, A, b)  # [..., K, c]
+        log_w = belief.log_weights - torch.logsumexp(belief.log_weights, -1, keepdim=True)
+        log_w = torch.where(torch.isfinite(log_w), log_w, torch.full_like(log_w, -math.inf))
+        per_halfspace = torch.logsumexp(log_w.unsqueeze(-1) + per_component, dim=-2)  # [..., c]
+    else:
+        per_halfspace = halfspace_log_probabilities(belief.mean, belief.cov, A, b)
+    if bound == "max":
+        return per_halfspace.amax(-1)
+    return torch.logsumexp(per_halfspace, -1).clamp_max(0.0)
+
+
+def violation_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: Tensor, bound: str = "union") -> Tensor:
+    """P(the belief [...] violates A x <= b) [...]: exact per half-space, combined by ``bound`` (module docstring)."""
+    return violation_log_probability(belief, A, b, bound).exp()
+
+
+@dataclass(frozen=True, eq=False)
+class ChancePenalty:
+    """The penalty a tree planner adds at each node for P(violation) > epsilon (module docstring).
+
+    Called by ``expand_tree`` as ``penalty(predicted, depth, k)`` with the predicted beliefs [B, nodes, C] of
+    ``depth`` (the state at time k); returns [B, nodes, C].
+    """
+
+    constraints: StateConstraints
+    epsilon: float
+    """The allowed violation probability per node, in (0, 1)."""
+    weight: float
+    """rho: the penalty's weight, in cost units (per squared probability for the quadratic penalties)."""
+    method: str = "penalty"
+    bound: str = "union"
+    multipliers: tuple[Tensor, ...] | None = None
+    """The augmented Lagrangian's lambda per depth, each broadcasting against [B, nodes_d, C]; None: all 0."""
+
+    def __post_init__(self) -> None:
+        if not 0 < self.epsilon < 1:
+            raise ValueError(f"chance_epsilon: must be in (0, 1), got {self.epsilon!r}")
+        if not self.weight > 0:
+            raise ValueError(f"constraint_weight: must be > 0, got {self.weight!r}")
+        if self.method not in PENALTY_METHODS:
+            raise ValueError(f"constraint_method: expected one of {PENALTY_METHODS}, got {self.method!r}")
+        if self.bound not in BOUNDS:
+            raise ValueError(f"constraint_bound: expected one of {BOUNDS}, got {self.bound!r}")
+
+    @staticmethod
+    def check_settings(settings, methods: tuple[str, ...]) -> None:
+        """Validate a planner settings' chance-constraint fields (``chance_epsilon``, ``constraint_method``,
+        ``constraint_weight``, ``constraint_bound``); ``methods``: the constraint methods that planner offers."""
+        if settings.chance_epsilon is None:
+            return
+        name = type(settings).__name__
+        if settings.constraint_method not in methods:
+            raise ValueError(f"{name}.constraint_method: expected one of {methods}, got {settings.constraint_method!r}")
+        try:
+            ChancePenalty(StateConstraints(), settings.chance_epsilon, settings.constraint_weight,
+                          settings.constraint_method, settings.constraint_bound)
+        except ValueError as error:
+            raise ValueError(f"{name}.{error}") from None
+
+    def probability(self, belief, k: int) -> Tensor:
+        """P(violation) [...] of beliefs [...] at time k."""
+        A, b = self.constraints.at(k)
+        return violation_probability(belief, A, b, self.bound)
+
+    def excess(self, belief, k: int) -> Tensor:
+        """g = P(violation) - epsilon [...]."""
+        return self.probability(belief, k) - self.epsilon
+
+    def __call__(self, predicted, depth: int, k: int) -> Tensor:
+        g = self.excess(predicted, k)
+        if self.method == "prune":
+            return torch.where(g > 0, torch.full_like(g, PRUNE_COST), torch.zeros_like(g))
+        if self.method == "penalty":
+            return 0.5 * self.weight * g.clamp_min(0.0) ** 2
+        lam = torch.zeros_like(g) if self.multipliers is None else self.multipliers[depth]
+        return ((lam + self.weight * g).clamp_min(0.0) ** 2 - lam ** 2) / (2.0 * self.weight)
+
+    def updated_multipliers(self, excesses: list[Tensor]) -> tuple[Tensor, ...]:
+        """lambda <- max(0, lambda + rho g) per depth, from the excesses g [B, nodes_d, C] at the current solution."""
+        old = self.multipliers or tuple(torch.zeros_like(g) for g in excesses)
+        return tuple((lam + self.weight * g).clamp_min(0.0).detach() for lam, g in zip(old, excesses))
