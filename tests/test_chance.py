@@ -86,13 +86,14 @@ def test_the_mixture_probability_matches_monte_carlo():
         rel=1e-12)
 
 
-def test_a_zero_variance_belief_violates_only_outside_and_keeps_finite_gradients():
+@pytest.mark.parametrize("variance", [0.0, 1e-300, 1e-200])
+def test_a_zero_variance_belief_violates_only_outside_and_keeps_finite_gradients(variance):
     mean = torch.tensor([[1.0, 0.0], [3.0, 0.0], [2.0, 0.0]], **F64, requires_grad=True)
-    cov = torch.zeros(3, 2, 2, **F64)
+    cov = (variance * torch.eye(2, **F64)).expand(3, 2, 2).clone().requires_grad_(True)
     p = violation_probability(tc.Gaussian(mean, cov), torch.tensor([[1.0, 0.0]], **F64), torch.tensor([2.0], **F64))
-    assert p.tolist() == [0.0, 1.0, 0.0]  # inside, outside, on the boundary
+    assert p.tolist() == [0.0, 1.0, 0.0]  # inside, outside, on the boundary (a variance this small counts as none)
     p.sum().backward()
-    assert torch.isfinite(mean.grad).all()
+    assert torch.isfinite(mean.grad).all() and torch.isfinite(cov.grad).all()
 
 
 def test_the_probability_gradients_match_finite_differences():
@@ -141,8 +142,22 @@ def test_the_tunnel_declares_its_crash_limit_as_two_half_spaces():
     assert A.tolist() == [[1.0, 0.0], [-1.0, 0.0]] and b.tolist() == [12.0, 12.0] and system.is_safe is None
     urdf = tc.systems.tunnel(robot="urdf")
     assert urdf.is_safe is not None and urdf.state_constraints.at(0)[1].tolist() == [12.0, 12.0]
-    narrow = tc.systems.tunnel(state_constraints={"A": [[1.0, 0.0]], "b": [5.0]})
-    assert narrow.safe(torch.tensor([[6.0, 0.0], [-14.0, 0.0]], **F64), 0).tolist() == [False, True]
+    narrow = tc.systems.tunnel(state_constraints={"A": [[1.0, 0.0]], "b": [5.0]})  # the planners' set only:
+    x = torch.tensor([[6.0, 0.0], [-14.0, 0.0]], **F64)                           # the crash stays |x| > 12
+    assert narrow.safe(x, 0).tolist() == [True, False] and narrow.violates(x, 0).tolist() == [True, False]
+    assert tc.systems.unknown_gain(state_constraints=([[1.0, 0.0]], [1.0])).safe(x, 0).tolist() == [True, False]
+
+
+def test_violations_are_recorded_apart_from_the_stops_when_is_safe_is_its_own():
+    system = integrator(lower_limit=2.5, x0=3.0).replace(is_safe=lambda x: x[..., 0] > -100.0)  # never stops
+    result = simulate(system, LQG(system), 20, 6, seed=0)
+    assert (result.stop_step == -1).all()
+    assert not torch.isnan(result.violations).any()
+    per_run = result.violations.sum(-1)
+    assert (per_run > 1).any()  # runs that violate at several steps, which stops could never show
+    truth = (result.true_states[..., 0] < 2.5).double()
+    assert torch.equal(result.violations, truth)
+    assert result.summary()["runs_with_violation"] == int((per_run > 0).sum())
 
 
 def test_simulations_record_realized_violations_beside_the_stops():
@@ -202,6 +217,21 @@ def test_the_constrained_optimum_keeps_the_violation_probability_at_epsilon_when
     assert float(free) < expected - 0.5
 
 
+def test_newton_and_the_lagrangian_on_a_batch_of_candidates_keep_every_node_and_match_single_plans():
+    system, epsilon = integrator(lower_limit=2.0), 0.05
+    beliefs = gaussian([[3.0], [4.0]], [[[0.5]], [[0.3]]])
+    settings = ApproxCLFSettings(horizon=3, candidates=3, continuation_steps=0, optimizer="newton", tolerance=1e-12,
+                                 chance_epsilon=epsilon, constraint_iterations=40, newton_iterations=20)
+    batched = ApproxCLF(system, settings)
+    result = batched.plan(beliefs, 0)
+    for b in range(2):  # the rows, their multipliers and the stencil copies line up: a batch plans as its parts
+        alone = ApproxCLF(system, settings).plan(beliefs[b:b + 1], 0)
+        assert torch.allclose(alone.input, result.input[b:b + 1], atol=1e-8)
+        applied = alone.input[:, None].expand(1, 3, 1)  # the first depth's probability depends on u_0 alone
+        first = batched.violation_probabilities(beliefs[b:b + 1], applied, 0)[0]
+        assert float(first) <= epsilon + 1e-6
+
+
 @pytest.mark.parametrize("method", ["penalty", "augmented-lagrangian"])
 def test_an_inactive_constraint_changes_nothing(method):
     system = integrator(lower_limit=-5.0)
@@ -257,6 +287,16 @@ def test_chance_settings_are_validated():
 
 
 # ------------------------------------------------------------------ DiscreteCLF
+def independent_penalty(belief, method, epsilon=0.02, weight=50.0, limit=12.0):
+    """The tunnel's |x| <= 12 penalty from scipy's normal tail, element by element (not chance.py)."""
+    mean, var = belief.mean[..., 0].detach().numpy(), belief.cov[..., 0, 0].detach().numpy()
+    std = var ** 0.5
+    p = norm.sf((limit - mean) / std) + norm.cdf((-limit - mean) / std)
+    g = p - epsilon
+    value = (g > 0) * PRUNE_COST if method == "prune" else 0.5 * weight * (g.clip(min=0.0) ** 2)
+    return torch.as_tensor(value, **F64)
+
+
 @pytest.mark.parametrize("method", ["prune", "penalty"])
 def test_discrete_clf_with_constraints_matches_brute_force(method):
     system = tc.systems.tunnel()
@@ -266,7 +306,8 @@ def test_discrete_clf_with_constraints_matches_brute_force(method):
     planner = DiscreteCLF(system, settings, ukf)
     belief = gaussian([[9.5, 0.15], [-10.0, -0.1], [0.5, 0.0]], [[[1.5, 0.05], [0.05, 0.03]]] * 3)
     result = planner.plan(belief, 0)
-    q = brute_force.q_values(ukf, tc.GaussHermite(2), planner.inputs, belief, 0, 2, penalty=planner.penalty)
+    q = brute_force.q_values(ukf, tc.GaussHermite(2), planner.inputs, belief, 0, 2,
+                             penalty=lambda predicted, d, k: independent_penalty(predicted, method))
     assert torch.allclose(result.expected_cost, q.amin(-1), rtol=1e-10)
     assert torch.equal(result.input, planner.inputs[q.argmin(-1)])
     unconstrained = DiscreteCLF(system, DiscreteCLFSettings(horizon=2, measurement_rule=tc.GaussHermite(2)), ukf)
@@ -287,6 +328,14 @@ def test_lqg_tightening_backs_the_predicted_mean_off_the_constraint():
     p = violation_probability(predicted, torch.tensor([[-1.0]], **F64), torch.tensor([-2.0], **F64))
     assert torch.allclose(p, torch.full_like(p, epsilon), rtol=1e-12)  # LQG's step toward 0 would cross x = 2
     assert (tight > plain).all()
+    corridor = integrator(lower_limit=2.0).replace(state_constraints=([[-1.0], [1.0]], [-2.0, 6.0]))  # 2 <= x <= 6
+    for start in (3.0, 5.5):
+        u = LQG(corridor, LQGSettings(chance_epsilon=epsilon)).plan(gaussian([[start]], [[[0.5]]]), 0).input
+        margin = norm.isf(epsilon) * math.sqrt(0.6)
+        assert 2.0 + margin - 1e-9 <= start + float(u) <= 6.0 - margin + 1e-9  # both walls, backed off
+    narrow = corridor.replace(state_constraints=([[-1.0], [1.0]], [-2.0, 2.5]))  # no common input: finite, in bounds
+    u = LQG(narrow, LQGSettings(chance_epsilon=epsilon)).plan(gaussian([[3.0]], [[[0.5]]]), 0).input
+    assert torch.isfinite(u).all() and float(u.abs()) <= 10.0
     loose = integrator(lower_limit=-20.0)  # far away: the tightened input is LQG's
     assert torch.equal(LQG(loose, LQGSettings(chance_epsilon=epsilon)).plan(belief, 0).input, LQG(loose).plan(belief, 0).input)
 

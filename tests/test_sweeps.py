@@ -216,11 +216,12 @@ def test_bad_folders_and_options_are_refused(serial_sweep, tmp_path, capsys):
         run_sweep(load_sweep(path), tmp_path / "w", workers=0)
 
 
-def test_the_ray_backend_without_ray_says_how_to_install_it(serial_sweep, tmp_path, monkeypatch):
+def test_the_ray_backend_without_ray_says_how_to_install_it_before_writing_anything(serial_sweep, tmp_path, monkeypatch):
     path, _ = serial_sweep
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
     with pytest.raises(ConfigError, match=r'pip install -e "\.\[ray\]"'):
         run_sweep(load_sweep(path), tmp_path / "r", backend="ray")
+    assert not (tmp_path / "r").exists()
 
 
 def test_the_command_line_overrides_runs_steps_and_seeds(tmp_path):
@@ -268,15 +269,39 @@ def test_a_sweep_without_axes_runs_the_base_methods_over_the_seeds(tmp_path):
         '"planners.ApproxCLF.horizon" = [2, 3]\n', ""))
     sweep = load_sweep(path)
     assert [c.values for c in sweep.cells] == [{}] and len(sweep.tasks()) == 4
+    zipped = load_sweep(write(tmp_path, path.read_text().replace("seeds = [0, 1]", 'mode = "zip"\nseeds = [0, 1]'), "z.toml"))
+    assert [c.values for c in zipped.cells] == [{}]
     summary = run_sweep(sweep, tmp_path / "out", progress=False)
     assert summary["status"]["done"] == 4 and "## Cells" in (tmp_path / "out" / "sweep.md").read_text()
     assert (tmp_path / "out" / "sweep.png").stat().st_size > 10_000
 
 
-def test_resume_accepts_the_same_sweep_under_another_path_spelling(serial_sweep, tmp_path):
+def test_resume_accepts_the_same_sweep_under_another_path_spelling_and_writes_the_same_files(serial_sweep, tmp_path):
     path, serial = serial_sweep
     copy = tmp_path / "copy"
     subprocess.run(["cp", "-r", str(serial), str(copy)], check=True)
+    (copy / "tasks" / "cell-001" / "ApproxCLF" / "seed-0.json").unlink()
     respelled = os.path.relpath(path)  # relative to the working directory, where the sweep was given absolute
     assert main(["sweep", str(respelled), "--resume", str(copy)]) == 0
-    assert json.loads((copy / "sweep.json").read_text())["status"]["done"] == 8
+    task_files = lambda folder: {k: v for k, v in checksums(folder).items() if k.startswith("tasks")}  # noqa: E731
+    assert task_files(copy) == task_files(serial) and len(task_files(copy)) == 8
+
+
+def test_a_stale_result_does_not_stand_in_for_a_rerun_that_fails(serial_sweep, tmp_path, monkeypatch):
+    import torchclf.simulate
+
+    path, serial = serial_sweep
+    copy = tmp_path / "copy"
+    subprocess.run(["cp", "-r", str(serial), str(copy)], check=True)
+    stale = copy / "tasks" / "cell-000" / "LQG" / "seed-0.json"
+    record = json.loads(stale.read_text())
+    record["provenance"]["torchclf"] = "0.0.0"  # written by another version: resume runs it again
+    stale.write_text(json.dumps(record))
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("injected failure")
+
+    monkeypatch.setattr(torchclf.simulate, "simulate", broken)
+    assert main(["sweep", str(path), "--resume", str(copy)]) == 1
+    assert not stale.exists() and (copy / "tasks" / "cell-000" / "LQG" / "seed-0.failed.json").exists()
+    assert json.loads((copy / "sweep.json").read_text())["status"] == {"tasks": 8, "done": 7, "failed": 1, "missing": 0}

@@ -49,7 +49,8 @@ def halfspace_log_probabilities(mean: Tensor, cov: Tensor, A: Tensor, b: Tensor)
     A, b = A.to(dtype=mean.dtype, device=mean.device), b.to(dtype=mean.dtype, device=mean.device)
     margin = mean @ A.mT - b                                    # a'm - b [..., c]
     variance = ((A @ cov) * A).sum(-1)                          # a'Pa [..., c]
-    degenerate = variance <= 0
+    # below sqrt(tiny) the standardized margin and its gradient would overflow: treat it as no variance at all
+    degenerate = variance <= math.sqrt(torch.finfo(variance.dtype).tiny)
     std = torch.where(degenerate, torch.ones_like(variance), variance).sqrt()  # a safe divisor: no NaN gradient
     log_p = torch.special.log_ndtr(margin / std)
     outside = torch.where(margin > 0, torch.zeros_like(margin), torch.full_like(margin, -math.inf))

@@ -153,7 +153,11 @@ class StateConstraints:
         A, b = self.function(k)
         if n is not None:
             return self._checked(A, b, n, dtype, device, f"System.state_constraints({k})")
-        return torch.as_tensor(A, dtype=dtype or torch.float64), torch.as_tensor(b, dtype=dtype or torch.float64)
+        A, b = torch.as_tensor(A, dtype=dtype or torch.float64), torch.as_tensor(b, dtype=dtype or torch.float64)
+        if A.ndim != 2 or b.shape != A.shape[:1]:  # shapes only: this runs at every step of the planners
+            raise ValueError(f"System.state_constraints({k}): expected A [c, n] and b [c], got {tuple(A.shape)} and "
+                             f"{tuple(b.shape)}")
+        return A, b
 
     def satisfied(self, x: Tensor, k: int) -> Tensor:
         """x [..., n] -> bool [...]: every half-space holds (A x <= b)."""

@@ -472,8 +472,10 @@ class ApproxCLF(Planner):
 
     def second_order_problem(self, roots, k: int, terms: dict | None):
         """The two evaluations the Newton optimizer needs, for R roots (repeated per candidate) at step k:
-        ``evaluate(controls [R, T, m], gamma, tangent) -> SecondOrder`` (a stencil of 2 T m + 1 or T m + 1 copies, plus
-        two at gamma +- step for d/dgamma) and ``evaluate_cost(controls [R, A, T, m], gamma) -> cost, ok [R, A]``.
+        ``evaluate(controls [r, T, m], gamma, tangent, rows [r]) -> SecondOrder`` (a stencil of 2 T m + 1 or T m + 1
+        copies, plus two at gamma +- step for d/dgamma) and ``evaluate_cost(controls [r, A, T, m], gamma, rows [r])
+        -> cost, ok [r, A]``, for the candidate rows ``rows`` (indices into the R rows; their roots, linearization
+        and chance-constraint multipliers are taken).
         ``terms`` is the homotopy's linearization (``linearize_along``); None if only gamma = 1 is asked."""
         step, differences = self.settings.hessian_step, self.settings.hessian_differences
         if step is None:
@@ -580,8 +582,12 @@ class ApproxCLF(Planner):
         if self._chance is not None and s.constraint_method == "augmented-lagrangian" and s.constraint_iterations:
             controls, cost, ok, converged, more = self._augmented_lagrangian(roots, controls, k, history, history_gamma)
             total_iterations = total_iterations + more
+            # rank and report on one objective for every candidate: each candidate's multipliers are its own, and
+            # -lambda^2 / (2 rho) would reward the ones that violated before; so the plain penalty (lambda = 0)
+            self._multipliers = None
+            cost, _, ok, _ = self._evaluate(self.ukf, roots, controls, k, gradient=False, penalty=self._penalty())
             start_cost, _, start_ok, _ = self._evaluate(self.ukf, roots, start, k, gradient=False,
-                                                        penalty=self._penalty())  # the same objective as the solution
+                                                        penalty=self._penalty())
         final_cost, final_ok = cost, ok
         if schedule[-1] == 1.0:  # safeguard; with gamma < 1 the optimized model is a different one
             keep_start = start_ok & (~final_ok | (start_cost < final_cost))

@@ -22,10 +22,11 @@ class LQGSettings:
     horizon: int | None = None
     """Finite Riccati horizon N, or None for the infinite-horizon gain (DARE)."""
     chance_epsilon: float | None = None
-    """Constraint tightening: the input is corrected (least change, on the dynamics linearized at the estimate)
-    so that the next predicted mean keeps every half-space of the system's ``state_constraints`` backed off by
-    z_{1-epsilon} sqrt(a' P_pred a), i.e. P(a'x > b) <= epsilon per half-space for the predicted Gaussian;
-    None: plain certainty equivalence."""
+    """Constraint tightening, one step ahead: the input is corrected (on the dynamics linearized at the estimate,
+    by cyclic projections onto the half-spaces) so that the next predicted mean keeps each half-space of the
+    system's ``state_constraints`` backed off by z_{1-epsilon} sqrt(a' P_pred a), i.e. P(a'x > b) <= epsilon per
+    half-space for the predicted Gaussian (of the heaviest component, for a mixture). Where the backed-off
+    half-spaces leave no common input the correction ends between them. None: plain certainty equivalence."""
 
     def __post_init__(self) -> None:
         if self.chance_epsilon is not None and not 0 < self.chance_epsilon < 1:
@@ -39,6 +40,10 @@ def require_quadratic_cost(system: System, planner: str) -> QuadraticCost:
     if not isinstance(system.cost, QuadraticCost):
         raise ValueError(f"{planner}: needs a QuadraticCost (its LQR part is quadratic), got {type(system.cost).__name__}")
     return system.cost
+
+
+BACKOFF_PASSES = 10
+"""Cyclic passes of the constraint back-off over the half-spaces (two parallel walls need one pass when feasible)."""
 
 
 class LQG(Planner):
@@ -91,8 +96,9 @@ class LQG(Planner):
     def tightened(self, belief: Gaussian, u: Tensor, k: int) -> Tensor:
         """The input u [B, m] corrected so that the predicted mean keeps A x <= b - z_{1-eps} sqrt(a'P_pred a).
 
-        On f linearized at (mean, u): x+ ~ f0 + B du, P_pred = A P A' + Q. Each half-space the prediction would
-        cross is met by the least-norm du (one pass over the half-spaces), then clipped to the input bounds.
+        On f linearized at (mean, u): x+ ~ f0 + B du, P_pred = A P A' + Q. Cyclic projections (``BACKOFF_PASSES``
+        passes over the c half-spaces, each the least-norm du that meets one) find a du that meets them all where
+        one exists; the result is clipped to the input bounds.
         """
         system = self.system
         mean, cov = belief.mean.detach(), belief.cov.detach()
@@ -104,13 +110,14 @@ class LQG(Planner):
         spread = ((normals @ predicted_cov) * normals).sum(-1).clamp_min(0.0).sqrt()   # [B, c]
         limits = offsets - z * spread
         du = torch.zeros_like(u)
-        for j in range(normals.shape[0]):  # c half-spaces: a few, a Python loop over them is fine
-            direction = (normals[j] @ B)                                           # a'B [B, m]
-            excess = (f0 @ normals[j]) + (direction * du).sum(-1) - limits[:, j]   # a'(f0 + B du) - limit [B]
-            size = (direction * direction).sum(-1)
-            step = torch.where((excess > 0) & (size > 0), excess / size.clamp_min(torch.finfo(u.dtype).tiny),
-                               torch.zeros_like(excess))
-            du = du - step.unsqueeze(-1) * direction
+        for _ in range(BACKOFF_PASSES):  # c half-spaces: a few, a Python loop over them is fine
+            for j in range(normals.shape[0]):
+                direction = (normals[j] @ B)                                           # a'B [B, m]
+                excess = (f0 @ normals[j]) + (direction * du).sum(-1) - limits[:, j]   # a'(f0 + B du) - limit [B]
+                size = (direction * direction).sum(-1)
+                step = torch.where((excess > 0) & (size > 0), excess / size.clamp_min(torch.finfo(u.dtype).tiny),
+                                   torch.zeros_like(excess))
+                du = du - step.unsqueeze(-1) * direction
         return system.clip_input(u + du)
 
 

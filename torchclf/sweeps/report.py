@@ -80,6 +80,8 @@ def summarize(out: str | Path) -> dict:
     for axis, values in definition["axes"].items():
         axes[axis] = [{"value": value, "methods": _pool(definition, records, [
             c["index"] for c in cells if json.dumps(c["values"][axis]) == json.dumps(value)])} for value in values]
+    if not cells:
+        raise ConfigError(f"{out}: the sweep has no cells")
     return json_ready({
         "schema": SCHEMA_VERSION, "kind": "sweep", "sweep": definition,
         "status": {"tasks": total, "done": len(records), "failed": len(failed_keys - set(records)),

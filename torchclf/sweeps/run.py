@@ -33,6 +33,8 @@ from .spec import Sweep, Task
 log = logging.getLogger(__name__)
 
 BACKENDS = ("serial", "ray")
+VERSION_KEYS = ("torchclf", "torch", "numpy", "python", "torch_threads")
+"""What a task's record keeps of ``results.environment()``: the same on every machine of a consistent cluster."""
 LOCATION_KEYS = ("path", "base")
 """Entries of a sweep's definition that say where its files lie, not what it runs (``--resume`` ignores them)."""
 
@@ -62,9 +64,11 @@ def run_task(task: Task) -> dict:
                   "median_planning_time_s": record["summary"].pop("median_planning_time_s")}
         for seed_summary in record["per_seed"]:
             seed_summary.pop("median_planning_time_s", None)
+        machine = environment()  # the library versions go into the record; the machine facts into timing.json
+        versions = {key: machine.pop(key) for key in VERSION_KEYS}
         return {"record": {"schema": SCHEMA_VERSION, "task": task_header(task), "provenance": task.provenance(),
-                           "config": config.to_dict(), "environment": environment(), **record},
-                "timing": timing}
+                           "config": config.to_dict(), "environment": versions, **record},
+                "timing": {**timing, "machine": machine}}
     except Exception as error:  # noqa: BLE001 - a failing task is recorded, the sweep goes on
         return {"error": f"{type(error).__name__}: {error}", "traceback": traceback.format_exc(),
                 "task": task_header(task), "provenance": task.provenance()}
@@ -182,10 +186,17 @@ def run_sweep(sweep: Sweep, out: str | Path, backend: str = "serial", workers: i
         raise ConfigError(f"--backend: expected one of {BACKENDS}, got {backend!r}")
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers: must be >= 1, got {workers}")
+    if backend == "ray":
+        try:  # before anything is written
+            import ray  # noqa: F401
+        except ImportError:
+            raise ConfigError("--backend ray needs Ray: pip install -e \".[ray]\"") from None
     out = Path(out)
     _prepare(out, sweep, resume)
     tasks = sweep.tasks()
     todo = [task for task in tasks if not (resume and finished(out, task))]
+    for task in todo:  # a stale result (another provenance) must not stand in for a rerun that fails
+        (out / task.relative_path()).unlink(missing_ok=True)
     if resume:
         log.info("resume: %d of %d tasks already finished", len(tasks) - len(todo), len(tasks))
     write_json_atomic(out / "sweep.json", {"schema": SCHEMA_VERSION, "kind": "sweep", "sweep": sweep.to_dict()})

@@ -106,7 +106,8 @@ class Sweep:
 
     def tasks(self) -> list[Task]:
         """Every (cell, method, seed), cell by cell, then method, then seed: the order of the reports."""
-        return [Task(cell.index, cell.values, method, seed, cell.document, f"{self.path} {cell.name} ({cell.label()})")
+        name = Path(self.path).name  # not the path as typed: the records must not depend on where the file lies
+        return [Task(cell.index, cell.values, method, seed, cell.document, f"{name} {cell.name} ({cell.label()})")
                 for cell in self.cells for method in self.methods for seed in self.seeds]
 
     def to_dict(self) -> dict:
@@ -209,7 +210,8 @@ def load_sweep(path: str | Path, runs: int | None = None, steps: int | None = No
     if reference not in methods:
         raise ConfigError(f"{where}: [sweep] reference: {reference!r} is not one of the methods {list(methods)}")
 
-    combos = itertools.product(*axes.values()) if mode == "grid" else zip(*axes.values())
+    # no axis: one cell, the base itself, in either mode (zip of nothing would be no cell at all)
+    combos = itertools.product(*axes.values()) if mode == "grid" or not axes else zip(*axes.values())
     cells = []
     for index, combo in enumerate(combos):
         values = dict(zip(axes, combo))

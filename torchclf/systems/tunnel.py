@@ -60,7 +60,8 @@ def tunnel(*, wall: float = 17.0, crash_limit: float = 12.0, input_bound: float 
             distance to the nearest wall, and a safety check on the rotated footprint).
         sensor_offset: with robot="urdf", the sensor mount in the body frame (cm).
         state_constraints: the half-spaces A x <= b the chance-constrained planners keep (``System``); None:
-            |x| <= crash_limit, two half-spaces, which are then also the safety stop of the closed-form robot.
+            |x| <= crash_limit, two half-spaces, which are then also the safety stop of the closed-form robot
+            (with other constraints the stop stays |x| > crash_limit).
     """
     if not crash_limit < wall:
         raise ValueError(f"tunnel: crash_limit ({crash_limit}) must be smaller than wall ({wall})")
@@ -77,6 +78,9 @@ def tunnel(*, wall: float = 17.0, crash_limit: float = 12.0, input_bound: float 
         position, _ = x.unbind(-1)
         return (wall - position.abs()).unsqueeze(-1)
 
+    def crash_check(x: Tensor) -> Tensor:
+        return x[..., 0].abs() <= crash_limit
+
     levels = (-1.0, -0.5, 0.0, 0.5, 1.0)
     scenario = Scenario(
         plotted_state=0, state_label="x (cm)", safety_limits=(-crash_limit, crash_limit), walls=(-wall, wall),
@@ -90,9 +94,10 @@ def tunnel(*, wall: float = 17.0, crash_limit: float = 12.0, input_bound: float 
         input_lower=[-input_bound], input_upper=[input_bound],
         cost=QuadraticCost(state_weight, input_weight, dtype=dtype, device=device),
         initial_mean=mean, initial_cov=initial_cov, name="tunnel", scenario=scenario,
-        # no is_safe: the safety stop is the state constraints, by default |x| <= crash_limit as two half-spaces
+        # by default |x| <= crash_limit as two half-spaces, which then also are the safety stop (no is_safe);
+        # other constraints are the planners' set, and the crash stays at |x| > crash_limit
         state_constraints=([[1.0, 0.0], [-1.0, 0.0]], [crash_limit, crash_limit]) if state_constraints is None
-        else state_constraints)
+        else state_constraints, is_safe=None if state_constraints is None else crash_check)
     if robot == "closed-form":
         return closed_form
 

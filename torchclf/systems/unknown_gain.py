@@ -37,7 +37,8 @@ def unknown_gain(*, gain: float = 0.5, gain_variance: float = 0.25, gain_drift: 
         input_bound: |u| <= input_bound.
         position_weight, input_weight: the cost q x^2 + r u^2 (b is not penalized).
         limit: |x| beyond which a run makes a safety stop (the loop is lost).
-        state_constraints: the half-spaces A x <= b (``System``); None: |x| <= limit, also the safety stop.
+        state_constraints: the half-spaces A x <= b (``System``); None: |x| <= limit, also the safety stop (other
+            constraints keep |x| > limit as the stop).
     """
     if not limit > 0 or not input_bound > 0:
         raise ValueError(f"unknown_gain: limit and input_bound must be > 0, got {limit}, {input_bound}")
@@ -65,5 +66,6 @@ def unknown_gain(*, gain: float = 0.5, gain_variance: float = 0.25, gain_drift: 
         initial_mean=torch.tensor([position, gain], dtype=dtype, device=device),
         initial_cov=[[position_variance, 0.0], [0.0, gain_variance]], name="unknown_gain",
         state_constraints=([[1.0, 0.0], [-1.0, 0.0]], [limit, limit]) if state_constraints is None
-        else state_constraints,  # |x| <= limit, also the safety stop
+        else state_constraints,  # |x| <= limit, also the safety stop; other constraints keep that stop
+        is_safe=None if state_constraints is None else (lambda x: x[..., 0].abs() <= limit),
         scenario=scenario)
