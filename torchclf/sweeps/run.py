@@ -70,10 +70,24 @@ def run_task(task: Task) -> dict:
                            "config": config.to_dict(), "environment": versions, **record},
                 "timing": {**timing, "machine": machine}}
     except Exception as error:  # noqa: BLE001 - a failing task is recorded, the sweep goes on
-        return {"error": f"{type(error).__name__}: {error}", "traceback": traceback.format_exc(),
-                "task": task_header(task), "provenance": task.provenance()}
+        return failure(task, error)
     finally:
         torch.set_num_threads(threads)
+
+
+def failure(task: Task, error: Exception) -> dict:
+    """The outcome of a task that raised ``error`` (call it in the ``except`` block: it keeps the traceback)."""
+    return {"error": f"{type(error).__name__}: {error}", "traceback": traceback.format_exc(),
+            "task": task_header(task), "provenance": task.provenance()}
+
+
+def import_ray():
+    """The ``ray`` module, or a ConfigError that says how to install it."""
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("--backend ray needs Ray: pip install -e \".[ray]\"") from None
+    return ray
 
 
 def task_header(task: Task) -> dict:
@@ -100,10 +114,7 @@ def ray_outcomes(tasks: list[Task], workers: int | None = None, address: str | N
                  started: Callable[[float], None] | None = None) -> Iterator[tuple[Task, dict]]:
     """Run every task as a Ray task (``num_cpus=1``), yielding them as they finish. Without ``address`` a local
     Ray instance with ``workers`` CPUs (default: all) is started for the sweep and stopped after it."""
-    try:
-        import ray
-    except ImportError:
-        raise ConfigError("--backend ray needs Ray: pip install -e \".[ray]\"") from None
+    ray = import_ray()
     tick = time.perf_counter()
     if address:
         ray.init(address=address, log_to_driver=False)
@@ -122,8 +133,7 @@ def ray_outcomes(tasks: list[Task], workers: int | None = None, address: str | N
                 try:
                     outcome = ray.get(ref)
                 except Exception as error:  # noqa: BLE001 - a worker that died: recorded like a raising task
-                    outcome = {"error": f"{type(error).__name__}: {error}", "traceback": traceback.format_exc(),
-                               "task": task_header(task), "provenance": task.provenance()}
+                    outcome = failure(task, error)
                 yield task, outcome
     finally:
         for ref in pending:  # interrupted: the tasks in flight are lost, the finished ones are written
@@ -187,10 +197,7 @@ def run_sweep(sweep: Sweep, out: str | Path, backend: str = "serial", workers: i
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers: must be >= 1, got {workers}")
     if backend == "ray":
-        try:  # before anything is written
-            import ray  # noqa: F401
-        except ImportError:
-            raise ConfigError("--backend ray needs Ray: pip install -e \".[ray]\"") from None
+        import_ray()  # before anything is written
     out = Path(out)
     _prepare(out, sweep, resume)
     tasks = sweep.tasks()
