@@ -53,12 +53,15 @@ def variants(method: Method) -> list[tuple[str, Method]]:
     settings = method.settings
     if not hasattr(settings, "optimizer"):
         return [("as configured", method)]
-    other = "newton" if settings.optimizer == "gradient" else "gradient"
+    # "auto" is compared with both optimizers; an explicit one with the other
+    others = ["gradient", "newton"] if settings.optimizer == "auto" else \
+        ["newton" if settings.optimizer == "gradient" else "gradient"]
     chosen = [("reference: " + settings.optimizer, method),
               ("gradient, 40 iterations per gamma", dataclasses.replace(
                   method, settings=dataclasses.replace(settings, optimizer="gradient", iterations=40))),
-              (other, dataclasses.replace(method, settings=dataclasses.replace(
-                  settings, optimizer=other, continuation_steps=None, gammas=None)))]  # its own default schedule
+              *((other, dataclasses.replace(method, settings=dataclasses.replace(
+                  settings, optimizer=other, continuation_steps=None, gammas=None)))  # its own default schedule
+                for other in others)]
     return chosen
 
 

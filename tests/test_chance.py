@@ -249,10 +249,12 @@ def test_the_penalty_method_lowers_the_violation_and_the_gradient_optimizer_agre
     belief = gaussian([[3.0]], [[[0.5]]])
     common = dict(horizon=2, candidates=1, continuation_steps=0, tolerance=1e-10, chance_epsilon=epsilon)
     free = ApproxCLF(system, ApproxCLFSettings(horizon=2, candidates=1, continuation_steps=0, tolerance=1e-10))
-    penalty = ApproxCLF(system, ApproxCLFSettings(**common, constraint_method="penalty", iterations=200))
+    penalty = ApproxCLF(system, ApproxCLFSettings(**common, constraint_method="penalty", iterations=200,
+                                                  optimizer="gradient"))
     lagrangian = ApproxCLF(system, ApproxCLFSettings(**common, optimizer="newton", constraint_iterations=40,
                                                      newton_iterations=20))
-    gradient = ApproxCLF(system, ApproxCLFSettings(**common, constraint_iterations=40, iterations=60))
+    gradient = ApproxCLF(system, ApproxCLFSettings(**common, constraint_iterations=40, iterations=60,
+                                                   optimizer="gradient"))
     first_step = lambda planner, u: float(planner.violation_probabilities(belief, u[:, None].expand(1, 2, 1), 0)[0])  # noqa: E731
     assert first_step(penalty, free.plan(belief, 0).input) > 0.3
     inputs = {name: planner.plan(belief, 0).input for name, planner in

@@ -117,12 +117,13 @@ def test_newton_plans_are_bit_identical_on_a_rerun_and_not_worse_than_their_star
     system = tc.systems.tunnel()
     belief = beliefs(system, [[5.0, 0.0], [0.3, -0.05], [0.0, 0.0], [-4.0, 0.2]])
     settings = ApproxCLFSettings(horizon=6, optimizer="newton")
-    assert settings.schedule() == [1.0] and ApproxCLFSettings().schedule() == [0.0, 0.25, 0.5, 0.75, 1.0]
+    assert settings.schedule() == [1.0] and ApproxCLFSettings(optimizer="gradient").schedule() == [0.0, 0.25, 0.5, 0.75, 1.0]
+    assert ApproxCLFSettings().schedule() == [1.0]  # "auto" plans with Newton where it applies
     assert settings.schedule(mixture=True) == [0.0, 1.0]  # on mixtures Newton starts from the linearized problem
     first, second = ApproxCLF(system, settings).plan(belief, 0), ApproxCLF(system, settings).plan(belief, 0)
     for name in ("input", "expected_cost", "iterations", "status", "history"):
         assert torch.equal(getattr(first, name).nan_to_num(-1.0), getattr(second, name).nan_to_num(-1.0)), name
-    gradient = ApproxCLF(system, ApproxCLFSettings(horizon=6)).plan(belief, 0)
+    gradient = ApproxCLF(system, ApproxCLFSettings(horizon=6, optimizer="gradient")).plan(belief, 0)
     assert (first.expected_cost <= gradient.expected_cost * (1 + 1e-3)).all()
     assert first.history_gamma.tolist() == sorted(first.history_gamma.tolist())
 

@@ -43,9 +43,9 @@ def test_the_planner_job_compares_optimizers_on_closed_loop_beliefs(tmp_path, mo
                         lambda m: [v for v in original(m) if m.label != "Big" or "40" not in v[0]])
     result = planner_benchmark.planner_job(config, tmp_path / "out", ["ApproxCLF", "LQG", "Big"])
     rows = {(r["method"], r["optimizer"]): r for r in result["rows"]}
-    assert set(rows) == {("ApproxCLF", "reference: gradient"), ("ApproxCLF", "gradient, 40 iterations per gamma"),
-                         ("ApproxCLF", "newton"), ("LQG", "as configured"), ("Big", "reference: gradient"),
-                         ("Big", "newton")}
+    assert set(rows) == {("ApproxCLF", "reference: auto"), ("ApproxCLF", "gradient, 40 iterations per gamma"),
+                         ("ApproxCLF", "gradient"), ("ApproxCLF", "newton"), ("LQG", "as configured"),
+                         ("Big", "reference: auto"), ("Big", "gradient"), ("Big", "newton")}
     newton = rows[("ApproxCLF", "newton")]
     assert newton["beliefs"] == 2 * 2 * 4  # seeds x steps x per step
     assert 0.0 <= newton["share_not_higher"] <= 1.0 and newton["worst_change"] >= newton["best_change"]

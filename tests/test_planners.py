@@ -119,8 +119,8 @@ def test_gamma_zero_reproduces_the_linearized_problems_lq_solution():
 def test_multi_start_escapes_the_symmetric_centre():
     system = tc.systems.tunnel()
     belief = beliefs(system, [[1.0, 0.0]], scale=30.0)  # uncertain, slightly off-centre
-    single = ApproxCLF(system, ApproxCLFSettings(horizon=5, candidates=1)).plan(belief, 0)
-    multi = ApproxCLF(system, ApproxCLFSettings(horizon=5)).plan(belief, 0)
+    single = ApproxCLF(system, ApproxCLFSettings(horizon=5, candidates=1, optimizer="gradient")).plan(belief, 0)
+    multi = ApproxCLF(system, ApproxCLFSettings(horizon=5, optimizer="gradient")).plan(belief, 0)
     assert multi.expected_cost.item() < single.expected_cost.item()
 
 

@@ -130,6 +130,59 @@ def test_robust_cholesky_jitters_and_masks_without_nan():
     assert torch.isfinite(covs.grad).all()
 
 
+def _reference_cholesky(cov):
+    """Per matrix, one at a time with Python branches: the factor of cov, else of sym(cov) plus the smallest working
+    jitter, else of its clamped diagonal; and whether one of the first two worked. (The factorisation is the
+    library's ``cholesky_ex``, whose pass or fail on a singular matrix is a matter of rounding; it is checked
+    against LAPACK below.)"""
+    factors, oks = [], []
+    chol = tc.gaussian.cholesky_ex
+    for matrix in cov.reshape(-1, *cov.shape[-2:]):
+        factor, ok = chol(matrix)
+        if not ok:
+            sym = 0.5 * (matrix + matrix.T)
+            scale = sym.diagonal().abs().mean().clamp_min(torch.finfo(cov.dtype).tiny)
+            eye = torch.eye(matrix.shape[-1], dtype=cov.dtype)
+            for eps in tc.gaussian.JITTER:
+                factor, ok = chol(sym + eps * scale * eye)
+                if ok:
+                    break
+            else:
+                factor = chol(torch.diag(sym.diagonal().clamp_min(torch.finfo(cov.dtype).tiny)))[0]
+        factors.append(factor)
+        oks.append(bool(ok))
+    return torch.stack(factors).reshape(cov.shape), torch.tensor(oks).reshape(cov.shape[:-2])
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 6])
+def test_robust_cholesky_branch_free_repair_matches_reference(n, rng):
+    """PD, near-singular (needs each jitter in turn) and indefinite matrices in one batch: the eager path and the
+    branch-free repair (what compiled code and GPUs run) give the same factors and flags as a per-matrix loop."""
+    A = torch.as_tensor(rng.normal(size=(4, n, n)))
+    pd = A @ A.mT + 0.5 * torch.eye(n, dtype=torch.float64)
+    v = torch.as_tensor(rng.normal(size=(n, 1)))
+    batch = [*pd, v @ v.T]  # rank one: positive semidefinite
+    for shift in (-1e-12, -1e-9, -1e-7, -1e-3):  # increasingly indefinite: the jitters fix the first ones only
+        batch.append(pd[0] + shift * pd[0].diagonal().mean() * torch.eye(n, dtype=torch.float64) - pd[0]
+                     + v @ v.T)
+    batch.append(-pd[1])
+    cov = torch.stack(batch)
+    expected_factor, expected_ok = _reference_cholesky(cov)
+    assert not expected_ok.all() and expected_ok[:4].all()
+    factor, ok = tc.robust_cholesky(cov)
+    first, first_ok = tc.gaussian.cholesky_ex(cov)
+    repaired, repaired_ok = tc.gaussian._repaired_cholesky(cov, first, first_ok)
+    assert isinstance(repaired_ok, torch.Tensor) and repaired_ok.dtype == torch.bool
+    for f, o in ((factor, ok), (repaired, repaired_ok)):
+        assert o.tolist() == expected_ok.tolist()
+        torch.testing.assert_close(f, expected_factor, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(repaired, factor, rtol=0, atol=0)
+    # an all-PD batch: the eager fast path and the repair agree to the bit
+    good, good_ok = tc.gaussian.cholesky_ex(pd)
+    torch.testing.assert_close(tc.gaussian._repaired_cholesky(pd, good, good_ok)[0], tc.robust_cholesky(pd)[0],
+                               rtol=0, atol=0)
+
+
 @pytest.mark.parametrize("n", [1, 3, 6])
 def test_unrolled_cholesky_matches_lapack(n, rng):
     A = torch.as_tensor(rng.normal(size=(10, n, n)))

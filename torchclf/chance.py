@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ._ops import matmul
 from .gaussian import Gaussian
 from .mixture import GaussianMixture
 from .system import StateConstraints
@@ -47,8 +48,8 @@ PRUNE_COST = 1e6
 def halfspace_log_probabilities(mean: Tensor, cov: Tensor, A: Tensor, b: Tensor) -> Tensor:
     """log P(a_j'x > b_j) for x ~ N(mean [..., n], cov [..., n, n]) and each row of A [c, n], b [c] -> [..., c]."""
     A, b = A.to(dtype=mean.dtype, device=mean.device), b.to(dtype=mean.dtype, device=mean.device)
-    margin = mean @ A.mT - b                                    # a'm - b [..., c]
-    variance = ((A @ cov) * A).sum(-1)                          # a'Pa [..., c]
+    margin = matmul(mean, A.mT) - b                                    # a'm - b [..., c]
+    variance = (matmul(A, cov) * A).sum(-1)                          # a'Pa [..., c]
     # below sqrt(tiny) the standardized margin and its gradient would overflow: treat it as no variance at all
     degenerate = variance <= math.sqrt(torch.finfo(variance.dtype).tiny)
     std = torch.where(degenerate, torch.ones_like(variance), variance).sqrt()  # a safe divisor: no NaN gradient

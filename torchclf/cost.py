@@ -12,6 +12,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ._ops import matmul
 from ._validate import as_tensor, check_psd, check_shape, check_finite
 
 
@@ -48,12 +49,12 @@ def _quadratic_form(d: Tensor, weight: Tensor) -> Tensor:
     The reduction is a matrix-vector product: eager torch is slow at
     ``.sum(-1)`` over a tiny trailing dimension of a large batch.
     """
-    return ((d @ weight) * d) @ weight.new_ones(weight.shape[-1])
+    return matmul(matmul(d, weight) * d, weight.new_ones(weight.shape[-1]))
 
 
 def _trace_product(weight: Tensor, cov: Tensor) -> Tensor:
     """tr(W P) for symmetric W [n, n] and P [..., n, n] -> [...]."""
-    return cov.flatten(-2) @ weight.flatten()
+    return matmul(cov.flatten(-2), weight.flatten())
 
 
 class QuadraticCost(Cost):

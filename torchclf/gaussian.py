@@ -63,9 +63,14 @@ def robust_cholesky(cov: Tensor) -> tuple[Tensor, Tensor]:
     Reading one triangle is what symmetrising (A + A')/2 would achieve, up to
     rounding, without the extra ops on the hot path.
 
-    On failure, jitter ``eps * mean(diag)`` (eps from ``JITTER``) is added to
-    the failing matrices only. Matrices that still fail get the square root
-    of their clamped diagonal as a finite stand-in.
+    Where the factorisation fails, jitter ``eps * mean(diag)`` (eps from ``JITTER``,
+    the smallest that works) is added to the symmetrised matrix. Matrices that still
+    fail get the square root of their clamped diagonal as a finite stand-in.
+
+    The repair is branch-free (``torch.where`` over the batch, the failure a tensor), so
+    the function has no host synchronisation when it is compiled or runs on a GPU. Eager
+    on the CPU, where one check costs less than the repair's ops, a batch that factors
+    everywhere skips the repair; the values are the same either way.
 
     Returns:
         factor: [..., n, n] lower triangular, always finite for finite input.
@@ -73,27 +78,30 @@ def robust_cholesky(cov: Tensor) -> tuple[Tensor, Tensor]:
             with the largest jitter.
     """
     factor, ok = cholesky_ex(cov)
-    if bool(ok.all()):  # fast path: one host check, no extra ops
-        return factor, ok
-    cov = symmetrize(cov)  # slow path only: jitter a genuinely symmetric matrix
+    if cov.device.type == "cpu" and not torch.compiler.is_compiling() and bool(ok.all()):
+        return factor, ok  # eager CPU fast path: one cheap host check instead of the repair's ops
+    return _repaired_cholesky(cov, factor, ok)
+
+
+def _repaired_cholesky(cov: Tensor, factor: Tensor, ok: Tensor) -> tuple[Tensor, Tensor]:
+    """``robust_cholesky``'s repair, branch-free: the first factor [..., n, n] where ``ok`` [...] holds, else
+    the factor of the symmetrised matrix plus the smallest working jitter, else of its clamped diagonal."""
+    sym = symmetrize(cov)
     n = cov.shape[-1]
+    tiny = torch.finfo(cov.dtype).tiny
     eye = torch.eye(n, dtype=cov.dtype, device=cov.device)
-    scale = cov.diagonal(dim1=-2, dim2=-1).abs().mean(-1).clamp_min(torch.finfo(cov.dtype).tiny)
-    failed = ~ok
-    repaired = cov
-    for eps in JITTER:
-        trial = cov + (eps * scale)[..., None, None] * eye
-        newly_fixed = failed & cholesky_ex(trial)[1]
-        repaired = torch.where(newly_fixed[..., None, None], trial, repaired)
-        failed = failed & ~newly_fixed
-        if not bool(failed.any()):
-            break
-    # Factor once more from matrices that are all positive definite, so that
-    # neither the values nor the gradients of the failed branches are NaN.
-    diagonal = cov.diagonal(dim1=-2, dim2=-1).clamp_min(torch.finfo(cov.dtype).tiny)
-    stand_in = torch.diag_embed(diagonal)
-    factor, _ = cholesky_ex(torch.where(failed[..., None, None], stand_in, repaired))
-    return factor, ~failed
+    scale = sym.diagonal(dim1=-2, dim2=-1).abs().mean(-1).clamp_min(tiny)
+    stand_in = torch.diag_embed(sym.diagonal(dim1=-2, dim2=-1).clamp_min(tiny))
+    # the smallest jitter that works wins: try them from the largest down, each overwriting the last
+    target, fixed = stand_in, torch.zeros_like(ok)
+    for eps in reversed(JITTER):
+        trial = sym + (eps * scale)[..., None, None] * eye
+        works = cholesky_ex(trial)[1]
+        target, fixed = torch.where(works[..., None, None], trial, target), fixed | works
+    # factor once more from matrices that are all positive definite, so that neither the values nor the
+    # gradients of the failed entries are NaN
+    repaired, _ = cholesky_ex(torch.where(ok[..., None, None], cov, target))
+    return torch.where(ok[..., None, None], factor, repaired), ok | fixed
 
 
 @dataclass(frozen=True, eq=False)

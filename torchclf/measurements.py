@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ._ops import matmul
 from .gaussian import Gaussian, robust_cholesky
 from .mixture import GaussianMixture
 from .ukf import UKF, MeasurementPrediction
@@ -71,10 +72,18 @@ def _unit_rule(kind: str, parameter: float, p: int) -> tuple[np.ndarray, np.ndar
     return nodes, weights
 
 
-@lru_cache(maxsize=None)
+_RULE_TENSORS: dict[tuple, tuple[Tensor, Tensor]] = {}
+
+
 def _unit_rule_tensors(kind: str, parameter: float, p: int, dtype: torch.dtype, device: torch.device):
-    nodes, weights = _unit_rule(kind, parameter, p)
-    return torch.as_tensor(nodes, dtype=dtype, device=device), torch.as_tensor(weights, dtype=dtype, device=device)
+    """``_unit_rule`` as tensors, cached in a plain dict: compiled code reads a cached entry as a constant (it
+    cannot trace numpy), so ``CompiledDepthStep`` fills the cache with one eager call before it compiles."""
+    key = (kind, parameter, p, dtype, device)
+    if key not in _RULE_TENSORS:
+        nodes, weights = _unit_rule(kind, parameter, p)
+        _RULE_TENSORS[key] = (torch.as_tensor(nodes, dtype=dtype, device=device),
+                              torch.as_tensor(weights, dtype=dtype, device=device))
+    return _RULE_TENSORS[key]
 
 
 def _scaled_points(kind: str, parameter: float, prior, prediction: MeasurementPrediction) -> tuple[Tensor, Tensor]:
@@ -83,7 +92,7 @@ def _scaled_points(kind: str, parameter: float, prior, prediction: MeasurementPr
     mean = prediction.mean
     nodes, weights = _unit_rule_tensors(kind, parameter, mean.shape[-1], mean.dtype, mean.device)
     factor, _ = robust_cholesky(prediction.cov)
-    points = mean.unsqueeze(-2) + nodes @ factor.mT
+    points = mean.unsqueeze(-2) + matmul(nodes, factor.mT)
     if isinstance(prior, GaussianMixture):
         return points.flatten(-3, -2), (prior.weights.unsqueeze(-1) * weights).flatten(-2)
     return points, weights
@@ -184,7 +193,7 @@ def aggregate(values: Tensor, weights: Tensor, aggregation: Aggregation = "mean"
     """Combine branch values [..., L] with weights [L] (or per node [..., L]) -> [...]: weighted mean or
     worst case (max; a branch of weight 0, an unused hypothesis, does not count)."""
     if aggregation == "mean":
-        return values @ weights if weights.ndim == 1 else (values * weights).sum(-1)
+        return matmul(values, weights) if weights.ndim == 1 else (values * weights).sum(-1)
     if aggregation == "worst":
         if weights.ndim == 1:
             return values.amax(-1)

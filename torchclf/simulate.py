@@ -308,6 +308,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
         stop_step[unsafe.cpu()] = 0
         active = active & ~unsafe
     planner.reset()
+    planner.prepare(steps)
     done, complete = 0, True
     try:
         for k in range(steps):

@@ -33,6 +33,9 @@ differentiable in the controls, so one backward pass gives every gradient.
 
 from __future__ import annotations
 
+import logging
+import time
+import weakref
 from dataclasses import dataclass
 
 import torch
@@ -45,6 +48,8 @@ from .gaussian_sum import GaussianSumUKF
 from .measurements import Aggregation, MeasurementRule, aggregate
 from .mixture import GaussianMixture
 from .ukf import UKF
+
+log = logging.getLogger(__name__)
 
 
 def tree_control_count(horizon: int, branches: int) -> int:
@@ -149,10 +154,123 @@ def _controls_per_depth(controls: Tensor, batch: int, horizon: int, branches: in
     return [u.unsqueeze(-2) for u in controls.split(sizes, dim=1)]
 
 
+def depth_step(ukf: UKF | GaussianSumUKF, rule: MeasurementRule, node, u: Tensor, k: int):
+    """One depth of the tree: the expected stage cost, the UKF prediction and the branch updates.
+
+    node: beliefs [...] (Gaussians, or mixtures on a ``GaussianSumUKF`` bank), u: [..., m] broadcasting
+    against them. Returns the stage cost [...], the predicted beliefs [...], the posteriors [..., L] and the
+    branch weights ([L], or [..., L] where they vary per node).
+    """
+    stage = ukf.expected_stage_cost(node, u, k)
+    predicted = ukf.predict(node, u, k)
+    if not rule.updates:
+        return stage, predicted, predicted.unsqueeze(-1), torch.ones(1, dtype=stage.dtype, device=stage.device)
+    prediction = ukf.predict_measurement(predicted, k + 1)
+    ys, weights = rule.points(ukf, predicted, prediction, k + 1)  # [..., L, p], [L] or [..., L]
+    return stage, predicted, ukf.correct_branches(predicted, prediction, ys), weights
+
+
+def _parts(belief) -> tuple[Tensor, ...]:
+    """The tensors of a belief: (mean, cov, valid) or (log_weights, means, covs, valid)."""
+    if isinstance(belief, GaussianMixture):
+        return belief.log_weights, belief.means, belief.covs, belief.valid
+    return belief.mean, belief.cov, belief.valid
+
+
+def _belief(parts: tuple[Tensor, ...]):
+    return GaussianMixture(*parts) if len(parts) == 4 else Gaussian(*parts)
+
+
+COMPILE_RECOMPILE_LIMIT = 64
+"""torch._dynamo's recompile limit while torchclf compiles (its default, 8, counts every filter and rule that
+shares ``depth_step``'s code; past it dynamo would silently run eagerly)."""
+
+
+_SHARED_STEPS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # system -> {(filter type, settings, rule): step}
+
+
+class CompiledDepthStep:
+    """``depth_step`` for one filter and rule, compiled by ``torch.compile`` (inductor, ``fullgraph=True``).
+
+    The tree's nodes and their controls are flattened into one batch dimension [M = B * nodes * C], which is
+    marked dynamic: one compiled graph serves every depth, every number of roots and every stencil size.
+    Autograd differentiates through it (AOTAutograd compiles the backward as well). Compiling happens at the
+    first call of each new case (Gaussian or mixture nodes, dtype, device), on this machine typically tens of
+    seconds cold and a few seconds from inductor's on-disk cache; ``compile_seconds`` sums it up.
+    """
+
+    def __init__(self, ukf: UKF, rule: MeasurementRule, mode: str | None = None):
+        self.ukf, self.rule = ukf, rule
+        self.compile_seconds = 0.0
+        self.compiled_cases: list[str] = []
+        bank = GaussianSumUKF.bank(ukf)
+
+        def flat_step(parts: tuple[Tensor, ...], u: Tensor, k: int):
+            node = _belief(parts)
+            stage, predicted, posterior, weights = depth_step(bank if len(parts) == 4 else ukf, rule, node, u, k)
+            return stage, _parts(predicted), _parts(posterior), weights
+
+        import torch._dynamo
+
+        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, COMPILE_RECOMPILE_LIMIT)
+        self._eager = flat_step
+        self._step = torch.compile(flat_step, fullgraph=True, mode=mode)
+
+    @classmethod
+    def shared(cls, ukf: UKF, rule: MeasurementRule) -> "CompiledDepthStep":
+        """The compiled step of this filter's system, unscented settings and rule, built once and shared by
+        every planner on the same system object (each compile costs seconds to tens of seconds). Like dynamo's
+        own code cache, it lives as long as the process (the step refers to its system)."""
+        per_system = _SHARED_STEPS.setdefault(ukf.system, {})
+        key = (type(ukf), ukf.settings, rule)
+        if key not in per_system:
+            per_system[key] = cls(ukf, rule)
+        return per_system[key]
+
+    def matches(self, ukf: UKF, rule: MeasurementRule) -> bool:
+        """True if this step computes what ``ukf`` and ``rule`` compute (same system object, settings, rule)."""
+        return (ukf is self.ukf or (type(ukf) is type(self.ukf) and ukf.system is self.ukf.system
+                                    and ukf.settings == self.ukf.settings)) and rule == self.rule
+
+    def __call__(self, node, u: Tensor, controls_per_node: int, k: int):
+        """``depth_step`` of nodes [B, nodes, 1] under u [B, nodes or 1, C, m]: stage [B, nodes, C], predicted
+        [B, nodes, C], posterior [B, nodes, C, L], weights [L] or [B, nodes, C, L]."""
+        batch, nodes = node.batch_shape[:2]
+        C = controls_per_node
+        flat = tuple(t.expand(batch, nodes, C, *t.shape[3:]).reshape(-1, *t.shape[3:]) for t in _parts(node))
+        flat_u = u.expand(batch, nodes, C, u.shape[-1]).reshape(-1, u.shape[-1])
+        rows = flat_u.shape[0]
+        if rows == 1:  # a batch of one would be specialised (a second compile): pad it to two rows
+            flat, flat_u = tuple(t.expand(2, *t.shape[1:]) for t in flat), flat_u.expand(2, -1)
+        # contiguous inputs: the graph is guarded on strides, and expanded (stride-0) views would each recompile
+        flat, flat_u = tuple(t.contiguous() for t in flat), flat_u.contiguous()
+        for t in (*flat, flat_u):
+            torch._dynamo.mark_dynamic(t, 0)
+        case = f"{'mixture' if len(flat) == 4 else 'gaussian'} {flat_u.dtype} {flat_u.device}"
+        first = case not in self.compiled_cases
+        if first:  # one eager call fills the constant caches (rule points, UKF maps) that the graph reads
+            with torch.no_grad():
+                self._eager(tuple(t.detach() for t in flat), flat_u.detach(), k)
+        tick = time.perf_counter()
+        stage, predicted, posterior, weights = self._step(flat, flat_u, k)
+        if first:
+            self.compiled_cases.append(case)
+            self.compile_seconds += time.perf_counter() - tick
+            log.info("compiled the belief-tree depth step (%s, %s) in %.1f s", case, type(self.rule).__name__,
+                     time.perf_counter() - tick)
+        shape = (batch, nodes, C)
+        predicted = _belief(tuple(t[:rows].reshape(*shape, *t.shape[1:]) for t in predicted))
+        posterior = _belief(tuple(t[:rows].reshape(*shape, *t.shape[1:]) for t in posterior))
+        if weights.ndim > 1:
+            weights = weights[:rows].reshape(*shape, weights.shape[-1])
+        return stage[:rows].reshape(shape), predicted, posterior, weights
+
+
 def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixture, horizon: int, *,
                 controls: Tensor | None = None, input_set: Tensor | None = None,
                 start_step: int = 0, aggregation: Aggregation = "mean",
-                stage_penalty: Callable[[object, int, int], Tensor] | None = None) -> BeliefTree:
+                stage_penalty: Callable[[object, int, int], Tensor] | None = None,
+                step: "CompiledDepthStep | None" = None) -> BeliefTree:
     """Roll out the belief tree of ``horizon`` steps from ``root`` (batch [B]).
 
     Args:
@@ -168,6 +286,8 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
         stage_penalty: ``penalty(predicted [B, nodes_d, C], d, k + d + 1) -> [B, nodes_d, C]``, added to the
             stage cost of each node and control (e.g. ``chance.ChancePenalty``: a chance constraint on the
             predicted state); it then counts with the node's path probability like every cost.
+        step: a ``CompiledDepthStep`` for ``ukf`` and ``rule``: every depth's filter steps run as one compiled
+            call on the flattened nodes (the same numbers as eager to rounding); None runs them eagerly.
     """
     system = ukf.system
     m, p = system.input_dim, system.measurement_dim
@@ -178,6 +298,8 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
     if (controls is None) == (input_set is None):
         raise ValueError("expand_tree: pass exactly one of controls and input_set")
     components = root.components if isinstance(root, GaussianMixture) else 1
+    if step is not None and not step.matches(ukf, rule):
+        raise ValueError("expand_tree: the compiled step was built for another filter or measurement rule")
     if isinstance(root, GaussianMixture):
         ukf, root = GaussianSumUKF.bank(ukf), root.with_unused_filled()  # whatever unused slots hold stays out
     batch, branches = root.batch_shape[0], rule.branches(p, components)
@@ -199,19 +321,16 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
     for depth, u in enumerate(per_depth):
         k = start_step + depth
         node = belief.unsqueeze(-1)  # [B, nodes, 1]: broadcasts against the C controls
-        stage = ukf.expected_stage_cost(node, u, k).expand(batch, -1, controls_per_node)
-        predicted = ukf.predict(node, u, k)  # [B, nodes, C]
-        predicted_beliefs.append(predicted)
+        if step is None:
+            stage, predicted, posterior, weights = depth_step(ukf, rule, node, u, k)
+        else:
+            stage, predicted, posterior, weights = step(node, u, controls_per_node, k)
+        stage = stage.expand(batch, -1, controls_per_node)  # [B, nodes, C]
+        predicted_beliefs.append(predicted)  # [B, nodes, C]
         if stage_penalty is not None:
             penalties.append(stage_penalty(predicted, depth, k + 1).expand(batch, -1, controls_per_node))
             stage = stage + penalties[-1]
         stage_costs.append(stage)
-        if rule.updates:
-            prediction = ukf.predict_measurement(predicted, k + 1)
-            ys, weights = rule.points(ukf, predicted, prediction, k + 1)  # [B, nodes, C, L, p], [L] or [B, nodes, C, L]
-            posterior = ukf.correct_branches(predicted, prediction, ys)  # [B, nodes, C, L]
-        else:
-            posterior, weights = predicted.unsqueeze(-1), one
         belief = posterior.reshape(batch, -1)
         beliefs.append(belief)
         branch_weights.append(weights)

@@ -12,12 +12,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
+from ._ops import matmul
 from .gaussian import Gaussian, cholesky_ex, robust_cholesky, symmetrize
 from .system import System
 
@@ -106,14 +106,17 @@ class MeasurementPrediction(NamedTuple):
     """[...] bool: the prior's Cholesky factorisation succeeded."""
 
 
-@lru_cache(maxsize=None)
-def _replicator(count: int, d: int, dtype: torch.dtype, device: torch.device) -> Tensor:
-    return torch.kron(torch.ones(1, count, dtype=dtype, device=device), torch.eye(d, dtype=dtype, device=device))
+_REPLICATORS: dict[tuple, Tensor] = {}
 
 
 def replicator(count: int, d: int, like: Tensor) -> Tensor:
-    """[d, count*d]: ``x @ replicator`` repeats x [..., d] count times along the last dim."""
-    return _replicator(count, d, like.dtype, like.device)
+    """[d, count*d]: ``x @ replicator`` repeats x [..., d] count times along the last dim (cached in a plain dict,
+    which compiled code reads as a constant)."""
+    key = (count, d, like.dtype, like.device)
+    if key not in _REPLICATORS:
+        _REPLICATORS[key] = torch.kron(torch.ones(1, count, dtype=like.dtype, device=like.device),
+                                       torch.eye(d, dtype=like.dtype, device=like.device))
+    return _REPLICATORS[key]
 
 
 def noise_is_positive_definite(noise: Tensor, batch: torch.Size) -> Tensor:
@@ -244,8 +247,8 @@ class UKF:
         if torch.finfo(belief.dtype).eps * maps.amplification > NEGLIGIBLE_ROUNDING:
             ok = ok & keeps_precision(belief.mean, factor, maps.amplification)
         n = belief.dim
-        deviation = factor.flatten(-2) @ maps.offsets
-        sigmas = belief.mean @ maps.replicate_mean + deviation
+        deviation = matmul(factor.flatten(-2), maps.offsets)
+        sigmas = matmul(belief.mean, maps.replicate_mean) + deviation
         shape = (*sigmas.shape[:-1], maps.count, n)
         return sigmas.view(shape), deviation.view(shape), ok
 
@@ -256,9 +259,9 @@ class UKF:
         S, d = samples.shape[-2:]
         mean_map, replicate, weighting = maps.output_maps(d)
         flat = samples.reshape(*samples.shape[:-2], S * d)
-        mean = flat @ mean_map
-        deviation = flat - mean @ replicate
-        weighted = deviation @ weighting
+        mean = matmul(flat, mean_map)
+        deviation = flat - matmul(mean, replicate)
+        weighted = matmul(deviation, weighting)
         shape = (*flat.shape[:-1], S, d)
         return mean, deviation.view(shape), weighted.view(shape)
 
@@ -268,7 +271,7 @@ class UKF:
         propagated = self.system.dynamics(sigmas, u.unsqueeze(-2), k)
         mean, deviation, weighted = self._moments(propagated)
         noise = self.system.process_cov(mean, k)
-        cov = deviation.mT @ weighted + noise
+        cov = matmul(deviation.mT, weighted) + noise
         valid = belief.valid & ok
         if callable(self.system.process_noise):  # a noise model is checked at every call, not only at construction
             valid = valid & noise_is_positive_definite(noise, valid.shape)
@@ -280,8 +283,8 @@ class UKF:
         measured = self.system.measure(sigmas, k)
         mean, deviation, weighted = self._moments(measured)
         noise = self.system.measurement_cov(belief.mean, k)
-        cov = deviation.mT @ weighted + noise
-        cross = state_deviation.mT @ weighted
+        cov = matmul(deviation.mT, weighted) + noise
+        cross = matmul(state_deviation.mT, weighted)
         valid = belief.valid & ok
         if callable(self.system.measurement_noise):
             valid = valid & noise_is_positive_definite(noise, valid.shape) & cholesky_ex(cov)[1]
@@ -317,12 +320,12 @@ class UKF:
     def _gain_and_posterior_cov(self, belief: Gaussian, prediction: MeasurementPrediction) -> tuple[Tensor, Tensor]:
         """Kalman gain K [..., n, p] and posterior covariance P - K S K' = P - K C' [..., n, n]."""
         gain = kalman_gain(prediction.cross, prediction.cov)
-        return gain, symmetrize(belief.cov - gain @ prediction.cross.mT)
+        return gain, symmetrize(belief.cov - matmul(gain, prediction.cross.mT))
 
     def correct(self, belief: Gaussian, prediction: MeasurementPrediction, y: Tensor) -> Gaussian:
         """Measurement update with a given prediction. y: [..., p], broadcasting against the belief."""
         gain, cov = self._gain_and_posterior_cov(belief, prediction)
-        mean = belief.mean + (gain @ (y - prediction.mean).unsqueeze(-1)).squeeze(-1)
+        mean = belief.mean + matmul(gain, (y - prediction.mean).unsqueeze(-1)).squeeze(-1)
         return Gaussian(mean, cov, prediction.valid)
 
     def correct_branches(self, belief: Gaussian, prediction: MeasurementPrediction, ys: Tensor) -> Gaussian:
@@ -335,10 +338,10 @@ class UKF:
         gain, cov = self._gain_and_posterior_cov(belief, prediction)
         branches, p = ys.shape[-2:]
         n = belief.dim
-        innovations = ys.flatten(-2) - prediction.mean @ replicator(branches, p, ys)
-        steps = innovations.view(*innovations.shape[:-1], branches, p) @ gain.mT  # [..., L, n]
-        means = belief.mean @ replicator(branches, n, ys) + steps.flatten(-2)
-        covs = cov.flatten(-2) @ replicator(branches, n * n, ys)
+        innovations = ys.flatten(-2) - matmul(prediction.mean, replicator(branches, p, ys))
+        steps = matmul(innovations.view(*innovations.shape[:-1], branches, p), gain.mT)  # [..., L, n]
+        means = matmul(belief.mean, replicator(branches, n, ys)) + steps.flatten(-2)
+        covs = matmul(cov.flatten(-2), replicator(branches, n * n, ys))
         batch = means.shape[:-1]
         return Gaussian(means.view(*batch, branches, n), covs.view(*batch, branches, n, n),
                         prediction.valid.unsqueeze(-1))
@@ -354,7 +357,7 @@ class UKF:
         if exact is not None:
             return exact
         sigmas, _, _ = self.points(belief)
-        return cost.stage(sigmas, u.unsqueeze(-2), k) @ self._mean_weights(sigmas)
+        return matmul(cost.stage(sigmas, u.unsqueeze(-2), k), self._mean_weights(sigmas))
 
     def expected_terminal_cost(self, belief: Gaussian) -> Tensor:
         """E{g_N(x)} [...] under the belief."""
@@ -363,7 +366,7 @@ class UKF:
         if exact is not None:
             return exact
         sigmas, _, _ = self.points(belief)
-        return cost.terminal(sigmas) @ self._mean_weights(sigmas)
+        return matmul(cost.terminal(sigmas), self._mean_weights(sigmas))
 
     def _mean_weights(self, like: Tensor) -> Tensor:
         """Wm [2n+1]: the first column of the weighted-mean map for d = 1."""

@@ -32,6 +32,7 @@ gamma = 1 every component sees the exact model.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, replace
 
 import torch
@@ -41,7 +42,7 @@ from ..chance import ChancePenalty
 from ..gaussian import Gaussian
 from ..measurements import AGGREGATIONS, Expected, MeasurementRule, NoMeasurement
 from ..system import System
-from ..tree import check_tree_size, expand_tree, tree_control_count, tree_nodes
+from ..tree import CompiledDepthStep, check_tree_size, expand_tree, tree_control_count, tree_nodes
 from ..ukf import UKF
 from ..mixture import GaussianMixture
 from .base import MIXTURE_VIEWS, Planner, PlanResult, PlanStatus, check_belief_batch
@@ -49,8 +50,14 @@ from .linearize import linearize_dynamics, linearize_measurement, riccati_gains
 from .newton import DIFFERENCES, SecondOrder, hessian_from_stencil, newton_continuation, stencil, stencil_size
 from .lqg import require_quadratic_cost
 
+log = logging.getLogger(__name__)
+
 CANDIDATE_KINDS = ("lqg", "warm", "mirrored", "probe+", "probe-")
-OPTIMIZERS = ("gradient", "newton")
+OPTIMIZERS = ("auto", "gradient", "newton")
+COMPILE_MODES = ("auto", True, False)
+AUTO_COMPILE_CALLS = 500
+"""compile = "auto" compiles from this many announced plan calls: a cold compile costs about 50 s on a 2-core CPU
+(the depth step and its backward), and it saves about 0.1 s per plan of one robot at N = 10 (``--planners``)."""
 
 
 @dataclass(frozen=True)
@@ -86,9 +93,14 @@ class ApproxCLFSettings:
     """Multi-start candidates, taken in the order of ``CANDIDATE_KINDS``."""
     linearization_passes: int = 2
     """Successive-linearization passes of the initial LQG solution."""
-    optimizer: str = "gradient"
+    optimizer: str = "auto"
     """"gradient": projected gradient descent (``iterations`` per gamma, the paper's); "newton": projected
-    Newton with finite-difference Hessians and the tangent predictor between gammas (``planners/newton.py``)."""
+    Newton with finite-difference Hessians and the tangent predictor between gammas (``planners/newton.py``);
+    "auto": Newton where its Hessian fits ``newton_max_variables``, else the gradient optimizer."""
+    compile: bool | str = "auto"
+    """Run the belief tree's depth steps compiled by ``torch.compile`` (``tree.CompiledDepthStep``) wherever the
+    exact model is evaluated (gamma = 1): true, false, or "auto": compile once the planner is told (``prepare``,
+    as ``simulate`` does) that it will plan at least ``AUTO_COMPILE_CALLS`` times, enough to pay the compile back."""
     newton_iterations: int = 6
     """optimizer = "newton": Newton iterations per gamma."""
     hessian_step: float | None = None
@@ -132,6 +144,8 @@ class ApproxCLFSettings:
         positive_int("newton_max_variables", self.newton_max_variables)
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"ApproxCLFSettings.optimizer: expected one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if self.compile not in COMPILE_MODES or not isinstance(self.compile, (bool, str)):
+            raise ValueError(f"ApproxCLFSettings.compile: expected true, false or \"auto\", got {self.compile!r}")
         if self.hessian_differences not in DIFFERENCES:
             raise ValueError(f"ApproxCLFSettings.hessian_differences: expected one of {DIFFERENCES}, "
                              f"got {self.hessian_differences!r}")
@@ -163,13 +177,15 @@ class ApproxCLFSettings:
                 raise ValueError(f"ApproxCLFSettings.gammas: must be a non-empty, non-decreasing schedule in [0, 1], "
                                  f"got {self.gammas!r}")
 
-    def schedule(self, mixture: bool = False) -> list[float]:
-        """The gamma values of the continuation (for a mixture belief if ``mixture``)."""
+    def schedule(self, mixture: bool = False, optimizer: str | None = None) -> list[float]:
+        """The gamma values of the continuation (for a mixture belief if ``mixture``), for ``optimizer`` ("gradient"
+        or "newton"; None: the setting, where "auto" counts as Newton)."""
         if self.gammas is not None:
             return [float(g) for g in self.gammas]
+        optimizer = optimizer or self.optimizer
         steps = self.continuation_steps
         if steps is None:
-            steps = (1 if mixture else 0) if self.optimizer == "newton" else 4
+            steps = (1 if mixture else 0) if optimizer in ("newton", "auto") else 4
         return [1.0] if steps == 0 else [i / steps for i in range(steps + 1)]
 
 
@@ -318,12 +334,41 @@ class ApproxCLF(Planner):
         self._chance = None if s.chance_epsilon is None else ChancePenalty(
             system.state_constraints, s.chance_epsilon, s.constraint_weight, s.constraint_method, s.constraint_bound)
         self._multipliers: tuple[Tensor, ...] | None = None  # the augmented Lagrangian's, per depth, of this plan call
+        self._active_optimizer = self.optimizer()
+        self._compiling = s.compile is True
+        self._step: CompiledDepthStep | None = None
+
+    def prepare(self, calls: int) -> None:
+        """With ``compile = "auto"``: compile the tree's depth steps if ``calls`` plans are coming (at least
+        ``AUTO_COMPILE_CALLS``)."""
+        if self.settings.compile == "auto":
+            self._compiling = calls >= AUTO_COMPILE_CALLS
+            log.info("%s: %d plan calls announced; the belief tree runs %s", self.name, calls,
+                     "compiled" if self._compiling else f"eagerly (compile = \"auto\" compiles from {AUTO_COMPILE_CALLS})")
+
+    @property
+    def compiles(self) -> bool:
+        """Whether the exact model's evaluations run compiled (``compile``, and for "auto" the last ``prepare``)."""
+        return self._compiling
+
+    @property
+    def compiled_step(self) -> CompiledDepthStep | None:
+        """The compiled depth step of the exact model (None until the first compiled evaluation)."""
+        return self._step
 
     def _variables(self, branches: int) -> int:
         """T*m, the controls of one candidate's tree."""
         per_node = self.settings.horizon if self.settings.policy == "sequence" else \
             tree_control_count(self.settings.horizon, branches)
         return per_node * self.system.input_dim
+
+    def optimizer(self, branches: int | None = None) -> str:
+        """The optimizer that plans with ``branches`` (default: the planner's) per node: "gradient" or "newton"."""
+        s = self.settings
+        if s.optimizer != "auto":
+            return s.optimizer
+        fits = self._variables(self._branches if branches is None else branches) <= s.newton_max_variables
+        return "newton" if fits else "gradient"
 
     def _check_newton_size(self, branches: int) -> None:
         s = self.settings
@@ -349,7 +394,7 @@ class ApproxCLF(Planner):
 
     def check_size(self, batch: int) -> None:
         copies = stencil_size(self._variables(self._branches), self.settings.hessian_differences) + 2 \
-            if self.settings.optimizer == "newton" else 1  # the stencil's copies of every candidate
+            if self.optimizer() == "newton" else 1  # the stencil's copies of every candidate
         check_tree_size(self.settings.horizon, self._branches, batch * self.settings.candidates * copies,
                         self.system.state_dim, self.system.dtype, device=self.system.device, components=self.components)
 
@@ -392,8 +437,13 @@ class ApproxCLF(Planner):
         s = self.settings
         with torch.enable_grad() if gradient else torch.no_grad():
             leaf = controls.detach().requires_grad_(gradient)
+            step = None
+            if self._compiling and ukf is self.ukf:  # the blended models of gamma < 1 are new per plan: eager
+                if self._step is None:
+                    self._step = CompiledDepthStep.shared(self.ukf, s.measurement_rule)
+                step = self._step
             tree = expand_tree(ukf, s.measurement_rule, roots, s.horizon, controls=leaf, start_step=k,
-                               aggregation=s.aggregation, stage_penalty=penalty)
+                               aggregation=s.aggregation, stage_penalty=penalty, step=step)
             cost = tree.expected_cost
             ok = tree.valid & torch.isfinite(cost)
             grad = torch.autograd.grad(cost.sum(), leaf)[0] if gradient else None
@@ -521,7 +571,7 @@ class ApproxCLF(Planner):
             tree = self._evaluate(self.ukf, roots, controls, k, gradient=False, penalty=penalty)[3]
             excess = [penalty.excess(belief, k + d + 1) for d, belief in enumerate(tree.predicted)]
             self._multipliers = penalty.updated_multipliers(excess)
-            if s.optimizer == "newton":
+            if self._active_optimizer == "newton":
                 controls, cost, ok, iterations, converged, more, more_gamma = self._newton(roots, controls, k, None, [1.0])
                 history += more
                 history_gamma += more_gamma
@@ -550,13 +600,14 @@ class ApproxCLF(Planner):
         anchor = belief.dominant().mean if mixture else belief.mean  # where the LQG start is linearized
         branches = s.measurement_rule.branches(system.measurement_dim, belief.components if mixture else 1)
         self._check_newton_size(branches)
+        self._active_optimizer = optimizer = self.optimizer(branches)
         K = s.candidates
         sequences = self._candidates(anchor, k)  # [B, K, N, m]
         rows = batch * K
         flat_sequences = sequences.reshape(rows, s.horizon, system.input_dim)
         roots = belief.repeat_interleave(K)
         terms = None  # the homotopy's linearization, needed only for gamma < 1
-        schedule = s.schedule(mixture)
+        schedule = s.schedule(mixture, optimizer)
         if any(gamma != 1.0 for gamma in schedule):
             states = nominal_rollout(system, anchor.repeat_interleave(K, 0), flat_sequences, k)
             terms = linearize_along(system, states, flat_sequences, k)
@@ -565,7 +616,7 @@ class ApproxCLF(Planner):
         self._multipliers = None
         start_cost, _, start_ok, _ = self._evaluate(self.ukf, roots, start, k, gradient=False, penalty=self._penalty())
 
-        if s.optimizer == "newton":
+        if optimizer == "newton":
             controls, cost, ok, total_iterations, converged, history, history_gamma = self._newton(
                 roots, start, k, terms, schedule)
         else:

@@ -145,6 +145,10 @@ class Planner:
         """The planner proper, on a batch [B] of usable beliefs."""
         raise NotImplementedError
 
+    def prepare(self, calls: int) -> None:
+        """Told before a closed loop of ``calls`` plan calls (``simulate`` does): a planner that can trade a one-off
+        cost for faster calls (compiling its kernel) decides here. Nothing by default."""
+
     def reset(self) -> None:
         """Forget any warm start (call between independent simulations)."""
 

@@ -1,0 +1,119 @@
+"""The compiled belief-tree depth step (``tree.CompiledDepthStep``) against the eager kernel.
+
+Each filter, rule and belief kind compiles once (tens of seconds on a cold cache), so the tests share three
+compiled steps: the tunnel with Gauss-Hermite 3 branches, the tunnel's mixture tree with Hypotheses branching,
+and a linear-Gaussian system with the expected measurement (planner and closed loop). ``fullgraph=True`` makes
+any graph break (a host synchronisation such as ``bool(tensor)`` in the kernel) an error here.
+"""
+
+import pytest
+import torch
+import torch._dynamo
+
+import torchclf as tc
+from torchclf.planners import ApproxCLF, ApproxCLFSettings
+from torchclf.simulate import simulate
+from torchclf.tree import CompiledDepthStep
+
+from test_planners import linear_system
+
+RTOL = 1e-12
+
+
+@pytest.fixture(scope="module")
+def tunnel():
+    return tc.systems.tunnel()
+
+
+def objective(ukf, rule, root, controls, horizon, step):
+    leaf = controls.detach().requires_grad_(True)
+    tree = tc.expand_tree(ukf, rule, root, horizon, controls=leaf, step=step)
+    grad, = torch.autograd.grad(tree.expected_cost.sum(), leaf)
+    return tree.expected_cost.detach(), grad, tree.valid
+
+
+def assert_relatively_close(actual, expected, rtol=RTOL):
+    scale = expected.abs().max().clamp_min(1.0)
+    assert float((actual - expected).abs().max()) <= rtol * float(scale)
+
+
+def random_controls(batch, count, seed=0):
+    return 0.15 * torch.randn(batch, count, 1, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
+
+
+def test_compiled_tree_equals_eager_on_gauss_hermite_branches_for_any_batch(tunnel):
+    ukf, rule, horizon = tc.UKF(tunnel, tc.UnscentedSettings.isas()), tc.GaussHermite(3), 3
+    step = CompiledDepthStep.shared(ukf, rule)
+    assert CompiledDepthStep.shared(tc.UKF(tunnel, tc.UnscentedSettings.isas()), rule) is step  # same system: shared
+    T = tc.tree_control_count(horizon, 3)
+    for batch in (4, 1, 7):  # the first compiles; one robot is padded, a new batch size reuses the graph
+        means = tunnel.initial_mean + torch.randn(batch, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(batch))
+        root = tc.Gaussian(means, tunnel.initial_cov.expand(batch, 2, 2))
+        controls = random_controls(batch, T, batch)
+        with torch._dynamo.config.patch(error_on_recompile=batch != 4):
+            compiled = objective(ukf, rule, root, controls, horizon, step)
+        eager = objective(ukf, rule, root, controls, horizon, None)
+        assert_relatively_close(compiled[0], eager[0])
+        assert_relatively_close(compiled[1], eager[1])
+        assert torch.equal(compiled[2], eager[2])
+    assert step.compiled_cases == ["gaussian torch.float64 cpu"] and step.compile_seconds > 0
+    with pytest.raises(ValueError, match="another filter or measurement rule"):
+        tc.expand_tree(ukf, tc.Expected(), root, horizon, controls=controls[:, :horizon], step=step)
+
+
+def test_compiled_tree_equals_eager_on_a_mixture_with_hypotheses_branching(tunnel):
+    ukf, rule, horizon = tc.UKF(tunnel, tc.UnscentedSettings.isas()), tc.Hypotheses(), 2
+    means = torch.tensor([[[1.5, 0.0], [-1.5, 0.05]], [[3.0, 0.1], [-3.0, -0.1]]], dtype=torch.float64)
+    root = tc.GaussianMixture(torch.tensor([[0.6, 0.4], [0.5, 0.5]], dtype=torch.float64).log(), means,
+                              tunnel.initial_cov.expand(2, 2, 2, 2))
+    controls = random_controls(2, tc.tree_control_count(horizon, 2))
+    compiled = objective(ukf, rule, root, controls, horizon, CompiledDepthStep.shared(ukf, rule))
+    eager = objective(ukf, rule, root, controls, horizon, None)
+    for a, b in zip(compiled[:2], eager[:2]):
+        assert_relatively_close(a, b)
+    assert torch.equal(compiled[2], eager[2])
+
+
+@pytest.fixture(scope="module")
+def linear():
+    return linear_system()
+
+
+def test_compiled_planner_equals_eager_on_a_linear_gaussian_system(linear):
+    belief = tc.Gaussian(torch.tensor([[1.0, -0.5], [2.0, 1.0], [-1.0, 0.3]], dtype=torch.float64),
+                         linear.initial_cov.expand(3, 2, 2))
+    settings = ApproxCLFSettings(horizon=4, optimizer="newton")
+    compiled_planner = ApproxCLF(linear, ApproxCLFSettings(horizon=4, optimizer="newton", compile=True))
+    compiled, eager = compiled_planner.plan(belief, 0), ApproxCLF(linear, settings).plan(belief, 0)
+    assert compiled_planner.compiled_step is not None and compiled_planner.compiles
+    assert_relatively_close(compiled.expected_cost, eager.expected_cost, 1e-10)
+    torch.testing.assert_close(compiled.input, eager.input, rtol=0, atol=1e-8)
+
+
+def test_simulate_with_compile_gives_the_eager_records(linear):
+    records = {}
+    for compile in (True, False):
+        planner = ApproxCLF(linear, ApproxCLFSettings(horizon=3, optimizer="newton", compile=compile))
+        records[compile] = simulate(linear, planner, runs=5, steps=10, seed=3)
+        assert planner.compiles is compile
+    for name in ("true_states", "means", "covs", "inputs", "stage_costs", "expected_costs"):
+        torch.testing.assert_close(getattr(records[True], name), getattr(records[False], name), rtol=1e-10,
+                                   atol=1e-10, equal_nan=True, msg=name)
+    assert torch.equal(records[True].stop_step, records[False].stop_step)
+
+
+def test_compile_auto_compiles_only_for_enough_announced_calls(linear):
+    from torchclf.planners.approx_clf import AUTO_COMPILE_CALLS
+
+    planner = ApproxCLF(linear, ApproxCLFSettings(horizon=3))
+    assert not planner.compiles
+    planner.prepare(AUTO_COMPILE_CALLS - 1)
+    assert not planner.compiles
+    planner.prepare(AUTO_COMPILE_CALLS)
+    assert planner.compiles
+    off = ApproxCLF(linear, ApproxCLFSettings(horizon=3, compile=False))
+    off.prepare(10 * AUTO_COMPILE_CALLS)
+    assert not off.compiles
+    for bad in ("yes", 1, None):
+        with pytest.raises(ValueError, match="ApproxCLFSettings.compile"):
+            ApproxCLFSettings(compile=bad)
