@@ -185,20 +185,121 @@ def kernel_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+COMPILED_CASES = (  # (label, horizon, rule, mixture components)
+    ("ApproxCLF N=10, expected", 10, "expected", 1),
+    ("ApproxCLF-GM N=10, expected, K=2", 10, "expected", 2),
+    ("ApproxCLF N=5, Gauss-Hermite 3", 5, "gauss-hermite-3", 1),
+)
+PLAN_CALLS = 10   # plan calls timed per (case, batch, mode); the median is reported
+
+
+def compiled_roots(system: tc.System, batch: int, components: int):
+    """Seeded roots [B] near the initial belief: Gaussians, or K-component mirror mixtures."""
+    generator = torch.Generator().manual_seed(1)
+    means = system.initial_mean + 0.5 * torch.randn(batch, 2, generator=generator, dtype=system.dtype)
+    if components == 1:
+        return tc.Gaussian(means, system.initial_cov.expand(batch, 2, 2))
+    mirrored = torch.stack([means, -means], dim=1)
+    weights = torch.tensor([0.7, 0.3], dtype=system.dtype).log().expand(batch, 2)
+    return tc.GaussianMixture(weights, mirrored, system.initial_cov.expand(batch, 2, 2, 2))
+
+
+def compiled_timing(batches=(1, 50)) -> list[dict]:
+    """Eager against compiled (``CompiledDepthStep``) on the tunnel with the ISAS UKF, one run: the tree's forward,
+    forward + backward and a whole ApproxCLF plan (its default optimizer), median times, and each compile."""
+    from torchclf.config import parse_rule
+    from torchclf.planners import ApproxCLF, ApproxCLFSettings
+    from torchclf.tree import CompiledDepthStep
+
+    system = tc.systems.tunnel()
+    ukf = tc.UKF(system, tc.UnscentedSettings.isas())
+    rows = []
+    for label, horizon, rule_name, components in COMPILED_CASES:
+        rule = parse_rule(rule_name)
+        step = CompiledDepthStep.shared(ukf, rule)
+        for batch in batches:
+            root = compiled_roots(system, batch, components)
+            branches = rule.branches(system.measurement_dim, components)
+            controls = (0.1 * torch.randn(batch, tc.tree_control_count(horizon, branches), 1, dtype=system.dtype,
+                                          generator=torch.Generator().manual_seed(2))).requires_grad_(True)
+            row = {"case": label, "batch": batch, "horizon": horizon, "rule": rule_name, "components": components}
+            for mode, compiled in (("eager", None), ("compiled", step)):
+                before = step.compile_seconds
+                tick = time.perf_counter()
+                with torch.no_grad():
+                    tc.expand_tree(ukf, rule, root, horizon, controls=controls, step=compiled)
+                first_forward = time.perf_counter() - tick
+                tick = time.perf_counter()
+                forward_backward_once(ukf, rule, root, controls, horizon, compiled)
+                first_backward = time.perf_counter() - tick
+                if compiled is not None:
+                    row["compile_s"] = step.compile_seconds - before + first_backward
+                    row["first_forward_s"], row["first_backward_s"] = first_forward, first_backward
+
+                def forward():
+                    with torch.no_grad():
+                        tc.expand_tree(ukf, rule, root, horizon, controls=controls, step=compiled)  # noqa: B023
+                row[f"{mode}_forward_ms"] = 1e3 * time_call(forward)
+                row[f"{mode}_fwd_bwd_ms"] = 1e3 * time_call(
+                    lambda: forward_backward_once(ukf, rule, root, controls, horizon, compiled))  # noqa: B023
+                planner = ApproxCLF(system, ApproxCLFSettings(horizon=horizon, measurement_rule=rule,
+                                                              compile=compiled is not None), estimator=ukf,
+                                    components=components)
+                planner.plan(root, 0)  # warm-up (and, compiled, any shape not seen yet)
+                times = []
+                for _ in range(PLAN_CALLS):
+                    planner.reset()
+                    tick = time.perf_counter()
+                    planner.plan(root, 0)
+                    times.append(time.perf_counter() - tick)
+                row[f"{mode}_plan_ms"] = 1e3 * statistics.median(times)
+                row["optimizer"] = planner.optimizer()
+            rows.append(row)
+            log.info("%s B=%d: fwd+bwd eager %.2f ms, compiled %.2f ms; plan eager %.1f ms, compiled %.1f ms "
+                     "(compile %.1f s)", label, batch, row["eager_fwd_bwd_ms"], row["compiled_fwd_bwd_ms"],
+                     row["eager_plan_ms"], row["compiled_plan_ms"], row.get("compile_s", 0.0))
+    return rows
+
+
+def forward_backward_once(ukf, rule, root, controls, horizon, step):
+    controls.grad = None
+    tc.expand_tree(ukf, rule, root, horizon, controls=controls, step=step).expected_cost.sum().backward()
+
+
+def compiled_table(rows: list[dict]) -> str:
+    lines = ["| case | robots | optimizer | forward eager / compiled (ms) | fwd + bwd eager / compiled (ms) | "
+             "whole plan eager / compiled (ms) | plan ratio | first compiled call: fwd + bwd (s) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['case']} | {r['batch']} | {r['optimizer']} | {r['eager_forward_ms']:.2f} / "
+                     f"{r['compiled_forward_ms']:.2f} | {r['eager_fwd_bwd_ms']:.2f} / {r['compiled_fwd_bwd_ms']:.2f} | "
+                     f"{r['eager_plan_ms']:.1f} / {r['compiled_plan_ms']:.1f} | "
+                     f"{r['eager_plan_ms'] / r['compiled_plan_ms']:.2f}x | {r['first_forward_s']:.1f} + "
+                     f"{r['first_backward_s']:.1f} |")
+    lines.append("")
+    lines.append("Compiled: every depth of the tree is one call of the compiled depth step (``tree.CompiledDepthStep``, "
+                 "inductor, dynamic batch), autograd through it; the Newton loop, line search and LQG start stay eager. "
+                 "The first call of a belief kind compiles (the forward, then the backward at the first backward); "
+                 "later rows reuse the graph. Medians of repeated calls, one torch thread.")
+    return "\n".join(lines) + "\n"
+
+
 def kernel_job(args) -> int:
     out = args.out or Path("results") / datetime.now().strftime("%Y%m%d-%H%M%S")
     started = time.perf_counter()
     rows = kernel_timing(args.horizons, args.branches, args.batches, getattr(torch, args.dtype or "float64"))
     ops = ops_per_ukf_step(getattr(torch, args.dtype or "float64"))
     urdf = urdf_kernel_ratio(dtype=getattr(torch, args.dtype or "float64"))
+    compiled = compiled_timing()
     table = kernel_table(rows) + "\nTensor ops per UKF call (forward): " + ", ".join(
         f"{name} {count}" for name, count in ops.items()) + "\n" + (
         f"\nURDF measurement model (pytorch-kinematics) at N={urdf['horizon']}, L={urdf['branches']}, B={urdf['batch']}: "
-        f"{urdf['urdf_ms']:.1f} ms vs closed form {urdf['closed_form_ms']:.1f} ms, {urdf['ratio']:.1f}x\n")
+        f"{urdf['urdf_ms']:.1f} ms vs closed form {urdf['closed_form_ms']:.1f} ms, {urdf['ratio']:.1f}x\n") + (
+        "\nEager against compiled (tunnel, ISAS UKF, float64):\n\n" + compiled_table(compiled))
     config = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
     result = {"job": "kernel", "config": config, "seed": 0, "environment": environment(),
               "wall_time_s": time.perf_counter() - started, "rows": rows, "ops_per_ukf_call": ops,
-              "urdf_measurement": urdf}
+              "urdf_measurement": urdf, "compiled": compiled}
     write_json_atomic(out / "kernel.json", result)
     (out / "kernel.md").write_text(table)
     print(table)

@@ -55,9 +55,10 @@ log = logging.getLogger(__name__)
 CANDIDATE_KINDS = ("lqg", "warm", "mirrored", "probe+", "probe-")
 OPTIMIZERS = ("auto", "gradient", "newton")
 COMPILE_MODES = ("auto", True, False)
-AUTO_COMPILE_CALLS = 500
-"""compile = "auto" compiles from this many announced plan calls: a cold compile costs about 50 s on a 2-core CPU
-(the depth step and its backward), and it saves about 0.1 s per plan of one robot at N = 10 (``--planners``)."""
+AUTO_COMPILE_CALLS = 1000
+"""compile = "auto" compiles from this many announced plan calls. On the 2-core CPU a cold compile of the depth step
+and its backward took about 60 s, and compiling saved 0.05 s (N = 10, one UKF) to 0.19 s (the K = 2 mixture) per
+one-robot plan (``scripts/benchmark.py --kernel``): it pays back after roughly 300 to 1300 plans."""
 
 
 @dataclass(frozen=True)
