@@ -268,19 +268,19 @@ def forward_backward_once(ukf, rule, root, controls, horizon, step):
 
 def compiled_table(rows: list[dict]) -> str:
     lines = ["| case | robots | optimizer | forward eager / compiled (ms) | fwd + bwd eager / compiled (ms) | "
-             "whole plan eager / compiled (ms) | plan ratio | first compiled call: fwd + bwd (s) |",
+             "whole plan eager / compiled (ms) | plan ratio | compile (s) |",
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['case']} | {r['batch']} | {r['optimizer']} | {r['eager_forward_ms']:.2f} / "
                      f"{r['compiled_forward_ms']:.2f} | {r['eager_fwd_bwd_ms']:.2f} / {r['compiled_fwd_bwd_ms']:.2f} | "
                      f"{r['eager_plan_ms']:.1f} / {r['compiled_plan_ms']:.1f} | "
-                     f"{r['eager_plan_ms'] / r['compiled_plan_ms']:.2f}x | {r['first_forward_s']:.1f} + "
-                     f"{r['first_backward_s']:.1f} |")
+                     f"{r['eager_plan_ms'] / r['compiled_plan_ms']:.2f}x | "
+                     f"{r['compile_s']:.1f}{'' if r['compile_s'] > 0.5 else ' (compiled before)'} |")
     lines.append("")
     lines.append("Compiled: every depth of the tree is one call of the compiled depth step (``tree.CompiledDepthStep``, "
                  "inductor, dynamic batch), autograd through it; the Newton loop, line search and LQG start stay eager. "
-                 "The first call of a belief kind compiles (the forward, then the backward at the first backward); "
-                 "later rows reuse the graph. Medians of repeated calls, one torch thread.")
+                 "The first call of a belief kind compiles its forward (with and without gradient) and backward; "
+                 "later rows reuse the graphs. Medians of repeated calls, one torch thread.")
     return "\n".join(lines) + "\n"
 
 

@@ -117,3 +117,40 @@ def test_compile_auto_compiles_only_for_enough_announced_calls(linear):
     for bad in ("yes", 1, None):
         with pytest.raises(ValueError, match="ApproxCLFSettings.compile"):
             ApproxCLFSettings(compile=bad)
+
+
+@pytest.mark.parametrize("case", ["input set", "no measurement", "hypotheses", "sequence"])
+def test_the_flattened_step_equals_the_tree_layout_for_every_kind_of_tree(tunnel, case, monkeypatch):
+    """``CompiledDepthStep``'s flattening of nodes x controls and its reshapes back, with the eager function in
+    place of the compiled one (no compile): the tree must be the eager tree to rounding."""
+    ukf = tc.UKF(tunnel, tc.UnscentedSettings.isas())
+    rule = {"hypotheses": tc.Hypotheses(), "no measurement": tc.NoMeasurement()}.get(case, tc.GaussHermite(3))
+    step = CompiledDepthStep(ukf, rule)
+    monkeypatch.setattr(step, "_step", step._eager)
+    monkeypatch.setattr(step, "_compile", lambda *args: None)
+    root = tc.Gaussian(tunnel.initial_mean + torch.tensor([[0.0, 0.0], [1.0, 0.1], [-2.0, 0.0]], dtype=torch.float64),
+                       tunnel.initial_cov.expand(3, 2, 2))
+    if case == "hypotheses":
+        root = tc.GaussianMixture(torch.tensor([0.6, 0.4], dtype=torch.float64).log().expand(3, 2),
+                                  torch.stack([root.mean, -root.mean], 1), tunnel.initial_cov.expand(3, 2, 2, 2))
+    branches = rule.branches(tunnel.measurement_dim, 2 if case == "hypotheses" else 1)
+    kwargs = {"input_set": torch.tensor([[-0.2], [0.0], [0.1]], dtype=torch.float64)} if case == "input set" else \
+        {"controls": random_controls(3, 2 if case == "sequence" else tc.tree_control_count(2, branches))}
+    flat, eager = (tc.expand_tree(ukf, rule, root, 2, step=s, **kwargs) for s in (step, None))
+    for name in ("expected_cost", "root_values", "terminal_costs"):
+        assert_relatively_close(getattr(flat, name), getattr(eager, name))
+    for a, b in zip(flat.path_weights, eager.path_weights):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=0)
+    assert torch.equal(flat.valid, eager.valid)
+
+
+def test_simulate_announces_its_plan_calls():
+    calls = []
+
+    class Announced(tc.planners.LQG):
+        def prepare(self, count):
+            calls.append(count)
+
+    system = linear_system()
+    simulate(system, Announced(system), runs=2, steps=7, seed=0)
+    assert calls == [7]

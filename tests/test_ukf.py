@@ -169,18 +169,16 @@ def test_robust_cholesky_branch_free_repair_matches_reference(n, rng):
     cov = torch.stack(batch)
     expected_factor, expected_ok = _reference_cholesky(cov)
     assert not expected_ok.all() and expected_ok[:4].all()
-    factor, ok = tc.robust_cholesky(cov)
-    first, first_ok = tc.gaussian.cholesky_ex(cov)
-    repaired, repaired_ok = tc.gaussian._repaired_cholesky(cov, first, first_ok)
-    assert isinstance(repaired_ok, torch.Tensor) and repaired_ok.dtype == torch.bool
-    for f, o in ((factor, ok), (repaired, repaired_ok)):
-        assert o.tolist() == expected_ok.tolist()
-        torch.testing.assert_close(f, expected_factor, rtol=1e-10, atol=1e-12)
-    torch.testing.assert_close(repaired, factor, rtol=0, atol=0)
-    # an all-PD batch: the eager fast path and the repair agree to the bit
-    good, good_ok = tc.gaussian.cholesky_ex(pd)
-    torch.testing.assert_close(tc.gaussian._repaired_cholesky(pd, good, good_ok)[0], tc.robust_cholesky(pd)[0],
-                               rtol=0, atol=0)
+    leaf = cov.clone().requires_grad_(True)
+    factor, ok = tc.robust_cholesky(leaf)  # a batch with failures: the branch-free repair
+    assert isinstance(ok, torch.Tensor) and ok.dtype == torch.bool
+    assert ok.tolist() == expected_ok.tolist()
+    torch.testing.assert_close(factor, expected_factor, rtol=1e-10, atol=1e-12)
+    factor.sum().backward()  # no gradient flows through the garbage of a failed first factorisation
+    assert torch.isfinite(leaf.grad).all()
+    # an all-PD batch: the eager fast path and the repair (what compiled code runs) agree to the bit
+    fast, _ = tc.robust_cholesky(pd)
+    assert torch.equal(tc.gaussian._repaired_cholesky(pd, *tc.gaussian.cholesky_ex(pd))[0], fast)
 
 
 @pytest.mark.parametrize("n", [1, 3, 6])

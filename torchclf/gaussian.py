@@ -84,8 +84,9 @@ def robust_cholesky(cov: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def _repaired_cholesky(cov: Tensor, factor: Tensor, ok: Tensor) -> tuple[Tensor, Tensor]:
-    """``robust_cholesky``'s repair, branch-free: the first factor [..., n, n] where ``ok`` [...] holds, else
-    the factor of the symmetrised matrix plus the smallest working jitter, else of its clamped diagonal."""
+    """``robust_cholesky``'s repair, branch-free: the factor [..., n, n] of ``cov`` where ``ok`` [...] (its first
+    factorisation ``factor`` succeeded), else of the symmetrised matrix plus the smallest working jitter, else of
+    its clamped diagonal."""
     sym = symmetrize(cov)
     n = cov.shape[-1]
     tiny = torch.finfo(cov.dtype).tiny
@@ -99,9 +100,16 @@ def _repaired_cholesky(cov: Tensor, factor: Tensor, ok: Tensor) -> tuple[Tensor,
         works = cholesky_ex(trial)[1]
         target, fixed = torch.where(works[..., None, None], trial, target), fixed | works
     # factor once more from matrices that are all positive definite, so that neither the values nor the
-    # gradients of the failed entries are NaN
+    # gradients of the failed entries are NaN (the first factor's failed entries hold garbage, and selecting
+    # from it by torch.where would still send gradients through them); where ``ok``, this is that factor again
     repaired, _ = cholesky_ex(torch.where(ok[..., None, None], cov, target))
-    return torch.where(ok[..., None, None], factor, repaired), ok | fixed
+    if torch.compiler.is_compiling():
+        # The same values from the first factor. With torch 2.13, inductor computed wrong gradients for the
+        # refactored form on mixture trees (tests/test_compiled.py); this form compiles right, but where a
+        # factorisation failed its gradient can be NaN (0 x the garbage of the failed factor), which marks the
+        # row invalid in the planners.
+        return torch.where(ok[..., None, None], factor, repaired), ok | fixed
+    return repaired, ok | fixed
 
 
 @dataclass(frozen=True, eq=False)

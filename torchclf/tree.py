@@ -194,9 +194,9 @@ class CompiledDepthStep:
 
     The tree's nodes and their controls are flattened into one batch dimension [M = B * nodes * C], which is
     marked dynamic: one compiled graph serves every depth, every number of roots and every stencil size.
-    Autograd differentiates through it (AOTAutograd compiles the backward as well). Compiling happens at the
-    first call of each new case (Gaussian or mixture nodes, dtype, device), on this machine typically tens of
-    seconds cold and a few seconds from inductor's on-disk cache; ``compile_seconds`` sums it up.
+    Autograd differentiates through it (AOTAutograd compiles the backward as well). The first call of each new
+    case (Gaussian or mixture nodes, dtype, device) compiles the forward with and without gradient and the
+    backward: on a 2-core CPU 30-70 s cold, 5-15 s from inductor's on-disk cache; ``compile_seconds`` sums it up.
     """
 
     def __init__(self, ukf: UKF, rule: MeasurementRule, mode: str | None = None):
@@ -232,6 +232,27 @@ class CompiledDepthStep:
         return (ukf is self.ukf or (type(ukf) is type(self.ukf) and ukf.system is self.ukf.system
                                     and ukf.settings == self.ukf.settings)) and rule == self.rule
 
+    def _compile(self, case: str, flat: tuple[Tensor, ...], flat_u: Tensor, k: int) -> None:
+        """Compile everything a new case needs now, and time it: one eager call first fills the constant caches
+        that the graph reads (rule points, UKF maps), then the inference graph (no gradient), the training graph
+        and its backward (which AOTAutograd would otherwise compile lazily at the first backward pass)."""
+        tick = time.perf_counter()
+        detached = tuple(t.detach() for t in flat)
+        with torch.no_grad():
+            self._eager(detached, flat_u.detach(), k)
+            self._step(detached, flat_u.detach(), k)
+        with torch.enable_grad():
+            parts = tuple(t.detach().requires_grad_(t.is_floating_point()) for t in flat)
+            u = flat_u.detach().requires_grad_(True)
+            outputs = torch.utils._pytree.tree_leaves(self._step(parts, u, k))
+            total = sum(o.sum() for o in outputs if o.is_floating_point() and o.requires_grad)
+            torch.autograd.grad(total, [t for t in (*parts, u) if t.requires_grad], allow_unused=True)
+        seconds = time.perf_counter() - tick
+        self.compiled_cases.append(case)
+        self.compile_seconds += seconds
+        log.info("compiled the belief-tree depth step (%s, %s; forward with and without gradient, backward) in %.1f s",
+                 case, type(self.rule).__name__, seconds)
+
     def __call__(self, node, u: Tensor, controls_per_node: int, k: int):
         """``depth_step`` of nodes [B, nodes, 1] under u [B, nodes or 1, C, m]: stage [B, nodes, C], predicted
         [B, nodes, C], posterior [B, nodes, C, L], weights [L] or [B, nodes, C, L]."""
@@ -247,17 +268,9 @@ class CompiledDepthStep:
         for t in (*flat, flat_u):
             torch._dynamo.mark_dynamic(t, 0)
         case = f"{'mixture' if len(flat) == 4 else 'gaussian'} {flat_u.dtype} {flat_u.device}"
-        first = case not in self.compiled_cases
-        if first:  # one eager call fills the constant caches (rule points, UKF maps) that the graph reads
-            with torch.no_grad():
-                self._eager(tuple(t.detach() for t in flat), flat_u.detach(), k)
-        tick = time.perf_counter()
+        if case not in self.compiled_cases:
+            self._compile(case, flat, flat_u, k)
         stage, predicted, posterior, weights = self._step(flat, flat_u, k)
-        if first:
-            self.compiled_cases.append(case)
-            self.compile_seconds += time.perf_counter() - tick
-            log.info("compiled the belief-tree depth step (%s, %s) in %.1f s", case, type(self.rule).__name__,
-                     time.perf_counter() - tick)
         shape = (batch, nodes, C)
         predicted = _belief(tuple(t[:rows].reshape(*shape, *t.shape[1:]) for t in predicted))
         posterior = _belief(tuple(t[:rows].reshape(*shape, *t.shape[1:]) for t in posterior))

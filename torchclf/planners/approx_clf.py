@@ -55,10 +55,11 @@ log = logging.getLogger(__name__)
 CANDIDATE_KINDS = ("lqg", "warm", "mirrored", "probe+", "probe-")
 OPTIMIZERS = ("auto", "gradient", "newton")
 COMPILE_MODES = ("auto", True, False)
-AUTO_COMPILE_CALLS = 1000
+AUTO_COMPILE_CALLS = 1500
 """compile = "auto" compiles from this many announced plan calls. On the 2-core CPU a cold compile of the depth step
-and its backward took about 60 s, and compiling saved 0.05 s (N = 10, one UKF) to 0.19 s (the K = 2 mixture) per
-one-robot plan (``scripts/benchmark.py --kernel``): it pays back after roughly 300 to 1300 plans."""
+and its backward took 60-70 s, and compiling saved 0.05 s (N = 10, one UKF) to 0.19 s (the K = 2 mixture) per
+one-robot plan (``scripts/benchmark.py --kernel``): it pays back after roughly 350 to 1450 plans. Batches of 50
+robots gained 1.0-1.3x, so there it may not pay back at all."""
 
 
 @dataclass(frozen=True)
