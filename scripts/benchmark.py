@@ -9,6 +9,7 @@
     python scripts/benchmark.py --resume DIR    # continue an interrupted run
     python scripts/benchmark.py --kernel        # time the belief-tree kernel against a per-node loop
     python scripts/benchmark.py --planners      # latency and optimum quality of every planner (configs/planners.toml)
+    python scripts/benchmark.py --planners --compiled   # the same, every variant eager and compiled side by side
 
 Results go to --out (default results/<timestamp>): results.json (config, seeds,
 versions, machine, pooled and per-seed summaries, per-run totals and stops),
@@ -314,6 +315,8 @@ def main(argv=None) -> int:
     parser.add_argument("--kernel", action="store_true", help="time the rollout kernel instead")
     parser.add_argument("--planners", action="store_true",
                         help="time every planner of the config (default configs/planners.toml) and compare optimizers")
+    parser.add_argument("--compiled", action="store_true",
+                        help="--planners: measure every variant eager and compiled, side by side (compiles per method)")
     parser.add_argument("--horizons", type=int, nargs="+", default=[3, 5, 7], help="--kernel: horizons")
     parser.add_argument("--branches", type=int, nargs="+", default=[1, 3, 5], help="--kernel: branch counts")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 50], help="--kernel: root batches")
@@ -331,7 +334,7 @@ def main(argv=None) -> int:
         out = args.out or Path("results") / datetime.now().strftime("%Y%m%d-%H%M%S")
 
         def job():
-            planner_job(args.config or configs / "planners.toml", out, args.methods)
+            planner_job(args.config or configs / "planners.toml", out, args.methods, compiled=args.compiled)
             print(f"wrote {out / 'planners.json'} and {out / 'planners.md'}")
         return exit_code("benchmark", job)
     config = args.config or (configs / "tunnel.toml" if args.paper else configs / "tunnel_quick.toml")

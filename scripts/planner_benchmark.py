@@ -47,12 +47,18 @@ RELATIVE_TIE = 1e-9
 """Objectives within this relative distance of the reference count as equal."""
 
 
-def variants(method: Method) -> list[tuple[str, Method]]:
+def variants(method: Method, compiled: bool = False) -> list[tuple[str, Method]]:
     """The optimizer variants of a tree-optimizing method; the first is the reference. The other optimizer runs
-    with its own default gamma schedule (a configured schedule was chosen for the configured optimizer)."""
+    with its own default gamma schedule (a configured schedule was chosen for the configured optimizer). With
+    ``compiled``, every variant is measured eagerly and then compiled (``compile = true``), side by side."""
     settings = method.settings
     if not hasattr(settings, "optimizer"):
         return [("as configured", method)]
+    if compiled:
+        return [item for name, variant in variants(method) for item in (
+            (f"{name}, eager", dataclasses.replace(variant, settings=dataclasses.replace(variant.settings, compile=False))),
+            (f"{name}, compiled", dataclasses.replace(variant, settings=dataclasses.replace(variant.settings,
+                                                                                           compile=True))))]
     # "auto" is compared with both optimizers; an explicit one with the other
     others = ["gradient", "newton"] if settings.optimizer == "auto" else \
         ["newton" if settings.optimizer == "gradient" else "gradient"]
@@ -145,7 +151,7 @@ def _summary(change: torch.Tensor) -> dict:
             "share_not_higher": float((change <= RELATIVE_TIE).double().mean())}
 
 
-def planner_job(config_path: Path, out: Path, method_names=None) -> dict:
+def planner_job(config_path: Path, out: Path, method_names=None, compiled: bool = False) -> dict:
     config = load_config(config_path)
     truth = config.make_system()
     system = truth.model
@@ -156,7 +162,7 @@ def planner_job(config_path: Path, out: Path, method_names=None) -> dict:
     for method in methods:
         groups = sample_beliefs(config, method, truth, system)
         reference = None
-        for position, (name, variant) in enumerate(variants(method)):
+        for position, (name, variant) in enumerate(variants(method, compiled)):
             try:
                 planner = variant.build(system)
             except ValueError as error:  # e.g. a tree too large for Newton's Hessian

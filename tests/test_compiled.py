@@ -1,10 +1,12 @@
 """The compiled belief-tree depth step (``tree.CompiledDepthStep``) against the eager kernel.
 
-Each filter, rule and belief kind compiles once (tens of seconds on a cold cache), so the tests share three
-compiled steps: the tunnel with Gauss-Hermite 3 branches, the tunnel's mixture tree with Hypotheses branching,
-and a linear-Gaussian system with the expected measurement (planner and closed loop). ``fullgraph=True`` makes
+Each filter, rule and belief kind compiles once (about a minute on a cold cache), so the tests share two
+compiled steps: a linear-Gaussian system with Gauss-Hermite 3 branches (trees, a planner and a closed loop) and
+the tunnel's mixture tree with Hypotheses branching. ``fullgraph=True`` makes
 any graph break (a host synchronisation such as ``bool(tensor)`` in the kernel) an error here.
 """
+
+from dataclasses import replace
 
 import pytest
 import torch
@@ -41,17 +43,24 @@ def random_controls(batch, count, seed=0):
     return 0.15 * torch.randn(batch, count, 1, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
 
 
-def test_compiled_tree_equals_eager_on_gauss_hermite_branches_for_any_batch(tunnel):
-    ukf, rule, horizon = tc.UKF(tunnel, tc.UnscentedSettings.isas()), tc.GaussHermite(3), 3
+@pytest.fixture(scope="module")
+def linear():
+    return linear_system()
+
+
+GH3 = tc.GaussHermite(3)
+
+
+def test_compiled_tree_equals_eager_on_gauss_hermite_branches_for_any_batch(linear):
+    ukf, rule, horizon = tc.UKF(linear), GH3, 3
     step = CompiledDepthStep.shared(ukf, rule)
-    assert CompiledDepthStep.shared(tc.UKF(tunnel, tc.UnscentedSettings.isas()), rule) is step  # same system: shared
+    assert CompiledDepthStep.shared(tc.UKF(linear), rule) is step  # the same system: one shared step
     T = tc.tree_control_count(horizon, 3)
-    for batch in (4, 1, 7):  # the first compiles; one robot is padded, a new batch size reuses the graph
-        means = tunnel.initial_mean + torch.randn(batch, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(batch))
-        root = tc.Gaussian(means, tunnel.initial_cov.expand(batch, 2, 2))
+    for batch in (4, 1, 7):  # one robot is padded to two rows
+        means = linear.initial_mean + torch.randn(batch, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(batch))
+        root = tc.Gaussian(means, linear.initial_cov.expand(batch, 2, 2))
         controls = random_controls(batch, T, batch)
-        with torch._dynamo.config.patch(error_on_recompile=batch != 4):
-            compiled = objective(ukf, rule, root, controls, horizon, step)
+        compiled = objective(ukf, rule, root, controls, horizon, step)
         eager = objective(ukf, rule, root, controls, horizon, None)
         assert_relatively_close(compiled[0], eager[0])
         assert_relatively_close(compiled[1], eager[1])
@@ -61,29 +70,36 @@ def test_compiled_tree_equals_eager_on_gauss_hermite_branches_for_any_batch(tunn
         tc.expand_tree(ukf, tc.Expected(), root, horizon, controls=controls[:, :horizon], step=step)
 
 
-def test_compiled_tree_equals_eager_on_a_mixture_with_hypotheses_branching(tunnel):
+def test_compiled_tree_equals_eager_on_a_mixture_with_hypotheses_branching_without_recompiling(tunnel):
+    """After its first tree, the library's own kernel (the tunnel: no user matrix products) runs every depth, batch
+    size and time step on the same graphs: a recompile is an error here."""
     ukf, rule, horizon = tc.UKF(tunnel, tc.UnscentedSettings.isas()), tc.Hypotheses(), 2
-    means = torch.tensor([[[1.5, 0.0], [-1.5, 0.05]], [[3.0, 0.1], [-3.0, -0.1]]], dtype=torch.float64)
-    root = tc.GaussianMixture(torch.tensor([[0.6, 0.4], [0.5, 0.5]], dtype=torch.float64).log(), means,
-                              tunnel.initial_cov.expand(2, 2, 2, 2))
-    controls = random_controls(2, tc.tree_control_count(horizon, 2))
-    compiled = objective(ukf, rule, root, controls, horizon, CompiledDepthStep.shared(ukf, rule))
-    eager = objective(ukf, rule, root, controls, horizon, None)
-    for a, b in zip(compiled[:2], eager[:2]):
-        assert_relatively_close(a, b)
-    assert torch.equal(compiled[2], eager[2])
-
-
-@pytest.fixture(scope="module")
-def linear():
-    return linear_system()
+    step = CompiledDepthStep.shared(ukf, rule)
+    for batch, start in ((2, 0), (5, 3), (1, 7)):
+        generator = torch.Generator().manual_seed(batch)
+        means = torch.tensor([3.0, 0.1], dtype=torch.float64) + torch.randn(batch, 2, dtype=torch.float64,
+                                                                            generator=generator)
+        weights = torch.rand(batch, 1, dtype=torch.float64, generator=generator).clamp(0.1, 0.9)
+        root = tc.GaussianMixture(torch.cat([weights, 1 - weights], -1).log(), torch.stack([means, -means], 1),
+                                  tunnel.initial_cov.expand(batch, 2, 2, 2))
+        controls = random_controls(batch, tc.tree_control_count(horizon, 2), batch)
+        with torch._dynamo.config.patch(error_on_recompile=batch != 2):
+            leaf = controls.detach().requires_grad_(True)
+            tree = tc.expand_tree(ukf, rule, root, horizon, controls=leaf, start_step=start, step=step)
+            compiled = tree.expected_cost.detach(), torch.autograd.grad(tree.expected_cost.sum(), leaf)[0], tree.valid
+        leaf = controls.detach().requires_grad_(True)
+        tree = tc.expand_tree(ukf, rule, root, horizon, controls=leaf, start_step=start)
+        eager = tree.expected_cost.detach(), torch.autograd.grad(tree.expected_cost.sum(), leaf)[0], tree.valid
+        for a, b in zip(compiled[:2], eager[:2]):
+            assert_relatively_close(a, b)
+        assert torch.equal(compiled[2], eager[2])
 
 
 def test_compiled_planner_equals_eager_on_a_linear_gaussian_system(linear):
     belief = tc.Gaussian(torch.tensor([[1.0, -0.5], [2.0, 1.0], [-1.0, 0.3]], dtype=torch.float64),
                          linear.initial_cov.expand(3, 2, 2))
-    settings = ApproxCLFSettings(horizon=4, optimizer="newton")
-    compiled_planner = ApproxCLF(linear, ApproxCLFSettings(horizon=4, optimizer="newton", compile=True))
+    settings = ApproxCLFSettings(horizon=2, measurement_rule=GH3, optimizer="newton")
+    compiled_planner = ApproxCLF(linear, replace(settings, compile=True))
     compiled, eager = compiled_planner.plan(belief, 0), ApproxCLF(linear, settings).plan(belief, 0)
     assert compiled_planner.compiled_step is not None and compiled_planner.compiles
     assert_relatively_close(compiled.expected_cost, eager.expected_cost, 1e-10)
@@ -93,7 +109,8 @@ def test_compiled_planner_equals_eager_on_a_linear_gaussian_system(linear):
 def test_simulate_with_compile_gives_the_eager_records(linear):
     records = {}
     for compile in (True, False):
-        planner = ApproxCLF(linear, ApproxCLFSettings(horizon=3, optimizer="newton", compile=compile))
+        planner = ApproxCLF(linear, ApproxCLFSettings(horizon=2, measurement_rule=GH3, optimizer="newton",
+                                                      compile=compile))
         records[compile] = simulate(linear, planner, runs=5, steps=10, seed=3)
         assert planner.compiles is compile
     for name in ("true_states", "means", "covs", "inputs", "stage_costs", "expected_costs"):

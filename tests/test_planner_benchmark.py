@@ -1,5 +1,6 @@
 """scripts/benchmark.py --planners on a tiny configuration: beliefs, rows, files."""
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -55,6 +56,18 @@ def test_the_planner_job_compares_optimizers_on_closed_loop_beliefs(tmp_path, mo
     assert saved["seeds"] == [0, 1] and saved["environment"]["torch"]
     table = (tmp_path / "out" / "planners.md").read_text()
     assert "| ApproxCLF | newton |" in table and "not applicable" in table
+
+
+def test_compiled_variants_stand_beside_their_eager_twins(tmp_path):
+    config = tmp_path / "p.toml"
+    config.write_text(CONFIG)
+    method = next(m for m in planner_benchmark.methods_of(planner_benchmark.load_config(config), branching=False)
+                  if m.label == "ApproxCLF")
+    plain, both = planner_benchmark.variants(method), planner_benchmark.variants(method, compiled=True)
+    assert [name for name, _ in both] == [f"{name}, {mode}" for name, _ in plain for mode in ("eager", "compiled")]
+    assert [v.settings.compile for _, v in both] == [False, True] * len(plain)
+    for (_, eager), (_, compiled) in zip(both[::2], both[1::2]):
+        assert dataclasses.replace(compiled.settings, compile=False) == eager.settings
 
 
 def test_the_sampled_beliefs_are_half_near_the_centre(monkeypatch):

@@ -195,8 +195,12 @@ class CompiledDepthStep:
     The tree's nodes and their controls are flattened into one batch dimension [M = B * nodes * C], which is
     marked dynamic: one compiled graph serves every depth, every number of roots and every stencil size.
     Autograd differentiates through it (AOTAutograd compiles the backward as well). The first call of each new
-    case (Gaussian or mixture nodes, dtype, device) compiles the forward with and without gradient and the
-    backward: on a 2-core CPU 30-70 s cold, 5-15 s from inductor's on-disk cache; ``compile_seconds`` sums it up.
+    case (Gaussian or mixture nodes, dtype, device) compiles the forward without gradient and, with their
+    backward, with the gradient of the controls alone (the root depth) and of the beliefs too (deeper depths):
+    on a 2-core CPU about a minute cold, less from inductor's on-disk cache; ``compile_seconds`` sums it up.
+    The time step k specialises the first graph; the first other k makes it dynamic (one more compile). A model
+    with matrix products on the batch (``x @ A.T``) can add a graph per batch-size range (inductor's decomposition
+    of small products guards on sizes); ``torchclf._ops.matmul`` or elementwise code avoids that.
     """
 
     def __init__(self, ukf: UKF, rule: MeasurementRule, mode: str | None = None):
@@ -234,19 +238,25 @@ class CompiledDepthStep:
 
     def _compile(self, case: str, flat: tuple[Tensor, ...], flat_u: Tensor, k: int) -> None:
         """Compile everything a new case needs now, and time it: one eager call first fills the constant caches
-        that the graph reads (rule points, UKF maps), then the inference graph (no gradient), the training graph
-        and its backward (which AOTAutograd would otherwise compile lazily at the first backward pass)."""
+        that the graph reads (rule points, UKF maps), then the inference graph (no gradient) and the two training
+        graphs with their backward (which AOTAutograd would otherwise compile lazily at the first backward pass):
+        the root depth, where only the controls need a gradient, and the deeper ones, where the beliefs do too."""
+        def copy(t: Tensor, grad: bool) -> Tensor:
+            t = t.detach().clone().requires_grad_(grad)
+            torch._dynamo.mark_dynamic(t, 0)
+            return t
+
         tick = time.perf_counter()
-        detached = tuple(t.detach() for t in flat)
         with torch.no_grad():
-            self._eager(detached, flat_u.detach(), k)
-            self._step(detached, flat_u.detach(), k)
-        with torch.enable_grad():
-            parts = tuple(t.detach().requires_grad_(t.is_floating_point()) for t in flat)
-            u = flat_u.detach().requires_grad_(True)
-            outputs = torch.utils._pytree.tree_leaves(self._step(parts, u, k))
-            total = sum(o.sum() for o in outputs if o.is_floating_point() and o.requires_grad)
-            torch.autograd.grad(total, [t for t in (*parts, u) if t.requires_grad], allow_unused=True)
+            self._eager(tuple(t.detach() for t in flat), flat_u.detach(), k)
+            self._step(tuple(copy(t, False) for t in flat), copy(flat_u, False), k)
+        for beliefs_need_grad in (False, True):
+            with torch.enable_grad():
+                parts = tuple(copy(t, beliefs_need_grad and t.is_floating_point()) for t in flat)
+                u = copy(flat_u, True)
+                outputs = torch.utils._pytree.tree_leaves(self._step(parts, u, k))
+                total = sum(o.sum() for o in outputs if o.is_floating_point() and o.requires_grad)
+                torch.autograd.grad(total, [t for t in (*parts, u) if t.requires_grad], allow_unused=True)
         seconds = time.perf_counter() - tick
         self.compiled_cases.append(case)
         self.compile_seconds += seconds
