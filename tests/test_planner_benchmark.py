@@ -41,7 +41,7 @@ def test_the_planner_job_compares_optimizers_on_closed_loop_beliefs(tmp_path, mo
     config.write_text(CONFIG)
     original = planner_benchmark.variants
     monkeypatch.setattr(planner_benchmark, "variants",  # keep the test quick: skip the 40-iteration variant for Big
-                        lambda m: [v for v in original(m) if m.label != "Big" or "40" not in v[0]])
+                        lambda m, compiled=False: [v for v in original(m, compiled) if m.label != "Big" or "40" not in v[0]])
     result = planner_benchmark.planner_job(config, tmp_path / "out", ["ApproxCLF", "LQG", "Big"])
     rows = {(r["method"], r["optimizer"]): r for r in result["rows"]}
     assert set(rows) == {("ApproxCLF", "reference: auto"), ("ApproxCLF", "gradient, 40 iterations per gamma"),

@@ -155,7 +155,7 @@ def _reference_cholesky(cov):
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 6])
-def test_robust_cholesky_branch_free_repair_matches_reference(n, rng):
+def test_robust_cholesky_branch_free_repair_matches_reference(n, rng, monkeypatch):
     """PD, near-singular (needs each jitter in turn) and indefinite matrices in one batch: the eager path and the
     branch-free repair (what compiled code and GPUs run) give the same factors and flags as a per-matrix loop."""
     A = torch.as_tensor(rng.normal(size=(4, n, n)))
@@ -176,9 +176,11 @@ def test_robust_cholesky_branch_free_repair_matches_reference(n, rng):
     torch.testing.assert_close(factor, expected_factor, rtol=1e-10, atol=1e-12)
     factor.sum().backward()  # no gradient flows through the garbage of a failed first factorisation
     assert torch.isfinite(leaf.grad).all()
-    # an all-PD batch: the eager fast path and the repair (what compiled code runs) agree to the bit
-    fast, _ = tc.robust_cholesky(pd)
-    assert torch.equal(tc.gaussian._repaired_cholesky(pd, *tc.gaussian.cholesky_ex(pd))[0], fast)
+    # the form compiled code runs (it selects the first factor where that succeeded) gives the same values
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    selected, selected_ok = tc.gaussian._repaired_cholesky(cov, *tc.gaussian.cholesky_ex(cov))
+    assert selected_ok.tolist() == expected_ok.tolist()
+    torch.testing.assert_close(selected, expected_factor, rtol=1e-10, atol=1e-12)
 
 
 @pytest.mark.parametrize("n", [1, 3, 6])

@@ -198,8 +198,7 @@ class CompiledDepthStep:
     case (Gaussian or mixture nodes, dtype, device) compiles the forward without gradient and, with their
     backward, with the gradient of the controls alone (the root depth) and of the beliefs too (deeper depths):
     on a 2-core CPU about a minute cold, less from inductor's on-disk cache; ``compile_seconds`` sums it up.
-    The time step k specialises the first graph; the first other k makes it dynamic (one more compile). A model
-    with matrix products on the batch (``x @ A.T``) can add a graph per batch-size range (inductor's decomposition
+    The time step k is symbolic in the graphs. A model with matrix products on the batch (``x @ A.T``) can add a graph per batch-size range (inductor's decomposition
     of small products guards on sizes); ``torchclf._ops.matmul`` or elementwise code avoids that.
     """
 
@@ -218,7 +217,9 @@ class CompiledDepthStep:
 
         torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, COMPILE_RECOMPILE_LIMIT)
         self._eager = flat_step
-        self._step = torch.compile(flat_step, fullgraph=True, mode=mode)
+        # dynamic=True: the time step k is symbolic from the first compile (an int is otherwise specialised, and
+        # the first other k recompiles); sizes the code branches on (n, L, K) are still specialised by guards
+        self._step = torch.compile(flat_step, fullgraph=True, dynamic=True, mode=mode)
 
     @classmethod
     def shared(cls, ukf: UKF, rule: MeasurementRule) -> "CompiledDepthStep":
@@ -247,12 +248,14 @@ class CompiledDepthStep:
             return t
 
         tick = time.perf_counter()
+        with torch.enable_grad():  # eager: which belief tensors of the next depth need a gradient
+            _, _, posterior, _ = self._eager(tuple(t.detach() for t in flat), flat_u.detach().requires_grad_(True), k)
+            deeper = tuple(t.requires_grad for t in posterior)
         with torch.no_grad():
-            self._eager(tuple(t.detach() for t in flat), flat_u.detach(), k)
             self._step(tuple(copy(t, False) for t in flat), copy(flat_u, False), k)
-        for beliefs_need_grad in (False, True):
+        for pattern in ((False,) * len(flat), deeper):  # the root depth, then every deeper one
             with torch.enable_grad():
-                parts = tuple(copy(t, beliefs_need_grad and t.is_floating_point()) for t in flat)
+                parts = tuple(copy(t, grad) for t, grad in zip(flat, pattern))
                 u = copy(flat_u, True)
                 outputs = torch.utils._pytree.tree_leaves(self._step(parts, u, k))
                 total = sum(o.sum() for o in outputs if o.is_floating_point() and o.requires_grad)

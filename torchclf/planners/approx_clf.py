@@ -57,9 +57,10 @@ OPTIMIZERS = ("auto", "gradient", "newton")
 COMPILE_MODES = ("auto", True, False)
 AUTO_COMPILE_CALLS = 1500
 """compile = "auto" compiles from this many announced plan calls. On the 2-core CPU a cold compile of the depth step
-and its backward took 60-70 s, and compiling saved 0.05 s (N = 10, one UKF) to 0.19 s (the K = 2 mixture) per
-one-robot plan (``scripts/benchmark.py --kernel``): it pays back after roughly 350 to 1450 plans. Batches of 50
-robots gained 1.0-1.3x, so there it may not pay back at all."""
+and its backward took 60-70 s, and compiling saved 0.05-0.1 s (N = 10, one UKF; 0.05 s for Gauss-Hermite 3 at
+N = 5) to 0.14-0.19 s (the K = 2 mixture) per one-robot plan over two runs of ``scripts/benchmark.py --kernel``:
+it pays back after roughly 350 to 1400 plans. Batches of 50 robots gained 1.0-1.2x, so there it may not pay back
+at all."""
 
 
 @dataclass(frozen=True)
