@@ -186,6 +186,15 @@ COMPILE_RECOMPILE_LIMIT = 64
 shares ``depth_step``'s code; past it dynamo would silently run eagerly)."""
 
 
+def _mark_batch_dynamic(t: Tensor) -> Tensor:
+    """Mark the batch dimension of a compiled step's input dynamic and its event dimensions static (under
+    ``dynamic=True`` they would be symbolic too, and the kernels slower)."""
+    torch._dynamo.mark_dynamic(t, 0)
+    for dim in range(1, t.ndim):
+        torch._dynamo.mark_static(t, dim)
+    return t
+
+
 _SHARED_STEPS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # system -> {(filter type, settings, rule): step}
 
 
@@ -243,9 +252,7 @@ class CompiledDepthStep:
         graphs with their backward (which AOTAutograd would otherwise compile lazily at the first backward pass):
         the root depth, where only the controls need a gradient, and the deeper ones, where the beliefs do too."""
         def copy(t: Tensor, grad: bool) -> Tensor:
-            t = t.detach().clone().requires_grad_(grad)
-            torch._dynamo.mark_dynamic(t, 0)
-            return t
+            return _mark_batch_dynamic(t.detach().clone().requires_grad_(grad))
 
         tick = time.perf_counter()
         with torch.enable_grad():  # eager: which belief tensors of the next depth need a gradient
@@ -279,7 +286,7 @@ class CompiledDepthStep:
         # contiguous inputs: the graph is guarded on strides, and expanded (stride-0) views would each recompile
         flat, flat_u = tuple(t.contiguous() for t in flat), flat_u.contiguous()
         for t in (*flat, flat_u):
-            torch._dynamo.mark_dynamic(t, 0)
+            _mark_batch_dynamic(t)
         case = f"{'mixture' if len(flat) == 4 else 'gaussian'} {flat_u.dtype} {flat_u.device}"
         if case not in self.compiled_cases:
             self._compile(case, flat, flat_u, k)
