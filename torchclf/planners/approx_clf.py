@@ -56,11 +56,10 @@ CANDIDATE_KINDS = ("lqg", "warm", "mirrored", "probe+", "probe-")
 OPTIMIZERS = ("auto", "gradient", "newton")
 COMPILE_MODES = ("auto", True, False)
 AUTO_COMPILE_CALLS = 1500
-"""compile = "auto" compiles from this many announced plan calls. On the 2-core CPU a cold compile of the depth step
-and its backward took 60-70 s, and compiling saved 0.05-0.1 s (N = 10, one UKF; 0.05 s for Gauss-Hermite 3 at
-N = 5) to 0.14-0.19 s (the K = 2 mixture) per one-robot plan over two runs of ``scripts/benchmark.py --kernel``:
-it pays back after roughly 350 to 1400 plans. Batches of 50 robots gained 1.0-1.2x, so there it may not pay back
-at all."""
+"""compile = "auto" compiles from this many announced plan calls. On the 2-core CPU a cold compile of the depth step's
+graphs took 60-80 s. Over three runs of ``scripts/benchmark.py --kernel``, compiling saved 0.05-0.1 s per one-robot
+plan at N = 10 on one UKF (pays back after 600-1600 plans), 0.14-0.19 s on the K = 2 mixture on a busy machine but
+nothing on an idle one, and 1.0-1.3x on 50 robots: elsewhere it may never pay back."""
 
 
 @dataclass(frozen=True)
