@@ -39,6 +39,7 @@ import weakref
 from dataclasses import dataclass
 
 import torch
+import torch._dynamo
 from torch import Tensor
 
 from typing import Callable
@@ -201,14 +202,15 @@ _SHARED_STEPS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # syst
 class CompiledDepthStep:
     """``depth_step`` for one filter and rule, compiled by ``torch.compile`` (inductor, ``fullgraph=True``).
 
-    The tree's nodes and their controls are flattened into one batch dimension [M = B * nodes * C], which is
-    marked dynamic: one compiled graph serves every depth, every number of roots and every stencil size.
-    Autograd differentiates through it (AOTAutograd compiles the backward as well). The first call of each new
-    case (Gaussian or mixture nodes, dtype, device) compiles the forward without gradient and, with their
-    backward, with the gradient of the controls alone (the root depth) and of the beliefs too (deeper depths):
-    on a 2-core CPU about a minute cold, less from inductor's on-disk cache; ``compile_seconds`` sums it up.
-    The time step k is symbolic in the graphs. A model with matrix products on the batch (``x @ A.T``) can add a graph per batch-size range (inductor's decomposition
-    of small products guards on sizes); ``torchclf._ops.matmul`` or elementwise code avoids that.
+    The tree's nodes and their controls are flattened into one batch dimension [M = B * nodes * C], marked
+    dynamic (the event dimensions static, the time step k symbolic), so the same three graphs serve every depth,
+    number of roots, stencil size and time step: without gradient, with the gradient of the controls alone (the
+    root depth) and of the beliefs too (deeper depths). Autograd differentiates through them (AOTAutograd
+    compiles the backward as well). The first call of each new case (Gaussian or mixture nodes, dtype, device)
+    compiles all three with their backward: on a 2-core CPU about a minute cold, less from inductor's on-disk
+    cache; ``compile_seconds`` sums it up. A model with matrix products on the batch (``x @ A.T``) can add a
+    graph per batch-size range (inductor's decomposition of small products guards on sizes);
+    ``torchclf._ops.matmul`` or elementwise code avoids that.
     """
 
     def __init__(self, ukf: UKF, rule: MeasurementRule, mode: str | None = None):
@@ -222,12 +224,10 @@ class CompiledDepthStep:
             stage, predicted, posterior, weights = depth_step(bank if len(parts) == 4 else ukf, rule, node, u, k)
             return stage, _parts(predicted), _parts(posterior), weights
 
-        import torch._dynamo
-
         torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, COMPILE_RECOMPILE_LIMIT)
         self._eager = flat_step
-        # dynamic=True: the time step k is symbolic from the first compile (an int is otherwise specialised, and
-        # the first other k recompiles); sizes the code branches on (n, L, K) are still specialised by guards
+        # dynamic=True makes the time step k symbolic from the first compile (an int is otherwise specialised, and
+        # the first other k recompiles); _mark_batch_dynamic keeps the event dimensions static
         self._step = torch.compile(flat_step, fullgraph=True, dynamic=True, mode=mode)
 
     @classmethod

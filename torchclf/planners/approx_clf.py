@@ -336,7 +336,6 @@ class ApproxCLF(Planner):
         self._chance = None if s.chance_epsilon is None else ChancePenalty(
             system.state_constraints, s.chance_epsilon, s.constraint_weight, s.constraint_method, s.constraint_bound)
         self._multipliers: tuple[Tensor, ...] | None = None  # the augmented Lagrangian's, per depth, of this plan call
-        self._active_optimizer = self.optimizer()
         self._compiling = s.compile is True
         self._step: CompiledDepthStep | None = None
 
@@ -562,7 +561,8 @@ class ApproxCLF(Planner):
 
         return evaluate, evaluate_cost
 
-    def _augmented_lagrangian(self, roots, controls: Tensor, k: int, history: list, history_gamma: list):
+    def _augmented_lagrangian(self, roots, controls: Tensor, k: int, history: list, history_gamma: list,
+                              optimizer: str):
         """``constraint_iterations`` multiplier updates lambda <- max(0, lambda + rho g) at the node excesses g of
         the current controls [R, T, m], each followed by a solve at gamma = 1. Returns controls, cost, ok,
         converged and the iterations taken."""
@@ -573,7 +573,7 @@ class ApproxCLF(Planner):
             tree = self._evaluate(self.ukf, roots, controls, k, gradient=False, penalty=penalty)[3]
             excess = [penalty.excess(belief, k + d + 1) for d, belief in enumerate(tree.predicted)]
             self._multipliers = penalty.updated_multipliers(excess)
-            if self._active_optimizer == "newton":
+            if optimizer == "newton":
                 controls, cost, ok, iterations, converged, more, more_gamma = self._newton(roots, controls, k, None, [1.0])
                 history += more
                 history_gamma += more_gamma
@@ -602,7 +602,7 @@ class ApproxCLF(Planner):
         anchor = belief.dominant().mean if mixture else belief.mean  # where the LQG start is linearized
         branches = s.measurement_rule.branches(system.measurement_dim, belief.components if mixture else 1)
         self._check_newton_size(branches)
-        self._active_optimizer = optimizer = self.optimizer(branches)
+        optimizer = self.optimizer(branches)
         K = s.candidates
         sequences = self._candidates(anchor, k)  # [B, K, N, m]
         rows = batch * K
@@ -633,7 +633,8 @@ class ApproxCLF(Planner):
                 history_gamma += [gamma] * (len(history) - columns)
                 total_iterations = total_iterations + iterations
         if self._chance is not None and s.constraint_method == "augmented-lagrangian" and s.constraint_iterations:
-            controls, cost, ok, converged, more = self._augmented_lagrangian(roots, controls, k, history, history_gamma)
+            controls, cost, ok, converged, more = self._augmented_lagrangian(roots, controls, k, history, history_gamma,
+                                                                             optimizer)
             total_iterations = total_iterations + more
             # rank and report on one objective for every candidate: each candidate's multipliers are its own, and
             # -lambda^2 / (2 rho) would reward the ones that violated before; so the plain penalty (lambda = 0)
