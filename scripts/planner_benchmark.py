@@ -5,7 +5,7 @@ config's seeds pooled, 50 runs), taken at a few time steps, half of them near
 the centre of the plotted state (|estimate| < ``NEAR``) and half away from it.
 Each tree-optimizing planner (ApproxCLF, OLF) is then run with its reference
 optimizer (the configured one), with "gradient, 40 iterations per gamma", and
-with the Newton optimizer, all on the same beliefs from a cold start:
+with the other optimizers (Newton, Newton-CG), all on the same beliefs from a cold start:
 
 - latency: the median plan time for one robot (one belief per call) and for
   ``BATCH`` robots batched;
@@ -30,6 +30,7 @@ from torchclf.config import Config, load_config
 from torchclf.experiment import Method, methods_of
 from torchclf.mixture import GaussianMixture
 from torchclf.planners import LQG
+from torchclf.planners.approx_clf import OPTIMIZERS
 from torchclf.results import environment, write_json_atomic
 from torchclf.simulate import simulate
 
@@ -43,6 +44,8 @@ BATCH = 50
 """Robots of the batched latency measurement."""
 SINGLE = 10
 """One-robot plan calls timed (the median is reported)."""
+LONG_GRADIENT = "gradient, 40 iterations per gamma"
+"""The variant every other optimizer's quality is also measured against."""
 RELATIVE_TIE = 1e-9
 """Objectives within this relative distance of the reference count as equal."""
 
@@ -59,11 +62,10 @@ def variants(method: Method, compiled: bool = False) -> list[tuple[str, Method]]
             (f"{name}, eager", dataclasses.replace(variant, settings=dataclasses.replace(variant.settings, compile=False))),
             (f"{name}, compiled", dataclasses.replace(variant, settings=dataclasses.replace(variant.settings,
                                                                                            compile=True))))]
-    # "auto" is compared with both optimizers; an explicit one with the other
-    others = ["gradient", "newton"] if settings.optimizer == "auto" else \
-        ["newton" if settings.optimizer == "gradient" else "gradient"]
+    # compared with every other optimizer (Newton is "not applicable" where its Hessian is too large)
+    others = [name for name in OPTIMIZERS if name not in ("auto", settings.optimizer)]
     chosen = [("reference: " + settings.optimizer, method),
-              ("gradient, 40 iterations per gamma", dataclasses.replace(
+              (LONG_GRADIENT, dataclasses.replace(
                   method, settings=dataclasses.replace(settings, optimizer="gradient", iterations=40))),
               *((other, dataclasses.replace(method, settings=dataclasses.replace(
                   settings, optimizer=other, continuation_steps=None, gammas=None)))  # its own default schedule
@@ -161,7 +163,7 @@ def planner_job(config_path: Path, out: Path, method_names=None, compiled: bool 
     rows = []
     for method in methods:
         groups = sample_beliefs(config, method, truth, system)
-        reference = None
+        reference = long = None  # the reference variant's and the 40-iteration gradient variant's measurements
         for position, (name, variant) in enumerate(variants(method, compiled)):
             try:
                 planner = variant.build(system)
@@ -180,6 +182,11 @@ def planner_job(config_path: Path, out: Path, method_names=None, compiled: bool 
                 row.update(quality(measured["objectives"], reference["objectives"]))
                 row["latency_ratio_single"] = measured["single_ms"] / reference["single_ms"]
                 row["latency_ratio_batch"] = measured["batch_ms"] / reference["batch_ms"]
+                if long is not None:  # the quality goal's yardstick: not higher than 40 gradient iterations per gamma
+                    row["share_not_higher_than_gradient_40"] = quality(measured["objectives"],
+                                                                       long["objectives"])["share_not_higher"]
+            if name == LONG_GRADIENT:
+                long = measured
             rows.append(row)
             print(_line(row), flush=True)
     result = {"job": "planners", "config": config.to_dict(), "config_file": str(config_path),
@@ -197,6 +204,8 @@ def _line(row: dict) -> str:
     if "mean_change" in row:
         text += (f"   objective vs reference: mean {row['mean_change']:+.2e}, worst {row['worst_change']:+.2e}, "
                  f"not higher on {100 * row['share_not_higher']:.1f}%")
+    if "share_not_higher_than_gradient_40" in row:
+        text += f", than gradient x 40 on {100 * row['share_not_higher_than_gradient_40']:.1f}%"
     return text
 
 
@@ -207,10 +216,10 @@ def markdown(result: dict) -> str:
              f"{', '.join(map(str, result['steps']))}; half with |estimate| < {result['near']}), cold starts. "
              "Objective: the planner's expected cost at gamma = 1, relative to the reference optimizer (J / J_ref - 1).",
              "", f"| method | optimizer | one robot (ms) | B = {BATCH} (ms) | ratio one / batch | mean change | worst | "
-             "1% / 50% / 99% | not higher |", "|---|---|---|---|---|---|---|---|---|"]
+             "1% / 50% / 99% | not higher | not higher than gradient x 40 |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
         if "not_applicable" in r:
-            lines.append(f"| {r['method']} | {r['optimizer']} | not applicable: {r['not_applicable']} | | | | | | |")
+            lines.append(f"| {r['method']} | {r['optimizer']} | not applicable: {r['not_applicable']} | | | | | | | |")
             continue
         ratio = (f"{r['latency_ratio_single']:.2f} / {r['latency_ratio_batch']:.2f}" if "latency_ratio_single" in r
                  else "1 / 1" if "share_not_higher" in r or r["optimizer"].startswith("reference") else "-")
@@ -220,6 +229,8 @@ def markdown(result: dict) -> str:
                              f"{q[4]:+.1e} | {100 * r['share_not_higher']:.1f}%")
         else:
             quality_cells = "- | - | - | -"
+        long_share = r.get("share_not_higher_than_gradient_40")
+        quality_cells += " | -" if long_share is None else f" | {100 * long_share:.1f}%"
         lines.append(f"| {r['method']} | {r['optimizer']} | {r['single_robot_ms']:.1f} | {r[f'batch_{BATCH}_ms']:.1f} "
                      f"| {ratio} | {quality_cells} |")
     lines += ["", f"Wall time {result['wall_time_s']:.0f} s. Machine: {result['environment'].get('machine', '')}."]

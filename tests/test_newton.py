@@ -9,7 +9,7 @@ import torch
 import torchclf as tc
 from torchclf.planners import LQG, ApproxCLF, ApproxCLFSettings, LQGSettings
 from torchclf.planners.approx_clf import linearize_along, nominal_rollout, sequence_to_tree, successive_lqg
-from torchclf.planners.newton import (hessian_from_stencil, newton_continuation, newton_direction,
+from torchclf.planners.newton import (hessian_from_stencil, newton_continuation, newton_direction, truncated_cg,
                                       projected_gradient_norm, stencil)
 
 from test_planners import beliefs, linear_system
@@ -263,3 +263,80 @@ def test_newton_refuses_a_tree_whose_hessian_is_too_large_with_the_numbers():
         ApproxCLF(system, ApproxCLFSettings(horizon=5, measurement_rule=tc.GaussHermite(3), optimizer="newton"))
     ApproxCLF(system, ApproxCLFSettings(horizon=5, measurement_rule=tc.GaussHermite(3), optimizer="newton",
                                         newton_max_variables=121))  # the limit is a setting
+
+
+def test_truncated_cg_solves_a_positive_definite_system_and_falls_back_on_negative_curvature():
+    generator = torch.Generator().manual_seed(1)
+    D = 6
+    factor = torch.randn(3, D, D, generator=generator, **F64)
+    H = factor @ factor.mT + 0.5 * torch.eye(D, **F64)
+    g = torch.randn(3, D, 1, generator=generator, **F64)
+    free = torch.ones(3, D, 1, dtype=torch.bool)
+    free[2, :2] = False  # row 2 holds its first two variables
+    scale = torch.rand(3, D, 1, generator=generator, **F64) + 0.5
+    product = lambda p: H @ p  # noqa: E731
+    exact = newton_direction(g, H, free)  # |H| = H here
+    for preconditioner in (None, scale):  # D products solve exactly; a preconditioner leaves the solution alone
+        # the inexact-Newton stop is relative to sqrt|g|: make it exact by scaling g down to |g| << 1
+        step = truncated_cg(1e-12 * g, product, free, D, preconditioner) * 1e12
+        torch.testing.assert_close(step, exact, rtol=1e-8, atol=1e-10)
+    assert torch.equal(step[2, :2], torch.zeros(2, 1, **F64))
+    # the truncation: one product gives the Cauchy step along the (preconditioned) gradient
+    one = truncated_cg(g, product, free, 1)
+    alpha = (g * g).sum((-2, -1)) / (g.mT @ H @ g).flatten()
+    masked = torch.where(free, g, torch.zeros_like(g))
+    assert torch.allclose(one[:2], -(alpha[:2, None, None] * g[:2]))
+    assert float((one[2] * masked[2]).sum()) < 0
+    # negative curvature along the first direction: the preconditioned steepest descent step
+    flat = truncated_cg(g, lambda p: -p, free, 5, scale)
+    torch.testing.assert_close(flat, -torch.where(free, g, torch.zeros_like(g)) / scale)
+
+
+def _newton_cg(planner, belief, start, iterations, tolerance):
+    evaluate, evaluate_cost = planner.second_order_problem(belief, 0, None, hessian=False)
+    product = planner.hessian_product(belief, 0, None)
+    lower, upper = planner.system.input_lower, planner.system.input_upper
+    return newton_continuation(evaluate, evaluate_cost, start, [1.0], iterations, tolerance, 1e-4, lower, upper,
+                               product=product, cg_iterations=planner.settings.cg_iterations)
+
+
+def test_newton_cg_reaches_the_exact_hessian_newton_optimum():
+    system = tc.systems.tunnel(input_bound=1.0)
+    belief = beliefs(system, [[1.5, 0.05], [-2.5, 0.1], [4.0, -0.1]])
+    settings = ApproxCLFSettings(horizon=4, measurement_rule=tc.GaussHermite(2), candidates=1, continuation_steps=0,
+                                 tolerance=1e-10, newton_iterations=30)
+    exact = ApproxCLF(system, dataclasses_replace(settings, optimizer="newton"))
+    cg = ApproxCLF(system, dataclasses_replace(settings, optimizer="newton-cg"))
+    start = sequence_to_tree(successive_lqg(system, belief.mean, torch.zeros(3, 4, 1, **F64), 0, 2), 2)
+    evaluate, evaluate_cost = exact.second_order_problem(belief, 0, None)
+    reference = newton_continuation(evaluate, evaluate_cost, start, [1.0], 30, 1e-10, 1e-4, system.input_lower,
+                                    system.input_upper)
+    controls, cost, ok, iterations, converged, _, _ = _newton_cg(cg, belief, start, 30, 1e-10)
+    assert bool(converged.all()) and bool(reference[4].all())
+    assert (controls - reference[0]).abs().max() <= 1e-6
+    torch.testing.assert_close(cost, reference[1], rtol=1e-12, atol=0)
+    # and through the planner, whose "auto" chooses Newton-CG only above newton_max_variables
+    assert cg.optimizer() == "newton-cg" and exact.optimizer() == "newton"
+    assert ApproxCLF(system, dataclasses_replace(settings, optimizer="auto", newton_max_variables=14)).optimizer() \
+        == "newton-cg"
+    plans = [planner.plan(belief, 0) for planner in (exact, cg)]
+    torch.testing.assert_close(plans[1].input, plans[0].input, rtol=0, atol=1e-6)
+
+
+def test_the_newton_cg_solution_meets_the_kkt_conditions_with_active_bounds_on_a_gauss_hermite_3_tree():
+    system = tc.systems.tunnel(input_bound=0.05)  # tight bounds: several controls end on them
+    belief = beliefs(system, [[6.0, 0.0], [-3.0, 0.1], [0.5, -0.02]])
+    settings = ApproxCLFSettings(horizon=5, measurement_rule=tc.GaussHermite(3), candidates=1, continuation_steps=0)
+    planner = ApproxCLF(system, settings)
+    assert tc.tree_control_count(5, 3) == 121 and planner.optimizer() == "newton-cg"  # too large for a Hessian
+    start = sequence_to_tree(successive_lqg(system, belief.mean, torch.zeros(3, 5, 1, **F64), 0, 2), 3)
+    controls, cost, ok, iterations, converged, _, _ = _newton_cg(planner, belief, start, 40, 1e-9)
+    assert bool(ok.all()) and bool(converged.all())
+    grad = planner.second_order_problem(belief, 0, None, hessian=False)[0](controls, 1.0, False, torch.arange(3)).grad
+    lower, upper = system.input_lower, system.input_upper
+    at_lower, at_upper = controls <= lower, controls >= upper
+    assert int((at_lower | at_upper).sum()) >= 3  # the bounds are active
+    interior = ~(at_lower | at_upper)
+    assert grad[interior].abs().max() <= 1e-9
+    assert (grad[at_lower] >= -1e-9).all() and (grad[at_upper] <= 1e-9).all()  # multipliers of the right sign
+    assert projected_gradient_norm(controls, grad, lower, upper).max() <= 1e-9

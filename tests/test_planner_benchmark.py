@@ -45,17 +45,21 @@ def test_the_planner_job_compares_optimizers_on_closed_loop_beliefs(tmp_path, mo
     result = planner_benchmark.planner_job(config, tmp_path / "out", ["ApproxCLF", "LQG", "Big"])
     rows = {(r["method"], r["optimizer"]): r for r in result["rows"]}
     assert set(rows) == {("ApproxCLF", "reference: auto"), ("ApproxCLF", "gradient, 40 iterations per gamma"),
-                         ("ApproxCLF", "gradient"), ("ApproxCLF", "newton"), ("LQG", "as configured"),
-                         ("Big", "reference: auto"), ("Big", "gradient"), ("Big", "newton")}
+                         ("ApproxCLF", "gradient"), ("ApproxCLF", "newton"), ("ApproxCLF", "newton-cg"),
+                         ("LQG", "as configured"), ("Big", "reference: auto"), ("Big", "gradient"), ("Big", "newton"),
+                         ("Big", "newton-cg")}
     newton = rows[("ApproxCLF", "newton")]
     assert newton["beliefs"] == 2 * 2 * 4  # seeds x steps x per step
     assert 0.0 <= newton["share_not_higher"] <= 1.0 and newton["worst_change"] >= newton["best_change"]
     assert newton["single_robot_ms"] > 0 and newton["latency_ratio_single"] > 0
+    assert 0.0 <= newton["share_not_higher_than_gradient_40"] <= 1.0  # the quality goal's yardstick
+    assert "share_not_higher_than_gradient_40" not in rows[("Big", "newton-cg")]  # Big has no 40-iteration run here
     assert "not_applicable" in rows[("Big", "newton")] and "121 x 121" in rows[("Big", "newton")]["not_applicable"]
+    assert rows[("Big", "newton-cg")]["beliefs"] == 16  # the large tree gets a second-order optimizer
     saved = json.loads((tmp_path / "out" / "planners.json").read_text())
     assert saved["seeds"] == [0, 1] and saved["environment"]["torch"]
     table = (tmp_path / "out" / "planners.md").read_text()
-    assert "| ApproxCLF | newton |" in table and "not applicable" in table
+    assert "| ApproxCLF | newton |" in table and "not applicable" in table and "not higher than gradient x 40" in table
 
 
 def test_compiled_variants_stand_beside_their_eager_twins(tmp_path):

@@ -53,7 +53,8 @@ from .lqg import require_quadratic_cost
 log = logging.getLogger(__name__)
 
 CANDIDATE_KINDS = ("lqg", "warm", "mirrored", "probe+", "probe-")
-OPTIMIZERS = ("auto", "gradient", "newton")
+OPTIMIZERS = ("auto", "gradient", "newton", "newton-cg")
+SECOND_ORDER = ("newton", "newton-cg")
 COMPILE_MODES = ("auto", True, False)
 AUTO_COMPILE_CALLS = 1500
 """compile = "auto" compiles from this many announced plan calls. On the 2-core CPU a cold compile of the depth step's
@@ -98,7 +99,9 @@ class ApproxCLFSettings:
     optimizer: str = "auto"
     """"gradient": projected gradient descent (``iterations`` per gamma, the paper's); "newton": projected
     Newton with finite-difference Hessians and the tangent predictor between gammas (``planners/newton.py``);
-    "auto": Newton where its Hessian fits ``newton_max_variables``, else the gradient optimizer."""
+    "newton-cg": the same Newton iteration with each step a truncated conjugate-gradient solve on
+    Hessian-vector products, for trees too large for a Hessian; "auto": "newton" where its Hessian fits
+    ``newton_max_variables``, else "newton-cg"."""
     compile: bool | str = "auto"
     """Run the belief tree's depth steps compiled by ``torch.compile`` (``tree.CompiledDepthStep``) wherever the
     exact model is evaluated (gamma = 1): true, false, or "auto": compile once the planner is told (``prepare``,
@@ -115,7 +118,10 @@ class ApproxCLFSettings:
     """optimizer = "newton": predict the next gamma's solution along the tangent du/dgamma."""
     newton_max_variables: int = 64
     """optimizer = "newton": the most tree controls T*m per candidate it accepts (its Hessian is T*m x T*m, and the
-    stencil evaluates 2 T*m + 1 copies of every candidate's tree)."""
+    stencil evaluates T*m + 1 or 2 T*m + 1 copies of every candidate's tree)."""
+    cg_iterations: int = 20
+    """optimizer = "newton-cg": the most conjugate-gradient steps (Hessian-vector products, one gradient evaluation
+    each) per Newton step."""
     dominance_margin: float | None = None
     """optimizer = "newton": a candidate more than this fraction above its robot's best candidate stops iterating
     (None: every candidate iterates to the end)."""
@@ -144,6 +150,7 @@ class ApproxCLFSettings:
         positive_int("linearization_passes", self.linearization_passes)
         positive_int("newton_iterations", self.newton_iterations, 0)
         positive_int("newton_max_variables", self.newton_max_variables)
+        positive_int("cg_iterations", self.cg_iterations)
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"ApproxCLFSettings.optimizer: expected one of {OPTIMIZERS}, got {self.optimizer!r}")
         if self.compile not in COMPILE_MODES or not isinstance(self.compile, (bool, str)):
@@ -180,14 +187,14 @@ class ApproxCLFSettings:
                                  f"got {self.gammas!r}")
 
     def schedule(self, mixture: bool = False, optimizer: str | None = None) -> list[float]:
-        """The gamma values of the continuation (for a mixture belief if ``mixture``), for ``optimizer`` ("gradient"
-        or "newton"; None: the setting, where "auto" counts as Newton)."""
+        """The gamma values of the continuation (for a mixture belief if ``mixture``), for ``optimizer`` ("gradient",
+        "newton" or "newton-cg"; None: the setting, where "auto" counts as Newton)."""
         if self.gammas is not None:
             return [float(g) for g in self.gammas]
         optimizer = optimizer or self.optimizer
         steps = self.continuation_steps
         if steps is None:
-            steps = (1 if mixture else 0) if optimizer in ("newton", "auto") else 4
+            steps = (1 if mixture else 0) if optimizer in (*SECOND_ORDER, "auto") else 4
         return [1.0] if steps == 0 else [i / steps for i in range(steps + 1)]
 
 
@@ -364,12 +371,13 @@ class ApproxCLF(Planner):
         return per_node * self.system.input_dim
 
     def optimizer(self, branches: int | None = None) -> str:
-        """The optimizer that plans with ``branches`` (default: the planner's) per node: "gradient" or "newton"."""
+        """The optimizer that plans with ``branches`` (default: the planner's) per node: "gradient", "newton" or
+        "newton-cg"."""
         s = self.settings
         if s.optimizer != "auto":
             return s.optimizer
         fits = self._variables(self._branches if branches is None else branches) <= s.newton_max_variables
-        return "newton" if fits else "gradient"
+        return "newton" if fits else "newton-cg"
 
     def _check_newton_size(self, branches: int) -> None:
         s = self.settings
@@ -394,8 +402,9 @@ class ApproxCLF(Planner):
         return sum(tree_nodes(self.settings.horizon, self._branches))
 
     def check_size(self, batch: int) -> None:
+        optimizer = self.optimizer()  # the stencil's copies of every candidate:
         copies = stencil_size(self._variables(self._branches), self.settings.hessian_differences) + 2 \
-            if self.optimizer() == "newton" else 1  # the stencil's copies of every candidate
+            if optimizer == "newton" else 3 if optimizer == "newton-cg" else 1
         check_tree_size(self.settings.horizon, self._branches, batch * self.settings.candidates * copies,
                         self.system.state_dim, self.system.dtype, device=self.system.device, components=self.components)
 
@@ -509,48 +518,67 @@ class ApproxCLF(Planner):
             terms = {name: value.repeat_interleave(copies, 0) for name, value in terms.items()}
         return self.ukf.with_system(HomotopyModel(self.system, terms, k, gamma).system())
 
-    def _newton(self, roots, start: Tensor, k: int, terms: dict | None, schedule: list[float]):
-        """``newton_continuation`` on the kernel, from the start controls [R, T, m]."""
+    def _newton(self, roots, start: Tensor, k: int, terms: dict | None, schedule: list[float], optimizer: str):
+        """``newton_continuation`` on the kernel, from the start controls [R, T, m]; ``optimizer`` "newton" (a
+        Hessian per evaluation) or "newton-cg" (Hessian-vector products)."""
         s, system = self.settings, self.system
-        evaluate, evaluate_cost = self.second_order_problem(roots, k, terms)
+        products = optimizer == "newton-cg"
+        evaluate, evaluate_cost = self.second_order_problem(roots, k, terms, hessian=not products)
         robots = torch.arange(start.shape[0], device=start.device) // s.candidates
         per_robot = start.view(-1, s.candidates, *start.shape[1:])
         same = (per_robot.unsqueeze(1) == per_robot.unsqueeze(2)).flatten(3).all(-1)  # [B, K, K]
         duplicate = (same & torch.ones_like(same).tril(-1)).any(-1).reshape(-1)  # equals an earlier candidate
         return newton_continuation(evaluate, evaluate_cost, start, schedule, s.newton_iterations, s.tolerance,
                                    s.armijo, system.input_lower, system.input_upper, s.predictor, robots,
-                                   s.dominance_margin, skip=duplicate)
+                                   s.dominance_margin, skip=duplicate, cg_iterations=s.cg_iterations,
+                                   product=self.hessian_product(roots, k, terms) if products else None)
 
-    def second_order_problem(self, roots, k: int, terms: dict | None):
-        """The two evaluations the Newton optimizer needs, for R roots (repeated per candidate) at step k:
-        ``evaluate(controls [r, T, m], gamma, tangent, rows [r]) -> SecondOrder`` (a stencil of 2 T m + 1 or T m + 1
-        copies, plus two at gamma +- step for d/dgamma) and ``evaluate_cost(controls [r, A, T, m], gamma, rows [r])
-        -> cost, ok [r, A]``, for the candidate rows ``rows`` (indices into the R rows; their roots, linearization
-        and chance-constraint multipliers are taken).
-        ``terms`` is the homotopy's linearization (``linearize_along``); None if only gamma = 1 is asked."""
+    def _hessian_step(self) -> float:
+        """The finite-difference step of the Hessian, its products and d/dgamma, in input units."""
         step, differences = self.settings.hessian_step, self.settings.hessian_differences
-        if step is None:
-            step = 1e-5 if self.system.dtype == torch.float64 else (3e-4 if differences == "forward" else 3e-3)
+        if step is not None:
+            return step
+        return 1e-5 if self.system.dtype == torch.float64 else (3e-4 if differences == "forward" else 3e-3)
+
+    def _gradients(self, roots, k: int, terms: dict | None, points: Tensor, gammas: Tensor | float, rows: Tensor):
+        """Cost [r, A], gradient [r, A, T, m] and validity [r, A] at the controls ``points`` [r, A, T, m] of the
+        candidate ``rows`` [r], at ``gammas`` ([r, A], or one float for all), and the path probability of each
+        control's node at the first copy [r, T, m] (``_control_weights``)."""
+        R, copies, T, m = points.shape
+        gamma = gammas.reshape(-1) if isinstance(gammas, Tensor) else gammas
+        ukf = self._model_ukf(_take(terms, rows), k, gamma, copies)
+        cost, grad, ok, tree = self._evaluate(ukf, _take(roots, rows).repeat_interleave(copies),
+                                              points.reshape(R * copies, T, m), k, gradient=True,
+                                              penalty=self._penalty(rows, copies))
+        scale = self._control_weights(tree).expand(R * copies, T, m).reshape(R, copies, T, m)[:, 0]
+        return cost.view(R, copies), grad.view(R, copies, T, m), ok.view(R, copies), scale
+
+    def second_order_problem(self, roots, k: int, terms: dict | None, hessian: bool = True):
+        """The two evaluations the Newton optimizer needs, for R roots (repeated per candidate) at step k:
+        ``evaluate(controls [r, T, m], gamma, tangent, rows [r]) -> SecondOrder`` (with ``hessian``, a stencil of
+        2 T m + 1 or T m + 1 copies, else the controls alone; plus two copies at gamma +- step for d/dgamma if
+        ``tangent``) and ``evaluate_cost(controls [r, A, T, m], gamma, rows [r]) -> cost, ok [r, A]``, for the
+        candidate rows ``rows`` (indices into the R rows; their roots, linearization and chance-constraint
+        multipliers are taken).
+        ``terms`` is the homotopy's linearization (``linearize_along``); None if only gamma = 1 is asked."""
+        step, differences = self._hessian_step(), self.settings.hessian_differences
 
         def evaluate(controls: Tensor, gamma: float, tangent: bool, rows: Tensor) -> SecondOrder:
             R, T, m = controls.shape
-            points = stencil(controls, step, differences)                      # [R, S, T, m]
+            points = stencil(controls, step, differences) if hessian else controls.unsqueeze(1)  # [R, S, T, m]
             gammas = torch.full(points.shape[:2], gamma, dtype=controls.dtype, device=controls.device)
             if tangent:  # two more copies at the controls themselves, at gamma +- step
                 points = torch.cat([points, controls.unsqueeze(1).expand(-1, 2, -1, -1)], 1)
                 gammas = torch.cat([gammas, gamma + step * torch.tensor([[1.0, -1.0]], dtype=controls.dtype,
                                                                         device=controls.device).expand(R, -1)], 1)
-            copies = points.shape[1]
-            ukf = self._model_ukf(_take(terms, rows), k, gammas.reshape(-1) if tangent or gamma != 1.0 else 1.0, copies)
-            cost, grad, ok, _ = self._evaluate(ukf, _take(roots, rows).repeat_interleave(copies),
-                                               points.reshape(R * copies, T, m), k, gradient=True,
-                                               penalty=self._penalty(rows, copies))
-            grad, ok = grad.view(R, copies, T, m), ok.view(R, copies)
-            D = T * m
-            return SecondOrder(cost=cost.view(R, copies)[:, 0], grad=grad[:, 0],
-                               hess=hessian_from_stencil(grad[:, :stencil_size(D, differences)], step, differences),
+            cost, grad, ok, scale = self._gradients(roots, k, terms, points, gammas if tangent or gamma != 1.0 else 1.0,
+                                                    rows)
+            size = stencil_size(T * m, differences) if hessian else 1
+            return SecondOrder(cost=cost[:, 0], grad=grad[:, 0],
+                               hess=hessian_from_stencil(grad[:, :size], step, differences) if hessian else None,
                                ok=ok[:, 0], hess_ok=ok.all(-1),
-                               grad_gamma=(grad[:, -2] - grad[:, -1]) / (2 * step) if tangent else None)
+                               grad_gamma=(grad[:, -2] - grad[:, -1]) / (2 * step) if tangent else None,
+                               scale=None if hessian else scale)
 
         def evaluate_cost(controls: Tensor, gamma: float, rows: Tensor):
             R, A, T, m = controls.shape
@@ -560,6 +588,22 @@ class ApproxCLF(Planner):
             return cost.view(R, A), ok.view(R, A)
 
         return evaluate, evaluate_cost
+
+    def hessian_product(self, roots, k: int, terms: dict | None):
+        """Newton-CG's Hessian-vector products, for the roots and step of ``second_order_problem``:
+        ``product(controls [r, T, m], grad [r, T, m], vectors [r, T, m], gamma, rows [r]) -> H p [r, T, m]``, forward
+        differences of the exact gradient along each unit vector (one gradient evaluation of the r rows). A row whose
+        shifted tree does not evaluate gets 0 (no curvature: the CG solve stops there)."""
+        step = self._hessian_step()
+
+        def product(controls: Tensor, grad: Tensor, vectors: Tensor, gamma: float, rows: Tensor) -> Tensor:
+            size = vectors.flatten(1).norm(dim=-1).clamp_min(torch.finfo(vectors.dtype).tiny)[:, None, None]
+            _, shifted, ok, _ = self._gradients(roots, k, terms, (controls + step * vectors / size).unsqueeze(1),
+                                             gamma, rows)
+            hp = (shifted[:, 0] - grad) * (size / step)
+            return torch.where(ok[:, 0, None, None], hp, torch.zeros_like(hp))
+
+        return product
 
     def _augmented_lagrangian(self, roots, controls: Tensor, k: int, history: list, history_gamma: list,
                               optimizer: str):
@@ -573,8 +617,9 @@ class ApproxCLF(Planner):
             tree = self._evaluate(self.ukf, roots, controls, k, gradient=False, penalty=penalty)[3]
             excess = [penalty.excess(belief, k + d + 1) for d, belief in enumerate(tree.predicted)]
             self._multipliers = penalty.updated_multipliers(excess)
-            if optimizer == "newton":
-                controls, cost, ok, iterations, converged, more, more_gamma = self._newton(roots, controls, k, None, [1.0])
+            if optimizer in SECOND_ORDER:
+                controls, cost, ok, iterations, converged, more, more_gamma = self._newton(roots, controls, k, None,
+                                                                                           [1.0], optimizer)
                 history += more
                 history_gamma += more_gamma
             else:
@@ -618,9 +663,9 @@ class ApproxCLF(Planner):
         self._multipliers = None
         start_cost, _, start_ok, _ = self._evaluate(self.ukf, roots, start, k, gradient=False, penalty=self._penalty())
 
-        if optimizer == "newton":
+        if optimizer in SECOND_ORDER:
             controls, cost, ok, total_iterations, converged, history, history_gamma = self._newton(
-                roots, start, k, terms, schedule)
+                roots, start, k, terms, schedule, optimizer)
         else:
             controls, history, history_gamma = start, [], []
             total_iterations = torch.zeros(rows, dtype=torch.int64, device=belief.device)

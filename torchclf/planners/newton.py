@@ -1,23 +1,28 @@
-"""ApproxCLF's second-order optimizer: projected Newton steps with a predictor-corrector along gamma.
+"""ApproxCLF's second-order optimizers: projected Newton steps with a predictor-corrector along gamma.
 
-The tree controls are few (T*m = 8 at N = 8, L = 1), so a full Hessian per
-candidate is affordable. It comes from central differences of the exact
-(autograd) gradient: the 2*T*m perturbed copies of every candidate ride along
-as one more batch dimension, so one batched forward + backward pass of the
-kernel gives the cost, the gradient and the Hessian of every candidate at
-once (eager PyTorch at this size is bound by the number of ops, not their
-width). With the gamma-perturbed copies it also gives d(gradient)/d(gamma).
+"newton": the tree controls are few (T*m = 8 at N = 8, L = 1), so a full Hessian per candidate is
+affordable. It comes from finite differences (forward by default, or central) of the exact (autograd)
+gradient: the T*m (or 2*T*m) perturbed copies of every candidate ride along as one more batch dimension,
+so one batched forward + backward pass of the kernel gives the cost, the gradient and the Hessian of every
+candidate at once (eager PyTorch at this size is bound by the number of ops, not their width). With the
+gamma-perturbed copies it also gives d(gradient)/d(gamma).
+
+"newton-cg", for trees whose Hessian is too large (Gauss-Hermite 3 at N = 5: 121 controls): the same
+iteration, but each step is a truncated conjugate-gradient solve (``truncated_cg``) whose Hessian-vector
+products are forward differences of the exact gradient along the CG direction, one gradient evaluation
+each. (Double backward would give exact products, but it does not run through the compiled depth step.)
 
 One Newton iteration, for all candidates at once:
 
 1. the free variables: those not held at a bound by their gradient
    (Bertsekas' projected Newton, with an exact active set at the bounds);
-2. the step d minimizing the quadratic model g'd + d'|H|d/2 over the box,
+2. "newton": the step d minimizing the quadratic model g'd + d'|H|d/2 over the box,
    on them (|H| takes the absolute value of each eigenvalue and floors the
    small ones, so an indefinite Hessian still gives a descent direction; a
    small primal active set holds the variables the step would push across
-   a bound; the held variables do not move);
-3. the full step u + d is evaluated with the next stencil; where it fails
+   a bound; the held variables do not move); "newton-cg": the truncated CG
+   step on them, stopped at the first direction of non-positive curvature;
+3. the full step u + d (projected on the box) is evaluated; where it fails
    the Armijo test, a batched backtracking line search on the projected path
    u(alpha) = P(u + alpha d), alpha in ``LINE_SEARCH``, takes one forward pass.
 
@@ -49,20 +54,22 @@ class SecondOrder:
     """[R] expected cost at the controls."""
     grad: Tensor
     """[R, T, m] its exact gradient."""
-    hess: Tensor
-    """[R, D, D] Hessian, D = T*m (central differences of the gradient, symmetrized)."""
+    hess: Tensor | None
+    """[R, D, D] Hessian, D = T*m (finite differences of the gradient, symmetrized); None for Newton-CG."""
     ok: Tensor
     """[R] bool: the candidate itself (the stencil's centre) evaluated to finite numbers."""
     grad_gamma: Tensor | None = None
     """[R, T, m] d(gradient)/d(gamma), if asked for."""
     hess_ok: Tensor | None = None
     """[R] bool: every copy of the stencil evaluated to finite numbers (the Hessian is usable); None: as ``ok``."""
+    scale: Tensor | None = None
+    """[R, T, m] Newton-CG's diagonal preconditioner at the controls (positive), if any."""
 
 
 DIFFERENCES = ("central", "forward")
 
 
-FIELDS = ("cost", "grad", "hess", "ok", "grad_gamma", "hess_ok")
+FIELDS = ("cost", "grad", "hess", "ok", "grad_gamma", "hess_ok", "scale")
 
 
 def stencil(controls: Tensor, step: float, differences: str = "central") -> Tensor:
@@ -161,6 +168,60 @@ def newton_direction(vector: Tensor, hess: Tensor, free: Tensor, controls: Tenso
     return direction.view(shape)
 
 
+CURVATURE_FLOOR = 1e-12
+"""Truncated CG stops where the curvature p'Hp of its direction is at most this times |p|^2 (not positive)."""
+
+
+def truncated_cg(vector: Tensor, product: Callable[[Tensor], Tensor], free: Tensor, iterations: int,
+                 scale: Tensor | None = None) -> Tensor:
+    """The Newton-CG step on the free variables, 0 on the others: preconditioned conjugate gradients on
+    H_FF d = -v_F for every row at once, truncated (Nocedal & Wright, Algorithm 7.1) where
+
+    - the residual falls below min(0.5, sqrt|v_F|) |v_F| (an inexact Newton step, superlinear near the optimum),
+    - a direction of non-positive curvature appears (the step so far is kept; on the first CG step the
+      preconditioned steepest descent step -v_F / scale is taken, so the result is always a descent direction), or
+    - ``iterations`` products were spent.
+
+    vector, free [R, T, m]; ``product(p [R, T, m]) -> H p [R, T, m]`` (one Hessian-vector product per row);
+    ``scale`` (broadcasting to [R, T, m], positive): a diagonal preconditioner, the expected size of H's diagonal
+    (ApproxCLF: each node's path probability, by which its control's curvature is scaled); None: the identity.
+    """
+    shape, R = vector.shape, vector.shape[0]
+    mask = free.reshape(R, -1)
+    masked = lambda t: torch.where(mask, t, torch.zeros_like(t))  # noqa: E731
+    inverse = torch.ones_like(vector) if scale is None else 1.0 / scale.expand(shape)
+    inverse = inverse.reshape(R, -1)
+    g = masked(vector.reshape(R, -1))
+    norm = g.norm(dim=-1)
+    tolerance = torch.minimum(torch.full_like(norm, 0.5), norm.sqrt()) * norm
+    step = torch.zeros_like(g)
+    residual = -g  # of H d = -g at d = 0
+    preconditioned = inverse * residual
+    direction = preconditioned.clone()
+    inner = (residual * preconditioned).sum(-1)
+    active = norm > 0
+    for index in range(iterations):
+        curved = masked(product(direction.view(shape)).reshape(R, -1))
+        curvature = (direction * curved).sum(-1)
+        flat = active & (curvature <= CURVATURE_FLOOR * (direction * direction).sum(-1))
+        if index == 0:
+            step = torch.where(flat.unsqueeze(-1), direction, step)
+        active = active & ~flat
+        alpha = torch.where(active, inner / torch.where(active, curvature, torch.ones_like(curvature)),
+                            torch.zeros_like(curvature))
+        step = step + alpha.unsqueeze(-1) * direction
+        residual = residual - alpha.unsqueeze(-1) * curved
+        active = active & (residual.norm(dim=-1) > tolerance)
+        if not bool(active.any()):
+            break
+        preconditioned = inverse * residual
+        new_inner = (residual * preconditioned).sum(-1)
+        beta = new_inner / inner.clamp_min(torch.finfo(g.dtype).tiny)
+        direction = preconditioned + beta.unsqueeze(-1) * direction
+        inner = new_inner
+    return step.view(shape)
+
+
 def projected_gradient_norm(controls: Tensor, grad: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
     """[R] ||u - P(u - g)||: zero exactly at a KKT point of the box-constrained problem."""
     projected = torch.maximum(torch.minimum(controls - grad, upper), lower)
@@ -171,6 +232,8 @@ Evaluate = Callable[[Tensor, float, bool, Tensor], SecondOrder]
 """(controls [r, T, m], gamma, with d/dgamma, rows [r]) -> SecondOrder of those rows."""
 EvaluateCost = Callable[[Tensor, float, Tensor], tuple[Tensor, Tensor]]
 """(controls [r, A, T, m], gamma, rows [r]) -> cost [r, A], ok [r, A] (forward only)."""
+Product = Callable[[Tensor, Tensor, Tensor, float, Tensor], Tensor]
+"""(controls [r, T, m], their gradient [r, T, m], vectors p [r, T, m], gamma, rows [r]) -> H p [r, T, m]."""
 
 
 def _scatter(full: SecondOrder, rows: Tensor, part: SecondOrder) -> SecondOrder:
@@ -187,7 +250,7 @@ def _scatter(full: SecondOrder, rows: Tensor, part: SecondOrder) -> SecondOrder:
 def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, controls: Tensor, schedule: list[float],
                         iterations: int, tolerance: float, armijo: float, lower: Tensor, upper: Tensor,
                         predictor: bool = True, groups: Tensor | None = None, margin: float | None = None,
-                        skip: Tensor | None = None):
+                        skip: Tensor | None = None, product: Product | None = None, cg_iterations: int = 20):
     """Projected Newton at each gamma of ``schedule``, with the tangent predictor between gammas.
 
     Only the rows still iterating are evaluated. With ``groups [R]`` (the robot of each candidate row) and a
@@ -198,7 +261,9 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
     in one forward pass and are evaluated again where they land.
 
     ``evaluate(controls [r, T, m], gamma, tangent, rows [r])`` and ``evaluate_cost(controls [r, A, T, m], gamma,
-    rows [r])`` evaluate the candidates ``rows`` (indices into the R rows). Returns controls [R, T, m], cost [R]
+    rows [r])`` evaluate the candidates ``rows`` (indices into the R rows). With ``product`` (Newton-CG) the
+    evaluations carry no Hessian: every Newton step (and the tangent) is a ``truncated_cg`` solve of at most
+    ``cg_iterations`` Hessian-vector products. Returns controls [R, T, m], cost [R]
     (at the last gamma), ok [R], Newton iterations [R], converged [R], the cost history (one [R] tensor per
     iteration, NaN where an element did not iterate) and its gammas.
     """
@@ -221,7 +286,12 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
                 break
             rows = torch.nonzero(active).flatten()
             u, grad, cost = controls[rows], last.grad[rows], last.cost[rows]
-            direction = newton_direction(grad, last.hess[rows], free_variables(u, grad, lower, upper), u, lower, upper)
+            free = free_variables(u, grad, lower, upper)
+            if product is None:
+                direction = newton_direction(grad, last.hess[rows], free, u, lower, upper)
+            else:
+                scale = None if last.scale is None else last.scale[rows]
+                direction = truncated_cg(grad, lambda p: product(u, grad, p, gamma, rows), free, cg_iterations, scale)
             full = project(u + direction)
             trial = evaluate(full, gamma, tangent, rows)
             predicted = (grad * (full - u)).flatten(1).sum(-1)
@@ -254,7 +324,12 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
                 best = best.scatter_reduce(0, groups, torch.where(last.ok, last.cost, torch.inf), "amin")
                 active = active & (last.cost <= best[groups] + margin * best[groups].abs())
         if tangent:  # predict the solution at the next gamma; keep it where it lowers that gamma's cost
-            slope = newton_direction(last.grad_gamma, last.hess, free_variables(controls, last.grad, lower, upper))
+            free = free_variables(controls, last.grad, lower, upper)
+            if product is None:
+                slope = newton_direction(last.grad_gamma, last.hess, free)
+            else:
+                slope = truncated_cg(last.grad_gamma, lambda p: product(controls, last.grad, p, gamma, everyone), free,
+                                     cg_iterations, last.scale)
             predicted = project(controls + (next_gamma - gamma) * slope)
             pair_cost, pair_ok = evaluate_cost(torch.stack([controls, predicted], 1), next_gamma, everyone)
             better = pair_ok[:, 1] & (~pair_ok[:, 0] | (pair_cost[:, 1] < pair_cost[:, 0]))
