@@ -44,7 +44,7 @@ def test_a_simulation_file_from_another_seed_is_run_again_on_resume(tmp_path, ca
     assert resumed["methods"]["OLF"]["total_costs"] == fresh["methods"]["OLF"]["total_costs"]
     assert resumed["methods"]["OLF"]["total_costs"] != seed0["methods"]["OLF"]["total_costs"]
     record = json.loads((tmp_path / "b" / "methods" / "OLF" / "seed-1.json").read_text())
-    assert set(record["provenance"]) == {"config_hash", "label", "settings", "estimator", "seed", "torchclf"}
+    assert set(record["provenance"]) == {"config_hash", "label", "settings", "estimator", "seed", "torchclf", "system"}
 
 
 def test_a_file_from_another_torchclf_version_or_broken_is_run_again(tmp_path, caplog):
@@ -358,3 +358,62 @@ def test_carriage_returns_and_failures_are_marked_in_every_table(tmp_path):
     record["summary"]["failed_runs"] = 2
     results["methods"] = {"y": {**record, "settings": {**record["settings"], "group": "branching"}}}
     assert "failed runs (out of the cost)" in branching_markdown(results) and "| 0 of 3 | 2 |" in branching_markdown(results)
+
+
+# 11. a time-variant constraint that turns bad at a later step
+@pytest.mark.parametrize("bad, message", [
+    (lambda k: ([[1.0, 0.0], [-1.0, 0.0]], [12.0, float("nan") if k >= 5 else 12.0]), r"state_constraints\(5\) b"),
+    (lambda k: ([[1.0, 0.0, 0.0]] if k >= 3 else [[1.0, 0.0]], [12.0]), r"state_constraints\(3\): A must be \[c, n=2\]"),
+    (lambda k: ([[1.0, 0.0], [0.0, 0.0]] if k >= 4 else [[1.0, 0.0], [-1.0, 0.0]], [12.0, 12.0]), r"\(4\): a row of A is zero"),
+])
+def test_a_time_variant_constraint_that_turns_bad_later_is_refused_before_the_run(bad, message):
+    system = tc.systems.tunnel(state_constraints=bad)  # fine at k = 0, where the system checks it
+    with pytest.raises(ValueError, match=message):
+        simulate(system, LQG(system), runs=2, steps=8, seed=0)
+    with pytest.raises(ValueError, match=message):  # also where only the planner's look-ahead reaches it
+        simulate(system, OLF(system, ApproxCLFSettings(horizon=4, iterations=1)), runs=2, steps=2, seed=0)
+    simulate(system, LQG(system), runs=2, steps=2, seed=0)  # the steps before it are fine
+
+
+# 12. settings that the chosen planner or filter ignores
+@pytest.mark.parametrize("table, message", [
+    ("[experiment]\nmethods = [\"Oracle\"]\n[planners.Oracle]\nchance_epsilon = 0.05\n",
+     r"\[planners.Oracle\] Oracle: chance_epsilon = 0.05 is not honoured"),
+    ("[estimator]\nparticles = 500\n", r"\[estimator\] particles: the filter type 'ukf' does not use it"),
+    ("[estimator]\ntype = \"particle\"\nsplit_threshold = 0.1\n",
+     r"\[estimator\] split_threshold: the filter type 'particle' does not use it \(its keys: particles"),
+    ("[planners.LQG.estimator]\ntype = \"gaussian-sum\"\nseed = 3\n",
+     r"\[planners.LQG.estimator\] seed: the filter type 'gaussian-sum' does not use it"),
+])
+def test_a_setting_the_chosen_planner_or_filter_ignores_is_refused(tmp_path, table, message):
+    path = tmp_path / "c.toml"
+    path.write_text(table)
+    with pytest.raises(ConfigError, match=message):
+        config = tc.config.load_config(path)
+        run_experiment(config, tmp_path / "out", progress=None)
+    assert not (tmp_path / "out").exists()
+
+
+# 13. invalid beliefs give NaN, never a confident 0
+def test_violation_probability_propagates_an_invalid_belief():
+    from torchclf.chance import violation_probability
+    from torchclf.mixture import GaussianMixture
+
+    A, b = torch.tensor([[1.0, 0.0]], dtype=torch.float64), torch.tensor([1.0], dtype=torch.float64)
+    means = torch.tensor([[[0.0, 0.0], [0.5, 0.0]]], dtype=torch.float64)
+    covs = torch.eye(2, dtype=torch.float64).expand(1, 2, 2, 2)
+    for log_weights in ([[float("nan"), 0.0]], [[-math.inf, -math.inf]]):
+        mixture = GaussianMixture(torch.tensor(log_weights, dtype=torch.float64), means, covs)
+        assert torch.isnan(violation_probability(mixture, A, b)).all()
+    negative = tc.Gaussian(torch.zeros(1, 2, dtype=torch.float64), -torch.eye(2, dtype=torch.float64)[None])
+    assert torch.isnan(violation_probability(negative, A, b)).all()
+    # a PSD covariance that rounding leaves a hair below zero along a, and an exactly degenerate one, stay valid
+    rounded = tc.Gaussian(torch.zeros(1, 2, dtype=torch.float64),
+                          torch.tensor([[[-1e-17, 0.0], [0.0, 1.0]]], dtype=torch.float64))
+    assert float(violation_probability(rounded, A, b)) == 0.0
+    degenerate = tc.Gaussian(torch.tensor([[2.0, 0.0]], dtype=torch.float64), torch.zeros(1, 2, 2, dtype=torch.float64))
+    assert float(violation_probability(degenerate, A, b)) == 1.0
+    one_zero_weight = GaussianMixture(torch.tensor([[-math.inf, 0.0]], dtype=torch.float64), means, covs)
+    single = tc.Gaussian(means[:, 1], covs[:, 1])
+    assert float(violation_probability(one_zero_weight, A, b)) == pytest.approx(float(violation_probability(single, A, b)),
+                                                                               rel=1e-14)

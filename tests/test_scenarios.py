@@ -15,6 +15,7 @@ from torchclf.config import ConfigError, config_from_dict, load_config, tomllib
 from torchclf.experiment import methods_of, run_experiment
 from torchclf.planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, Oracle
 from torchclf.simulate import Failure, SimulationResult, simulate
+from torchclf.results import load_results, table_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -237,6 +238,9 @@ def test_ctrl_c_in_a_later_seed_keeps_the_finished_seeds_and_resume_completes(tm
         run_experiment(config, tmp_path, progress=interrupt_in_seed_4)
     partial = json.loads((tmp_path / "results.json").read_text())["methods"]["LQG"]
     assert partial["complete"] is False and partial["seeds"] == [3] and partial["summary"]["runs"] == 4
+    table = table_markdown(load_results(tmp_path / "results.json"))  # the row says it holds seed 3 alone
+    assert "**An interrupted run**: LQG (partial: seed 3 of 3, 4)" in table and "| LQG (partial: seed 3 of 3, 4) |" in table
+    assert "seeds 3, 4 pooled" in table
     assert json.loads((tmp_path / "methods" / "LQG" / "seed-4.json").read_text())["complete"] is False
     resumed = run_experiment(config, tmp_path, resume=True, progress=None)["methods"]["LQG"]
     fresh = run_experiment(config, tmp_path / "fresh", progress=None)["methods"]["LQG"]

@@ -134,7 +134,7 @@ def test_a_failing_task_is_recorded_and_the_others_complete(tmp_path, monkeypatc
     failure = json.loads((out / "tasks" / "cell-000" / "LQG" / "seed-1.failed.json").read_text())
     assert failure["error"] == "RuntimeError: injected failure" and "Traceback" in failure["traceback"]
     summary = json.loads((out / "sweep.json").read_text())
-    assert summary["status"] == {"tasks": 8, "done": 6, "failed": 2, "missing": 0}
+    assert summary["status"] == {"tasks": 8, "done": 6, "failed": 2, "missing": 0, "files_not_pooled": 0}
     assert "## Failed tasks" in (out / "sweep.md").read_text() and "injected failure" in (out / "sweep.md").read_text()
     assert summary["cells"][0]["methods"]["LQG"]["tasks_done"] == 1
     monkeypatch.setattr(torchclf.simulate, "simulate", real)  # fixed: resume runs the failed tasks again
@@ -260,7 +260,7 @@ def test_an_interrupted_sweep_keeps_the_finished_tasks_and_reports_them(tmp_path
     with pytest.raises(KeyboardInterrupt, match="keeps every finished task"):
         run_sweep(load_sweep(path), tmp_path / "out", progress=False)
     summary = json.loads((tmp_path / "out" / "sweep.json").read_text())
-    assert summary["status"] == {"tasks": 8, "done": 2, "failed": 0, "missing": 6}
+    assert summary["status"] == {"tasks": 8, "done": 2, "failed": 0, "missing": 6, "files_not_pooled": 0}
     assert "**2 done, 0 failed, 6 not run**" in (tmp_path / "out" / "sweep.md").read_text()
 
 
@@ -303,5 +303,9 @@ def test_a_stale_result_does_not_stand_in_for_a_rerun_that_fails(serial_sweep, t
 
     monkeypatch.setattr(torchclf.simulate, "simulate", broken)
     assert main(["sweep", str(path), "--resume", str(copy)]) == 1
-    assert not stale.exists() and (copy / "tasks" / "cell-000" / "LQG" / "seed-0.failed.json").exists()
-    assert json.loads((copy / "sweep.json").read_text())["status"] == {"tasks": 8, "done": 7, "failed": 1, "missing": 0}
+    # the stale file is kept (a finished result is replaced only by its rerun's) but never pooled
+    assert stale.exists() and (copy / "tasks" / "cell-000" / "LQG" / "seed-0.failed.json").exists()
+    assert json.loads((copy / "sweep.json").read_text())["status"] == {"tasks": 8, "done": 7, "failed": 1, "missing": 0,
+                                                                       "files_not_pooled": 1}
+    report = (copy / "sweep.md").read_text()
+    assert "1 task files not pooled" in report and "`tasks/cell-000/LQG/seed-0.json` | its provenance is not" in report

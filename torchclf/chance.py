@@ -41,6 +41,8 @@ from .system import StateConstraints
 
 BOUNDS = ("union", "max")
 PENALTY_METHODS = ("penalty", "augmented-lagrangian", "prune")
+NEGATIVE_VARIANCE = 1e-12
+"""a'Pa below -this x |a|^2 max |P_ij| comes from a covariance that is not positive semi-definite (beyond rounding)."""
 PRUNE_COST = 1e6
 """The cost of a violating node for DiscreteCLF's ``"prune"``: above any plan that keeps the constraints."""
 
@@ -50,12 +52,15 @@ def halfspace_log_probabilities(mean: Tensor, cov: Tensor, A: Tensor, b: Tensor)
     A, b = A.to(dtype=mean.dtype, device=mean.device), b.to(dtype=mean.dtype, device=mean.device)
     margin = matmul(mean, A.mT) - b                                    # a'm - b [..., c]
     variance = (matmul(A, cov) * A).sum(-1)                          # a'Pa [..., c]
+    # a clearly negative a'Pa (beyond rounding, relative to |a|^2 max |P_ij|) is not a covariance: NaN, not 0 or 1
+    scale = (A * A).sum(-1) * cov.abs().amax((-2, -1)).unsqueeze(-1)
+    invalid = variance < -NEGATIVE_VARIANCE * scale
     # below sqrt(tiny) the standardized margin and its gradient would overflow: treat it as no variance at all
     degenerate = variance <= math.sqrt(torch.finfo(variance.dtype).tiny)
     std = torch.where(degenerate, torch.ones_like(variance), variance).sqrt()  # a safe divisor: no NaN gradient
     log_p = torch.special.log_ndtr(margin / std)
     outside = torch.where(margin > 0, torch.zeros_like(margin), torch.full_like(margin, -math.inf))
-    return torch.where(degenerate, outside, log_p)
+    return torch.where(invalid, torch.full_like(margin, math.nan), torch.where(degenerate, outside, log_p))
 
 
 def violation_log_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: Tensor, bound: str = "union") -> Tensor:
@@ -65,8 +70,11 @@ def violation_log_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: 
     if isinstance(belief, GaussianMixture):
         per_component = halfspace_log_probabilities(belief.means, belief.covs, A, b)  # [..., K, c]
         log_w = belief.log_weights - torch.logsumexp(belief.log_weights, -1, keepdim=True)
+        # a NaN weight (or no finite weight at all) makes the whole belief invalid: NaN, never a confident 0
+        invalid = torch.isnan(log_w).any(-1, keepdim=True)
         log_w = torch.where(torch.isfinite(log_w), log_w, torch.full_like(log_w, -math.inf))
         per_halfspace = torch.logsumexp(log_w.unsqueeze(-1) + per_component, dim=-2)  # [..., c]
+        per_halfspace = torch.where(invalid, torch.full_like(per_halfspace, math.nan), per_halfspace)
     else:
         per_halfspace = halfspace_log_probabilities(belief.mean, belief.cov, A, b)
     if bound == "max":

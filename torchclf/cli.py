@@ -42,6 +42,25 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", type=Path, metavar="DIR", help="continue an interrupted run in DIR")
 
 
+def check_options(args) -> None:
+    """Refuse options that contradict each other (one of them would be dropped without a word)."""
+    if getattr(args, "seed", None) is not None and getattr(args, "seeds", None):
+        raise ConfigError(f"--seed {args.seed} and --seeds {' '.join(map(str, args.seeds))}: give one of them")
+    resume, out = getattr(args, "resume", None), getattr(args, "out", None)
+    if resume is not None and out is not None and Path(resume).resolve() != Path(out).resolve():
+        raise ConfigError(f"--resume {resume} and --out {out}: a resumed run writes into its own folder; give one")
+
+
+def default_out(prefix: str = "") -> Path:
+    """results/<prefix><timestamp>, with a suffix where a run started in the same second took that name."""
+    stamp = Path("results") / datetime.now().strftime(f"{prefix}%Y%m%d-%H%M%S")
+    candidate, index = stamp, 1
+    while candidate.exists() or candidate.is_symlink():
+        candidate = stamp.with_name(f"{stamp.name}-{index}")
+        index += 1
+    return candidate
+
+
 def overrides_of(args) -> dict:
     methods = tuple(args.methods) if args.methods else None
     seeds = tuple(args.seeds) if args.seeds else None
@@ -70,15 +89,27 @@ def system_overrides(pairs: list[str]) -> dict:
 
 def write_report(out: Path) -> list[Path]:
     """table.md, the figures and (with a branching comparison) branching.md, from OUT/results.json;
-    for a sweep folder sweep.json, sweep.md and sweep.png from its task files."""
+    for a sweep folder sweep.json, sweep.md and sweep.png from its task files. results.json and the task files are
+    only read; a folder that cannot be written is a ConfigError."""
+    out = Path(out)
+    try:
+        return _write_report(out)
+    except OSError as error:
+        raise ConfigError(f"{out}: cannot write the report there ({error.strerror or error}); its results are "
+                          "unchanged") from None
+
+
+def _write_report(out: Path) -> list[Path]:
     from . import plots
     from .results import branching_markdown, load_results, table_markdown
 
-    out = Path(out)
     if (out / "sweep.json").exists():
         from .sweeps import write_sweep_report
 
-        write_sweep_report(out)
+        summary = write_sweep_report(out)
+        status = summary["status"]
+        log.info("rewrote %s, sweep.md and sweep.png from %d task files (%d not pooled)", out / "sweep.json",
+                 status["done"], status.get("files_not_pooled", 0))
         return [out / "sweep.json", out / "sweep.md", out / "sweep.png"]
     results_path = out / "results.json"
     if not results_path.exists():
@@ -91,7 +122,9 @@ def write_report(out: Path) -> list[Path]:
             (out / "branching.md").write_text(branching_markdown(results, results.get("information_accounting")))
             written.append(out / "branching.md")
     except ResultsError as error:
-        raise ConfigError(str(error)) from None
+        hint = (f"; rebuild it from its simulation files with `torchclf run CONFIG --resume {out}`"
+                if "JSON" in str(error) and (out / "methods").is_dir() else "")
+        raise ConfigError(str(error) + hint) from None
     except (KeyError, TypeError, ValueError, IndexError, AttributeError, ZeroDivisionError) as error:  # still malformed
         raise ConfigError(f"{results_path}: a value has the wrong form ({type(error).__name__}: {error})") from None
     return written
@@ -101,8 +134,9 @@ def run_from_args(config_path: Path, args, branching: bool | None = None) -> Pat
     """Load the config with the command-line overrides, run it, write the report; return the output folder."""
     from .experiment import run_experiment
 
+    check_options(args)
     config = load_config(config_path, overrides_of(args))
-    out = args.resume or args.out or Path("results") / datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = args.resume or args.out or default_out()
     started = time.perf_counter()
     run_experiment(config, out, branching=args.branching if branching is None else branching,
                    resume=args.resume is not None)
@@ -118,8 +152,9 @@ def sweep_from_args(args) -> Path:
     """Validate the sweep file (every cell), run its tasks, write and print the report; return the folder."""
     from .sweeps import load_sweep, run_sweep
 
+    check_options(args)
     sweep = load_sweep(args.sweep, runs=args.runs, steps=args.steps, seeds=tuple(args.seeds) if args.seeds else None)
-    out = args.resume or args.out or Path("results") / datetime.now().strftime("sweep-%Y%m%d-%H%M%S")
+    out = args.resume or args.out or default_out("sweep-")
     backend = "ray" if args.address else args.backend
     started = time.perf_counter()
     summary = run_sweep(sweep, out, backend=backend, workers=args.workers, address=args.address,

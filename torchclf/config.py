@@ -311,6 +311,11 @@ def _estimator(table, where: str, base: UnscentedSettings, base_filter: FilterSe
     filter_keys = {f.name for f in dataclasses.fields(FilterSettings)}
     filter_table = {key: table.pop(key) for key in list(table) if key in filter_keys}
     chosen_filter = _build(FilterSettings, {**dataclasses.asdict(base_filter), **filter_table}, where)
+    unused = FilterSettings.unused_keys(chosen_filter.type, filter_table)
+    if unused:  # a key the filter would ignore must not look like it changed anything
+        from .estimator import FILTER_KEYS
+        raise ConfigError(f"{where} {unused[0]}: the filter type {chosen_filter.type!r} does not use it "
+                          f"(its keys: {', '.join(FILTER_KEYS[chosen_filter.type]) or 'none besides type'})")
     if "preset" in table:
         try:
             base = UnscentedSettings.preset(table.pop("preset"))

@@ -16,6 +16,9 @@ from .system import System
 from .ukf import UKF, UnscentedSettings
 
 FILTER_TYPES = ("ukf", "gaussian-sum", "particle")
+FILTER_KEYS = {"ukf": (), "gaussian-sum": ("max_components", "split_threshold", "prune", "planning_components"),
+               "particle": ("particles", "planning_components", "seed")}
+"""The ``FilterSettings`` fields each filter type reads (besides ``type``)."""
 PARTICLE_PLANNING_COMPONENTS = 4
 """Gaussians fitted to the particles for the planner, unless ``planning_components`` says otherwise."""
 
@@ -53,6 +56,11 @@ class FilterSettings:
             raise ValueError(f"FilterSettings.seed: must be an integer in [0, 2**63), got {self.seed!r}")
         GaussianSumSettings(self.max_components, self.split_threshold, self.prune,
                             planning_components=self.planning_components if self.type == "gaussian-sum" else None)
+
+    @staticmethod
+    def unused_keys(type: str, keys) -> list[str]:
+        """The names among ``keys`` that the filter ``type`` does not read (``FILTER_KEYS``)."""
+        return [key for key in keys if key != "type" and key not in FILTER_KEYS.get(type, ())]
 
     @property
     def planner_components(self) -> int:

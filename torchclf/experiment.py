@@ -31,6 +31,7 @@ from .config import PLANNER_TYPES, Config, ConfigError, parse_rule, rule_name
 from .planners import ApproxCLFSettings, Planner
 from .results import SCHEMA_VERSION, ResultsError, environment, load_results, write_json_atomic
 from .simulate import SimulationResult, json_ready as _finite, paired_statistics, simulate
+from .provenance import check_seal, seal, system_record
 from .system import System
 from .estimator import FilterSettings, make_estimator
 from .ukf import UKF, UnscentedSettings
@@ -177,52 +178,68 @@ def _seed_path(out: Path, method: Method, seed: int) -> Path:
     return out / "methods" / slug(method.label) / f"seed-{seed}.json"
 
 
+def _what_it_runs(config_record: dict) -> dict:
+    """A config record without where it was read from (the same file under another path spelling runs the same)."""
+    return {k: v for k, v in config_record.items() if k != "source"}
+
+
 def config_hash(config: Config) -> str:
-    """sha256 of the resolved configuration (as recorded in results.json)."""
-    return hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode()).hexdigest()
+    """sha256 of the configuration as recorded in results.json, without its source path."""
+    return hashlib.sha256(json.dumps(_what_it_runs(config.to_dict()), sort_keys=True).encode()).hexdigest()
 
 
-def provenance(config: Config, method: Method, seed: int) -> dict:
-    """What produced one simulation file; resume accepts the file only if all of it matches."""
+def provenance(config: Config, method: Method, seed: int, system: dict | None = None) -> dict:
+    """What produced one simulation file; resume accepts the file only if all of it matches. ``system``: the
+    config's ``provenance.system_record`` (resolved system), if the caller has it."""
     from . import __version__
 
     return {"config_hash": config_hash(config), "label": method.label, "settings": _settings_record(method),
             "estimator": dataclasses.asdict(method.estimator), "seed": seed, "torchclf": __version__,
+            "system": system if system is not None else system_record(config),
             **({} if method.filter.type == "ukf" else {"filter": dataclasses.asdict(method.filter)})}
 
 
 def _load_seed(path: Path, expected: dict) -> tuple[SimulationResult | None, float]:
     """A complete simulation with exactly the ``expected`` provenance from an earlier run (or None), and its
-    wall time. Anything else (another seed, config, settings or version; a broken file) is run again."""
+    wall time. Another producer (seed, config, resolved system, settings or version) or a file that cannot be
+    read is run again (the file is replaced only when its rerun is written); a file of this producer whose
+    content no longer matches its seal (edited or damaged) raises ConfigError naming it."""
     if not path.exists():
         return None, 0.0
     try:
         record = json.loads(path.read_text())
         found = record.get("provenance")
-        if found != expected:
-            differing = sorted(k for k in expected if not isinstance(found, dict) or found.get(k) != expected[k])
-            log.warning("resume: %s was produced by another %s; running it again", path, ", ".join(differing))
-            return None, 0.0
-        if not record.get("complete"):
-            return None, 0.0
-        return SimulationResult.from_dict(record["result"]), float(record.get("wall_time_s", 0.0))
-    except (ValueError, KeyError, TypeError, AttributeError, RecursionError) as error:
+    except (ValueError, TypeError, RecursionError) as error:
         log.warning("resume: %s is not a readable simulation record (%s); running it again", path, error)
         return None, 0.0
+    if not isinstance(record, dict) or found != json.loads(json.dumps(expected)):
+        differing = sorted(k for k in expected if not isinstance(found, dict) or found.get(k) != expected[k])
+        log.warning("resume: %s was produced by another %s; running it again", path, ", ".join(differing) or "record")
+        return None, 0.0
+    check_seal(record, path, ConfigError)
+    if not record.get("complete"):
+        return None, 0.0
+    try:
+        return SimulationResult.from_dict(record["result"]), float(record.get("wall_time_s", 0.0))
+    except (ValueError, KeyError, TypeError, AttributeError, RecursionError) as error:
+        raise ConfigError(f"{path}: its seal matches but its result cannot be read ({error})") from None
 
 
-def _prepare_output(out: Path, resume: bool) -> None:
-    """Refuse a non-empty --out folder (it is --resume's job; a --resume folder without results.json may hold
-    only simulation files) and prove the folder is writable, before any simulation."""
+def folder_contents(out: Path) -> list[str]:
+    """The names in an output folder ([] if it does not exist yet); ConfigError for a file, a dangling link or a
+    folder that cannot be read."""
+    if out.is_symlink() and not out.exists():
+        raise ConfigError(f"--out {out}: is a symbolic link to {out.readlink()}, which does not exist")
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: is a file, not a folder")
-    contents = sorted(p.name for p in out.iterdir()) if out.exists() else []
-    if not resume and contents:
-        raise ConfigError(f"--out {out}: the folder is not empty; continue it with --resume {out}, "
-                          "or choose a new folder")
-    if resume and not (out / "results.json").exists() and set(contents) - {"methods"}:
-        raise ConfigError(f"--resume {out}: no results.json there, and the folder holds other files "
-                          f"({', '.join(contents[:3])}); it is not an interrupted torchclf run")
+    try:
+        return sorted(p.name for p in out.iterdir()) if out.exists() else []
+    except OSError as error:
+        raise ConfigError(f"--out {out}: cannot read the folder ({error.strerror or error})") from None
+
+
+def check_writable(out: Path) -> None:
+    """Create ``out`` if needed and prove it is writable (ConfigError naming it), before anything is computed."""
     probe = out / ".write-probe"
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -230,6 +247,19 @@ def _prepare_output(out: Path, resume: bool) -> None:
         probe.unlink()
     except OSError as error:
         raise ConfigError(f"--out {out}: cannot write there ({error.strerror or error})") from None
+
+
+def _prepare_output(out: Path, resume: bool) -> None:
+    """Refuse a non-empty --out folder (it is --resume's job; a --resume folder without results.json may hold
+    only simulation files) and prove the folder is writable, before any simulation."""
+    contents = folder_contents(out)
+    if not resume and contents:
+        raise ConfigError(f"--out {out}: the folder is not empty; continue it with --resume {out}, "
+                          "or choose a new folder")
+    if resume and not (out / "results.json").exists() and set(contents) - {"methods"}:
+        raise ConfigError(f"--resume {out}: no results.json there, and the folder holds other files "
+                          f"({', '.join(contents[:3])}); it is not an interrupted torchclf run")
+    check_writable(out)
 
 
 def run_experiment(config: Config, out: Path, *, branching: bool = False, resume: bool = False,
@@ -241,44 +271,68 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, resume
     system = config.make_system()
     model = system.model
     seeds = config.experiment.seed_list
-    header = {"schema": SCHEMA_VERSION, "config": config.to_dict(), "seed": seeds[0], "seeds": list(seeds), "environment": environment(),
-              "branching": branching, "scenario": system.scenario.to_dict(),
+    resolved_system = system_record(config, system)
+    header = {"schema": SCHEMA_VERSION, "config": config.to_dict(), "system_resolved": resolved_system, "seed": seeds[0],
+              "seeds": list(seeds), "environment": environment(), "branching": branching,
+              "scenario": system.scenario.to_dict(),
               "information_accounting": information_accounting(config) if branching else None}
     results_path = out / "results.json"
+    previous = None
     if resume and results_path.exists():
         try:
             previous = load_results(results_path)
         except ResultsError as error:
-            raise ConfigError(f"--resume {out}: {error}; start again with a new --out folder") from None
-        same = previous.get("config") == json.loads(json.dumps(header["config"])) and previous.get("branching") == branching
+            if not (out / "methods").is_dir() or "JSON" not in str(error):
+                raise ConfigError(f"--resume {out}: {error}; start again with a new --out folder") from None
+            # a damaged results.json is rebuilt from the simulation files, each checked on its own
+            log.warning("resume: %s; rebuilding it from the simulation files under %s", error, out / "methods")
+    if previous is not None:
+        same = isinstance(previous.get("config"), dict) and _what_it_runs(previous["config"]) == \
+            _what_it_runs(json.loads(json.dumps(header["config"]))) and previous.get("branching") == branching
         if not same:
             raise ConfigError(f"--resume {out}: its config differs from the one given now")
+        before = previous.get("system_resolved")
+        if before != json.loads(json.dumps(resolved_system)):
+            parts = sorted(k for k in resolved_system if not isinstance(before, dict) or before.get(k) != resolved_system[k])
+            raise ConfigError(f"--resume {out}: the same config resolves to another system now ({', '.join(parts)} "
+                              "differ: a default of the system changed in the code?); its results would not pool "
+                              "with new ones: run into a new --out folder")
     elif resume:
         log.info("resume: no results.json in %s yet; starting from the beginning", out)
-    _prepare_output(out, resume)
     planners = {}
-    for method in methods:  # every planner is built and size-checked before the first simulation
+    for method in methods:  # every planner is built and size-checked before anything is written
         try:
             planners[method.label] = method.build(model)
             planners[method.label].check_size(config.experiment.runs)
-            method.build_estimator(model)  # a filter that cannot be built is found now, not mid-run
+            horizon = getattr(method.settings, "horizon", 0) or 0
+            for checked in (system, model):  # every step's constraints
+                checked.check_constraints(config.experiment.steps + horizon)
+            estimator = method.build_estimator(model)  # a filter that cannot be built is found now, not mid-run
+            if hasattr(estimator, "check_size"):
+                estimator.check_size(config.experiment.runs)
         except ValueError as error:
             raise ConfigError(f"{config.source}: [planners.{method.label}] {error}") from None
+    _prepare_output(out, resume)
     ex = config.experiment
     records: dict[str, dict] = {}
 
     def save() -> dict:
-        content = {**header, "methods": records, "paired_differences": paired(records)}
+        content = seal({**header, "methods": records, "paired_differences": paired(records)})
         write_json_atomic(results_path, content)
         return content
 
+    finished = {}  # every earlier simulation is checked before the first new one runs
+    for method in methods:
+        for seed in seeds if resume else ():
+            path = _seed_path(out, method, seed)
+            finished[method.label, seed] = _load_seed(path, provenance(config, method, seed, resolved_system))
     save()
     for method in methods:
         planner, results, wall = planners[method.label], [], 0.0
         for seed in seeds:
             path = _seed_path(out, method, seed)
-            expected = provenance(config, method, seed)
-            result, elapsed = _load_seed(path, expected) if resume else (None, 0.0)
+            expected = provenance(config, method, seed, resolved_system)
+            result, elapsed = finished.get((method.label, seed), (None, 0.0))
             if result is not None:
                 log.info("resume: %s seed %d already complete", method.label, seed)
                 wall += elapsed
@@ -288,10 +342,11 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, resume
                 result = simulate(system, planner, ex.runs, ex.steps, seed, estimator=method.build_estimator(model),
                                   progress=progress(label) if progress else None)
                 elapsed = time.perf_counter() - started
-                write_json_atomic(path, {"schema": SCHEMA_VERSION, "provenance": expected, "label": method.label,
-                                         "seed": seed, "complete": result.complete,
-                                         "wall_time_s": elapsed, "config": header["config"],
-                                         "environment": header["environment"], "result": result.to_dict()}, indent=None)
+                write_json_atomic(path, seal({"schema": SCHEMA_VERSION, "provenance": expected, "label": method.label,
+                                              "seed": seed, "complete": result.complete,
+                                              "wall_time_s": elapsed, "config": header["config"],
+                                              "environment": header["environment"], "result": result.to_dict()}),
+                                  indent=None)
                 wall += elapsed
             if result.complete:
                 results.append(result)

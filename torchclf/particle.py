@@ -20,6 +20,7 @@ from .gaussian import Gaussian, robust_cholesky
 from .gaussian_sum import log_likelihood
 from .mixture import GaussianMixture
 from .system import System
+from .tree import available_memory
 
 
 @dataclass(frozen=True, eq=False)
@@ -56,6 +57,10 @@ class ParticleBelief:
         return 1.0 / (self.weights**2).sum(-1)
 
 
+PARTICLE_COPIES = 6
+"""Copies of the particle cloud alive at once in one filter step (an upper estimate)."""
+
+
 class ParticleFilter:
     """Bootstrap particle filter for a ``System``.
 
@@ -79,6 +84,20 @@ class ParticleFilter:
         self.system, self.count, self.threshold = system, particles, resample_threshold
         self.planning_components, self.seed = planning_components, seed
         self.generator = torch.Generator(device=system.device).manual_seed(seed)
+
+    def check_size(self, runs: int) -> int:
+        """Refuse (ValueError, with the numbers) particle clouds of ``runs`` runs that do not fit in 80% of the
+        memory available now; returns the estimate in bytes. About ``PARTICLE_COPIES`` copies of the
+        [runs, P, n] particles (propagation, noise, resampling) and of the [runs, P] weights are alive at once."""
+        system = self.system
+        itemsize = torch.empty((), dtype=system.dtype).element_size()
+        estimate = PARTICLE_COPIES * runs * self.count * (system.state_dim + system.measurement_dim + 1) * itemsize
+        available = available_memory(system.device)
+        if available is not None and estimate > 0.8 * available:
+            raise ValueError(f"particle filter too large: {runs} runs x {self.count:,} particles need about "
+                             f"{estimate / 2**30:.1f} GiB, more than the {0.8 * available / 2**30:.1f} GiB available; "
+                             "use fewer particles or runs")
+        return estimate
 
     # the estimator interface of ``simulate``: initial, predict, update, estimate, planning_belief
     def reset(self, seed: int = 0) -> None:

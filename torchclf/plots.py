@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .results import FIG3_RUNS, last_value
+from .results import FIG3_RUNS, last_value, partial_label
 
 COLORS = {"ApproxCLF": "tab:green", "DiscreteCLF": "tab:blue", "LQG": "tab:red", "OLF": "tab:orange",
           "Oracle": "black"}
@@ -29,6 +29,7 @@ def _array(nested) -> np.ndarray:
 
 def _color(label: str, index: int) -> str:
     """The planner family's colour for its plain label (e.g. "LQG"); variants ("LQG-GM") and others get C0-C9."""
+    label = label.split(" (partial:")[0]
     if label in COLORS:
         return COLORS[label]
     palette = [f"C{i}" for i in range(10) if f"C{i}" not in ("C0", "C1", "C2", "C3")] + ["C0", "C1", "C2", "C3"]
@@ -36,7 +37,9 @@ def _color(label: str, index: int) -> str:
 
 
 def _main(results: dict) -> dict:
-    return {k: v for k, v in results["methods"].items() if v["settings"]["group"] == "main"}
+    """The main methods by their shown label (an interrupted method's marked with the seeds it holds)."""
+    seeds = results.get("seeds", [results.get("seed")])
+    return {partial_label(k, v, seeds): v for k, v in results["methods"].items() if v["settings"]["group"] == "main"}
 
 
 def _scenario(results: dict) -> dict:

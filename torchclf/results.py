@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import logging
+import math
 import os
 import platform
 import sys
@@ -12,6 +14,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .provenance import SEAL_KEY, check_seal
+
+log = logging.getLogger(__name__)
 
 
 def environment() -> dict:
@@ -51,6 +56,10 @@ def load_results(path: str | Path) -> dict:
     problem = _schema_problem(data)
     if problem:
         raise ResultsError(f"{path}: not a torchclf results file: {problem}")
+    if SEAL_KEY in data:
+        check_seal(data, path, ResultsError)
+    else:
+        log.warning("%s carries no seal (written by an older torchclf): its numbers cannot be checked", path)
     return data
 
 
@@ -86,13 +95,16 @@ def _schema_problem(data) -> str | None:
 
 def write_json_atomic(path: str | Path, data, indent: int | None = 2) -> Path:
     """Write ``data`` as JSON via a temporary file and a rename, so a reader never sees half a file.
-    ``indent=None`` writes compactly (large records)."""
+    NaN and inf are written as null (valid JSON for every reader). ``indent=None`` writes compactly (large records)."""
+    from .simulate import json_ready
+
+    data = json_ready(data)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(descriptor, "w") as handle:
-            json.dump(data, handle, indent=indent, sort_keys=False)
+            json.dump(data, handle, indent=indent, sort_keys=False, allow_nan=False)
             handle.write("\n")
         os.replace(temporary, path)
     except BaseException:
@@ -126,10 +138,20 @@ def _stops(record: dict) -> str:
     return f"{s['safety_stops']} of {s['runs']}"
 
 
+def _number(value, spec: str, missing: str = "-") -> str:
+    """``value`` formatted by ``spec``; ``missing`` for None or NaN (a JSON null: no run to average)."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return missing
+    return format(value, spec)
+
+
 def _ci(s: dict) -> str:
-    """"mean [low, high]"; a single run has no interval."""
+    """"mean [low, high]"; a single run has no interval; no run in the cost (all failed) has no mean."""
+    if s["total_cost_mean"] is None or s.get("runs_in_cost") == 0:
+        return "no run in the cost"
     low, high = s["total_cost_ci95"]
-    return f"{s['total_cost_mean']:.2f}" + ("" if low is None or high is None else f" [{low:.2f}, {high:.2f}]")
+    interval = " (one run: no interval)" if s.get("runs_in_cost", s["runs"]) == 1 else ""
+    return f"{s['total_cost_mean']:.2f}" + (interval if low is None or high is None else f" [{low:.2f}, {high:.2f}]")
 
 
 def _escape(text: str) -> str:
@@ -144,6 +166,15 @@ def _failed_runs(record: dict, shown: int = 5) -> str:
     per_seed = max(s["runs"] // max(len(seeds), 1), 1)
     pairs = [f"({seeds[i // per_seed]}, {i % per_seed})" for i in s.get("failed_run_indices", [])]
     return ", ".join(pairs[:shown]) + (f", ... ({len(pairs)} in all)" if len(pairs) > shown else "")
+
+
+def partial_label(label: str, record: dict, seeds: list) -> str:
+    """``label``, marked where the method holds fewer seeds than the run (an interrupted run)."""
+    held = record.get("seeds") or []
+    if list(held) == list(seeds) and record.get("complete", True):
+        return label
+    return f"{label} (partial: seed{'s' if len(held) != 1 else ''} {', '.join(map(str, held)) or 'none'} of " \
+           f"{', '.join(map(str, seeds))})"
 
 
 def _seeds_text(results: dict) -> str:
@@ -162,20 +193,28 @@ def table_markdown(results: dict) -> str:
     main = {k: v for k, v in results["methods"].items() if v["settings"]["group"] == "main"}
     ex = results["config"]["experiment"]
     seeds = results.get("seeds", [results.get("seed")])
+    late = min(10, ex["steps"] // 2)  # "late" steps: from 10 on, or the second half of a shorter run
     baseline = next((label for label in main if reference and _reference_key(label, reference) == reference["baseline"]),
                     next((label for label, r in main.items() if r.get("dual")), next(iter(main), None)))
     base_cost = main[baseline]["summary"]["total_cost_mean"] if baseline else None
     ref_head = (f" {reference['source']} cost | its ratio | its stops |" if reference else "")
     head = (f"| method | total cost (mean, 95% CI) | per step | ratio to {baseline} | safety stops |"
             + (f" {limit_label} |" if limit_label else "") + ref_head
-            + f" mean det P, last step | mean abs(estimate {state_name}), k >= 10 |")
+            + f" mean det P, last step | mean abs(estimate {state_name}), k >= {late} |")
     lines = [f"# Table I: {ex['runs']} runs x {ex['steps']} steps per seed, {_seeds_text(results)}, common random numbers",
-             "", head, "|" + "---|" * (head.count("|") - 1)]
+             ""]
+    partial = [partial_label(label, record, seeds) for label, record in main.items()
+               if partial_label(label, record, seeds) != label]
+    if partial:
+        lines += [f"**An interrupted run**: {'; '.join(partial)}. Those rows pool only the seeds named; the other "
+                  "rows pool every seed. Continue it with --resume.", ""]
+    lines += [head, "|" + "---|" * (head.count("|") - 1)]
     for label, record in main.items():
         s = record["summary"]
-        ratio = f"{s['total_cost_mean'] / base_cost:.2f}" if base_cost else "-"
-        name = label + (" (perfect state information: a floor, not a controller)" if record.get("perfect_information") else "")
-        row = f"| {_escape(name)} | {_ci(s)} | {s['mean_cost_per_step']:.3f} | {ratio} | {_stops(record)} |"
+        ratio = f"{s['total_cost_mean'] / base_cost:.2f}" if base_cost and s["total_cost_mean"] is not None else "-"
+        name = partial_label(label, record, seeds) + (" (perfect state information: a floor, not a controller)"
+                                                      if record.get("perfect_information") else "")
+        row = f"| {_escape(name)} | {_ci(s)} | {_number(s['mean_cost_per_step'], '.3f')} | {ratio} | {_stops(record)} |"
         if limit_label:
             row += f" {record.get('limit_stops')} of {s['runs']} |"
         if reference:
@@ -185,8 +224,15 @@ def table_markdown(results: dict) -> str:
             else:
                 cost = reference["costs"][key]
                 row += f" {cost} | {cost / reference['costs'][reference['baseline']]:.2f} | {reference['stops'][key]} of {reference['runs']} |"
-        row += f" {last_value(s['mean_det_cov_per_step']):.3g} | {_mean_abs_state(s, state, 10):.2f} |"
+        row += (f" {_number(last_value(s['mean_det_cov_per_step']), '.3g')} | "
+                f"{_number(_mean_abs_state(s, state, late), '.2f')} |")
         lines.append(row)
+    at_start = {label: sum(1 for step in r.get("stop_steps", []) if step == 0) for label, r in main.items()}
+    if any(at_start.values()):
+        lines += ["", "**Runs stopped at step 0** (their initial state was already outside the safety limits, so "
+                  "their cost covers no step: check the system's limits): " + ", ".join(
+                      f"{_escape(label)} {count} of {main[label]['summary']['runs']}"
+                      for label, count in at_start.items() if count) + "."]
     if any(r["summary"].get("failed_runs") for r in main.values()):
         lines += ["", "**Failed runs are kept out of the cost statistics**: the cost columns average the runs that "
                   "ended normally or with a safety stop (see the run outcomes below)."]

@@ -210,9 +210,11 @@ class Failure(IntEnum):
 
 
 def json_ready(values):
-    """Nested lists with NaN/inf replaced by None (valid JSON)."""
-    if isinstance(values, list):
+    """Nested lists, tuples and dicts with NaN/inf replaced by None (valid JSON)."""
+    if isinstance(values, (list, tuple)):
         return [json_ready(v) for v in values]
+    if isinstance(values, dict):
+        return {k: json_ready(v) for k, v in values.items()}
     if isinstance(values, float) and not math.isfinite(values):
         return None
     return values
@@ -279,6 +281,9 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
     """
     if not isinstance(runs, int) or runs < 1 or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"simulate: runs and steps must be integers >= 1, got runs={runs!r}, steps={steps!r}")
+    lookahead = getattr(getattr(planner, "settings", None), "horizon", 0) or 0  # the planners' look beyond steps
+    for checked in {id(system): system, id(system.model): system.model}.values():
+        checked.check_constraints(steps + lookahead)
     ukf = estimator or UKF(system)
     dtype, device = system.dtype, system.device
     n, m, p = system.state_dim, system.input_dim, system.measurement_dim

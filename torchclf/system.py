@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from dataclasses import dataclass, field
 from typing import Callable, Union
@@ -100,6 +101,32 @@ class Scenario:
 ConstraintFunction = Callable[[int], tuple]               # k -> (A [c, n], b [c])
 
 
+FEASIBILITY_SUBSETS = 5000
+"""``feasible`` enumerates at most this many row subsets; beyond, it does not decide."""
+
+
+def feasible(A: Tensor, b: Tensor) -> bool | None:
+    """Whether some x satisfies A x <= b (A [c, n], b [c]); None where there are too many rows to decide.
+
+    Exact for small c: on the row space of A (rank r) the polyhedron has a vertex if it is not empty, and a
+    vertex solves r of the rows with equality, so it is enough to try every such basic solution."""
+    A, b = A.detach().double().cpu(), b.detach().double().cpu()
+    _, singular, vh = torch.linalg.svd(A, full_matrices=False)
+    rank = int((singular > 1e-12 * singular.max()).sum())
+    reduced = A @ vh[:rank].mT  # [c, r], full column rank: the polyhedron in these coordinates is pointed
+    if math.comb(A.shape[0], rank) > FEASIBILITY_SUBSETS:
+        return None
+    tolerance = 1e-9 * (1.0 + b.abs())
+    for rows in itertools.combinations(range(A.shape[0]), rank):
+        square = reduced[list(rows)]
+        if abs(float(torch.linalg.det(square))) <= 1e-12 * float(square.norm(dim=-1).prod()):
+            continue  # parallel rows: no vertex there
+        z = torch.linalg.solve(square, b[list(rows)])
+        if bool((reduced @ z <= b + tolerance).all()):
+            return True
+    return False
+
+
 @dataclass(frozen=True, eq=False)
 class StateConstraints:
     """Linear half-spaces on the state, ``A x <= b``: ``A [c, n]`` and ``b [c]``, fixed or time-variant.
@@ -144,6 +171,9 @@ class StateConstraints:
         check_finite(b, f"{name} b")
         if (A.abs().sum(-1) == 0).any():
             raise ValueError(f"{name}: a row of A is zero (no half-space): {A.tolist()}")
+        if feasible(A, b) is False:
+            raise ValueError(f"{name}: no state satisfies A x <= b (A = {A.tolist()}, b = {b.tolist()}): every run "
+                             "would violate it")
         return A, b
 
     def at(self, k: int, n: int | None = None, dtype=None, device=None) -> tuple[Tensor, Tensor]:
@@ -361,6 +391,16 @@ class System:
         if self.state_constraints is not None:
             return self.state_constraints.satisfied(x, k)
         return torch.ones(x.shape[:-1], dtype=torch.bool, device=x.device)
+
+    def check_constraints(self, last_step: int) -> None:
+        """Time-variant state constraints checked at every step 0..last_step (A [c, n] and b [c], finite, no zero
+        row of A), so a bad value is a clear ValueError before a run starts, not a safety stop in the middle of it.
+        Time-invariant constraints were checked when the system was built."""
+        constraints = self.state_constraints
+        if constraints is None or constraints.function is None:
+            return
+        for k in range(last_step + 1):
+            constraints.at(k, self.state_dim, self.dtype, self.device)
 
     def violates(self, x: Tensor, k: int) -> Tensor | None:
         """x [..., n] -> bool [...]: some state constraint fails at step k; None without constraints."""

@@ -131,3 +131,9 @@ class Oracle(LQG):
 
     name = "Oracle"
     perfect_information = True
+
+    def __init__(self, system: System, settings: LQGSettings | None = None, estimator=None, components: int = 1):
+        if settings is not None and settings.chance_epsilon is not None:
+            raise ValueError(f"Oracle: chance_epsilon = {settings.chance_epsilon} is not honoured: the Oracle applies "
+                             "the LQR gain to the true state and has no belief to back off; remove chance_epsilon")
+        super().__init__(system, settings, estimator, components)

@@ -16,29 +16,70 @@ from pathlib import Path
 import torch
 
 from ..config import ConfigError
+from ..experiment import slug
+from ..provenance import digest, seal_problem
 from ..results import SCHEMA_VERSION, write_json_atomic
 from ..simulate import json_ready, paired_statistics
+from .spec import task_key
 
 
-def _load(out: Path) -> tuple[dict, dict, list]:
-    """sweep.json's definition, the finished records by (cell, method, seed) and the failures."""
+def _load(out: Path) -> tuple[dict, dict, list, list]:
+    """sweep.json's definition, the finished records by (cell, method, seed), the failures, and the files that are
+    not pooled with the reason (unreadable; another task's or another sweep's provenance; placed at another task's
+    path; edited or damaged after they were written; internally inconsistent)."""
     try:
         definition = json.loads((out / "sweep.json").read_text())["sweep"]
     except (OSError, ValueError, KeyError, TypeError):
-        raise ConfigError(f"{out}: no readable sweep.json (run `torchclf sweep` first)") from None
-    records, failures = {}, []
+        hint = (f"rebuild it from its task files with `torchclf sweep SWEEP.toml --resume {out}`"
+                if (out / "tasks").is_dir() else "run `torchclf sweep` first")
+        raise ConfigError(f"{out}: no readable sweep.json ({hint})") from None
+    expected = definition.get("task_provenance")
+    if not isinstance(expected, dict):
+        raise ConfigError(f"{out}: sweep.json holds no task provenance (written by an older torchclf): its task "
+                          "files cannot be checked; run the sweep again into a new --out folder")
+    records, failures, refused = {}, [], []
     for path in sorted((out / "tasks").glob("cell-*/*/seed-*.json")):
+        name = str(path.relative_to(out))
         try:
             content = json.loads(path.read_text())
-        except (OSError, ValueError):
-            continue  # unreadable: reported as missing
-        task = content.get("task", {})
-        key = (task.get("cell"), task.get("method"), task.get("seed"))
+            task = content.get("task", {})
+            key = (task.get("cell"), task.get("method"), task.get("seed"))
+            expected_path = f"tasks/cell-{int(key[0]):03d}/{slug(str(key[1]))}/seed-{int(key[2])}"
+        except (OSError, ValueError, AttributeError, TypeError):
+            refused.append({"file": name, "reason": "not a readable task record"})
+            continue
         if path.name.endswith(".failed.json"):
-            failures.append({**task, "error": content.get("error"), "file": str(path.relative_to(out))})
+            failures.append({**task, "error": content.get("error"), "file": name})
+            continue
+        problem = None
+        if not name.startswith(expected_path + "."):
+            problem = f"it is the record of another task (cell {key[0]}, {key[1]}, seed {key[2]})"
+        elif expected.get(task_key(*key)) != digest(content.get("provenance")):
+            problem = "its provenance is not this sweep's for that task (another sweep, version or setting)"
+        else:
+            problem = seal_problem(content) or _inconsistency(content)
+        if problem:
+            refused.append({"file": name, "reason": problem})
         else:
             records[key] = content
-    return definition, records, failures
+    return definition, records, failures, refused
+
+
+def _inconsistency(record: dict) -> str | None:
+    """None if the record's summary agrees with its per-run totals, else how it does not."""
+    try:
+        totals = _totals([record])
+        finite = totals[torch.isfinite(totals)]
+        summary = record["summary"]
+        if int(summary["runs_in_cost"]) != finite.shape[0]:
+            return f"its summary counts {summary['runs_in_cost']} runs in the cost, its totals {finite.shape[0]}"
+        mean = float(finite.mean()) if finite.numel() else math.nan
+        stated = math.nan if summary["total_cost_mean"] is None else float(summary["total_cost_mean"])
+        if not (math.isnan(mean) and math.isnan(stated)) and not abs(mean - stated) <= 1e-9 * max(1.0, abs(mean)):
+            return f"its summary's mean cost {stated} is not the mean {mean} of its totals"
+    except (KeyError, TypeError, ValueError) as error:
+        return f"it misses its summary or totals ({type(error).__name__}: {error})"
+    return None
 
 
 def _totals(records: list[dict]) -> torch.Tensor:
@@ -58,7 +99,7 @@ def _pool(definition: dict, records: dict, cells: list[int]) -> dict:
         mean = float(finite.mean()) if n else math.nan
         half = 1.96 * float(finite.std()) / math.sqrt(n) if n > 1 else math.nan
         row = {"tasks": len(keys), "tasks_done": len(done), "runs": int(totals.shape[0]),
-               "cost_mean": mean, "cost_ci95": [mean - half, mean + half],
+               "failed_runs": int(totals.shape[0] - n), "cost_mean": mean, "cost_ci95": [mean - half, mean + half],
                "stops": sum(r["summary"]["safety_stops"] for r in done)}
         if method != reference:
             pairs = [(records[(c, method, s)], records[(c, reference, s)]) for c in cells for s in definition["seeds"]
@@ -72,7 +113,7 @@ def _pool(definition: dict, records: dict, cells: list[int]) -> dict:
 def summarize(out: str | Path) -> dict:
     """sweep.json's content: the definition, the task status, the pooled results per cell and per axis value."""
     out = Path(out)
-    definition, records, failures = _load(out)
+    definition, records, failures, refused = _load(out)
     cells = definition["cells"]
     total = len(cells) * len(definition["methods"]) * len(definition["seeds"])
     failed_keys = {(f.get("cell"), f.get("method"), f.get("seed")) for f in failures}
@@ -85,16 +126,19 @@ def summarize(out: str | Path) -> dict:
     return json_ready({
         "schema": SCHEMA_VERSION, "kind": "sweep", "sweep": definition,
         "status": {"tasks": total, "done": len(records), "failed": len(failed_keys - set(records)),
-                   "missing": total - len(records) - len(failed_keys - set(records))},
+                   "missing": total - len(records) - len(failed_keys - set(records)), "files_not_pooled": len(refused)},
         "cells": [{**c, "methods": _pool(definition, records, [c["index"]])} for c in cells],
         "axes": axes,
         "failures": [f for f in failures if (f.get("cell"), f.get("method"), f.get("seed")) not in records],
+        "not_pooled": refused,
     })
 
 
 def _cost(row: dict) -> str:
     if not row["tasks_done"]:
         return "-"
+    if row["cost_mean"] is None:
+        return "no run in the cost (every run failed)"
     low, high = row["cost_ci95"]
     ci = "" if low is None or high is None else f" [{low:.2f}, {high:.2f}]"
     return f"{row['cost_mean']:.2f}{ci}"
@@ -113,8 +157,10 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 
 def _rows(entries: list[tuple[list[str], dict]]) -> list[list[str]]:
-    return [[*labels, method, _cost(row), f"{row['stops']} of {row['runs']}", f"{row['tasks_done']}/{row['tasks']}",
-             _paired(row)] for labels, methods in entries for method, row in methods.items()]
+    return [[*labels, method, _cost(row), f"{row['stops']} of {row['runs']}",
+             f"**{row['failed_runs']} of {row['runs']}**" if row["failed_runs"] else "0",
+             f"{row['tasks_done']}/{row['tasks']}", _paired(row)]
+            for labels, methods in entries for method, row in methods.items()]
 
 
 def sweep_markdown(summary: dict) -> str:
@@ -125,11 +171,13 @@ def sweep_markdown(summary: dict) -> str:
              f"Base scenario `{d['base']}`, mode {d['mode']}, {len(d['cells'])} cells x {len(d['methods'])} methods x "
              f"{len(d['seeds'])} seeds (seeds {', '.join(map(str, d['seeds']))}).", "",
              f"Tasks: {status['tasks']}; **{status['done']} done, {status['failed']} failed, {status['missing']} "
-             "not run**.", "",
-             "Cost: mean total realized cost over the pooled runs, with its 95% CI; stops: safety stops. "
+             "not run**" + (f"; **{status['files_not_pooled']} task files not pooled** (below)" if
+                            status.get("files_not_pooled") else "") + ".", "",
+             "Cost: mean total realized cost over the pooled runs, with its 95% CI; failed runs (a NaN or inf in "
+             "the system, estimator or planner) are not in the cost and are counted apart; stops: safety stops. "
              f"Paired: method - {reference}, run by run on the same noise within each cell and seed, pooled "
              "(standard error; * where the 95% CI excludes 0).", ""]
-    columns = ["method", "cost [95% CI]", "stops", "tasks", f"paired vs {reference} (SE)"]
+    columns = ["method", "cost [95% CI]", "stops", "failed runs", "tasks", f"paired vs {reference} (SE)"]
     several = len(d["axes"]) > 1
     if d["mode"] == "grid":
         for axis, entries in summary["axes"].items():
@@ -144,6 +192,9 @@ def sweep_markdown(summary: dict) -> str:
         lines += ["## Failed tasks", "", *_table(["cell", "method", "seed", "error", "file"], [
             [str(f.get("cell")), str(f.get("method")), str(f.get("seed")), str(f.get("error")).splitlines()[0]
              if f.get("error") else "", f"`{f['file']}`"] for f in summary["failures"]]), ""]
+    if summary.get("not_pooled"):
+        lines += ["## Task files not pooled", "", *_table(["file", "why"], [
+            [f"`{f['file']}`", f["reason"]] for f in summary["not_pooled"]]), ""]
     return "\n".join(lines)
 
 
@@ -187,9 +238,23 @@ def sweep_figure(summary: dict, path: Path) -> Path:
 
 
 def write_sweep_report(out: str | Path) -> dict:
-    """Rewrite sweep.json's results, sweep.md and sweep.png from the task files; returns sweep.json's content."""
+    """Rewrite sweep.json's results, sweep.md and sweep.png from the task files; returns sweep.json's content.
+
+    Refuses (ConfigError, nothing written) where fewer task files are there than the sweep.json already there
+    reports finished, e.g. in a copy of the report without its ``tasks/`` folder. (Files that are there but fail
+    their checks are reported as not pooled.)"""
     out = Path(out)
     summary = summarize(out)
+    try:
+        before = json.loads((out / "sweep.json").read_text()).get("status", {}).get("done", 0)
+    except (OSError, ValueError, AttributeError):
+        before = 0
+    present = summary["status"]["done"] + summary["status"]["files_not_pooled"]
+    if present < before:  # files that are there but not pooled are reported as such; missing ones would be lost
+        raise ConfigError(
+            f"{out}: its task files give {summary['status']['done']} finished tasks, but its sweep.json reports "
+            f"{before} ({'no tasks/ folder' if not (out / 'tasks').is_dir() else 'task files are missing'}"
+            "); the report is left as it is")
     write_json_atomic(out / "sweep.json", summary)
     (out / "sweep.md").write_text(sweep_markdown(summary))
     sweep_figure(summary, out / "sweep.png")

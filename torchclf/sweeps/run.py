@@ -19,16 +19,18 @@ from __future__ import annotations
 import json
 import logging
 import os
+import socket
 import sys
 import time
 import traceback
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Iterator
 
 from ..config import ConfigError, config_from_dict
-from ..experiment import method_record, methods_of
+from ..experiment import check_writable, folder_contents, method_record, methods_of
+from ..provenance import check_seal, seal
 from ..results import SCHEMA_VERSION, environment, write_json_atomic
-from .spec import Sweep, Task
+from .spec import Sweep, Task, task_key
 
 log = logging.getLogger(__name__)
 
@@ -95,12 +97,33 @@ def task_header(task: Task) -> dict:
 
 
 def finished(out: Path, task: Task) -> bool:
-    """True if the task's result file is there, readable, and from exactly this task."""
+    """True if the task's result file is there, readable, from exactly this task and intact (its seal matches); a
+    file of this task that was edited or damaged raises ConfigError naming it."""
     path = out / task.relative_path()
     try:
-        return json.loads(path.read_text()).get("provenance") == json.loads(json.dumps(task.provenance()))
+        record = json.loads(path.read_text())
+        same = record.get("provenance") == json.loads(json.dumps(task.provenance()))
     except (OSError, ValueError, AttributeError):
         return False
+    if same:
+        check_seal(record, path, ConfigError)
+    return same
+
+
+def _what_differs(path: Path, task: Task) -> str:
+    """The provenance keys in which the file at ``path`` differs from ``task`` (or why it cannot say)."""
+    try:
+        found = json.loads(path.read_text()).get("provenance") or {}
+    except (OSError, ValueError, AttributeError):
+        return "its task file is not there to compare"
+    expected = json.loads(json.dumps(task.provenance()))
+    keys = []
+    for key, value in expected.items():
+        if isinstance(value, dict) and isinstance(found.get(key), dict):
+            keys += [f"{key}.{k}" for k in value if found[key].get(k) != value[k]]
+        elif found.get(key) != value:
+            keys.append(key)
+    return "differing: " + ", ".join(keys) if keys else "the same provenance"
 
 
 # ------------------------------------------------------------------ backends
@@ -110,18 +133,39 @@ def serial_outcomes(tasks: list[Task], **_) -> Iterator[tuple[Task, dict]]:
         yield task, run_task(task)
 
 
-def ray_outcomes(tasks: list[Task], workers: int | None = None, address: str | None = None,
-                 started: Callable[[float], None] | None = None) -> Iterator[tuple[Task, dict]]:
-    """Run every task as a Ray task (``num_cpus=1``), yielding them as they finish. Without ``address`` a local
-    Ray instance with ``workers`` CPUs (default: all) is started for the sweep and stopped after it."""
+RAY_CONNECT_TIMEOUT = 10.0
+"""Seconds ``connect_ray`` waits for an explicit --address host:port to answer."""
+
+
+def connect_ray(address: str | None, workers: int | None) -> float:
+    """Start a local Ray instance with ``workers`` CPUs (default: all), or connect to the cluster at ``address``;
+    returns the seconds it took. A cluster that does not answer is a ConfigError, before anything is written."""
     ray = import_ray()
     tick = time.perf_counter()
     if address:
-        ray.init(address=address, log_to_driver=False)
+        host_port = address.split("://", 1)[-1]
+        host, _, port = host_port.rpartition(":")
+        if address != "auto" and host and port.isdigit():  # fail fast instead of Ray's minutes of retries
+            try:
+                socket.create_connection((host, int(port)), timeout=RAY_CONNECT_TIMEOUT).close()
+            except OSError as error:
+                raise ConfigError(f"--address {address}: nothing answers at {host}:{port} "
+                                  f"({error.strerror or error}); start the cluster or fix the address") from None
+        try:
+            ray.init(address=address, log_to_driver=False)
+        except (ConnectionError, RuntimeError, ValueError, TimeoutError) as error:
+            raise ConfigError(f"--address {address}: cannot connect to a Ray cluster ({type(error).__name__}: "
+                              f"{str(error).splitlines()[0] if str(error) else ''}); start one (ray start --head) or "
+                              "leave --address out for a local instance") from None
     else:
         ray.init(num_cpus=workers or os.cpu_count(), include_dashboard=False, log_to_driver=False)
-    if started:
-        started(time.perf_counter() - tick)
+    return time.perf_counter() - tick
+
+
+def ray_outcomes(tasks: list[Task]) -> Iterator[tuple[Task, dict]]:
+    """Run every task as a Ray task (``num_cpus=1``) on the Ray instance ``connect_ray`` started, yielding them as
+    they finish (``run_sweep`` shuts Ray down)."""
+    ray = import_ray()
     pending = {}
     try:
         remote = ray.remote(num_cpus=1, max_retries=0)(run_task)
@@ -138,7 +182,6 @@ def ray_outcomes(tasks: list[Task], workers: int | None = None, address: str | N
     finally:
         for ref in pending:  # interrupted: the tasks in flight are lost, the finished ones are written
             ray.cancel(ref, force=True)
-        ray.shutdown()
 
 
 # ------------------------------------------------------------------ driver
@@ -166,56 +209,88 @@ class SweepProgress:
 
 def _prepare(out: Path, sweep: Sweep, resume: bool) -> None:
     """Refuse a non-empty --out (that is --resume's job) and a --resume folder of another sweep."""
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out}: is a file, not a folder")
-    contents = sorted(p.name for p in out.iterdir()) if out.exists() else []
+    contents = folder_contents(out)
     if not resume and contents:
         raise ConfigError(f"--out {out}: the folder is not empty; continue it with --resume {out}, or choose a new folder")
     if resume:
         try:
             previous = json.loads((out / "sweep.json").read_text())["sweep"]
         except (OSError, ValueError, KeyError, TypeError):
-            raise ConfigError(f"--resume {out}: no readable sweep.json there; it is not a torchclf sweep folder") from None
+            if not (out / "tasks").is_dir():
+                raise ConfigError(f"--resume {out}: no readable sweep.json there; it is not a torchclf sweep "
+                                  "folder") from None
+            # a damaged sweep.json: the sweep file given now defines the tasks, and each task file is checked
+            # against its task's provenance before it counts as finished
+            log.warning("resume: %s is damaged; it is rebuilt from the task files that belong to this sweep",
+                        out / "sweep.json")
+            previous = json.loads(json.dumps(sweep.to_dict()))
         now = json.loads(json.dumps(sweep.to_dict()))
         differing = sorted(k for k, v in now.items() if k not in LOCATION_KEYS and previous.get(k) != v)
+        if differing == ["task_provenance"]:  # the same files, resolved differently by this code
+            before = previous.get("task_provenance") or {}
+            changed = [k for k, v in now["task_provenance"].items() if before.get(k) != v]
+            example = next(t for t in sweep.tasks() if task_key(t.cell, t.method, t.seed) == changed[0])
+            raise ConfigError(
+                f"--resume {out}: {len(changed)} of {len(now['task_provenance'])} tasks resolve differently now "
+                f"({_what_differs(out / example.relative_path(), example)}; e.g. cell {example.cell}, {example.method}, "
+                f"seed {example.seed}): their finished results would not pool with new ones. Nothing was changed "
+                "there; run the sweep into a new --out folder")
         if differing:  # where the files lie may differ (another spelling of the path); their content may not
             raise ConfigError(f"--resume {out}: that sweep differs from this one in {', '.join(differing)}")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise ConfigError(f"--out {out}: cannot write there ({error.strerror or error})") from None
+    check_writable(out)
 
 
 def run_sweep(sweep: Sweep, out: str | Path, backend: str = "serial", workers: int | None = None,
               address: str | None = None, resume: bool = False, progress: bool = True) -> dict:
     """Run every task of ``sweep`` not already finished in ``out`` and write the report; returns sweep.json's
     content. An interrupt keeps every finished task (rerun with ``resume=True``)."""
-    from .report import write_sweep_report
-
     if backend not in BACKENDS:
         raise ConfigError(f"--backend: expected one of {BACKENDS}, got {backend!r}")
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers: must be >= 1, got {workers}")
-    if backend == "ray":
-        import_ray()  # before anything is written
     out = Path(out)
+    if backend == "serial":
+        return _run(sweep, out, backend, workers, address, resume, progress, None)
+    folder_contents(out)  # a bad --out is found before a cluster is started
+    startup = connect_ray(address, workers)  # before anything is written
+    ray = import_ray()
+    try:
+        return _run(sweep, out, backend, workers, address, resume, progress, startup)
+    finally:
+        if ray.is_initialized():  # also where the sweep stopped before its first task
+            ray.shutdown()
+
+
+def _run(sweep: Sweep, out: Path, backend: str, workers: int | None, address: str | None, resume: bool,
+         progress: bool, startup: float | None) -> dict:
+    """``run_sweep`` once its backend is up."""
+    from .report import write_sweep_report
+
     _prepare(out, sweep, resume)
     tasks = sweep.tasks()
+    # a file that is not this task's finished result is replaced only when its rerun is written (the report never
+    # pools it: it checks every file against the task's provenance)
     todo = [task for task in tasks if not (resume and finished(out, task))]
-    for task in todo:  # a stale result (another provenance) must not stand in for a rerun that fails
-        (out / task.relative_path()).unlink(missing_ok=True)
     if resume:
         log.info("resume: %d of %d tasks already finished", len(tasks) - len(todo), len(tasks))
     write_json_atomic(out / "sweep.json", {"schema": SCHEMA_VERSION, "kind": "sweep", "sweep": sweep.to_dict()})
     timing_path = out / "timing.json"
-    timing = json.loads(timing_path.read_text()) if resume and timing_path.exists() else {"runs": [], "tasks": {}}
-    run = {"backend": backend, "workers": workers, "address": address, "tasks": len(todo), "startup_s": None}
+    timing = {"runs": [], "tasks": {}}
+    if resume and timing_path.exists():  # wall times only: a damaged file is started afresh, never a reason to stop
+        try:
+            timing = json.loads(timing_path.read_text())
+            if not isinstance(timing, dict) or not isinstance(timing.get("runs"), list) or \
+                    not isinstance(timing.get("tasks"), dict):
+                raise ValueError("not a timing record")
+        except (OSError, ValueError) as error:
+            log.warning("resume: %s is not readable (%s); its earlier wall times are dropped", timing_path, error)
+            timing = {"runs": [], "tasks": {}}
+    run = {"backend": backend, "workers": workers, "address": address, "tasks": len(todo), "startup_s": startup}
     timing["runs"].append(run)
     capacity = 1 if backend == "serial" else (workers or os.cpu_count() or 1)
     bar = SweepProgress(len(todo), capacity) if progress and todo else None
     started = time.perf_counter()
-    outcomes = serial_outcomes(todo) if backend == "serial" else ray_outcomes(
-        todo, workers, address, started=lambda seconds: run.update(startup_s=seconds))
+    outcomes = serial_outcomes(todo) if backend == "serial" else ray_outcomes(todo)
     try:
         for task, outcome in outcomes:
             failed = "error" in outcome
@@ -223,7 +298,7 @@ def run_sweep(sweep: Sweep, out: str | Path, backend: str = "serial", workers: i
             if failed:
                 write_json_atomic(failure, outcome)
             else:
-                write_json_atomic(result, outcome["record"])
+                write_json_atomic(result, seal(outcome["record"]))
                 failure.unlink(missing_ok=True)
                 timing["tasks"]["/".join(map(str, task.key))] = outcome["timing"]
             run["wall_time_s"] = time.perf_counter() - started

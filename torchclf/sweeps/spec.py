@@ -32,6 +32,7 @@ from pathlib import Path
 
 from ..config import ConfigError, config_from_dict, tomllib
 from ..experiment import methods_of, slug
+from ..provenance import digest, method_record, system_record
 
 MODES = ("grid", "zip")
 SWEEP_KEYS = ("seeds", "mode", "reference")
@@ -82,12 +83,14 @@ class Task:
         return Path("tasks") / f"cell-{self.cell:03d}" / slug(self.method) / f"seed-{self.seed}{suffix}"
 
     def provenance(self) -> dict:
-        """What identifies the task's result: resume accepts a file only if all of it matches."""
+        """What identifies the task's result: resume and the report accept a file only if all of it matches. Besides
+        the cell's document it holds what the document resolves to (``resolved``): the system with its defaults
+        and behaviour, and the method's every setting, so a default changed in the code is a different task."""
         from .. import __version__
 
         digest = hashlib.sha256(json.dumps(self.document, sort_keys=True).encode()).hexdigest()
         return {"document_hash": digest, "cell": self.cell, "values": self.values, "method": self.method,
-                "seed": self.seed, "torchclf": __version__}
+                "seed": self.seed, "torchclf": __version__, **resolved(self.document, self.source, self.method)}
 
 
 @dataclass(frozen=True)
@@ -111,12 +114,34 @@ class Sweep:
                 for cell in self.cells for method in self.methods for seed in self.seeds]
 
     def to_dict(self) -> dict:
-        """The definition recorded in sweep.json (resume compares it)."""
+        """The definition recorded in sweep.json (resume compares it), with the digest of every task's provenance
+        (the report pools a task file only if its provenance has that digest)."""
         return {"path": self.path, "base": self.base, "axes": self.axes, "mode": self.mode, "seeds": list(self.seeds),
                 "methods": list(self.methods), "reference": self.reference,
                 "cells": [{"index": c.index, "name": c.name, "values": c.values} for c in self.cells],
                 "documents": hashlib.sha256(json.dumps([c.document for c in self.cells], sort_keys=True).encode()
-                                            ).hexdigest()}
+                                            ).hexdigest(),
+                "task_provenance": {task_key(t.cell, t.method, t.seed): digest(json.loads(json.dumps(t.provenance())))
+                                    for t in self.tasks()}}
+
+
+def task_key(cell: int, method: str, seed: int) -> str:
+    """A task's key in sweep.json's ``task_provenance``: "<cell>/<method>/<seed>"."""
+    return f"{cell}/{method}/{seed}"
+
+
+_RESOLVED: dict = {}
+
+
+def resolved(document: dict, source: str, method: str) -> dict:
+    """{"system": ``system_record``, "method_settings": ``method_record``} of ``method`` in a cell's document (cached
+    per document and method)."""
+    key = (hashlib.sha256(json.dumps(document, sort_keys=True).encode()).hexdigest(), method)
+    if key not in _RESOLVED:
+        config = config_from_dict(document, source)
+        chosen = next(m for m in methods_of(config, branching=False) if m.label == method)
+        _RESOLVED[key] = {"system": system_record(config), "method_settings": method_record(config, chosen)}
+    return _RESOLVED[key]
 
 
 def _read_toml(path: Path, what: str) -> dict:
@@ -130,9 +155,22 @@ def _read_toml(path: Path, what: str) -> dict:
         raise ConfigError(f"{path}: not valid TOML ({error})") from None
 
 
+def key_parts(key: str, document: dict) -> list[str]:
+    """A dotted axis key split into its tables and key. A method name may hold dots (``"ApproxCLF eps=0.05"``):
+    after "planners." the longest name of a [planners.NAME] table of ``document`` that the key continues is one part."""
+    parts = key.split(".")
+    if parts[0] == "planners" and len(parts) > 2:
+        names = sorted(document.get("planners", {}), key=len, reverse=True)
+        rest = key[len("planners."):]
+        name = next((n for n in names if rest.startswith(n + ".") and "." in n), None)
+        if name is not None:
+            return ["planners", name, *rest[len(name) + 1:].split(".")]
+    return parts
+
+
 def _set(document: dict, key: str, value, where: str) -> None:
     """Write ``value`` at the dotted ``key`` of ``document``, creating the tables on the way."""
-    parts = key.split(".")
+    parts = key_parts(key, document)
     table = document
     for depth, part in enumerate(parts[:-1]):
         table = table.setdefault(part, {})
@@ -180,6 +218,10 @@ def load_sweep(path: str | Path, runs: int | None = None, steps: int | None = No
         hint = "; seeds go in [sweep] seeds" if unknown[0] in ("seed", "seeds") else ""
         raise ConfigError(f"{where}: [experiment]: unknown key {unknown[0]!r} (allowed: {', '.join(EXPERIMENT_KEYS)})"
                           + hint)
+    for name, value in (("runs", runs), ("steps", steps)):
+        if value is not None and f"experiment.{name}" in data.get("sweep", {}):
+            raise ConfigError(f"{where}: --{name} {value} and the axis \"experiment.{name}\" contradict each other; "
+                              "drop one")
     experiment.update({k: v for k, v in {"runs": runs, "steps": steps}.items() if v is not None})
     table = dict(data.get("sweep", {}))
     if not table:
@@ -223,17 +265,41 @@ def load_sweep(path: str | Path, runs: int | None = None, steps: int | None = No
             _set(cell_document, key, value, label)
         cells.append(Cell(index, values, cell_document))
         _validate_cell(cell_document, label)
+    _check_cells_differ(cells, methods, where)
     return Sweep(str(path), str(base), {k: list(v) for k, v in axes.items()}, mode, seed_list, tuple(methods),
                  reference, tuple(cells))
+
+
+def _check_cells_differ(cells: list[Cell], methods, where: str) -> None:
+    """Refuse two cells that resolve to the same system and the same settings for every method: the axes whose
+    values tell them apart change nothing any method runs (a key of a method that is not run, a value equal to
+    another, e.g. 1 and 1.0)."""
+    seen = {}
+    for cell in cells:
+        resolution = digest([resolved(cell.document, where, method) for method in methods])
+        if resolution in seen:
+            other = seen[resolution]
+            axes = [key for key in cell.values if json.dumps(cell.values[key]) != json.dumps(other.values[key])]
+            raise ConfigError(
+                f"{where}: [sweep] cells {other.index} and {cell.index} run exactly the same: the axis "
+                f"{', '.join(repr(a) for a in axes)} ({', '.join(f'{json.dumps(other.values[a])} vs {json.dumps(cell.values[a])}' for a in axes)}) "
+                f"changes nothing that the methods {list(methods)} run (a key of a method that is not among them, "
+                "one its planner or filter does not read, or equal values)")
+        seen[resolution] = cell
 
 
 def _validate_cell(document: dict, label: str) -> None:
     """The cell as a scenario file, and every method built on its system, as ``run_experiment`` would."""
     config = config_from_dict(document, label)
-    model = config.make_system().model
+    system = config.make_system()
+    model = system.model
     for method in methods_of(config, branching=False):
         try:
             method.build(model).check_size(config.experiment.runs)
-            method.build_estimator(model)
+            estimator = method.build_estimator(model)
+            if hasattr(estimator, "check_size"):
+                estimator.check_size(config.experiment.runs)
+            for checked in (system, model):
+                checked.check_constraints(config.experiment.steps + (getattr(method.settings, "horizon", 0) or 0))
         except ValueError as error:
             raise ConfigError(f"{label}: [planners.{method.label}] {error}") from None

@@ -1,0 +1,271 @@
+"""Provenance over the resolved settings and sealed records: no result file is pooled, resumed or reported unless it
+was produced by exactly what the numbers claim, and no finished result is deleted or overwritten by a report."""
+
+import dataclasses
+import functools
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+import torchclf
+import torchclf.config
+import torchclf.systems
+from torchclf.cli import main
+from torchclf.config import ConfigError, config_from_dict, tomllib
+from torchclf.experiment import run_experiment
+from torchclf.planners import LQG, LQGSettings
+from torchclf.provenance import SEAL_KEY, check_seal, seal, system_record
+from torchclf.sweeps import load_sweep, run_sweep
+from torchclf.sweeps import run as sweep_run
+from torchclf.sweeps import spec as sweep_spec
+
+ROOT = Path(__file__).resolve().parents[1]
+TUNNEL = ROOT / "configs" / "tunnel.toml"
+
+SWEEP = f"""
+base = "{TUNNEL.as_posix()}"
+[experiment]
+runs = 3
+steps = 5
+methods = ["DiscreteCLF", "LQG"]
+[sweep]
+"planners.DiscreteCLF.horizon" = [1, 2]
+seeds = [0, 1]
+"""
+
+RUN = '[experiment]\nruns = 3\nsteps = 6\nseeds = [0, 1]\nmethods = ["LQG", "DiscreteCLF"]\n[planners.DiscreteCLF]\nhorizon = 1\n'
+
+
+def files(folder: Path) -> dict[str, str]:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def fresh_resolution(monkeypatch):
+    """A code change takes effect in a new process; here, forget the resolutions cached before it."""
+    monkeypatch.setattr(sweep_spec, "_RESOLVED", {})
+
+
+@pytest.fixture(scope="module")
+def sweep_folder(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("sweep")
+    path = folder / "sweep.toml"
+    path.write_text(SWEEP)
+    run_sweep(load_sweep(path), folder / "out", progress=False)
+    return path, folder / "out"
+
+
+def copy_of(folder: Path, tmp_path: Path) -> Path:
+    target = tmp_path / "copy"
+    shutil.copytree(folder, target)
+    return target
+
+
+def changed_tunnel(**defaults):
+    """The tunnel factory with other defaults, as if they had been changed in the code."""
+    return functools.partial(torchclf.systems.tunnel, **defaults)
+
+
+def test_the_resolved_system_holds_the_defaults_and_the_behaviour():
+    config = config_from_dict({"system": {"name": "tunnel"}})
+    record = system_record(config)
+    assert record["arguments"]["measurement_noise"] == "0.5" and record["arguments"]["wall"] == "17"
+    noisier = config_from_dict({"system": {"name": "tunnel", "measurement_noise": 0.7}})
+    assert system_record(noisier)["behaviour"] != record["behaviour"]
+    assert system_record(config_from_dict({"system": {"name": "tunnel", "measurement_noise": 0.5}})) == record
+
+
+def test_a_sealed_record_refuses_any_edit():
+    record = seal({"total_costs": [9.92, 10.5], "summary": {"total_cost_mean": 10.21}})
+    check_seal(json.loads(json.dumps(record)), "r.json")  # it survives the round trip through JSON
+    edited = {**record, "total_costs": [176.59, 10.5]}
+    with pytest.raises(ValueError, match=r"r.json: its content does not match its seal"):
+        check_seal(edited, "r.json")
+    with pytest.raises(ValueError, match="carries no seal"):
+        check_seal({k: v for k, v in record.items() if k != SEAL_KEY}, "r.json")
+
+
+# 1., 3. a sweep resumed after a default or the version changed: refused, every finished file kept
+def test_sweep_resume_after_a_planner_default_changed_is_refused_and_keeps_every_file(sweep_folder, tmp_path,
+                                                                                      monkeypatch, fresh_resolution):
+    path, out = sweep_folder
+    copy = copy_of(out, tmp_path)
+    before = files(copy)
+    changed = dataclasses.make_dataclass("LQGSettings", [("horizon", int, 7)], bases=(LQGSettings,), frozen=True)
+    monkeypatch.setitem(torchclf.config.PLANNER_TYPES, "LQG", (LQG, changed))
+    with pytest.raises(ConfigError, match=r"4 of 8 tasks resolve differently now \(differing: "
+                                          r"method_settings.settings.*LQG.*new --out folder"):
+        run_sweep(load_sweep(path), copy, resume=True, progress=False)
+    assert files(copy) == before
+
+
+def test_sweep_resume_under_another_version_is_refused_and_deletes_nothing(sweep_folder, tmp_path, monkeypatch,
+                                                                          fresh_resolution):
+    path, out = sweep_folder
+    copy = copy_of(out, tmp_path)
+    before = files(copy)
+    monkeypatch.setattr(torchclf, "__version__", "99.0")
+    assert main(["sweep", str(path), "--resume", str(copy)]) == 2
+    assert files(copy) == before
+
+
+def test_sweep_resume_after_a_system_default_changed_is_refused(sweep_folder, tmp_path, monkeypatch, fresh_resolution):
+    path, out = sweep_folder
+    copy = copy_of(out, tmp_path)
+    monkeypatch.setitem(torchclf.systems.SYSTEMS, "tunnel", changed_tunnel(measurement_noise=0.7))
+    with pytest.raises(ConfigError, match=r"8 of 8 tasks resolve differently now \(differing: (system.factory, )?system.arguments, "
+                                          r"system.behaviour"):
+        run_sweep(load_sweep(path), copy, resume=True, progress=False)
+
+
+# 2. a run resumed after a system default changed
+def test_run_resume_after_a_system_default_changed_is_refused(tmp_path, monkeypatch):
+    config = config_from_dict(tomllib.loads(RUN), "run.toml")
+    run_experiment(config, tmp_path / "out", progress=None)
+    before = files(tmp_path / "out")
+    monkeypatch.setitem(torchclf.systems.SYSTEMS, "tunnel", changed_tunnel(measurement_noise=0.7))
+    changed = config_from_dict(tomllib.loads(RUN), "run.toml")
+    with pytest.raises(ConfigError, match=r"resolves to another system now \(arguments, behaviour(, factory)? differ"):
+        run_experiment(changed, tmp_path / "out", resume=True, progress=None)
+    assert files(tmp_path / "out") == before
+
+
+def test_run_resume_without_results_json_reruns_every_file_of_another_system(tmp_path, monkeypatch, caplog):
+    """An interrupted run (its seed files, no results.json yet) resumed after a system default changed: no old
+    seed file is pooled with a new one."""
+    run_experiment(config_from_dict(tomllib.loads(RUN), "run.toml"), tmp_path / "out", progress=None)
+    (tmp_path / "out" / "results.json").unlink()
+    monkeypatch.setitem(torchclf.systems.SYSTEMS, "tunnel", changed_tunnel(measurement_noise=0.7))
+    changed = config_from_dict(tomllib.loads(RUN), "run.toml")
+    with caplog.at_level("WARNING"):
+        resumed = run_experiment(changed, tmp_path / "out", resume=True, progress=None)
+    assert caplog.text.count("was produced by another system; running it again") == 4
+    fresh = run_experiment(changed, tmp_path / "fresh", progress=None)
+    for label in ("LQG", "DiscreteCLF"):
+        assert resumed["methods"][label]["total_costs"] == fresh["methods"][label]["total_costs"]
+
+
+# 4. a report never destroys results
+def test_table_on_a_copy_of_a_sweep_report_without_its_tasks_refuses_and_keeps_it(sweep_folder, tmp_path, capsys):
+    _, out = sweep_folder
+    copy = tmp_path / "report"
+    copy.mkdir()
+    for name in ("sweep.json", "sweep.md", "sweep.png"):
+        shutil.copy(out / name, copy / name)
+    before = files(copy)
+    assert main(["table", str(copy)]) == 2
+    assert "its task files give 0 finished tasks, but its sweep.json reports 8 (no tasks/ folder)" in \
+        capsys.readouterr().err
+    assert files(copy) == before
+
+
+# 5. a task file copied in from another sweep
+def test_a_task_file_from_another_sweep_is_not_pooled(sweep_folder, tmp_path, capsys):
+    path, out = sweep_folder
+    other = tmp_path / "other.toml"
+    base = tmp_path / "noisy.toml"
+    base.write_text(TUNNEL.read_text().replace('name = "tunnel"', 'name = "tunnel"\nmeasurement_noise = 1.0', 1))
+    other.write_text(SWEEP.replace(TUNNEL.as_posix(), base.as_posix()))
+    run_sweep(load_sweep(other), tmp_path / "noisy", progress=False)
+    copy = copy_of(out, tmp_path)
+    pooled = json.loads((copy / "sweep.json").read_text())["cells"][0]["methods"]["LQG"]
+    shutil.copy(tmp_path / "noisy" / "tasks" / "cell-000" / "LQG" / "seed-0.json",
+                copy / "tasks" / "cell-000" / "LQG" / "seed-0.json")
+    assert main(["table", str(copy)]) == 0
+    summary = json.loads((copy / "sweep.json").read_text())
+    assert summary["status"]["done"] == 7 and summary["status"]["files_not_pooled"] == 1
+    assert summary["not_pooled"] == [{"file": "tasks/cell-000/LQG/seed-0.json", "reason":
+                                      "its provenance is not this sweep's for that task (another sweep, version or "
+                                      "setting)"}]
+    assert summary["cells"][0]["methods"]["LQG"]["tasks_done"] == pooled["tasks_done"] - 1
+    assert "1 task files not pooled" in capsys.readouterr().out
+
+
+def test_a_task_file_moved_to_another_tasks_path_is_not_pooled(sweep_folder, tmp_path):
+    _, out = sweep_folder
+    copy = copy_of(out, tmp_path)
+    shutil.copy(copy / "tasks" / "cell-000" / "LQG" / "seed-1.json", copy / "tasks" / "cell-000" / "LQG" / "seed-0.json")
+    assert main(["table", str(copy)]) == 0
+    refused = json.loads((copy / "sweep.json").read_text())["not_pooled"]
+    assert refused == [{"file": "tasks/cell-000/LQG/seed-0.json",
+                        "reason": "it is the record of another task (cell 0, LQG, seed 1)"}]
+
+
+# 6. an edited total cost in a task file
+def test_an_edited_total_cost_in_a_task_file_is_neither_pooled_nor_resumed(sweep_folder, tmp_path):
+    path, out = sweep_folder
+    copy = copy_of(out, tmp_path)
+    task_file = copy / "tasks" / "cell-001" / "DiscreteCLF" / "seed-1.json"
+    record = json.loads(task_file.read_text())
+    record["total_costs"][0] = 176.59
+    task_file.write_text(json.dumps(record))
+    assert main(["table", str(copy)]) == 0
+    refused = json.loads((copy / "sweep.json").read_text())["not_pooled"]
+    assert refused[0]["file"] == "tasks/cell-001/DiscreteCLF/seed-1.json" and "seal" in refused[0]["reason"]
+    with pytest.raises(ConfigError, match=r"cell-001/DiscreteCLF/seed-1.json: its content does not match its seal"):
+        run_sweep(load_sweep(path), copy, resume=True, progress=False)
+
+
+# 7. an edited stage cost in a run's seed file, and an edited results.json
+def test_an_edited_seed_file_or_results_json_is_refused(tmp_path, capsys):
+    config = config_from_dict(tomllib.loads(RUN), "run.toml")
+    out = tmp_path / "out"
+    run_experiment(config, out, progress=None)
+    seed_file = out / "methods" / "LQG" / "seed-1.json"
+    record = json.loads(seed_file.read_text())
+    record["result"]["stage_costs"][0][2] += 1.0
+    seed_file.write_text(json.dumps(record))
+    before = files(out)
+    with pytest.raises(ConfigError, match=r"methods/LQG/seed-1.json: its content does not match its seal"):
+        run_experiment(config, out, resume=True, progress=None)
+    assert files(out) == before
+    results = json.loads((out / "results.json").read_text())
+    results["methods"]["LQG"]["summary"]["total_cost_mean"] = 1.0
+    (out / "results.json").write_text(json.dumps(results))
+    assert main(["table", str(out)]) == 2
+    assert "results.json: its content does not match its seal" in capsys.readouterr().err
+
+
+# 8. failed runs in a sweep cell are reported beside its cost
+def test_a_sweep_cell_with_failed_runs_says_how_many(tmp_path, monkeypatch):
+    real = sweep_run.run_task
+
+    def one_run_fails(task):
+        outcome = real(task)
+        if task.method == "LQG" and task.cell == 0:
+            record = outcome["record"]
+            record["total_costs"][0] = None
+            finite = record["total_costs"][1:]
+            record["summary"].update(runs_in_cost=len(finite), failed_runs=1, total_cost_mean=sum(finite) / len(finite))
+        return outcome
+
+    monkeypatch.setattr(sweep_run, "run_task", one_run_fails)
+    path = tmp_path / "sweep.toml"
+    path.write_text(SWEEP)
+    summary = run_sweep(load_sweep(path), tmp_path / "out", progress=False)
+    row = summary["cells"][0]["methods"]["LQG"]
+    assert row["failed_runs"] == 2 and row["runs"] == 6  # one per seed
+    assert summary["cells"][1]["methods"]["LQG"]["failed_runs"] == 0
+    report = (tmp_path / "out" / "sweep.md").read_text()
+    assert "| 1 | LQG |" in report and "| **2 of 6** |" in report and "failed runs" in report
+
+
+# 9. an axis that changes nothing any method runs
+@pytest.mark.parametrize("axis, values, named", [
+    ("planners.OLF.horizon", "[2, 3]", "'planners.OLF.horizon' (2 vs 3)"),  # OLF is not among the methods
+    ("system.measurement_noise", "[0.5, 0.50]", None),  # the same number twice: refused as a repeat
+    ("planners.LQG.horizon", "[5, 5.0]", None),
+])
+def test_an_axis_that_changes_nothing_is_refused_before_anything_runs(tmp_path, axis, values, named):
+    path = tmp_path / "sweep.toml"
+    path.write_text(SWEEP.replace('"planners.DiscreteCLF.horizon" = [1, 2]', f'"{axis}" = {values}'))
+    with pytest.raises(ConfigError) as error:
+        load_sweep(path)
+    assert axis in str(error.value)
+    if named:
+        assert f"cells 0 and 1 run exactly the same: the axis {named} changes nothing" in str(error.value)
+    assert not (tmp_path / "out").exists()
