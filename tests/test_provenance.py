@@ -5,6 +5,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -269,3 +270,186 @@ def test_an_axis_that_changes_nothing_is_refused_before_anything_runs(tmp_path, 
     if named:
         assert f"cells 0 and 1 run exactly the same: the axis {named} changes nothing" in str(error.value)
     assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------------ unclear inputs: clear messages or kept data
+def closed_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("address, message", [
+    (None, r"nothing answers at 127.0.0.1:\d+"),
+    ("auto", r"--address auto: cannot connect to a Ray cluster \(ConnectionError"),
+])
+def test_a_ray_address_without_a_cluster_is_refused_before_anything_is_written(tmp_path, capsys, address, message):
+    pytest.importorskip("ray")
+    import re
+    import time
+
+    path = tmp_path / "sweep.toml"
+    path.write_text(SWEEP)
+    started = time.perf_counter()
+    code = main(["sweep", str(path), "--address", address or f"127.0.0.1:{closed_port()}", "--out", str(tmp_path / "o")])
+    assert code == 2 and re.search(message, capsys.readouterr().err)
+    assert time.perf_counter() - started < 30 and not (tmp_path / "o").exists()
+    assert main(["sweep", str(path), "--out", str(tmp_path / "o")]) == 0  # the same command then works serially
+
+
+def test_unwritable_or_unreadable_folders_and_a_damaged_timing_file(sweep_folder, tmp_path, capsys, monkeypatch, caplog):
+    path, out = sweep_folder
+    copy = copy_of(out, tmp_path)
+    (copy / "timing.json").write_text("")  # empty: wall times only, so the resume goes on without them
+    (copy / "tasks" / "cell-000" / "LQG" / "seed-0.json").unlink()
+    with caplog.at_level("WARNING"):
+        assert main(["sweep", str(path), "--resume", str(copy)]) == 0
+    assert "timing.json is not readable" in caplog.text
+    assert json.loads((copy / "timing.json").read_text())["runs"][0]["tasks"] == 1
+    real = Path.write_text
+
+    def read_only(self, *args, **kwargs):
+        if self.name in (".write-probe", "sweep.md", "table.md"):
+            raise PermissionError(13, "Permission denied")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "write_text", read_only)
+    (tmp_path / "existing").mkdir()
+    assert main(["sweep", str(path), "--out", str(tmp_path / "existing")]) == 2
+    assert "cannot write there (Permission denied)" in capsys.readouterr().err
+    assert main(["table", str(copy)]) == 2
+    assert "cannot write the report there (Permission denied); its results are unchanged" in capsys.readouterr().err
+
+
+def test_a_dangling_symlink_as_out_is_named(tmp_path, capsys):
+    link = tmp_path / "results-link"
+    link.symlink_to(tmp_path / "gone")
+    path = tmp_path / "run.toml"
+    path.write_text(RUN)
+    assert main(["run", str(path), "--out", str(link)]) == 2
+    assert f"--out {link}: is a symbolic link to {tmp_path / 'gone'}, which does not exist" in capsys.readouterr().err
+
+
+def test_contradictory_options_are_refused(tmp_path, capsys):
+    path = tmp_path / "run.toml"
+    path.write_text(RUN)
+    assert main(["run", str(path), "--seed", "5", "--seeds", "1", "2"]) == 2
+    assert "--seed 5 and --seeds 1 2: give one of them" in capsys.readouterr().err
+    assert main(["run", str(path), "--resume", str(tmp_path / "a"), "--out", str(tmp_path / "b")]) == 2
+    assert "a resumed run writes into its own folder" in capsys.readouterr().err
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(SWEEP.replace('"planners.DiscreteCLF.horizon" = [1, 2]', '"experiment.runs" = [2, 3]'))
+    assert main(["sweep", str(sweep), "--runs", "3"]) == 2
+    assert '--runs 3 and the axis "experiment.runs" contradict each other' in capsys.readouterr().err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_two_default_output_folders_in_the_same_second_do_not_collide(tmp_path, monkeypatch):
+    from torchclf.cli import default_out
+
+    monkeypatch.chdir(tmp_path)
+    first = default_out()
+    first.mkdir(parents=True)
+    second = default_out()
+    assert second != first and second.name.startswith(first.name) and not second.exists()
+
+
+def test_a_damaged_results_json_or_sweep_json_is_rebuilt_on_resume(sweep_folder, tmp_path, capsys, caplog):
+    config = config_from_dict(tomllib.loads(RUN), "run.toml")
+    out = tmp_path / "run"
+    finished = run_experiment(config, out, progress=None)
+    (out / "results.json").write_text((out / "results.json").read_text()[:100])  # cut mid-write by a full disk
+    assert main(["table", str(out)]) == 2
+    assert "rebuild it from its simulation files with `torchclf run CONFIG --resume" in capsys.readouterr().err
+    with caplog.at_level("WARNING"):
+        rebuilt = run_experiment(config, out, resume=True, progress=None)
+    assert "rebuilding it from the simulation files" in caplog.text
+    assert rebuilt["methods"]["LQG"]["total_costs"] == finished["methods"]["LQG"]["total_costs"]
+    path, sweep_out = sweep_folder
+    copy = copy_of(sweep_out, tmp_path)
+    (copy / "sweep.json").write_text("{")
+    assert main(["table", str(copy)]) == 2
+    assert "rebuild it from its task files with `torchclf sweep SWEEP.toml --resume" in capsys.readouterr().err
+    assert main(["sweep", str(path), "--resume", str(copy)]) == 0
+    assert json.loads((copy / "sweep.json").read_text())["status"]["done"] == 8
+
+
+def test_resume_accepts_the_same_config_under_another_path_spelling(tmp_path, monkeypatch):
+    import os
+
+    (tmp_path / "sub").mkdir()
+    path = tmp_path / "sub" / "run.toml"
+    path.write_text(RUN)
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 0
+    before = files(tmp_path / "out" / "methods")
+    assert main(["run", os.path.join("sub", "..", "sub", "run.toml"), "--resume", str(tmp_path / "out")]) == 0
+    assert files(tmp_path / "out" / "methods") == before  # nothing was run again
+
+
+def test_an_axis_on_a_method_whose_name_holds_a_dot(tmp_path):
+    base = tmp_path / "base.toml"
+    base.write_text(TUNNEL.read_text() + '\n[planners."DiscreteCLF h=0.5"]\ntype = "DiscreteCLF"\nhorizon = 1\n')
+    path = tmp_path / "sweep.toml"
+    path.write_text(SWEEP.replace(TUNNEL.as_posix(), base.as_posix())
+                    .replace('methods = ["DiscreteCLF", "LQG"]', 'methods = ["DiscreteCLF h=0.5", "LQG"]')
+                    .replace('"planners.DiscreteCLF.horizon"', '"planners.DiscreteCLF h=0.5.horizon"'))
+    sweep = load_sweep(path)
+    assert [c.document["planners"]["DiscreteCLF h=0.5"]["horizon"] for c in sweep.cells] == [1, 2]
+    assert "DiscreteCLF h=0" not in sweep.cells[0].document["planners"]
+
+
+def test_one_run_all_failed_runs_few_steps_and_a_start_outside_the_limits_are_explained(tmp_path):
+    from torchclf.results import load_results, table_markdown
+
+    one = tmp_path / "one.toml"
+    one.write_text(RUN.replace("runs = 3", "runs = 1").replace("steps = 6", "steps = 4").replace("seeds = [0, 1]", "seed = 0") +
+                   "[system]\ncrash_limit = 4.0\n")  # the tunnel robot starts at x = 5: beyond the limit
+    assert main(["run", str(one), "--out", str(tmp_path / "one")]) == 0
+    text = (tmp_path / "one" / "results.json").read_text()
+    json.loads(text, parse_constant=lambda token: pytest.fail(f"{token} is not JSON"))  # valid JSON: no NaN token
+    table = table_markdown(load_results(tmp_path / "one" / "results.json"))
+    assert "(one run: no interval)" in table and not re.search(r"\| *nan|nan \[|\[nan", table.lower())
+    assert "k >= 2 |" in table  # the late steps of a 4-step run
+    assert "**Runs stopped at step 0**" in table and "LQG 1 of 1" in table
+
+
+def test_an_infeasible_constraint_set_is_refused_when_the_system_is_built():
+    with pytest.raises(ValueError, match=r"no state satisfies A x <= b"):
+        torchclf.systems.tunnel(state_constraints=([[1.0, 0.0], [-1.0, 0.0]], [-1.0, -1.0]))  # x <= -1 and x >= 1
+    with pytest.raises(ValueError, match=r"state_constraints\(3\): no state satisfies"):
+        torchclf.systems.tunnel(state_constraints=lambda k: ([[1.0, 0.0], [-1.0, 0.0]], [1.0, 1.0 if k < 3 else -2.0])
+                                ).check_constraints(5)
+    torchclf.systems.tunnel(state_constraints=([[1.0, 0.0], [-1.0, 0.0]], [0.0, 0.0]))  # the line x = 0: feasible
+
+
+def test_a_particle_filter_beyond_memory_is_refused_before_anything_is_written(tmp_path, capsys):
+    path = tmp_path / "pf.toml"
+    path.write_text(RUN + '[planners.LQG.estimator]\ntype = "particle"\nparticles = 2000000000\n')
+    assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 2
+    assert "particle filter too large: 3 runs x 2,000,000,000 particles" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_method_whose_every_run_failed_shows_no_cost_instead_of_nan():
+    from torchclf.results import _ci
+    from torchclf.sweeps.report import _cost
+
+    assert _ci({"total_cost_mean": None, "total_cost_ci95": [None, None], "runs": 3, "runs_in_cost": 0}) == \
+        "no run in the cost"
+    assert _cost({"tasks_done": 2, "cost_mean": None, "cost_ci95": [None, None]}) == \
+        "no run in the cost (every run failed)"
+
+
+def test_an_edited_sweep_json_is_refused_by_table_and_rebuilt_by_resume(sweep_folder, tmp_path, capsys):
+    path, out = sweep_folder
+    copy = copy_of(out, tmp_path)
+    summary = json.loads((copy / "sweep.json").read_text())
+    summary["cells"][0]["methods"]["LQG"]["cost_mean"] = 1.0
+    (copy / "sweep.json").write_text(json.dumps(summary))
+    assert main(["table", str(copy)]) == 2
+    assert "sweep.json: its content does not match its seal" in capsys.readouterr().err
+    assert main(["sweep", str(path), "--resume", str(copy)]) == 0
+    assert json.loads((copy / "sweep.json").read_text()) == json.loads((out / "sweep.json").read_text())

@@ -17,7 +17,7 @@ import torch
 
 from ..config import ConfigError
 from ..experiment import slug
-from ..provenance import digest, seal_problem
+from ..provenance import digest, seal, seal_problem
 from ..results import SCHEMA_VERSION, write_json_atomic
 from ..simulate import json_ready, paired_statistics
 from .spec import task_key
@@ -28,8 +28,15 @@ def _load(out: Path) -> tuple[dict, dict, list, list]:
     not pooled with the reason (unreadable; another task's or another sweep's provenance; placed at another task's
     path; edited or damaged after they were written; internally inconsistent)."""
     try:
-        definition = json.loads((out / "sweep.json").read_text())["sweep"]
-    except (OSError, ValueError, KeyError, TypeError):
+        content = json.loads((out / "sweep.json").read_text())
+        definition = content["sweep"]
+        problem = seal_problem(content)
+        if problem:
+            raise ConfigError(f"{out / 'sweep.json'}: {problem}; rebuild it from its task files with `torchclf sweep "
+                              f"SWEEP.toml --resume {out}`")
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        if isinstance(error, ConfigError):
+            raise
         hint = (f"rebuild it from its task files with `torchclf sweep SWEEP.toml --resume {out}`"
                 if (out / "tasks").is_dir() else "run `torchclf sweep` first")
         raise ConfigError(f"{out}: no readable sweep.json ({hint})") from None
@@ -255,7 +262,7 @@ def write_sweep_report(out: str | Path) -> dict:
             f"{out}: its task files give {summary['status']['done']} finished tasks, but its sweep.json reports "
             f"{before} ({'no tasks/ folder' if not (out / 'tasks').is_dir() else 'task files are missing'}"
             "); the report is left as it is")
-    write_json_atomic(out / "sweep.json", summary)
+    write_json_atomic(out / "sweep.json", seal(summary))
     (out / "sweep.md").write_text(sweep_markdown(summary))
     sweep_figure(summary, out / "sweep.png")
     return summary

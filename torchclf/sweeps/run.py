@@ -28,7 +28,7 @@ from typing import Iterator
 
 from ..config import ConfigError, config_from_dict
 from ..experiment import check_writable, folder_contents, method_record, methods_of
-from ..provenance import check_seal, seal
+from ..provenance import check_seal, seal, seal_problem
 from ..results import SCHEMA_VERSION, environment, write_json_atomic
 from .spec import Sweep, Task, task_key
 
@@ -214,7 +214,10 @@ def _prepare(out: Path, sweep: Sweep, resume: bool) -> None:
         raise ConfigError(f"--out {out}: the folder is not empty; continue it with --resume {out}, or choose a new folder")
     if resume:
         try:
-            previous = json.loads((out / "sweep.json").read_text())["sweep"]
+            recorded = json.loads((out / "sweep.json").read_text())
+            if seal_problem(recorded):
+                raise ValueError(seal_problem(recorded))
+            previous = recorded["sweep"]
         except (OSError, ValueError, KeyError, TypeError):
             if not (out / "tasks").is_dir():
                 raise ConfigError(f"--resume {out}: no readable sweep.json there; it is not a torchclf sweep "
@@ -273,7 +276,7 @@ def _run(sweep: Sweep, out: Path, backend: str, workers: int | None, address: st
     todo = [task for task in tasks if not (resume and finished(out, task))]
     if resume:
         log.info("resume: %d of %d tasks already finished", len(tasks) - len(todo), len(tasks))
-    write_json_atomic(out / "sweep.json", {"schema": SCHEMA_VERSION, "kind": "sweep", "sweep": sweep.to_dict()})
+    write_json_atomic(out / "sweep.json", seal({"schema": SCHEMA_VERSION, "kind": "sweep", "sweep": sweep.to_dict()}))
     timing_path = out / "timing.json"
     timing = {"runs": [], "tasks": {}}
     if resume and timing_path.exists():  # wall times only: a damaged file is started afresh, never a reason to stop
