@@ -163,7 +163,8 @@ def planner_job(config_path: Path, out: Path, method_names=None, compiled: bool 
     rows = []
     for method in methods:
         groups = sample_beliefs(config, method, truth, system)
-        reference = long = None  # the reference variant's and the 40-iteration gradient variant's measurements
+        reference = None
+        measured_rows = []  # (row, measurement) of this method, for the comparison with 40 gradient iterations
         for position, (name, variant) in enumerate(variants(method, compiled)):
             try:
                 planner = variant.build(system)
@@ -182,13 +183,14 @@ def planner_job(config_path: Path, out: Path, method_names=None, compiled: bool 
                 row.update(quality(measured["objectives"], reference["objectives"]))
                 row["latency_ratio_single"] = measured["single_ms"] / reference["single_ms"]
                 row["latency_ratio_batch"] = measured["batch_ms"] / reference["batch_ms"]
-                if long is not None:  # the quality goal's yardstick: not higher than 40 gradient iterations per gamma
-                    row["share_not_higher_than_gradient_40"] = quality(measured["objectives"],
-                                                                       long["objectives"])["share_not_higher"]
-            if name == LONG_GRADIENT:
-                long = measured
             rows.append(row)
+            measured_rows.append((row, measured))
             print(_line(row), flush=True)
+        long = next((m for row, m in measured_rows if row["optimizer"] == LONG_GRADIENT), None)
+        for row, measured in measured_rows if long is not None else ():  # the quality goal's yardstick
+            if row["optimizer"] != LONG_GRADIENT:
+                row["share_not_higher_than_gradient_40"] = quality(measured["objectives"],
+                                                                   long["objectives"])["share_not_higher"]
     result = {"job": "planners", "config": config.to_dict(), "config_file": str(config_path),
               "seeds": list(config.experiment.seed_list), "steps": list(STEPS), "per_step": PER_STEP, "near": NEAR,
               "environment": environment(), "wall_time_s": time.perf_counter() - started, "rows": rows}

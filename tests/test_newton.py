@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import torchclf as tc
-from torchclf.planners import LQG, ApproxCLF, ApproxCLFSettings, LQGSettings
+from torchclf.planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, LQGSettings
 from torchclf.planners.approx_clf import linearize_along, nominal_rollout, sequence_to_tree, successive_lqg
 from torchclf.planners.newton import (hessian_from_stencil, newton_continuation, newton_direction, truncated_cg,
                                       projected_gradient_norm, stencil)
@@ -277,8 +277,8 @@ def test_truncated_cg_solves_a_positive_definite_system_and_falls_back_on_negati
     product = lambda p: H @ p  # noqa: E731
     exact = newton_direction(g, H, free)  # |H| = H here
     for preconditioner in (None, scale):  # D products solve exactly; a preconditioner leaves the solution alone
-        # the inexact-Newton stop is relative to sqrt|g|: make it exact by scaling g down to |g| << 1
-        step = truncated_cg(1e-12 * g, product, free, D, preconditioner) * 1e12
+        # the inexact-Newton stop is relative to sqrt(|g| / reference): a tiny |g| / reference asks for the exact solve
+        step = truncated_cg(g, product, free, D, preconditioner, reference=torch.full((3,), 1e30, **F64))
         torch.testing.assert_close(step, exact, rtol=1e-8, atol=1e-10)
     assert torch.equal(step[2, :2], torch.zeros(2, 1, **F64))
     # the truncation: one product gives the Cauchy step along the (preconditioned) gradient
@@ -290,6 +290,19 @@ def test_truncated_cg_solves_a_positive_definite_system_and_falls_back_on_negati
     # negative curvature along the first direction: the preconditioned steepest descent step
     flat = truncated_cg(g, lambda p: -p, free, 5, scale)
     torch.testing.assert_close(flat, -torch.where(free, g, torch.zeros_like(g)) / scale)
+    # negative curvature along the second direction: the first CG step is kept
+    H2 = torch.diag(torch.tensor([2.0, -1.0], **F64))
+    g2 = torch.tensor([[[1.0], [0.1]]], **F64)
+    p0 = -g2[0, :, 0]
+    alpha = (p0 @ p0) / (p0 @ H2 @ p0)
+    r1 = p0 - alpha * (H2 @ p0)
+    p1 = r1 + (r1 @ r1) / (p0 @ p0) * p0
+    assert float(p1 @ H2 @ p1) < 0  # the case this checks
+    kept = truncated_cg(g2, lambda p: H2 @ p, torch.ones_like(g2, dtype=torch.bool), 5,
+                        reference=torch.full((1,), 1e30, **F64))
+    torch.testing.assert_close(kept[0, :, 0], alpha * p0, rtol=1e-14, atol=0)
+    with pytest.raises(ValueError, match="iterations must be >= 1"):
+        truncated_cg(g2, lambda p: H2 @ p, torch.ones_like(g2, dtype=torch.bool), 0)
 
 
 def _newton_cg(planner, belief, start, iterations, tolerance):
@@ -303,24 +316,99 @@ def _newton_cg(planner, belief, start, iterations, tolerance):
 def test_newton_cg_reaches_the_exact_hessian_newton_optimum():
     system = tc.systems.tunnel(input_bound=1.0)
     belief = beliefs(system, [[1.5, 0.05], [-2.5, 0.1], [4.0, -0.1]])
+    # a projected gradient of 1e-8: well above what the Armijo test can still resolve on a cost of about 3 (a
+    # step of 1e-10 changes it by 1e-20, below its rounding), and the controls to well within 1e-6
     settings = ApproxCLFSettings(horizon=4, measurement_rule=tc.GaussHermite(2), candidates=1, continuation_steps=0,
-                                 tolerance=1e-10, newton_iterations=30)
+                                 tolerance=1e-8, newton_iterations=30)
     exact = ApproxCLF(system, dataclasses_replace(settings, optimizer="newton"))
     cg = ApproxCLF(system, dataclasses_replace(settings, optimizer="newton-cg"))
     start = sequence_to_tree(successive_lqg(system, belief.mean, torch.zeros(3, 4, 1, **F64), 0, 2), 2)
     evaluate, evaluate_cost = exact.second_order_problem(belief, 0, None)
-    reference = newton_continuation(evaluate, evaluate_cost, start, [1.0], 30, 1e-10, 1e-4, system.input_lower,
+    reference = newton_continuation(evaluate, evaluate_cost, start, [1.0], 30, 1e-8, 1e-4, system.input_lower,
                                     system.input_upper)
-    controls, cost, ok, iterations, converged, _, _ = _newton_cg(cg, belief, start, 30, 1e-10)
+    controls, cost, ok, iterations, converged, _, _ = _newton_cg(cg, belief, start, 30, 1e-8)
     assert bool(converged.all()) and bool(reference[4].all())
     assert (controls - reference[0]).abs().max() <= 1e-6
     torch.testing.assert_close(cost, reference[1], rtol=1e-12, atol=0)
-    # and through the planner, whose "auto" chooses Newton-CG only above newton_max_variables
-    assert cg.optimizer() == "newton-cg" and exact.optimizer() == "newton"
-    assert ApproxCLF(system, dataclasses_replace(settings, optimizer="auto", newton_max_variables=14)).optimizer() \
-        == "newton-cg"
+    # and through the planner
     plans = [planner.plan(belief, 0) for planner in (exact, cg)]
     torch.testing.assert_close(plans[1].input, plans[0].input, rtol=0, atol=1e-6)
+
+
+def test_auto_takes_newton_up_to_its_limit_and_newton_cg_above_it_with_their_schedules_and_sizes(monkeypatch):
+    import torchclf.planners.approx_clf as approx_clf
+
+    system = tc.systems.tunnel()
+    settings = ApproxCLFSettings(horizon=4, measurement_rule=tc.GaussHermite(2))  # T m = 15
+    assert ApproxCLF(system, dataclasses_replace(settings, newton_max_variables=15)).optimizer() == "newton"
+    assert ApproxCLF(system, dataclasses_replace(settings, newton_max_variables=14)).optimizer() == "newton-cg"
+    cg = dataclasses_replace(settings, optimizer="newton-cg")
+    assert cg.schedule() == [1.0] and cg.schedule(mixture=True) == [0.0, 1.0]  # Newton's, not the gradient's
+    roots = []
+    monkeypatch.setattr(approx_clf, "check_tree_size", lambda horizon, branches, count, *a, **k: roots.append(count))
+    for optimizer in ("gradient", "newton", "newton-cg"):
+        ApproxCLF(system, dataclasses_replace(settings, optimizer=optimizer)).check_size(10)
+    assert roots == [10 * 5, 10 * 5 * (15 + 1 + 2), 10 * 5 * 3]  # the copies of each candidate's tree
+
+
+def test_hessian_products_equal_double_backward_on_the_blended_model_with_multipliers():
+    system = tc.systems.tunnel()
+    belief = beliefs(system, [[11.0, 0.3], [-11.5, -0.2]])  # near the crash limits: the chance constraint acts
+    settings = ApproxCLFSettings(horizon=3, measurement_rule=tc.GaussHermite(2), optimizer="newton-cg",
+                                 chance_epsilon=1e-3, constraint_weight=1e3)
+    planner = ApproxCLF(system, settings)
+    sequence = successive_lqg(system, belief.mean, torch.zeros(2, 3, 1, **F64), 0, 2)
+    terms = linearize_along(system, nominal_rollout(system, belief.mean, sequence, 0), sequence, 0)
+    generator = torch.Generator().manual_seed(2)
+    controls = sequence_to_tree(sequence, 2) + 0.05 * torch.randn(2, 7, 1, generator=generator, **F64)
+    penalty = planner._penalty()
+    tree = planner._evaluate(planner.ukf, belief, controls, 0, gradient=False, penalty=penalty)[3]
+    planner._multipliers = penalty.updated_multipliers([penalty.excess(b, d + 1) for d, b in enumerate(tree.predicted)])
+    assert sum(float(m.abs().sum()) for m in planner._multipliers) > 0  # the multipliers take part
+    vectors = torch.randn(2, 7, 1, generator=generator, **F64)
+    rows = torch.arange(2)
+    for gamma in (0.5, 1.0):
+        evaluate, _ = planner.second_order_problem(belief, 0, terms, hessian=False)
+        grad = evaluate(controls, gamma, False, rows).grad
+        products = planner.hessian_product(belief, 0, terms)(controls, grad, vectors, gamma, rows)
+        ukf = planner._model_ukf(terms, 0, gamma, 1)
+
+        def total(u):
+            return tc.expand_tree(ukf, settings.measurement_rule, belief, 3, controls=u,
+                                  stage_penalty=planner._penalty()).expected_cost.sum()
+
+        exact = torch.autograd.functional.hvp(total, controls, vectors)[1]  # the rows' Hessians are blocks
+        assert float((products - exact).abs().max()) <= 1e-4 * float(exact.abs().max()), gamma
+
+
+@pytest.mark.parametrize("case", ["mixture, hypotheses, gammas 0 and 1", "chance constraint", "OLF"])
+def test_newton_cg_plans_as_exact_newton_on_every_kind_of_problem(case):
+    from torchclf.mixture import GaussianMixture
+
+    system = tc.systems.tunnel()
+    common = dict(horizon=3, candidates=2, tolerance=1e-8, newton_iterations=20)
+    if case.startswith("mixture"):
+        means = torch.tensor([[[1.0, 0.05], [-1.0, -0.05]], [[3.0, 0.0], [-3.0, 0.0]]], **F64)
+        belief = GaussianMixture(torch.tensor([[0.7, 0.3], [0.4, 0.6]], **F64).log(), means,
+                                 system.initial_cov.expand(2, 2, 2, 2))
+        settings = ApproxCLFSettings(**common, measurement_rule=tc.Hypotheses())
+        components = 2
+    else:
+        if case == "chance constraint":  # x <= 1.5 binds on both beliefs; the second plan stays inside the bounds
+            system = tc.systems.tunnel(input_bound=1.0, state_constraints=([[1.0, 0.0]], [1.5]))
+        belief = beliefs(system, [[1.0, 0.1], [-1.0, 0.05]])
+        settings = ApproxCLFSettings(**common, measurement_rule=tc.GaussHermite(2),
+                                     **({"chance_epsilon": 1e-2} if case == "chance constraint" else {}))
+        components = 1
+    kind = OLF if case == "OLF" else ApproxCLF
+    plans = [kind(system, dataclasses_replace(settings, optimizer=o), components=components).plan(belief, 0)
+             for o in ("newton", "newton-cg")]
+    assert plans[0].status.tolist() == plans[1].status.tolist() == [0, 0]
+    if case == "chance constraint":  # the constraint changed the plan: the multipliers were at work
+        free = kind(system, dataclasses_replace(settings, chance_epsilon=None, optimizer="newton-cg")).plan(belief, 0)
+        assert float((free.input - plans[1].input).abs().max()) > 0.05
+    torch.testing.assert_close(plans[1].input, plans[0].input, rtol=0, atol=1e-6)
+    torch.testing.assert_close(plans[1].expected_cost, plans[0].expected_cost, rtol=1e-9, atol=0)
 
 
 def test_the_newton_cg_solution_meets_the_kkt_conditions_with_active_bounds_on_a_gauss_hermite_3_tree():
@@ -332,7 +420,9 @@ def test_the_newton_cg_solution_meets_the_kkt_conditions_with_active_bounds_on_a
     start = sequence_to_tree(successive_lqg(system, belief.mean, torch.zeros(3, 5, 1, **F64), 0, 2), 3)
     controls, cost, ok, iterations, converged, _, _ = _newton_cg(planner, belief, start, 40, 1e-9)
     assert bool(ok.all()) and bool(converged.all())
-    grad = planner.second_order_problem(belief, 0, None, hessian=False)[0](controls, 1.0, False, torch.arange(3)).grad
+    leaf = controls.detach().requires_grad_(True)  # the gradient afresh, by autograd on the tree itself
+    grad, = torch.autograd.grad(tc.expand_tree(planner.ukf, settings.measurement_rule, belief, 5,
+                                               controls=leaf).expected_cost.sum(), leaf)
     lower, upper = system.input_lower, system.input_upper
     at_lower, at_upper = controls <= lower, controls >= upper
     assert int((at_lower | at_upper).sum()) >= 3  # the bounds are active

@@ -53,6 +53,7 @@ def test_the_planner_job_compares_optimizers_on_closed_loop_beliefs(tmp_path, mo
     assert 0.0 <= newton["share_not_higher"] <= 1.0 and newton["worst_change"] >= newton["best_change"]
     assert newton["single_robot_ms"] > 0 and newton["latency_ratio_single"] > 0
     assert 0.0 <= newton["share_not_higher_than_gradient_40"] <= 1.0  # the quality goal's yardstick
+    assert 0.0 <= rows[("ApproxCLF", "reference: auto")]["share_not_higher_than_gradient_40"] <= 1.0
     assert "share_not_higher_than_gradient_40" not in rows[("Big", "newton-cg")]  # Big has no 40-iteration run here
     assert "not_applicable" in rows[("Big", "newton")] and "121 x 121" in rows[("Big", "newton")]["not_applicable"]
     assert rows[("Big", "newton-cg")]["beliefs"] == 16  # the large tree gets a second-order optimizer

@@ -107,15 +107,16 @@ class ApproxCLFSettings:
     exact model is evaluated (gamma = 1): true, false, or "auto": compile once the planner is told (``prepare``,
     as ``simulate`` does) that it will plan at least ``AUTO_COMPILE_CALLS`` times, enough to pay the compile back."""
     newton_iterations: int = 6
-    """optimizer = "newton": Newton iterations per gamma."""
+    """optimizer = "newton" or "newton-cg": Newton iterations per gamma."""
     hessian_step: float | None = None
-    """optimizer = "newton": the finite-difference step of the Hessian (and of d/dgamma), in input units; None:
-    1e-5 in float64, and in float32 3e-4 (forward) or 3e-3 (central differences)."""
+    """optimizer = "newton" or "newton-cg": the finite-difference step of the Hessian, of its products and of
+    d/dgamma, in input units; None: 1e-5 in float64, and in float32 3e-4 (forward differences, and Newton-CG's
+    products) or 3e-3 (central differences)."""
     hessian_differences: str = "forward"
     """optimizer = "newton": "central" (2 T*m + 1 copies per candidate) or "forward" (T*m + 1, half the work)
     differences of the exact gradient."""
     predictor: bool = True
-    """optimizer = "newton": predict the next gamma's solution along the tangent du/dgamma."""
+    """optimizer = "newton" or "newton-cg": predict the next gamma's solution along the tangent du/dgamma."""
     newton_max_variables: int = 64
     """optimizer = "newton": the most tree controls T*m per candidate it accepts (its Hessian is T*m x T*m, and the
     stencil evaluates T*m + 1 or 2 T*m + 1 copies of every candidate's tree)."""
@@ -123,7 +124,7 @@ class ApproxCLFSettings:
     """optimizer = "newton-cg": the most conjugate-gradient steps (Hessian-vector products, one gradient evaluation
     each) per Newton step."""
     dominance_margin: float | None = None
-    """optimizer = "newton": a candidate more than this fraction above its robot's best candidate stops iterating
+    """optimizer = "newton" or "newton-cg": a candidate more than this fraction above its robot's best candidate stops iterating
     (None: every candidate iterates to the end)."""
     chance_epsilon: float | None = None
     """A chance constraint: P(the predicted state violates the system's ``state_constraints``) <= epsilon at every
@@ -533,9 +534,10 @@ class ApproxCLF(Planner):
                                    s.dominance_margin, skip=duplicate, cg_iterations=s.cg_iterations,
                                    product=self.hessian_product(roots, k, terms) if products else None)
 
-    def _hessian_step(self) -> float:
-        """The finite-difference step of the Hessian, its products and d/dgamma, in input units."""
-        step, differences = self.settings.hessian_step, self.settings.hessian_differences
+    def _hessian_step(self, differences: str | None = None) -> float:
+        """The finite-difference step of ``differences`` ("forward" or "central"; None: the setting's), in input
+        units: of the Hessian, its products (always forward) and d/dgamma."""
+        step, differences = self.settings.hessian_step, differences or self.settings.hessian_differences
         if step is not None:
             return step
         return 1e-5 if self.system.dtype == torch.float64 else (3e-4 if differences == "forward" else 3e-3)
@@ -591,10 +593,11 @@ class ApproxCLF(Planner):
 
     def hessian_product(self, roots, k: int, terms: dict | None):
         """Newton-CG's Hessian-vector products, for the roots and step of ``second_order_problem``:
-        ``product(controls [r, T, m], grad [r, T, m], vectors [r, T, m], gamma, rows [r]) -> H p [r, T, m]``, forward
-        differences of the exact gradient along each unit vector (one gradient evaluation of the r rows). A row whose
-        shifted tree does not evaluate gets 0 (no curvature: the CG solve stops there)."""
-        step = self._hessian_step()
+        ``product(controls [r, T, m], grad [r, T, m], vectors [r, T, m], gamma, rows [r]) -> H p [r, T, m]``: per row,
+        the forward difference of the exact gradient along the row's vector normalized to length 1, scaled back (one
+        gradient evaluation of the r rows). A row whose shifted tree does not evaluate gets 0 (no curvature: the CG
+        solve stops there)."""
+        step = self._hessian_step("forward")
 
         def product(controls: Tensor, grad: Tensor, vectors: Tensor, gamma: float, rows: Tensor) -> Tensor:
             size = vectors.flatten(1).norm(dim=-1).clamp_min(torch.finfo(vectors.dtype).tiny)[:, None, None]

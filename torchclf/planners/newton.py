@@ -168,16 +168,21 @@ def newton_direction(vector: Tensor, hess: Tensor, free: Tensor, controls: Tenso
     return direction.view(shape)
 
 
+FORCING_CAP = 0.5
+"""The largest forcing term eta of ``truncated_cg``: the first Newton step's CG solve cuts the residual by at least this."""
 CURVATURE_FLOOR = 1e-12
 """Truncated CG stops where the curvature p'Hp of its direction is at most this times |p|^2 (not positive)."""
 
 
 def truncated_cg(vector: Tensor, product: Callable[[Tensor], Tensor], free: Tensor, iterations: int,
-                 scale: Tensor | None = None) -> Tensor:
+                 scale: Tensor | None = None, reference: Tensor | None = None) -> Tensor:
     """The Newton-CG step on the free variables, 0 on the others: preconditioned conjugate gradients on
     H_FF d = -v_F for every row at once, truncated (Nocedal & Wright, Algorithm 7.1) where
 
-    - the residual falls below min(0.5, sqrt|v_F|) |v_F| (an inexact Newton step, superlinear near the optimum),
+    - the residual falls below eta |v_F|, eta = min(FORCING_CAP, sqrt(|v_F| / reference)) (an inexact Newton step,
+      superlinear near the optimum; relative to ``reference`` [R], e.g. the gradient's size where the solve
+      started, so that it does not depend on the units of the cost; None: eta = min(0.5, sqrt|v_F|), the
+      textbook form),
     - a direction of non-positive curvature appears (the step so far is kept; on the first CG step the
       preconditioned steepest descent step -v_F / scale is taken, so the result is always a descent direction), or
     - ``iterations`` products were spent.
@@ -186,6 +191,8 @@ def truncated_cg(vector: Tensor, product: Callable[[Tensor], Tensor], free: Tens
     ``scale`` (broadcasting to [R, T, m], positive): a diagonal preconditioner, the expected size of H's diagonal
     (ApproxCLF: each node's path probability, by which its control's curvature is scaled); None: the identity.
     """
+    if iterations < 1:
+        raise ValueError(f"truncated_cg: iterations must be >= 1, got {iterations}")
     shape, R = vector.shape, vector.shape[0]
     mask = free.reshape(R, -1)
     masked = lambda t: torch.where(mask, t, torch.zeros_like(t))  # noqa: E731
@@ -193,7 +200,8 @@ def truncated_cg(vector: Tensor, product: Callable[[Tensor], Tensor], free: Tens
     inverse = inverse.reshape(R, -1)
     g = masked(vector.reshape(R, -1))
     norm = g.norm(dim=-1)
-    tolerance = torch.minimum(torch.full_like(norm, 0.5), norm.sqrt()) * norm
+    relative = norm if reference is None else norm / reference.clamp_min(torch.finfo(g.dtype).tiny)
+    tolerance = torch.minimum(torch.full_like(norm, FORCING_CAP), relative.sqrt()) * norm
     step = torch.zeros_like(g)
     residual = -g  # of H d = -g at d = 0
     preconditioned = inverse * residual
@@ -279,6 +287,8 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
         tangent = predictor and next_gamma is not None and next_gamma != gamma
         last = evaluate(controls, gamma, tangent, everyone)
         active = last.ok.clone() if skip is None else last.ok & ~skip
+        start_free = free_variables(controls, last.grad, lower, upper)  # the CG forcing term's unit: [R]
+        start_norm = torch.where(start_free, last.grad, torch.zeros_like(last.grad)).flatten(1).norm(dim=-1)
         for _ in range(iterations):
             hess_ok = last.ok if last.hess_ok is None else last.hess_ok
             active = active & last.ok & hess_ok & (projected_gradient_norm(controls, last.grad, lower, upper) > tolerance)
@@ -291,7 +301,8 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
                 direction = newton_direction(grad, last.hess[rows], free, u, lower, upper)
             else:
                 scale = None if last.scale is None else last.scale[rows]
-                direction = truncated_cg(grad, lambda p: product(u, grad, p, gamma, rows), free, cg_iterations, scale)
+                direction = truncated_cg(grad, lambda p: product(u, grad, p, gamma, rows), free, cg_iterations, scale,
+                                         start_norm[rows])
             full = project(u + direction)
             trial = evaluate(full, gamma, tangent, rows)
             predicted = (grad * (full - u)).flatten(1).sum(-1)
@@ -329,7 +340,8 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
                 slope = newton_direction(last.grad_gamma, last.hess, free)
             else:
                 slope = truncated_cg(last.grad_gamma, lambda p: product(controls, last.grad, p, gamma, everyone), free,
-                                     cg_iterations, last.scale)
+                                     cg_iterations, last.scale,  # a prediction: half the right-hand side's residual
+                                     last.grad_gamma.flatten(1).norm(dim=-1))
             predicted = project(controls + (next_gamma - gamma) * slope)
             pair_cost, pair_ok = evaluate_cost(torch.stack([controls, predicted], 1), next_gamma, everyone)
             better = pair_ok[:, 1] & (~pair_ok[:, 0] | (pair_cost[:, 1] < pair_cost[:, 0]))
