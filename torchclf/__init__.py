@@ -2,7 +2,7 @@
 
 The data flow is ``System -> Gaussian (or GaussianMixture) -> UKF (or a bank of
 UKFs, or a particle filter) -> expand_tree -> planners -> simulate``; see the
-README and DESIGN.md.
+README and docs/architecture.md.
 """
 
 from .cost import Cost, QuadraticCost

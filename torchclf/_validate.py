@@ -55,3 +55,17 @@ def check_psd(matrix: Tensor, name: str) -> None:
     smallest = torch.linalg.eigvalsh(matrix).amin()
     if smallest < -1e-12 * matrix.abs().amax().clamp_min(1.0):
         raise ValueError(f"{name}: matrix is not positive semidefinite (smallest eigenvalue {smallest.item():.3g})")
+
+
+def available_memory(device=None) -> int | None:
+    """Bytes of memory available now on ``device``: free GPU memory for CUDA, else the host's
+    MemAvailable (Linux /proc/meminfo); None if unknown."""
+    if device is not None and torch.device(device).type == "cuda":
+        return torch.cuda.mem_get_info(torch.device(device))[0]
+    try:
+        for line in open("/proc/meminfo"):
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None

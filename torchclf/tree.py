@@ -44,6 +44,7 @@ from torch import Tensor
 
 from typing import Callable
 
+from ._validate import available_memory
 from .gaussian import Gaussian
 from .gaussian_sum import GaussianSumUKF
 from .measurements import Aggregation, MeasurementRule, aggregate
@@ -98,20 +99,6 @@ class BeliefTree:
 
 SMALL_TREE_BYTES = 2**28
 """Trees estimated below this size are built without checking the available memory."""
-
-
-def available_memory(device=None) -> int | None:
-    """Bytes of memory available now on ``device``: free GPU memory for CUDA, else the host's
-    MemAvailable (Linux /proc/meminfo); None if unknown."""
-    if device is not None and torch.device(device).type == "cuda":
-        return torch.cuda.mem_get_info(torch.device(device))[0]
-    try:
-        for line in open("/proc/meminfo"):
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
 
 
 def check_tree_size(horizon: int, branches: int, roots: int, state_dim: int, dtype: torch.dtype,
