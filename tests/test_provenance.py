@@ -135,19 +135,95 @@ def test_run_resume_after_a_system_default_changed_is_refused(tmp_path, monkeypa
     assert files(tmp_path / "out") == before
 
 
-def test_run_resume_without_results_json_reruns_every_file_of_another_system(tmp_path, monkeypatch, caplog):
-    """An interrupted run (its seed files, no results.json yet) resumed after a system default changed: no old
-    seed file is pooled with a new one."""
+def test_run_resume_without_results_json_never_overwrites_the_files_of_another_system(tmp_path, monkeypatch):
+    """An interrupted run (its seed files, no results.json) resumed after a system default changed: its finished
+    files are neither pooled with new ones nor overwritten."""
     run_experiment(config_from_dict(tomllib.loads(RUN), "run.toml"), tmp_path / "out", progress=None)
     (tmp_path / "out" / "results.json").unlink()
+    before = files(tmp_path / "out")
     monkeypatch.setitem(torchclf.systems.SYSTEMS, "tunnel", changed_tunnel(measurement_noise=0.7))
     changed = config_from_dict(tomllib.loads(RUN), "run.toml")
-    with caplog.at_level("WARNING"):
-        resumed = run_experiment(changed, tmp_path / "out", resume=True, progress=None)
-    assert caplog.text.count("was produced by another system; running it again") == 4
-    fresh = run_experiment(changed, tmp_path / "fresh", progress=None)
-    for label in ("LQG", "DiscreteCLF"):
-        assert resumed["methods"][label]["total_costs"] == fresh["methods"][label]["total_costs"]
+    with pytest.raises(ConfigError, match=r"seed-0.json is the finished result of another system; resuming would "
+                                          r"overwrite it. Nothing was changed"):
+        run_experiment(changed, tmp_path / "out", resume=True, progress=None)
+    assert files(tmp_path / "out") == before
+
+
+def test_run_resume_with_a_damaged_results_json_and_another_config_overwrites_nothing(tmp_path, monkeypatch):
+    config = config_from_dict(tomllib.loads(RUN), "run.toml")
+    run_experiment(config, tmp_path / "out", progress=None)
+    (tmp_path / "out" / "results.json").write_text("{")
+    before = files(tmp_path / "out")
+    longer = config_from_dict(tomllib.loads(RUN), "run.toml", overrides={"steps": 5})
+    with pytest.raises(ConfigError, match="is the finished result of another config_hash"):
+        run_experiment(longer, tmp_path / "out", resume=True, progress=None)
+    monkeypatch.setattr(torchclf, "__version__", "99.0")
+    with pytest.raises(ConfigError, match="is the finished result of another torchclf"):
+        run_experiment(config, tmp_path / "out", resume=True, progress=None)
+    assert files(tmp_path / "out") == before
+
+
+def test_an_interrupted_resume_keeps_the_finished_methods_in_results_json(tmp_path):
+    config = config_from_dict(tomllib.loads(RUN), "run.toml")
+    finished = run_experiment(config, tmp_path / "out", progress=None)
+    (tmp_path / "out" / "methods" / "DiscreteCLF" / "seed-1.json").unlink()
+
+    def interrupt(label):
+        def progress(done, steps, stops):
+            raise KeyboardInterrupt
+        return progress
+    with pytest.raises(KeyboardInterrupt):
+        run_experiment(config, tmp_path / "out", resume=True, progress=interrupt)
+    kept = json.loads((tmp_path / "out" / "results.json").read_text())["methods"]
+    assert kept["LQG"]["total_costs"] == finished["methods"]["LQG"]["total_costs"] and kept["LQG"]["complete"]
+    assert kept["DiscreteCLF"]["complete"] is False and kept["DiscreteCLF"]["seeds"] == [0]
+
+
+# A. an interrupt inside a serial sweep's task
+def test_an_interrupt_in_a_serial_sweep_task_stops_the_sweep_and_pools_nothing_of_it(tmp_path, monkeypatch):
+    import torchclf.simulate
+
+    real = torchclf.simulate.simulate
+    calls = []
+
+    def interrupted(*args, **kwargs):  # the second task is cut by Ctrl-C, which simulate turns into complete=False
+        calls.append(1)
+        result = real(*args, **kwargs)
+        if len(calls) == 2:
+            result = dataclasses.replace(result, complete=False)
+        return result
+
+    monkeypatch.setattr(torchclf.simulate, "simulate", interrupted)
+    path = tmp_path / "sweep.toml"
+    path.write_text(SWEEP)
+    with pytest.raises(KeyboardInterrupt, match="keeps every finished task"):
+        run_sweep(load_sweep(path), tmp_path / "out", progress=False)
+    summary = json.loads((tmp_path / "out" / "sweep.json").read_text())
+    assert summary["status"]["done"] == 1 and len(calls) == 2
+    assert not (tmp_path / "out" / "tasks" / "cell-000" / "DiscreteCLF" / "seed-1.json").exists()
+
+
+# B. a damaged or missing sweep.json and another sweep file
+@pytest.mark.parametrize("damage", ["remove", "truncate", "edit"])
+def test_resume_with_another_sweep_into_a_folder_whose_sweep_json_is_damaged_overwrites_nothing(
+        sweep_folder, tmp_path, damage):
+    _, out = sweep_folder
+    copy = copy_of(out, tmp_path)
+    if damage == "remove":
+        (copy / "sweep.json").unlink()
+    elif damage == "truncate":
+        (copy / "sweep.json").write_text((copy / "sweep.json").read_text()[:40])
+    else:
+        summary = json.loads((copy / "sweep.json").read_text())
+        summary["status"]["done"] = 7
+        (copy / "sweep.json").write_text(json.dumps(summary))
+    before = files(copy / "tasks")
+    other = tmp_path / "other.toml"
+    other.write_text(SWEEP.replace("seeds = [0, 1]", '"system.measurement_noise" = [0.6]\nseeds = [0, 1]'))
+    with pytest.raises(ConfigError, match=r"is the finished result of another task, sweep or code .*resuming would "
+                                          r"overwrite it"):
+        run_sweep(load_sweep(other), copy, resume=True, progress=False)
+    assert files(copy / "tasks") == before
 
 
 # 4. a report never destroys results
@@ -453,3 +529,104 @@ def test_an_edited_sweep_json_is_refused_by_table_and_rebuilt_by_resume(sweep_fo
     assert "sweep.json: its content does not match its seal" in capsys.readouterr().err
     assert main(["sweep", str(path), "--resume", str(copy)]) == 0
     assert json.loads((copy / "sweep.json").read_text()) == json.loads((out / "sweep.json").read_text())
+
+
+def test_settings_that_the_chosen_optimizer_or_a_missing_chance_constraint_leave_unread_are_refused(tmp_path):
+    for table, message in [
+        ("[planners.DiscreteCLF]\nhorizon = 1\nconstraint_weight = 5.0\n",
+         r"\[planners.DiscreteCLF\] constraint_weight: it acts only with chance_epsilon"),
+        ("[planners.ApproxCLF]\noptimizer = \"gradient\"\nnewton_iterations = 3\n",
+         r"\[planners.ApproxCLF\] newton_iterations: optimizer = 'gradient' does not read it"),
+        ("[planners.ApproxCLF]\noptimizer = \"newton\"\nstep_size = 0.1\n", r"step_size: optimizer = 'newton'"),
+        ("[planners.ApproxCLF]\noptimizer = \"newton\"\ncg_iterations = 5\n", r"cg_iterations: optimizer = 'newton'"),
+        ("[branching]\n[branching.settings]\noptimizer = \"gradient\"\ncg_iterations = 5\n",
+         r"\[branching.settings\] cg_iterations"),
+    ]:
+        with pytest.raises(ConfigError, match=message):
+            config_from_dict(tomllib.loads(table), "c.toml")
+    config_from_dict(tomllib.loads("[planners.ApproxCLF]\nnewton_iterations = 3\niterations = 4\n"), "c.toml")  # auto
+
+
+def test_more_contradictory_or_dropped_options_are_refused(tmp_path, capsys):
+    path = tmp_path / "sweep.toml"
+    path.write_text(SWEEP)
+    run = tmp_path / "run.toml"
+    run.write_text(RUN)
+    for argv, message in [
+        (["sweep", str(path), "--workers", "2"], "--workers 2: applies to --backend ray"),
+        (["sweep", str(path), "--backend", "serial", "--address", "auto"], "--backend serial and --address auto"),
+        (["run", str(run), "--system", "measurement_noise=0.6", "measurement_noise=0.9"],
+         "--system measurement_noise: given more than once"),
+        (["run", str(run), "--robot", "closed-form", "--system", "robot=urdf"], "--robot closed-form and --system"),
+        (["table", str(tmp_path / "nothing")], "nothing: no such folder"),
+    ]:
+        assert main(argv) == 2
+        assert message in capsys.readouterr().err
+    sweep = tmp_path / "dtype.toml"
+    sweep.write_text(SWEEP.replace('"planners.DiscreteCLF.horizon" = [1, 2]', '"experiment.dtype" = ["float64", "float32"]'))
+    with pytest.raises(ConfigError, match="only runs and steps can be axes"):
+        load_sweep(sweep)
+
+
+def test_a_run_interrupted_in_its_first_method_says_so_in_table(tmp_path, capsys):
+    config = config_from_dict(tomllib.loads(RUN), "run.toml")
+
+    def interrupt(label):
+        def progress(done, steps, stops):
+            raise KeyboardInterrupt
+        return progress
+    with pytest.raises(KeyboardInterrupt):
+        run_experiment(config, tmp_path / "out", progress=interrupt)
+    assert main(["table", str(tmp_path / "out")]) == 2
+    assert "no method has finished yet" in capsys.readouterr().err
+
+
+def test_result_files_are_readable_by_others_as_ordinary_files_are(tmp_path):
+    import os
+    import stat
+
+    run_experiment(config_from_dict(tomllib.loads(RUN), "run.toml"), tmp_path / "out", progress=None)
+    mask = os.umask(0)
+    os.umask(mask)
+    for path in (tmp_path / "out" / "results.json", tmp_path / "out" / "methods" / "LQG" / "seed-0.json"):
+        assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask
+
+
+def test_a_full_disk_during_a_sweep_is_a_clear_error_and_keeps_the_finished_tasks(tmp_path, monkeypatch, capsys):
+    real = sweep_run.write_json_atomic
+    written = []
+
+    def full_after_two(path, data, indent=2):
+        if Path(path).parent.name in ("DiscreteCLF", "LQG") and len(written) >= 2:
+            raise OSError(28, "No space left on device")
+        written.append(path) if Path(path).parent.name in ("DiscreteCLF", "LQG") else None
+        return real(path, data, indent)
+
+    monkeypatch.setattr(sweep_run, "write_json_atomic", full_after_two)
+    path = tmp_path / "sweep.toml"
+    path.write_text(SWEEP)
+    assert main(["sweep", str(path), "--out", str(tmp_path / "out")]) == 2
+    assert "cannot write there any more (No space left on device); every task finished before is kept" in \
+        capsys.readouterr().err
+    assert len(list((tmp_path / "out" / "tasks").rglob("seed-*.json"))) == 2
+
+
+def test_a_paired_difference_over_fewer_tasks_than_asked_says_so(tmp_path, monkeypatch):
+    real = sweep_run.run_task
+
+    def reference_fails_once(task):
+        if (task.cell, task.method, task.seed) == (0, "LQG", 0):
+            try:
+                raise RuntimeError("injected")
+            except RuntimeError as error:
+                return sweep_run.failure(task, error)
+        return real(task)
+
+    monkeypatch.setattr(sweep_run, "run_task", reference_fails_once)
+    path = tmp_path / "sweep.toml"
+    path.write_text(SWEEP)
+    summary = run_sweep(load_sweep(path), tmp_path / "out", progress=False)
+    assert summary["cells"][0]["methods"]["DiscreteCLF"]["paired_tasks"] == [1, 2]
+    assert summary["cells"][1]["methods"]["DiscreteCLF"]["paired_tasks"] == [2, 2]
+    report = (tmp_path / "out" / "sweep.md").read_text()
+    assert report.count(", over 1 of 2 tasks") == 1 and report.count(", over 3 of 4 tasks") == 0

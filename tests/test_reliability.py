@@ -32,17 +32,24 @@ def test_out_into_a_finished_folder_is_refused(tmp_path):
         run_experiment(small(seed=1), tmp_path / "x", resume=True, progress=None)
 
 
-def test_a_simulation_file_from_another_seed_is_run_again_on_resume(tmp_path, caplog):
-    seed0 = run_experiment(small(), tmp_path / "a", progress=None)
+def test_a_simulation_file_from_another_seed_is_never_pooled_nor_overwritten_on_resume(tmp_path, caplog):
+    run_experiment(small(), tmp_path / "a", progress=None)
     fresh = run_experiment(small(seed=1), tmp_path / "b", progress=None)
-    # the failure: seed 1's LQG rewritten, then killed, while OLF's file is still seed 0's
-    (tmp_path / "b" / "methods" / "OLF" / "seed-1.json").write_text(
-        (tmp_path / "a" / "methods" / "OLF" / "seed-0.json").read_text())
+    # the failure: OLF's file in the seed-1 folder is seed 0's finished result
+    foreign = (tmp_path / "a" / "methods" / "OLF" / "seed-0.json").read_text()
+    (tmp_path / "b" / "methods" / "OLF" / "seed-1.json").write_text(foreign)
+    before = (tmp_path / "b" / "results.json").read_text()
+    with pytest.raises(ConfigError, match=r"OLF/seed-1.json is the finished result of another config_hash, seed; "
+                                          r"resuming would overwrite it"):
+        run_experiment(small(seed=1), tmp_path / "b", resume=True, progress=None)
+    assert (tmp_path / "b" / "methods" / "OLF" / "seed-1.json").read_text() == foreign
+    assert (tmp_path / "b" / "results.json").read_text() == before
+    # a cut or interrupted file of another producer is no finished result: it is run again
+    (tmp_path / "b" / "methods" / "OLF" / "seed-1.json").write_text(foreign[:200])
     with caplog.at_level("WARNING"):
         resumed = run_experiment(small(seed=1), tmp_path / "b", resume=True, progress=None)
-    assert "another config_hash, seed; running it again" in caplog.text
+    assert "not a readable simulation record" in caplog.text
     assert resumed["methods"]["OLF"]["total_costs"] == fresh["methods"]["OLF"]["total_costs"]
-    assert resumed["methods"]["OLF"]["total_costs"] != seed0["methods"]["OLF"]["total_costs"]
     record = json.loads((tmp_path / "b" / "methods" / "OLF" / "seed-1.json").read_text())
     assert set(record["provenance"]) == {"config_hash", "label", "settings", "estimator", "seed", "torchclf", "system"}
 

@@ -121,7 +121,7 @@ def test_resume_reruns_only_missing_or_foreign_seed_files(tmp_path, caplog):
     foreign.write_text(json.dumps({**record, "provenance": {**record["provenance"], "seed": 99}}))
     with caplog.at_level("INFO"):
         resumed = run_experiment(config, tmp_path / "a", resume=True, progress=None)
-    assert "ApproxCLF seed 3 already complete" in caplog.text and "Oracle seed 4 already complete" in caplog.text
+    assert "ApproxCLF seed 3 already complete" in caplog.text and "Oracle already complete on every seed" in caplog.text
     assert "was produced by another seed; running it again" in caplog.text
     assert {k: v["total_costs"] for k, v in resumed["methods"].items()} == {k: v["total_costs"] for k, v in full["methods"].items()}
 

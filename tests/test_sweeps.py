@@ -181,7 +181,7 @@ def test_the_report_pools_the_seeds_and_pairs_against_the_reference(serial_sweep
      r"\[experiment\]: unknown key 'seeds'.*\[sweep\] seeds"),
     ('base = "{tunnel}"\n[sweep]\n"planners.ApproxCLF.horizon" = 2\n', r"expected a non-empty list"),
     ('base = "{tunnel}"\n[sweep]\nhorizon = [2, 3]\n', r"'horizon': an axis is a dotted config key"),
-    ('base = "{tunnel}"\n[sweep]\n"experiment.seeds" = [[0], [1]]\n', r"seeds and methods are not axes"),
+    ('base = "{tunnel}"\n[sweep]\n"experiment.seeds" = [[0], [1]]\n', r"only runs and steps can be axes"),
     ('base = "{tunnel}"\n[sweep]\n"planners.ApproxCLF.horizon" = [2, 2]\n', r"values repeat"),
     ('base = "{tunnel}"\n[sweep]\n"planners.ApproxCLF.horizon" = [2, 3]\n"system.wall" = [17.0]\nmode = "zip"\n',
      r"zip.*one length.*horizon: 2, system.wall: 1"),

@@ -43,7 +43,19 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def check_options(args) -> None:
-    """Refuse options that contradict each other (one of them would be dropped without a word)."""
+    """Refuse options that contradict each other, or that the command would drop without a word."""
+    backend, address = getattr(args, "backend", None), getattr(args, "address", None)
+    if getattr(args, "workers", None) is not None and backend != "ray" and not address:
+        raise ConfigError(f"--workers {args.workers}: applies to --backend ray (the serial backend runs one task "
+                          "at a time)")
+    if address and backend == "serial":
+        raise ConfigError(f"--backend serial and --address {address}: an address is a Ray cluster; give one")
+    system = [pair.partition("=")[0].strip() for pair in getattr(args, "system", None) or []]
+    repeated = sorted({key for key in system if system.count(key) > 1})
+    if repeated:
+        raise ConfigError(f"--system {repeated[0]}: given more than once")
+    if getattr(args, "robot", None) is not None and "robot" in system:
+        raise ConfigError(f"--robot {args.robot} and --system robot=...: give one of them")
     if getattr(args, "seed", None) is not None and getattr(args, "seeds", None):
         raise ConfigError(f"--seed {args.seed} and --seeds {' '.join(map(str, args.seeds))}: give one of them")
     resume, out = getattr(args, "resume", None), getattr(args, "out", None)
@@ -112,6 +124,8 @@ def _write_report(out: Path) -> list[Path]:
                  status["done"], status.get("files_not_pooled", 0))
         return [out / "sweep.json", out / "sweep.md", out / "sweep.png"]
     results_path = out / "results.json"
+    if not out.is_dir():
+        raise ConfigError(f"{out}: no such folder")
     if not results_path.exists():
         raise ConfigError(f"{out}: no results.json (run `torchclf run` first)")
     try:
@@ -155,7 +169,7 @@ def sweep_from_args(args) -> Path:
     check_options(args)
     sweep = load_sweep(args.sweep, runs=args.runs, steps=args.steps, seeds=tuple(args.seeds) if args.seeds else None)
     out = args.resume or args.out or default_out("sweep-")
-    backend = "ray" if args.address else args.backend
+    backend = "ray" if args.address else (args.backend or "serial")
     started = time.perf_counter()
     summary = run_sweep(sweep, out, backend=backend, workers=args.workers, address=args.address,
                         resume=args.resume is not None)
@@ -180,7 +194,7 @@ def main(argv=None) -> int:
     add_run_arguments(run)
     sweep = commands.add_parser("sweep", help="run a sweep file: axes x methods x seeds, serially or on Ray")
     sweep.add_argument("sweep", type=Path)
-    sweep.add_argument("--backend", choices=["serial", "ray"], default="serial")
+    sweep.add_argument("--backend", choices=["serial", "ray"], help="serial (the default) or ray")
     sweep.add_argument("--address", help="an existing Ray cluster (e.g. auto or ray://HOST:10001); implies --backend ray")
     sweep.add_argument("--workers", type=int, help="CPUs of the local Ray instance (default: all)")
     sweep.add_argument("--out", type=Path, help="output folder (default results/sweep-<timestamp>)")

@@ -292,6 +292,37 @@ def _build(cls, table: dict, where: str):
         raise ConfigError(f"{where}{' ' + key if key else ''}: {message}") from None
 
 
+SECOND_ORDER_KEYS = ("newton_iterations", "hessian_step", "hessian_differences", "predictor", "newton_max_variables",
+                     "dominance_margin", "cg_iterations")
+"""ApproxCLFSettings fields that only the Newton optimizers read."""
+
+
+def unused_keys(settings, keys) -> list[str]:
+    """The keys among ``keys`` (fields the user set) that ``settings`` as a whole does not read: a chance
+    constraint's options without ``chance_epsilon``; the optimizers' options where another optimizer is chosen."""
+    keys = set(keys)
+    unused = []
+    if getattr(settings, "chance_epsilon", 0) is None:
+        unused += sorted(k for k in keys if k.startswith("constraint_"))
+    optimizer = getattr(settings, "optimizer", "auto")
+    if optimizer == "gradient":
+        unused += [k for k in SECOND_ORDER_KEYS if k in keys]
+    elif optimizer in ("newton", "newton-cg"):
+        unused += [k for k in ("iterations", "step_size") if k in keys]
+        unused += [k for k in (("cg_iterations",) if optimizer == "newton" else ("hessian_differences",
+                                                                                 "newton_max_variables")) if k in keys]
+    return unused
+
+
+def _refuse_unused(settings, table: dict, where: str) -> None:
+    unused = unused_keys(settings, table)
+    if unused:
+        key = unused[0]
+        why = ("it acts only with chance_epsilon" if key.startswith("constraint_") else
+               f"optimizer = {settings.optimizer!r} does not read it")
+        raise ConfigError(f"{where} {key}: {why}; remove it (or set what it belongs to)")
+
+
 def _filter_record(settings: FilterSettings) -> dict:
     """The filter keys of a config record: none for the plain UKF (so UKF records read as before)."""
     return {} if settings.type == "ukf" else {"filter": dataclasses.asdict(settings)}
@@ -378,13 +409,15 @@ def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None 
         if kind not in PLANNER_TYPES:
             raise ConfigError(f"{source}: [planners.{name}] type: unknown planner {kind!r} (known: {sorted(PLANNER_TYPES)})")
         planners[name] = (kind, _build(PLANNER_TYPES[kind][1], table, f"{source}: [planners.{name}]"))
+        _refuse_unused(planners[name][1], table, f"{source}: [planners.{name}]")
     branching = None
     if "branching" in data:
         table = dict(data["branching"])
         shared = table.pop("settings", {})
         if "horizon" in shared or "measurement_rule" in shared:
             raise ConfigError(f"{source}: [branching.settings]: horizon and measurement_rule are set by [branching]")
-        _build(ApproxCLFSettings, shared, f"{source}: [branching.settings]")  # validates the keys early
+        _refuse_unused(_build(ApproxCLFSettings, shared, f"{source}: [branching.settings]"), shared,
+                       f"{source}: [branching.settings]")  # validates the keys early
         branching = _build(BranchingSettings, {**table, "settings": shared}, f"{source}: [branching]")
     config = Config(experiment=experiment, system=system, planners=planners, branching=branching, source=source,
                     estimator=estimator, planner_estimators=planner_estimators,

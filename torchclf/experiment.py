@@ -31,7 +31,7 @@ from .config import PLANNER_TYPES, Config, ConfigError, parse_rule, rule_name
 from .planners import ApproxCLFSettings, Planner
 from .results import SCHEMA_VERSION, ResultsError, environment, load_results, write_json_atomic
 from .simulate import SimulationResult, json_ready as _finite, paired_statistics, simulate
-from .provenance import check_seal, seal, system_record
+from .provenance import check_seal, seal, seal_problem, system_record
 from .system import System
 from .estimator import FilterSettings, make_estimator
 from .ukf import UKF, UnscentedSettings
@@ -201,19 +201,23 @@ def provenance(config: Config, method: Method, seed: int, system: dict | None = 
 
 def _load_seed(path: Path, expected: dict) -> tuple[SimulationResult | None, float]:
     """A complete simulation with exactly the ``expected`` provenance from an earlier run (or None), and its
-    wall time. Another producer (seed, config, resolved system, settings or version) or a file that cannot be
-    read is run again (the file is replaced only when its rerun is written); a file of this producer whose
-    content no longer matches its seal (edited or damaged) raises ConfigError naming it."""
+    wall time. A file that cannot be read, was cut or left incomplete by an interrupt is run again (replaced only
+    when its rerun is written). ConfigError, naming the file, for a file of this producer whose content no longer
+    matches its seal (edited or damaged), and for an intact finished result of *another* producer (seed, config,
+    resolved system, settings or version): resume never overwrites a finished result."""
     if not path.exists():
         return None, 0.0
     try:
         record = json.loads(path.read_text())
-        found = record.get("provenance")
     except (ValueError, TypeError, RecursionError) as error:
         log.warning("resume: %s is not a readable simulation record (%s); running it again", path, error)
         return None, 0.0
-    if not isinstance(record, dict) or found != json.loads(json.dumps(expected)):
+    found = record.get("provenance") if isinstance(record, dict) else None
+    if found != json.loads(json.dumps(expected)):
         differing = sorted(k for k in expected if not isinstance(found, dict) or found.get(k) != expected[k])
+        if isinstance(found, dict) and record.get("complete") is True and seal_problem(record) is None:
+            raise ConfigError(f"--resume: {path} is the finished result of another {', '.join(differing)}; resuming "
+                              "would overwrite it. Nothing was changed; run into a new --out folder")
         log.warning("resume: %s was produced by another %s; running it again", path, ", ".join(differing) or "record")
         return None, 0.0
     check_seal(record, path, ConfigError)
@@ -297,8 +301,6 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, resume
             raise ConfigError(f"--resume {out}: the same config resolves to another system now ({', '.join(parts)} "
                               "differ: a default of the system changed in the code?); its results would not pool "
                               "with new ones: run into a new --out folder")
-    elif resume:
-        log.info("resume: no results.json in %s yet; starting from the beginning", out)
     planners = {}
     for method in methods:  # every planner is built and size-checked before anything is written
         try:
@@ -313,11 +315,14 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, resume
         except ValueError as error:
             raise ConfigError(f"{config.source}: [planners.{method.label}] {error}") from None
     _prepare_output(out, resume)
+    if resume and not results_path.exists():
+        log.info("resume: no results.json in %s yet; continuing from its simulation files", out)
     ex = config.experiment
     records: dict[str, dict] = {}
 
     def save() -> dict:
-        content = seal({**header, "methods": records, "paired_differences": paired(records)})
+        ordered = {m.label: records[m.label] for m in methods if m.label in records}  # the config's order
+        content = seal({**header, "methods": ordered, "paired_differences": paired(ordered)})
         write_json_atomic(results_path, content)
         return content
 
@@ -326,8 +331,16 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, resume
         for seed in seeds if resume else ():
             path = _seed_path(out, method, seed)
             finished[method.label, seed] = _load_seed(path, provenance(config, method, seed, resolved_system))
+    for method in methods:  # the methods already finished go into the first results.json, which a complete one
+        done = [finished.get((method.label, seed), (None, 0.0)) for seed in seeds]  # may be replacing
+        if all(result is not None for result, _ in done):
+            records[method.label] = method_record(method, planners[method.label], [r for r, _ in done],
+                                                  sum(t for _, t in done), system)
     save()
     for method in methods:
+        if method.label in records:
+            log.info("resume: %s already complete on every seed", method.label)
+            continue
         planner, results, wall = planners[method.label], [], 0.0
         for seed in seeds:
             path = _seed_path(out, method, seed)

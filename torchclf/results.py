@@ -93,6 +93,13 @@ def _schema_problem(data) -> str | None:
     return None
 
 
+def _umask() -> int:
+    """The process's file-creation mask."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def write_json_atomic(path: str | Path, data, indent: int | None = 2) -> Path:
     """Write ``data`` as JSON via a temporary file and a rename, so a reader never sees half a file.
     NaN and inf are written as null (valid JSON for every reader). ``indent=None`` writes compactly (large records)."""
@@ -106,6 +113,7 @@ def write_json_atomic(path: str | Path, data, indent: int | None = 2) -> Path:
         with os.fdopen(descriptor, "w") as handle:
             json.dump(data, handle, indent=indent, sort_keys=False, allow_nan=False)
             handle.write("\n")
+        os.chmod(temporary, 0o666 & ~_umask())  # as an ordinary file would be (mkstemp makes it private)
         os.replace(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
@@ -191,6 +199,9 @@ def table_markdown(results: dict) -> str:
     state_name = (scenario.get("state_label") or "x").split(" (")[0]
     limit_label = scenario.get("limit_stop_label")
     main = {k: v for k, v in results["methods"].items() if v["settings"]["group"] == "main"}
+    if not main:
+        raise ResultsError("no method has finished yet (the run was interrupted in its first method): nothing to "
+                           "tabulate; continue it with --resume")
     ex = results["config"]["experiment"]
     seeds = results.get("seeds", [results.get("seed")])
     late = min(10, ex["steps"] // 2)  # "late" steps: from 10 on, or the second half of a shorter run
@@ -269,6 +280,11 @@ def table_markdown(results: dict) -> str:
         for label, record in main.items():
             cells = [f"{_ci(p)}, {p['safety_stops']} of {p['runs']}" for p in record.get("per_seed", [])]
             lines.append(f"| {_escape(label)} | " + " | ".join(cells) + " |")
+    paired_rows = [d for d in results.get("paired_differences", []) if d["a"] in main and d["b"] in main
+                   and d["se"] is not None]
+    if not paired_rows:
+        lines += ["", "Paired differences: none, they need two methods that completed the same seeds"
+                  + (" (an interrupted method is left out)" if partial else "") + "."]
     lines += ["", "Paired differences of total realized cost (a - b): paired within each seed (the same noise), "
               "then pooled over all runs:", "",
               "| a | b | mean | standard error | 95% CI | significant at 5% |" + (" per-seed means |" if len(seeds) > 1 else ""),

@@ -63,6 +63,8 @@ def _load(out: Path) -> tuple[dict, dict, list, list]:
             problem = f"it is the record of another task (cell {key[0]}, {key[1]}, seed {key[2]})"
         elif expected.get(task_key(*key)) != digest(content.get("provenance")):
             problem = "its provenance is not this sweep's for that task (another sweep, version or setting)"
+        elif content.get("complete", True) is not True:
+            problem = "its simulation was interrupted (complete: false)"
         else:
             problem = seal_problem(content) or _inconsistency(content)
         if problem:
@@ -113,6 +115,7 @@ def _pool(definition: dict, records: dict, cells: list[int]) -> dict:
                      if (c, method, s) in records and (c, reference, s) in records]
             if pairs:
                 row["paired_vs_reference"] = paired_statistics(_totals([a for a, _ in pairs]), _totals([b for _, b in pairs]))
+                row["paired_tasks"] = [len(pairs), len(keys)]  # pairs formed of the (cell, seed) tasks asked for
         out[method] = row
     return out
 
@@ -156,7 +159,9 @@ def _paired(row: dict) -> str:
     if not paired or paired["mean"] is None:
         return ""
     se = "" if paired["se"] is None else f" ({paired['se']:.2f})"
-    return f"{paired['mean']:+.2f}{se}{' *' if paired['significant'] else ''}"
+    formed, asked = row.get("paired_tasks", (None, None))
+    subset = f", over {formed} of {asked} tasks" if formed is not None and formed < asked else ""
+    return f"{paired['mean']:+.2f}{se}{' *' if paired['significant'] else ''}{subset}"
 
 
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:

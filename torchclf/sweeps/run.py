@@ -59,6 +59,8 @@ def run_task(task: Task) -> dict:
         planner = method.build(model)
         ex = config.experiment
         result = simulate(system, planner, ex.runs, ex.steps, task.seed, estimator=method.build_estimator(model))
+        if not result.complete:  # simulate returned on an interrupt: the task is not finished, the sweep stops
+            raise KeyboardInterrupt(f"interrupted during {task.method}, cell {task.cell}, seed {task.seed}")
         wall = time.perf_counter() - started
         record = method_record(method, planner, [result], wall, system)
         record.pop("trajectories")  # the figures of a sweep are its axes, not runs
@@ -97,17 +99,23 @@ def task_header(task: Task) -> dict:
 
 
 def finished(out: Path, task: Task) -> bool:
-    """True if the task's result file is there, readable, from exactly this task and intact (its seal matches); a
-    file of this task that was edited or damaged raises ConfigError naming it."""
+    """True if the task's result file is there, readable, complete, from exactly this task and intact (its seal
+    matches). ConfigError, naming the file, where a file of this task was edited or damaged, and where an intact
+    finished file of *another* task, sweep or code lies there: resume never overwrites a finished result."""
     path = out / task.relative_path()
     try:
         record = json.loads(path.read_text())
-        same = record.get("provenance") == json.loads(json.dumps(task.provenance()))
-    except (OSError, ValueError, AttributeError):
+        found = record.get("provenance") if isinstance(record, dict) else None
+    except (OSError, ValueError):
         return False
-    if same:
+    if found == json.loads(json.dumps(task.provenance())):
         check_seal(record, path, ConfigError)
-    return same
+        return record.get("complete", True) is True
+    if isinstance(found, dict) and seal_problem(record) is None:
+        raise ConfigError(f"--resume {out}: {path.relative_to(out)} is the finished result of another task, sweep "
+                          f"or code ({_what_differs(path, task)}); resuming would overwrite it. Nothing was "
+                          "changed; run this sweep into a new --out folder")
+    return False
 
 
 def _what_differs(path: Path, task: Task) -> str:
@@ -311,8 +319,18 @@ def _run(sweep: Sweep, out: Path, backend: str, workers: int | None, address: st
     except KeyboardInterrupt:
         write_sweep_report(out)  # the report of what finished; the tasks in flight are lost
         raise KeyboardInterrupt(f"sweep interrupted; {out} keeps every finished task") from None
+    except OSError as error:  # e.g. a full disk: every task file written before is whole (atomic writes)
+        raise ConfigError(f"{out}: cannot write there any more ({error.strerror or error}); every task finished "
+                          f"before is kept: make room and continue with --resume {out}") from None
     finally:
         run["wall_time_s"] = time.perf_counter() - started
-        write_json_atomic(timing_path, timing)
+        try:
+            write_json_atomic(timing_path, timing)
+        except OSError:
+            pass  # wall times only; the error that matters is raised above
         outcomes.close()
-    return write_sweep_report(out)
+    try:
+        return write_sweep_report(out)
+    except OSError as error:
+        raise ConfigError(f"{out}: cannot write the report there ({error.strerror or error}); every task file is "
+                          f"kept: make room and rebuild it with `torchclf table {out}`") from None

@@ -188,8 +188,8 @@ def _check_axis(key: str, values, where: str) -> None:
         raise ConfigError(f"{where} {key!r}: an axis reaches into one of the tables {', '.join(TABLES)}, "
                           f"not [{parts[0]}]")
     if parts[0] == "experiment" and parts[1] not in ("runs", "steps"):
-        raise ConfigError(f"{where} {key!r}: seeds and methods are not axes; set [sweep] seeds and "
-                          "[experiment] methods")
+        raise ConfigError(f"{where} {key!r}: of [experiment], only runs and steps can be axes (seeds go in [sweep] "
+                          "seeds, methods in [experiment] methods; dtype and device are the same for a whole sweep)")
     if not isinstance(values, list) or not values:
         raise ConfigError(f"{where} {key!r}: expected a non-empty list of values, got {values!r}")
     if len({json.dumps(v, sort_keys=True) for v in values}) != len(values):
