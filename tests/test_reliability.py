@@ -28,7 +28,7 @@ def test_out_into_a_finished_folder_is_refused(tmp_path):
     run_experiment(small(), tmp_path / "x", progress=None)
     with pytest.raises(ConfigError, match=r"--out .*x: the folder is not empty; continue it with --resume"):
         run_experiment(small(seed=1), tmp_path / "x", progress=None)
-    with pytest.raises(ConfigError, match="its config differs"):
+    with pytest.raises(ConfigError, match=r"its config differs from the one given now in experiment.seed \("):
         run_experiment(small(seed=1), tmp_path / "x", resume=True, progress=None)
 
 

@@ -183,6 +183,14 @@ def _what_it_runs(config_record: dict) -> dict:
     return {k: v for k, v in config_record.items() if k != "source"}
 
 
+def _differing_paths(before, now, prefix: str = "") -> list[str]:
+    """The dotted keys at which two JSON-ready records differ."""
+    if isinstance(before, dict) and isinstance(now, dict):
+        return [path for key in sorted(set(before) | set(now), key=str)
+                for path in _differing_paths(before.get(key), now.get(key), f"{prefix}{key}.")]
+    return [] if before == now else [prefix.rstrip(".") or "the whole record"]
+
+
 def config_hash(config: Config) -> str:
     """sha256 of the configuration as recorded in results.json, without its source path."""
     return hashlib.sha256(json.dumps(_what_it_runs(config.to_dict()), sort_keys=True).encode()).hexdigest()
@@ -294,7 +302,13 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, resume
         same = isinstance(previous.get("config"), dict) and _what_it_runs(previous["config"]) == \
             _what_it_runs(json.loads(json.dumps(header["config"]))) and previous.get("branching") == branching
         if not same:
-            raise ConfigError(f"--resume {out}: its config differs from the one given now")
+            before_config = previous.get("config") if isinstance(previous.get("config"), dict) else {}
+            paths = _differing_paths(_what_it_runs(before_config), _what_it_runs(json.loads(json.dumps(header["config"]))))
+            if previous.get("branching") != branching:
+                paths.append("--branching")
+            raise ConfigError(f"--resume {out}: its config differs from the one given now in {', '.join(paths[:5])}"
+                              + (f" and {len(paths) - 5} more" if len(paths) > 5 else "")
+                              + " (the same file with another default in the code resolves differently too)")
         before = previous.get("system_resolved")
         if before != json.loads(json.dumps(resolved_system)):
             parts = sorted(k for k in resolved_system if not isinstance(before, dict) or before.get(k) != resolved_system[k])
