@@ -217,6 +217,7 @@ def test_the_constrained_optimum_keeps_the_violation_probability_at_epsilon_when
     assert float(free) < expected - 0.5
 
 
+@pytest.mark.slow
 def test_newton_and_the_lagrangian_on_a_batch_of_candidates_keep_every_node_and_match_single_plans():
     system, epsilon = integrator(lower_limit=2.0), 0.05
     beliefs = gaussian([[3.0], [4.0]], [[[0.5]], [[0.3]]])
@@ -244,6 +245,7 @@ def test_an_inactive_constraint_changes_nothing(method):
     assert torch.allclose(constrained.expected_cost, free.expected_cost, rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_the_penalty_method_lowers_the_violation_and_the_gradient_optimizer_agrees():
     system, epsilon = integrator(lower_limit=2.0), 0.05
     belief = gaussian([[3.0]], [[[0.5]]])

@@ -17,9 +17,11 @@ from torchclf.planners import ApproxCLF, ApproxCLFSettings
 from torchclf.simulate import simulate
 from torchclf.tree import CompiledDepthStep
 
-from test_planners import linear_system
+from helpers import linear_system
 
 RTOL = 1e-12
+
+pytestmark = pytest.mark.slow  # each belief kind compiles for about a minute on a cold cache
 
 
 @pytest.fixture(scope="module")

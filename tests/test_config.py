@@ -1,6 +1,5 @@
 """Scenario files: keys map onto the settings dataclasses; bad keys and values name the file and key."""
 
-from pathlib import Path
 
 import pytest
 
@@ -8,7 +7,7 @@ import torchclf as tc
 from torchclf.config import ConfigError, config_from_dict, load_config, parse_rule, rule_name
 from torchclf.planners import ApproxCLFSettings
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+from helpers import CONFIGS
 
 
 @pytest.mark.parametrize("name", ["tunnel.toml", "tunnel_quick.toml", "branching.toml"])

@@ -8,7 +8,7 @@ import torch
 import torchclf as tc
 from torchclf.config import ConfigError, config_from_dict, load_config, tomllib
 from torchclf.experiment import methods_of
-from test_config import CONFIGS
+from helpers import CONFIGS
 
 
 def linear_system(n):

@@ -12,7 +12,7 @@ from torchclf.planners.approx_clf import linearize_along, nominal_rollout, seque
 from torchclf.planners.newton import (hessian_from_stencil, newton_continuation, newton_direction, truncated_cg,
                                       projected_gradient_norm, stencil)
 
-from test_planners import beliefs, linear_system
+from helpers import beliefs, linear_system
 
 F64 = dict(dtype=torch.float64)
 

@@ -32,6 +32,7 @@ measurement_rule = "gauss-hermite-3"
 """
 
 
+@pytest.mark.slow
 def test_the_planner_job_compares_optimizers_on_closed_loop_beliefs(tmp_path, monkeypatch):
     monkeypatch.setattr(planner_benchmark, "STEPS", (3, 6))
     monkeypatch.setattr(planner_benchmark, "PER_STEP", 4)
