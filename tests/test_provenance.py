@@ -181,9 +181,9 @@ def test_an_interrupted_resume_keeps_the_finished_methods_in_results_json(tmp_pa
 
 # A. an interrupt inside a serial sweep's task
 def test_an_interrupt_in_a_serial_sweep_task_stops_the_sweep_and_pools_nothing_of_it(tmp_path, monkeypatch):
-    import torchclf.simulate
+    import torchclf.experiment
 
-    real = torchclf.simulate.simulate
+    real = torchclf.experiment.simulate
     calls = []
 
     def interrupted(*args, **kwargs):  # the second task is cut by Ctrl-C, which simulate turns into complete=False
@@ -193,7 +193,7 @@ def test_an_interrupt_in_a_serial_sweep_task_stops_the_sweep_and_pools_nothing_o
             result = dataclasses.replace(result, complete=False)
         return result
 
-    monkeypatch.setattr(torchclf.simulate, "simulate", interrupted)
+    monkeypatch.setattr(torchclf.experiment, "simulate", interrupted)
     path = tmp_path / "sweep.toml"
     path.write_text(SWEEP)
     with pytest.raises(KeyboardInterrupt, match="keeps every finished task"):

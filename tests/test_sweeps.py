@@ -118,16 +118,16 @@ def test_a_killed_sweep_resumes_to_the_same_files(serial_sweep, tmp_path):
 
 
 def test_a_failing_task_is_recorded_and_the_others_complete(tmp_path, monkeypatch, capsys):
-    import torchclf.simulate
+    import torchclf.experiment
 
-    real = torchclf.simulate.simulate
+    real = torchclf.experiment.simulate
 
     def flaky(system, planner, runs, steps, seed, **kwargs):
         if planner.name == "LQG" and seed == 1:
             raise RuntimeError("injected failure")
         return real(system, planner, runs, steps, seed, **kwargs)
 
-    monkeypatch.setattr(torchclf.simulate, "simulate", flaky)
+    monkeypatch.setattr(torchclf.experiment, "simulate", flaky)
     path = write(tmp_path, SMALL.replace('"ApproxCLF", "LQG"', '"DiscreteCLF", "LQG"').replace(
         "planners.ApproxCLF.horizon", "planners.DiscreteCLF.horizon").replace("[2, 3]", "[1, 2]"))
     out = tmp_path / "out"
@@ -139,7 +139,7 @@ def test_a_failing_task_is_recorded_and_the_others_complete(tmp_path, monkeypatc
     assert summary["status"] == {"tasks": 8, "done": 6, "failed": 2, "missing": 0, "files_not_pooled": 0}
     assert "## Failed tasks" in (out / "sweep.md").read_text() and "injected failure" in (out / "sweep.md").read_text()
     assert summary["cells"][0]["methods"]["LQG"]["tasks_done"] == 1
-    monkeypatch.setattr(torchclf.simulate, "simulate", real)  # fixed: resume runs the failed tasks again
+    monkeypatch.setattr(torchclf.experiment, "simulate", real)  # fixed: resume runs the failed tasks again
     assert main(["sweep", str(path), "--resume", str(out)]) == 0
     assert not list(out.glob("tasks/**/*.failed.json"))
     assert json.loads((out / "sweep.json").read_text())["status"]["done"] == 8
@@ -290,7 +290,7 @@ def test_resume_accepts_the_same_sweep_under_another_path_spelling_and_writes_th
 
 
 def test_a_stale_result_does_not_stand_in_for_a_rerun_that_fails(serial_sweep, tmp_path, monkeypatch):
-    import torchclf.simulate
+    import torchclf.experiment
 
     path, serial = serial_sweep
     copy = tmp_path / "copy"
@@ -303,7 +303,7 @@ def test_a_stale_result_does_not_stand_in_for_a_rerun_that_fails(serial_sweep, t
     def broken(*args, **kwargs):
         raise RuntimeError("injected failure")
 
-    monkeypatch.setattr(torchclf.simulate, "simulate", broken)
+    monkeypatch.setattr(torchclf.experiment, "simulate", broken)
     assert main(["sweep", str(path), "--resume", str(copy)]) == 1
     # the stale file is kept (a finished result is replaced only by its rerun's) but never pooled
     assert stale.exists() and (copy / "tasks" / "cell-000" / "LQG" / "seed-0.failed.json").exists()

@@ -114,6 +114,19 @@ def _seed_summary(summary: dict) -> dict:
     return out
 
 
+def run_method(config: Config, method: Method, seed: int, *, system: System | None = None,
+               planner: Planner | None = None, progress: Callable | None = None) -> SimulationResult:
+    """One simulation of ``method`` of ``config`` on ``seed``: ``config.experiment.runs`` closed loops of its
+    ``steps`` on the true system (``system``, built from the config if not given), planned on its model by
+    ``planner`` (built from the method if not given) with the method's own filter. ``torchclf run``, the sweeps'
+    tasks and the planner benchmark all simulate through it."""
+    system = system if system is not None else config.make_system()
+    model = system.model
+    planner = planner if planner is not None else method.build(model)
+    ex = config.experiment
+    return simulate(system, planner, ex.runs, ex.steps, seed, estimator=method.build_estimator(model), progress=progress)
+
+
 def limit_stops(result: SimulationResult, system: System) -> int | None:
     """Runs whose plotted state passed the scenario's safety limits (None if it declares none)."""
     limits = system.scenario.safety_limits
@@ -366,8 +379,8 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, resume
             else:
                 label = method.label if len(seeds) == 1 else f"{method.label} s{seed}"
                 started = time.perf_counter()
-                result = simulate(system, planner, ex.runs, ex.steps, seed, estimator=method.build_estimator(model),
-                                  progress=progress(label) if progress else None)
+                result = run_method(config, method, seed, system=system, planner=planner,
+                                    progress=progress(label) if progress else None)
                 elapsed = time.perf_counter() - started
                 write_json_atomic(path, seal({"schema": SCHEMA_VERSION, "provenance": expected, "label": method.label,
                                               "seed": seed, "complete": result.complete,

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Iterator
 
 from ..config import ConfigError, config_from_dict
-from ..experiment import check_writable, folder_contents, method_record, methods_of
+from ..experiment import check_writable, folder_contents, method_record, methods_of, run_method
 from ..provenance import check_seal, seal, seal_problem
 from ..results import SCHEMA_VERSION, environment, write_json_atomic
 from .spec import Sweep, Task, task_key
@@ -46,19 +46,15 @@ def run_task(task: Task) -> dict:
     if it raised (an interrupt is not caught)."""
     import torch
 
-    from ..simulate import simulate
-
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         started = time.perf_counter()
         config = config_from_dict(task.document, task.source, {"seed": task.seed, "methods": (task.method,)})
         system = config.make_system()
-        model = system.model
         method = methods_of(config, branching=False)[0]
-        planner = method.build(model)
-        ex = config.experiment
-        result = simulate(system, planner, ex.runs, ex.steps, task.seed, estimator=method.build_estimator(model))
+        planner = method.build(system.model)
+        result = run_method(config, method, task.seed, system=system, planner=planner)
         if not result.complete:  # simulate returned on an interrupt: the task is not finished, the sweep stops
             raise KeyboardInterrupt(f"interrupted during {task.method}, cell {task.cell}, seed {task.seed}")
         wall = time.perf_counter() - started
