@@ -317,7 +317,11 @@ def test_a_sweep_cell_with_failed_runs_says_how_many(tmp_path, monkeypatch):
             record = outcome["record"]
             record["total_costs"][0] = None
             finite = record["total_costs"][1:]
-            record["summary"].update(runs_in_cost=len(finite), failed_runs=1, total_cost_mean=sum(finite) / len(finite))
+            mean = sum(finite) / len(finite)
+            std = (sum((v - mean) ** 2 for v in finite) / (len(finite) - 1)) ** 0.5
+            half = 1.96 * std / len(finite) ** 0.5
+            record["summary"].update(runs_in_cost=len(finite), failed_runs=1, total_cost_mean=mean, total_cost_std=std,
+                                     total_cost_ci95=[mean - half, mean + half])
         return outcome
 
     monkeypatch.setattr(sweep_run, "run_task", one_run_fails)
@@ -336,6 +340,7 @@ def test_a_sweep_cell_with_failed_runs_says_how_many(tmp_path, monkeypatch):
     ("planners.OLF.horizon", "[2, 3]", "'planners.OLF.horizon' (2 vs 3)"),  # OLF is not among the methods
     ("system.measurement_noise", "[0.5, 0.50]", None),  # the same number twice: refused as a repeat
     ("planners.LQG.horizon", "[5, 5.0]", None),
+    ("system.measurement_noise", "[1, 1.0]", "'system.measurement_noise' (1 vs 1.0)"),  # the same number
 ])
 def test_an_axis_that_changes_nothing_is_refused_before_anything_runs(tmp_path, axis, values, named):
     path = tmp_path / "sweep.toml"
@@ -630,3 +635,61 @@ def test_a_paired_difference_over_fewer_tasks_than_asked_says_so(tmp_path, monke
     assert summary["cells"][1]["methods"]["DiscreteCLF"]["paired_tasks"] == [2, 2]
     report = (tmp_path / "out" / "sweep.md").read_text()
     assert report.count(", over 1 of 2 tasks") == 1 and report.count(", over 3 of 4 tasks") == 0
+
+
+def test_a_resealed_summary_that_disagrees_with_its_per_run_records_is_refused(sweep_folder, tmp_path, capsys):
+    _, out = sweep_folder
+    copy = copy_of(out, tmp_path)
+    task_file = copy / "tasks" / "cell-000" / "DiscreteCLF" / "seed-0.json"
+    record = json.loads(task_file.read_text())
+    record["summary"]["safety_stops"] += 1  # and sealed again, as a careless edit with the library's own tool would
+    task_file.write_text(json.dumps(seal(record)))
+    assert main(["table", str(copy)]) == 0
+    refused = json.loads((copy / "sweep.json").read_text())["not_pooled"]
+    assert refused[0]["reason"].startswith("its summary's safety_stops is")
+    run = tmp_path / "run"
+    run_experiment(config_from_dict(tomllib.loads(RUN), "run.toml"), run, progress=None)
+    results = json.loads((run / "results.json").read_text())
+    results["methods"]["LQG"]["summary"]["total_cost_mean"] += 5.0
+    (run / "results.json").write_text(json.dumps(seal(results)))
+    assert main(["table", str(run)]) == 2
+    assert "methods['LQG']: its summary's total_cost_mean" in capsys.readouterr().err
+
+
+def test_a_ratio_over_different_seeds_is_not_shown(tmp_path):
+    from torchclf.results import load_results, table_markdown
+
+    config = config_from_dict(tomllib.loads(RUN), "run.toml")
+    calls = []
+
+    def interrupt_in_the_second_method(label):
+        def progress(done, steps, stops):
+            if label.startswith("DiscreteCLF s1"):
+                raise KeyboardInterrupt
+        return progress
+    with pytest.raises(KeyboardInterrupt):
+        run_experiment(config, tmp_path / "out", progress=interrupt_in_the_second_method)
+    table = table_markdown(load_results(tmp_path / "out" / "results.json"))
+    row = next(line for line in table.splitlines() if line.startswith("| LQG |"))
+    assert row.split("|")[4].strip() == "-"  # LQG over seeds 0, 1 against DiscreteCLF over seed 0 alone
+    assert "Paired differences: none" in table and "| a | b | mean |" not in table
+    assert calls == []
+
+
+def test_table_on_a_file_says_it_is_not_a_folder(tmp_path, capsys):
+    path = tmp_path / "run.toml"
+    path.write_text(RUN)
+    assert main(["table", str(path)]) == 2
+    assert "is a file, not a results folder" in capsys.readouterr().err
+
+
+
+def test_resume_says_which_seed_files_it_leaves_out(tmp_path, caplog):
+    zero = config_from_dict(tomllib.loads(RUN), "run.toml", overrides={"seed": 0})
+    run_experiment(zero, tmp_path / "out", progress=None)
+    (tmp_path / "out" / "results.json").write_text("{")  # the record of which seeds were asked is lost
+    one = config_from_dict(tomllib.loads(RUN), "run.toml", overrides={"seed": 1})
+    with caplog.at_level("WARNING"):
+        run_experiment(one, tmp_path / "out", resume=True, progress=None)
+    assert "holds seed-0.json of seeds this run does not ask for (seeds 1); they are kept, not pooled" in caplog.text
+    assert (tmp_path / "out" / "methods" / "LQG" / "seed-0.json").exists()

@@ -125,7 +125,7 @@ def _write_report(out: Path) -> list[Path]:
         return [out / "sweep.json", out / "sweep.md", out / "sweep.png"]
     results_path = out / "results.json"
     if not out.is_dir():
-        raise ConfigError(f"{out}: no such folder")
+        raise ConfigError(f"{out}: {'is a file, not a results folder' if out.exists() else 'no such folder'}")
     if not results_path.exists():
         raise ConfigError(f"{out}: no results.json (run `torchclf run` first)")
     try:

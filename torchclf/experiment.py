@@ -358,6 +358,11 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, resume
         for seed in seeds if resume else ():
             path = _seed_path(out, method, seed)
             finished[method.label, seed] = _load_seed(path, provenance(config, method, seed, resolved_system))
+        asked = {_seed_path(out, method, seed).name for seed in seeds}
+        others = sorted(p.name for p in _seed_path(out, method, 0).parent.glob("seed-*.json") if p.name not in asked)
+        if resume and others:
+            log.warning("resume: %s holds %s of seeds this run does not ask for (seeds %s); they are kept, not pooled",
+                        _seed_path(out, method, 0).parent, ", ".join(others), ", ".join(map(str, seeds)))
     for method in methods:  # the methods already finished go into the first results.json, which a complete one
         done = [finished.get((method.label, seed), (None, 0.0)) for seed in seeds]  # may be replacing
         if all(result is not None for result, _ in done):

@@ -46,6 +46,8 @@ def _plain(value):
     """A JSON-ready, rounded form of probe outputs and factory arguments."""
     if isinstance(value, torch.Tensor):
         return _plain(value.detach().cpu().double().tolist() if value.is_floating_point() else value.cpu().tolist())
+    if isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)  # 1 and 1.0 are the same setting
     if isinstance(value, float):
         return f"{value:.{SIGNIFICANT}g}" if math.isfinite(value) else str(value)
     if isinstance(value, (list, tuple)):
@@ -125,10 +127,10 @@ def method_record(config, method) -> dict:
     settings = {f.name: getattr(method.settings, f.name) for f in dataclasses.fields(method.settings)}
     settings = {k: rule_name(v) if hasattr(v, "branches") else v for k, v in settings.items()}
     ex = config.experiment
-    return json.loads(json.dumps({
+    return _plain({  # numbers rounded as in the system's record: 1 and 1.0 are the same setting
         "type": method.kind, "group": method.group, "settings": settings,
         "estimator": dataclasses.asdict(method.estimator), "filter": dataclasses.asdict(method.filter),
-        "experiment": {"runs": ex.runs, "steps": ex.steps, "dtype": ex.dtype, "device": ex.device}}))
+        "experiment": {"runs": ex.runs, "steps": ex.steps, "dtype": ex.dtype, "device": ex.device}})
 
 
 def seal(record: dict) -> dict:
@@ -154,3 +156,34 @@ def check_seal(record: dict, path: str | Path, error=ValueError) -> None:
     problem = seal_problem(record)
     if problem:
         raise error(f"{path}: {problem}; it is not used. Move it away (or delete it) to run that part again")
+
+
+def summary_inconsistency(record: dict) -> str | None:
+    """None if a method record's summary (runs, runs in the cost, safety stops, mean, std and 95% CI of the total
+    cost) agrees with its per-run ``total_costs`` and ``stop_steps``; else how it does not."""
+    try:
+        totals = [math.nan if v is None else float(v) for v in record["total_costs"]]
+        summary = record["summary"]
+        finite = [v for v in totals if math.isfinite(v)]
+        n = len(finite)
+        stops = sum(1 for step in record["stop_steps"] if step is not None and step >= 0)
+        counts = (("runs", len(totals)), ("runs_in_cost", n), ("safety_stops", stops))
+        for key, value in counts:
+            if key in summary and int(summary[key]) != value:
+                return f"its summary's {key} is {summary[key]}, its per-run records give {value}"
+        mean = sum(finite) / n if n else math.nan
+        std = math.sqrt(sum((v - mean) ** 2 for v in finite) / (n - 1)) if n > 1 else math.nan
+        half = 1.96 * std / math.sqrt(n) if n > 1 else math.nan
+        stated = summary.get("total_cost_ci95") or [None, None]
+        for key, expected, value in (("total_cost_mean", mean, summary.get("total_cost_mean")),
+                                     ("total_cost_std", std, summary.get("total_cost_std") if n > 1 else None),
+                                     ("total_cost_ci95", mean - half, stated[0] if n > 1 else None),
+                                     ("total_cost_ci95", mean + half, stated[1] if n > 1 else None)):
+            value = math.nan if value is None else float(value)
+            if math.isnan(expected) and math.isnan(value):
+                continue
+            if not abs(expected - value) <= 1e-9 * max(1.0, abs(expected)):
+                return f"its summary's {key} {value} is not the {expected} of its per-run totals"
+    except (KeyError, TypeError, ValueError) as error:
+        return f"it misses its summary or per-run records ({type(error).__name__}: {error})"
+    return None

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .provenance import SEAL_KEY, check_seal
+from .provenance import SEAL_KEY, check_seal, summary_inconsistency
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +58,11 @@ def load_results(path: str | Path) -> dict:
         raise ResultsError(f"{path}: not a torchclf results file: {problem}")
     if SEAL_KEY in data:
         check_seal(data, path, ResultsError)
+    for label, record in data["methods"].items():
+        problem = summary_inconsistency(record)
+        if problem:
+            raise ResultsError(f"{path}: methods[{label!r}]: {problem}; rebuild it from its simulation files with "
+                               f"`torchclf run CONFIG --resume {path.parent}`")
     else:
         log.warning("%s carries no seal (written by an older torchclf): its numbers cannot be checked", path)
     return data
@@ -222,7 +227,9 @@ def table_markdown(results: dict) -> str:
     lines += [head, "|" + "---|" * (head.count("|") - 1)]
     for label, record in main.items():
         s = record["summary"]
-        ratio = f"{s['total_cost_mean'] / base_cost:.2f}" if base_cost and s["total_cost_mean"] is not None else "-"
+        comparable = partial_label(label, record, seeds) == label and partial_label(baseline, main[baseline], seeds) == baseline
+        ratio = (f"{s['total_cost_mean'] / base_cost:.2f}" if base_cost and s["total_cost_mean"] is not None and comparable
+                 else "-")  # a ratio over different seeds would compare different noise
         name = partial_label(label, record, seeds) + (" (perfect state information: a floor, not a controller)"
                                                       if record.get("perfect_information") else "")
         row = f"| {_escape(name)} | {_ci(s)} | {_number(s['mean_cost_per_step'], '.3f')} | {ratio} | {_stops(record)} |"
@@ -285,17 +292,17 @@ def table_markdown(results: dict) -> str:
     if not paired_rows:
         lines += ["", "Paired differences: none, they need two methods that completed the same seeds"
                   + (" (an interrupted method is left out)" if partial else "") + "."]
-    lines += ["", "Paired differences of total realized cost (a - b): paired within each seed (the same noise), "
-              "then pooled over all runs:", "",
-              "| a | b | mean | standard error | 95% CI | significant at 5% |" + (" per-seed means |" if len(seeds) > 1 else ""),
-              "|---|---|---|---|---|---|" + ("---|" if len(seeds) > 1 else "")]
-    for d in results.get("paired_differences", []):
-        if d["a"] in main and d["b"] in main and d["se"] is not None:
-            row = (f"| {_escape(d['a'])} | {_escape(d['b'])} | {d['mean']:.2f} | {d['se']:.2f} | [{d['ci95'][0]:.2f}, {d['ci95'][1]:.2f}] "
-                   f"| {'yes' if d['significant'] else 'no'} |")
-            if len(seeds) > 1:
-                row += " " + " / ".join(f"{p['mean']:.2f}" for p in d.get("per_seed", [])) + " |"
-            lines.append(row)
+    else:
+        lines += ["", "Paired differences of total realized cost (a - b): paired within each seed (the same noise), "
+                  "then pooled over all runs:", "",
+                  "| a | b | mean | standard error | 95% CI | significant at 5% |" + (" per-seed means |" if len(seeds) > 1 else ""),
+                  "|---|---|---|---|---|---|" + ("---|" if len(seeds) > 1 else "")]
+    for d in paired_rows:
+        row = (f"| {_escape(d['a'])} | {_escape(d['b'])} | {d['mean']:.2f} | {d['se']:.2f} | [{d['ci95'][0]:.2f}, {d['ci95'][1]:.2f}] "
+               f"| {'yes' if d['significant'] else 'no'} |")
+        if len(seeds) > 1:
+            row += " " + " / ".join(f"{p['mean']:.2f}" for p in d.get("per_seed", [])) + " |"
+        lines.append(row)
     if scenario.get("cost_description"):
         lines += ["", "**How the cost is defined.** Our cost is " + scenario["cost_description"]]
     if any(r.get("perfect_information") for r in main.values()):

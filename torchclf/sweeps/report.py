@@ -17,7 +17,7 @@ import torch
 
 from ..config import ConfigError
 from ..experiment import slug
-from ..provenance import digest, seal, seal_problem
+from ..provenance import digest, seal, seal_problem, summary_inconsistency
 from ..results import SCHEMA_VERSION, write_json_atomic
 from ..simulate import json_ready, paired_statistics
 from .spec import task_key
@@ -66,29 +66,12 @@ def _load(out: Path) -> tuple[dict, dict, list, list]:
         elif content.get("complete", True) is not True:
             problem = "its simulation was interrupted (complete: false)"
         else:
-            problem = seal_problem(content) or _inconsistency(content)
+            problem = seal_problem(content) or summary_inconsistency(content)
         if problem:
             refused.append({"file": name, "reason": problem})
         else:
             records[key] = content
     return definition, records, failures, refused
-
-
-def _inconsistency(record: dict) -> str | None:
-    """None if the record's summary agrees with its per-run totals, else how it does not."""
-    try:
-        totals = _totals([record])
-        finite = totals[torch.isfinite(totals)]
-        summary = record["summary"]
-        if int(summary["runs_in_cost"]) != finite.shape[0]:
-            return f"its summary counts {summary['runs_in_cost']} runs in the cost, its totals {finite.shape[0]}"
-        mean = float(finite.mean()) if finite.numel() else math.nan
-        stated = math.nan if summary["total_cost_mean"] is None else float(summary["total_cost_mean"])
-        if not (math.isnan(mean) and math.isnan(stated)) and not abs(mean - stated) <= 1e-9 * max(1.0, abs(mean)):
-            return f"its summary's mean cost {stated} is not the mean {mean} of its totals"
-    except (KeyError, TypeError, ValueError) as error:
-        return f"it misses its summary or totals ({type(error).__name__}: {error})"
-    return None
 
 
 def _totals(records: list[dict]) -> torch.Tensor:

@@ -316,8 +316,9 @@ def _run(sweep: Sweep, out: Path, backend: str, workers: int | None, address: st
         write_sweep_report(out)  # the report of what finished; the tasks in flight are lost
         raise KeyboardInterrupt(f"sweep interrupted; {out} keeps every finished task") from None
     except OSError as error:  # e.g. a full disk: every task file written before is whole (atomic writes)
-        raise ConfigError(f"{out}: cannot write there any more ({error.strerror or error}); every task finished "
-                          f"before is kept: make room and continue with --resume {out}") from None
+        where = f" at {error.filename}" if getattr(error, "filename", None) else ""
+        raise ConfigError(f"{out}: cannot write there any more ({error.strerror or error}{where}); every task "
+                          f"finished before is kept: fix that and continue with --resume {out}") from None
     finally:
         run["wall_time_s"] = time.perf_counter() - started
         try:
