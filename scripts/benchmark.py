@@ -329,7 +329,7 @@ def main(argv=None) -> int:
         return kernel_job(args)
     configs = ROOT / "configs"
     if args.planners:
-        from planner_benchmark import planner_job
+        from torchclf.bench.planners import planner_job
 
         out = args.out or Path("results") / datetime.now().strftime("%Y%m%d-%H%M%S")
 

@@ -1,16 +1,13 @@
-"""scripts/benchmark.py --planners on a tiny configuration: beliefs, rows, files."""
+"""scripts/benchmark.py --planners (torchclf.bench.planners) on a tiny configuration: beliefs, rows, files."""
 
 import dataclasses
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "scripts"))
+from torchclf.bench import planners as planner_benchmark
 
-import planner_benchmark  # noqa: E402
+from helpers import CONFIGS
 
 CONFIG = """
 [experiment]
@@ -83,7 +80,7 @@ def test_the_sampled_beliefs_are_half_near_the_centre(monkeypatch):
 
     monkeypatch.setattr(planner_benchmark, "STEPS", (10,))
     monkeypatch.setattr(planner_benchmark, "PER_STEP", 10)
-    config = load_config(ROOT / "configs" / "planners.toml")
+    config = load_config(CONFIGS / "planners.toml")
     truth = config.make_system()
     method = next(m for m in methods_of(config, branching=False) if m.label == "ApproxCLF-GM")
     (k, belief), = planner_benchmark.sample_beliefs(config, method, truth, truth.model)

@@ -25,14 +25,15 @@ from pathlib import Path
 
 import torch
 
-import torchclf as tc
-from torchclf.config import Config, load_config
-from torchclf.experiment import Method, methods_of
-from torchclf.mixture import GaussianMixture
-from torchclf.planners import LQG
-from torchclf.planners.approx_clf import OPTIMIZERS
-from torchclf.results import environment, write_json_atomic
-from torchclf.simulate import simulate
+from ..config import Config, load_config
+from ..experiment import Method, methods_of
+from ..gaussian import Gaussian
+from ..mixture import GaussianMixture
+from ..planners import LQG
+from ..planners.approx_clf import OPTIMIZERS
+from ..results import environment, write_json_atomic
+from ..simulate import simulate
+from ..system import System
 
 STEPS = (5, 15, 25, 35)
 """Time steps at which beliefs are taken from the closed-loop runs."""
@@ -73,7 +74,7 @@ def variants(method: Method, compiled: bool = False) -> list[tuple[str, Method]]
     return chosen
 
 
-def sample_beliefs(config: Config, method: Method, truth: tc.System, system: tc.System) -> list[tuple[int, object]]:
+def sample_beliefs(config: Config, method: Method, truth: System, system: System) -> list[tuple[int, object]]:
     """[(k, planning beliefs [b])]: closed-loop beliefs of ``method``'s filter (on the planning model ``system``,
     the true system ``truth``), grouped by time step."""
     estimator = method.build_estimator(system)
@@ -91,7 +92,7 @@ def sample_beliefs(config: Config, method: Method, truth: tc.System, system: tc.
             take_near = min(len(pools[0]), max(PER_STEP // 2, PER_STEP - len(pools[1])))
             runs = torch.cat([pools[0][:take_near], pools[1][:PER_STEP - take_near]])
             if result.mixture_weights is None:
-                belief = tc.Gaussian(result.means[runs, k], result.covs[runs, k])
+                belief = Gaussian(result.means[runs, k], result.covs[runs, k])
             else:
                 belief = estimator.planning_belief(GaussianMixture(
                     result.mixture_weights[runs, k].log(), result.mixture_means[runs, k], result.mixture_covs[runs, k]))
@@ -102,7 +103,7 @@ def sample_beliefs(config: Config, method: Method, truth: tc.System, system: tc.
 def _cat(parts):
     if isinstance(parts[0], GaussianMixture):
         return GaussianMixture(*(torch.cat([getattr(p, f) for p in parts]) for f in ("log_weights", "means", "covs")))
-    return tc.Gaussian(torch.cat([p.mean for p in parts]), torch.cat([p.cov for p in parts]))
+    return Gaussian(torch.cat([p.mean for p in parts]), torch.cat([p.cov for p in parts]))
 
 
 def measure(planner, groups) -> dict:

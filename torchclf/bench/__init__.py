@@ -1,0 +1,1 @@
+"""Timing jobs of ``scripts/benchmark.py``: ``planners`` (latency and optimum quality of every planner)."""
