@@ -81,7 +81,7 @@ class ApproxCLFSettings:
     continuation_steps: int | None = None
     """Gamma takes continuation_steps + 1 values 0, 1/s, ..., 1 (0 steps: gamma = 1 only). None: 4 for the
     gradient optimizer; for Newton 0 on a Gaussian belief and 1 (gamma 0, then 1) on a mixture, where gamma = 1
-    alone more often ends in a worse local optimum (the README's performance section)."""
+    alone more often ends in a worse local optimum (docs/results.md, "Newton's defaults")."""
     gammas: tuple[float, ...] | None = None
     """An explicit gamma schedule in [0, 1], overriding ``continuation_steps``."""
     iterations: int = 10

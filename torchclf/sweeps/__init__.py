@@ -1,5 +1,5 @@
 """Sweeps: a scenario file varied along axes x methods x seeds, each simulation an independent task,
-run serially in-process or on Ray (``torchclf sweep``; the README's "Sweeps and clusters")."""
+run serially in-process or on Ray (``torchclf sweep``; docs/guide.md, "Sweeps and clusters")."""
 
 from .report import summarize, sweep_markdown, write_sweep_report
 from .run import BACKENDS, run_sweep, run_task
