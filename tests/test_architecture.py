@@ -13,7 +13,7 @@ STAGES = [
     ("tree", {"measurements", "tree"}),
     ("planners", {"planners"}),
     ("simulation", {"simulate"}),
-    ("runs and reports", {"config", "provenance", "results", "plots", "experiment", "sweeps", "cli", "bench"}),
+    ("runs and reports", {"config", "provenance", "results", "plots", "experiment", "sweeps", "cli", "bench", "progress"}),
 ]
 """The stages in the order of the data flow; a module's stage is that of its first name under torchclf/."""
 

@@ -127,3 +127,28 @@ def test_urdf_walker_reports_footprint_and_centre_based_stops(tmp_path):
     assert record["limit_stops"] <= record["summary"]["safety_stops"]  # the footprint stops first
     cli.write_report(tmp_path)
     assert "centre-based stops" in (tmp_path / "table.md").read_text()
+
+
+def test_progress_lines_redraw_on_a_terminal_and_thin_out_in_a_log():
+    import io
+
+    from torchclf.experiment import ProgressLine
+    from torchclf.sweeps.run import SweepProgress
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    log, terminal = io.StringIO(), Terminal()
+    for stream in (log, terminal):
+        line = ProgressLine("LQG", stream)
+        for done in range(1, 11):
+            line(done, 10, done // 5)
+    assert log.getvalue().count("\n") == 5 and "10/10 steps  stops so far 2" in log.getvalue()  # every fifth
+    assert terminal.getvalue().count("\r") == 10 and terminal.getvalue().endswith("\n")  # redrawn in place
+    sweep = io.StringIO()
+    bar = SweepProgress(2, 1, sweep)
+    task = type("T", (), {"method": "LQG", "cell": 0, "seed": 1})()
+    bar(task, False)
+    bar(task, True)
+    assert sweep.getvalue().splitlines()[-1].startswith("sweep [##############################]    2/2 tasks  1 done  1 failed")

@@ -21,7 +21,6 @@ import json
 import logging
 import math
 import re
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ from .config import PLANNER_TYPES, Config, ConfigError, parse_rule, rule_name
 from .planners import ApproxCLFSettings, Planner
 from .results import SCHEMA_VERSION, ResultsError, environment, load_results, write_json_atomic
 from .simulate import SimulationResult, json_ready as _finite, paired_statistics, simulate
+from .progress import ProgressBar
 from .provenance import check_seal, seal, seal_problem, system_record
 from .system import System
 from .estimator import FilterSettings, make_estimator
@@ -170,21 +170,16 @@ def slug(label: str) -> str:
 
 
 class ProgressLine:
-    """A one-line progress bar on stderr: method, steps, stops so far, elapsed time."""
+    """A simulation's progress on stderr: method, steps, stops so far, elapsed time (``progress.ProgressBar``)."""
 
-    def __init__(self, label: str, stream=sys.stderr, width: int = 30):
-        self.label, self.stream, self.width, self.start = label, stream, width, time.perf_counter()
+    def __init__(self, label: str, stream=None, width: int = 30):
+        self.label, self.bar = label, ProgressBar(stream, width)
 
     def __call__(self, done: int, steps: int, stops: int) -> None:
-        interactive = getattr(self.stream, "isatty", lambda: False)()
-        if not interactive and done != steps and done % max(steps // 5, 1):
+        if not self.bar.interactive and done != steps and done % max(steps // 5, 1):
             return  # in a log file: a line every fifth of the way, not a carriage-return storm
-        filled = int(self.width * done / steps)
-        bar = "#" * filled + "." * (self.width - filled)
-        elapsed = time.perf_counter() - self.start
-        line = f"{self.label:<28} [{bar}] {done:>3}/{steps} steps  stops so far {stops:<3} {elapsed:6.1f}s"
-        self.stream.write(f"\r{line}" + ("\n" if done == steps else "") if interactive else line + "\n")
-        self.stream.flush()
+        self.bar(done, steps, f"{done:>3}/{steps} steps  stops so far {stops:<3} {self.bar.elapsed:6.1f}s",
+                 prefix=f"{self.label:<28} ")
 
 
 def _seed_path(out: Path, method: Method, seed: int) -> Path:

@@ -20,7 +20,6 @@ import json
 import logging
 import os
 import socket
-import sys
 import time
 import traceback
 from pathlib import Path
@@ -28,6 +27,7 @@ from typing import Iterator
 
 from ..config import ConfigError, config_from_dict
 from ..experiment import check_writable, folder_contents, method_record, methods_of, run_method
+from ..progress import ProgressBar
 from ..provenance import check_seal, seal, seal_problem
 from ..results import SCHEMA_VERSION, environment, write_json_atomic
 from .spec import Sweep, Task, task_key
@@ -192,23 +192,18 @@ def ray_outcomes(tasks: list[Task]) -> Iterator[tuple[Task, dict]]:
 class SweepProgress:
     """A progress line on stderr: tasks done, failed and running, and the elapsed time."""
 
-    def __init__(self, total: int, running: int, stream=sys.stderr, width: int = 30):
-        self.total, self.running, self.stream, self.width = total, running, stream, width
+    def __init__(self, total: int, running: int, stream=None, width: int = 30):
+        self.total, self.running, self.bar = total, running, ProgressBar(stream, width)
         self.done = self.failed = 0
-        self.start = time.perf_counter()
 
     def __call__(self, task: Task, failed: bool) -> None:
         self.done += not failed
         self.failed += failed
         finished = self.done + self.failed
         running = min(self.running, self.total - finished)
-        filled = int(self.width * finished / max(self.total, 1))
-        line = (f"sweep [{'#' * filled}{'.' * (self.width - filled)}] {finished:>4}/{self.total} tasks  "
-                f"{self.done} done  {self.failed} failed  {running} running  {time.perf_counter() - self.start:7.1f}s"
-                f"  (last: {task.method}, cell {task.cell}, seed {task.seed}{', FAILED' if failed else ''})")
-        interactive = getattr(self.stream, "isatty", lambda: False)()
-        self.stream.write(f"\r{line}" + ("\n" if finished == self.total else "") if interactive else line + "\n")
-        self.stream.flush()
+        self.bar(finished, self.total, f"{finished:>4}/{self.total} tasks  {self.done} done  {self.failed} failed  "
+                 f"{running} running  {self.bar.elapsed:7.1f}s  (last: {task.method}, cell {task.cell}, seed "
+                 f"{task.seed}{', FAILED' if failed else ''})", prefix="sweep ")
 
 
 def _prepare(out: Path, sweep: Sweep, resume: bool) -> None:
