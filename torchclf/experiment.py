@@ -55,8 +55,11 @@ class Method:
 
     def build(self, model: System) -> Planner:
         """The planner on ``model``; tree planners get this method's UKF as their model of the filter."""
-        planner = PLANNER_TYPES[self.kind][0](model, self.settings, UKF(model, self.estimator),
-                                              components=self.filter.planner_components)
+        kind = PLANNER_TYPES[self.kind][0]
+        if kind.models_the_filter:  # a tree planner predicts this method's filter on the model
+            planner = kind(model, self.settings, UKF(model, self.estimator), components=self.filter.planner_components)
+        else:
+            planner = kind(model, self.settings)
         planner.name = self.label
         if self.filter.mixture and planner.mixture_view == "refuse" and not planner.perfect_information:
             raise ValueError(f"{self.kind} plans on Gaussian beliefs only; the estimator type "

@@ -326,6 +326,7 @@ class ApproxCLF(Planner):
     """Approximate closed-loop feedback control (Chlebek & Hanebeck, Sec. III)."""
 
     name = "ApproxCLF"
+    models_the_filter = True
 
     def __init__(self, system: System, settings: ApproxCLFSettings | None = None, estimator: UKF | None = None,
                  components: int = 1):

@@ -84,6 +84,9 @@ class Planner:
     accepts_mixtures: bool = False
     """True for planners whose ``_plan`` takes ``GaussianMixture`` beliefs itself (LQG: certainty
     equivalence on the heaviest component)."""
+    models_the_filter: bool = False
+    """True for planners that predict the filter inside their tree: they are built with the method's ``estimator``
+    (a UKF of the planning model) and the mixture ``components`` of the beliefs they will be handed."""
 
     @property
     def mixture_view(self) -> str:

@@ -80,6 +80,7 @@ class DiscreteCLF(Planner):
     """Backward DP on the kernel's enumerated tree: V = min_u [E g + sum_j w_j V(child)], argmin at the root."""
 
     name = "DiscreteCLF"
+    models_the_filter = True
     dual = True
 
     def __init__(self, system: System, settings: DiscreteCLFSettings | None = None, estimator: UKF | None = None,

@@ -56,9 +56,7 @@ class LQG(Planner):
     name = "LQG"
     accepts_mixtures = True
 
-    def __init__(self, system: System, settings: LQGSettings | None = None, estimator=None, components: int = 1):
-        """``estimator`` and ``components`` are accepted for a uniform signature and unused: certainty
-        equivalence needs no filter model, and plans on one component."""
+    def __init__(self, system: System, settings: LQGSettings | None = None):
         self.system, self.settings = system, settings or LQGSettings()
         self.cost = require_quadratic_cost(system, "LQG")
         if self.settings.chance_epsilon is not None and system.state_constraints is None:
@@ -132,8 +130,8 @@ class Oracle(LQG):
     name = "Oracle"
     perfect_information = True
 
-    def __init__(self, system: System, settings: LQGSettings | None = None, estimator=None, components: int = 1):
+    def __init__(self, system: System, settings: LQGSettings | None = None):
         if settings is not None and settings.chance_epsilon is not None:
             raise ValueError(f"Oracle: chance_epsilon = {settings.chance_epsilon} is not honoured: the Oracle applies "
                              "the LQR gain to the true state and has no belief to back off; remove chance_epsilon")
-        super().__init__(system, settings, estimator, components)
+        super().__init__(system, settings)
