@@ -26,7 +26,6 @@ import logging
 import statistics
 import sys
 import time
-from datetime import datetime
 from pathlib import Path
 
 import torch
@@ -35,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 
 import torchclf as tc  # noqa: E402
-from torchclf.cli import add_run_arguments, exit_code, run_from_args  # noqa: E402
+from torchclf.cli import add_run_arguments, default_out, exit_code, run_from_args  # noqa: E402
 from torchclf.results import environment, write_json_atomic  # noqa: E402
 
 MAX_NODES = 10**6          # skip trees with more nodes (all roots, all depths)
@@ -286,7 +285,7 @@ def compiled_table(rows: list[dict]) -> str:
 
 
 def kernel_job(args) -> int:
-    out = args.out or Path("results") / datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = args.out or default_out("kernel-")
     started = time.perf_counter()
     rows = kernel_timing(args.horizons, args.branches, args.batches, getattr(torch, args.dtype or "float64"))
     ops = ops_per_ukf_step(getattr(torch, args.dtype or "float64"))
@@ -331,7 +330,7 @@ def main(argv=None) -> int:
     if args.planners:
         from torchclf.bench.planners import planner_job
 
-        out = args.out or Path("results") / datetime.now().strftime("%Y%m%d-%H%M%S")
+        out = args.out or default_out("planners-")
 
         def job():
             planner_job(args.config or configs / "planners.toml", out, args.methods, compiled=args.compiled)
