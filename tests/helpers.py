@@ -8,6 +8,8 @@ import torch
 import torchclf as tc
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+TUNNEL = CONFIGS / "tunnel.toml"
+"""The paper's scenario file, the base of the sweep tests."""
 
 A = np.array([[1.0, 0.2], [-0.1, 0.95]])
 B = np.array([[0.0], [0.2]])

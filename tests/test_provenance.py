@@ -23,8 +23,7 @@ from torchclf.sweeps import load_sweep, run_sweep
 from torchclf.sweeps import run as sweep_run
 from torchclf.sweeps import spec as sweep_spec
 
-ROOT = Path(__file__).resolve().parents[1]
-TUNNEL = ROOT / "configs" / "tunnel.toml"
+from helpers import TUNNEL
 
 SWEEP = f"""
 base = "{TUNNEL.as_posix()}"
@@ -693,3 +692,43 @@ def test_resume_says_which_seed_files_it_leaves_out(tmp_path, caplog):
         run_experiment(one, tmp_path / "out", resume=True, progress=None)
     assert "holds seed-0.json of seeds this run does not ask for (seeds 1); they are kept, not pooled" in caplog.text
     assert (tmp_path / "out" / "methods" / "LQG" / "seed-0.json").exists()
+
+
+def test_results_from_before_seals_are_never_overwritten_and_an_inconsistent_results_json_is_rebuilt(
+        sweep_folder, tmp_path, caplog):
+    from torchclf.provenance import SEAL_KEY
+    from torchclf.results import load_results
+
+    config = config_from_dict(tomllib.loads(RUN), "run.toml")
+    out = tmp_path / "run"
+    finished = run_experiment(config, out, progress=None)
+    with caplog.at_level("WARNING"):
+        load_results(out / "results.json")
+    assert "carries no seal" not in caplog.text  # a sealed file is not reported as unsealed
+    # an inconsistent results.json: the advice it gives (resume) rebuilds it
+    results = json.loads((out / "results.json").read_text())
+    results["methods"]["LQG"]["summary"]["total_cost_mean"] += 5.0
+    (out / "results.json").write_text(json.dumps(seal(results)))
+    rebuilt = run_experiment(config, out, resume=True, progress=None)
+    assert rebuilt["methods"]["LQG"]["total_costs"] == finished["methods"]["LQG"]["total_costs"]
+    # a finished seed file from before seals, of another config: refused, not rerun
+    seed_file = out / "methods" / "LQG" / "seed-0.json"
+    record = json.loads(seed_file.read_text())
+    record.pop(SEAL_KEY)
+    seed_file.write_text(json.dumps(record))
+    (out / "results.json").write_text("{")
+    longer = config_from_dict(tomllib.loads(RUN), "run.toml", overrides={"steps": 5})
+    with pytest.raises(ConfigError, match="is the finished result of another"):
+        run_experiment(longer, out, resume=True, progress=None)
+    # a sweep folder whose sweep.json has no seal: refused
+    _, sweep_out = sweep_folder
+    copy = copy_of(sweep_out, tmp_path)
+    summary = json.loads((copy / "sweep.json").read_text())
+    summary.pop(SEAL_KEY)
+    (copy / "sweep.json").write_text(json.dumps(summary))
+    before = files(copy)
+    other = tmp_path / "other.toml"
+    other.write_text(SWEEP.replace("seeds = [0, 1]", '"system.measurement_noise" = [0.6]\nseeds = [0, 1]'))
+    with pytest.raises(ConfigError, match="carries no seal"):
+        run_sweep(load_sweep(other), copy, resume=True, progress=False)
+    assert files(copy) == before

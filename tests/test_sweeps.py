@@ -19,8 +19,7 @@ from torchclf.experiment import run_experiment
 from torchclf.sweeps import load_sweep, run_sweep
 from torchclf.sweeps.report import write_sweep_report
 
-ROOT = Path(__file__).resolve().parents[1]
-TUNNEL = ROOT / "configs" / "tunnel.toml"
+from helpers import CONFIGS, TUNNEL
 
 SMALL = f"""
 base = "{TUNNEL.as_posix()}"
@@ -234,7 +233,7 @@ def test_the_command_line_overrides_runs_steps_and_seeds(tmp_path):
 
 def test_the_provided_sweeps_are_valid():
     for name in ("horizon.toml", "ut.toml"):
-        sweep = load_sweep(ROOT / "configs" / "sweeps" / name)
+        sweep = load_sweep(CONFIGS / "sweeps" / name)
         assert len(sweep.cells) >= 3 and len(sweep.seeds) >= 3
 
 

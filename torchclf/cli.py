@@ -113,7 +113,7 @@ def write_report(out: Path) -> list[Path]:
 
 def _write_report(out: Path) -> list[Path]:
     from . import plots
-    from .results import branching_markdown, load_results, table_markdown
+    from .results import DamagedResults, branching_markdown, load_results, table_markdown
 
     if (out / "sweep.json").exists():
         from .sweeps import write_sweep_report
@@ -137,7 +137,8 @@ def _write_report(out: Path) -> list[Path]:
             written.append(out / "branching.md")
     except ResultsError as error:
         hint = (f"; rebuild it from its simulation files with `torchclf run CONFIG --resume {out}`"
-                if "JSON" in str(error) and (out / "methods").is_dir() else "")
+                if isinstance(error, DamagedResults) and "--resume" not in str(error) and (out / "methods").is_dir()
+                else "")
         raise ConfigError(str(error) + hint) from None
     except (KeyError, TypeError, ValueError, IndexError, AttributeError, ZeroDivisionError) as error:  # still malformed
         raise ConfigError(f"{results_path}: a value has the wrong form ({type(error).__name__}: {error})") from None

@@ -28,10 +28,10 @@ from typing import Callable
 
 from .config import PLANNER_TYPES, Config, ConfigError, parse_rule, rule_name
 from .planners import ApproxCLFSettings, Planner
-from .results import SCHEMA_VERSION, ResultsError, environment, load_results, write_json_atomic
+from .results import SCHEMA_VERSION, DamagedResults, ResultsError, environment, load_results, write_json_atomic
 from .simulate import SimulationResult, json_ready as _finite, paired_statistics, simulate
 from .progress import ProgressBar
-from .provenance import check_seal, seal, seal_problem, system_record
+from .provenance import SEAL_KEY, check_seal, seal, seal_problem, system_record
 from .system import System
 from .estimator import FilterSettings, make_estimator
 from .ukf import UKF, UnscentedSettings
@@ -234,7 +234,8 @@ def _load_seed(path: Path, expected: dict) -> tuple[SimulationResult | None, flo
     found = record.get("provenance") if isinstance(record, dict) else None
     if found != json.loads(json.dumps(expected)):
         differing = sorted(k for k in expected if not isinstance(found, dict) or found.get(k) != expected[k])
-        if isinstance(found, dict) and record.get("complete") is True and seal_problem(record) is None:
+        intact = SEAL_KEY not in record or seal_problem(record) is None  # sealed and matching, or from before seals
+        if isinstance(found, dict) and record.get("complete") is True and intact:
             raise ConfigError(f"--resume: {path} is the finished result of another {', '.join(differing)}; resuming "
                               "would overwrite it. Nothing was changed; run into a new --out folder")
         log.warning("resume: %s was produced by another %s; running it again", path, ", ".join(differing) or "record")
@@ -305,7 +306,7 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, resume
         try:
             previous = load_results(results_path)
         except ResultsError as error:
-            if not (out / "methods").is_dir() or "JSON" not in str(error):
+            if not (out / "methods").is_dir() or not isinstance(error, DamagedResults):
                 raise ConfigError(f"--resume {out}: {error}; start again with a new --out folder") from None
             # a damaged results.json is rebuilt from the simulation files, each checked on its own
             log.warning("resume: %s; rebuilding it from the simulation files under %s", error, out / "methods")

@@ -45,6 +45,8 @@ def digest(value) -> str:
 def _plain(value):
     """A JSON-ready, rounded form of probe outputs and factory arguments."""
     if isinstance(value, torch.Tensor):
+        if value.is_floating_point() and torch.finfo(value.dtype).bits < 64:  # float32: 6 of its ~7 digits
+            return [f"{v:.6g}" for v in value.detach().cpu().double().flatten().tolist()]
         return _plain(value.detach().cpu().double().tolist() if value.is_floating_point() else value.cpu().tolist())
     if isinstance(value, int) and not isinstance(value, bool):
         value = float(value)  # 1 and 1.0 are the same setting

@@ -42,6 +42,11 @@ class ResultsError(ValueError):
     """A results file that is not (or no longer) a torchclf results file; the message names the file and the problem."""
 
 
+class DamagedResults(ResultsError):
+    """A results file cut, edited or inconsistent after it was written: ``--resume`` rebuilds it from its simulation
+    files."""
+
+
 def load_results(path: str | Path) -> dict:
     """Read and check a results.json: valid JSON, this schema version, the keys the tables and figures read."""
     path = Path(path)
@@ -50,21 +55,21 @@ def load_results(path: str | Path) -> dict:
     except FileNotFoundError:
         raise ResultsError(f"{path}: no such file") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise ResultsError(f"{path}: not valid JSON ({error})") from None
+        raise DamagedResults(f"{path}: not valid JSON ({error})") from None
     except RecursionError:
         raise ResultsError(f"{path}: nested too deeply to be a results file") from None
     problem = _schema_problem(data)
     if problem:
         raise ResultsError(f"{path}: not a torchclf results file: {problem}")
     if SEAL_KEY in data:
-        check_seal(data, path, ResultsError)
+        check_seal(data, path, DamagedResults)
+    else:
+        log.warning("%s carries no seal (written by an older torchclf): its numbers cannot be checked", path)
     for label, record in data["methods"].items():
         problem = summary_inconsistency(record)
         if problem:
-            raise ResultsError(f"{path}: methods[{label!r}]: {problem}; rebuild it from its simulation files with "
-                               f"`torchclf run CONFIG --resume {path.parent}`")
-    else:
-        log.warning("%s carries no seal (written by an older torchclf): its numbers cannot be checked", path)
+            raise DamagedResults(f"{path}: methods[{label!r}]: {problem}; rebuild it from its simulation files with "
+                                 f"`torchclf run CONFIG --resume {path.parent}`")
     return data
 
 

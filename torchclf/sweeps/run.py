@@ -28,7 +28,7 @@ from typing import Iterator
 from ..config import ConfigError, config_from_dict
 from ..experiment import check_writable, folder_contents, method_record, methods_of, run_method
 from ..progress import ProgressBar
-from ..provenance import check_seal, seal, seal_problem
+from ..provenance import SEAL_KEY, check_seal, seal, seal_problem
 from ..results import SCHEMA_VERSION, environment, write_json_atomic
 from .spec import Sweep, Task, task_key
 
@@ -107,7 +107,7 @@ def finished(out: Path, task: Task) -> bool:
     if found == json.loads(json.dumps(task.provenance())):
         check_seal(record, path, ConfigError)
         return record.get("complete", True) is True
-    if isinstance(found, dict) and seal_problem(record) is None:
+    if isinstance(found, dict) and (SEAL_KEY not in record or seal_problem(record) is None):  # intact or older
         raise ConfigError(f"--resume {out}: {path.relative_to(out)} is the finished result of another task, sweep "
                           f"or code ({_what_differs(path, task)}); resuming would overwrite it. Nothing was "
                           "changed; run this sweep into a new --out folder")
@@ -214,9 +214,14 @@ def _prepare(out: Path, sweep: Sweep, resume: bool) -> None:
     if resume:
         try:
             recorded = json.loads((out / "sweep.json").read_text())
+            if isinstance(recorded, dict) and SEAL_KEY not in recorded and isinstance(recorded.get("sweep"), dict):
+                raise ConfigError(f"--resume {out}: its sweep.json carries no seal (written by an older torchclf), "
+                                  "so its task files cannot be checked; run the sweep into a new --out folder")
             if seal_problem(recorded):
                 raise ValueError(seal_problem(recorded))
             previous = recorded["sweep"]
+        except ConfigError:
+            raise
         except (OSError, ValueError, KeyError, TypeError):
             if not (out / "tasks").is_dir():
                 raise ConfigError(f"--resume {out}: no readable sweep.json there; it is not a torchclf sweep "
