@@ -34,8 +34,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 
 import torchclf as tc  # noqa: E402
-from torchclf.cli import add_run_arguments, default_out, exit_code, run_from_args  # noqa: E402
-from torchclf.results import environment, write_json_atomic  # noqa: E402
+from torchclf.runs.cli import add_run_arguments, default_out, exit_code, run_from_args  # noqa: E402
+from torchclf.runs.store import environment, write_json_atomic  # noqa: E402
 
 MAX_NODES = 10**6          # skip trees with more nodes (all roots, all depths)
 NAIVE_EXPANSIONS = 1500    # node expansions the per-node loop times before extrapolating
@@ -207,9 +207,9 @@ def compiled_roots(system: tc.System, batch: int, components: int):
 def compiled_timing(batches=(1, 50)) -> list[dict]:
     """Eager against compiled (``CompiledDepthStep``) on the tunnel with the ISAS UKF, one run: the tree's forward,
     forward + backward and a whole ApproxCLF plan (its default optimizer), median times, and each compile."""
-    from torchclf.config import parse_rule
+    from torchclf.runs.config import parse_rule
     from torchclf.planners import ApproxCLF, ApproxCLFSettings
-    from torchclf.tree import CompiledDepthStep
+    from torchclf.tree.kernel import CompiledDepthStep
 
     system = tc.systems.tunnel()
     ukf = tc.UKF(system, tc.UnscentedSettings.isas())

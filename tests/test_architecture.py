@@ -7,13 +7,16 @@ PACKAGE = Path(__file__).resolve().parents[1] / "torchclf"
 
 STAGES = [
     ("utilities", {"_ops", "_validate"}),
-    ("models", {"cost", "system", "systems"}),
-    ("beliefs", {"gaussian", "mixture", "chance"}),
-    ("filters", {"ukf", "gaussian_sum", "particle", "estimator"}),
-    ("tree", {"measurements", "tree"}),
+    ("models", {"models"}),
+    ("beliefs", {"beliefs"}),
+    ("filters", {"filters"}),
+    ("tree", {"tree"}),
+    ("optimizers", {"optimizers"}),
     ("planners", {"planners"}),
-    ("simulation", {"simulate"}),
-    ("runs and reports", {"config", "provenance", "results", "plots", "experiment", "sweeps", "cli", "bench", "progress"}),
+    ("simulation", {"sim"}),
+    ("reports", {"report"}),
+    ("runs", {"runs"}),
+    ("benchmarks", {"bench"}),
 ]
 """The stages in the order of the data flow; a module's stage is that of its first name under torchclf/."""
 

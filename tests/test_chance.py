@@ -10,10 +10,10 @@ import torch
 from scipy.stats import norm
 
 import torchclf as tc
-from torchclf.chance import PRUNE_COST, ChancePenalty, violation_log_probability, violation_probability
-from torchclf.config import ConfigError, config_from_dict, tomllib
+from torchclf.beliefs.chance import PRUNE_COST, ChancePenalty, violation_log_probability, violation_probability
+from torchclf.runs.config import ConfigError, config_from_dict, tomllib
 from torchclf.planners import LQG, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings
-from torchclf.simulate import SimulationResult, simulate
+from torchclf.sim.closed_loop import SimulationResult, simulate
 
 import brute_force
 

@@ -14,8 +14,8 @@ import torch._dynamo
 
 import torchclf as tc
 from torchclf.planners import ApproxCLF, ApproxCLFSettings
-from torchclf.simulate import simulate
-from torchclf.tree import CompiledDepthStep
+from torchclf.sim.closed_loop import simulate
+from torchclf.tree.kernel import CompiledDepthStep
 
 from helpers import linear_system
 

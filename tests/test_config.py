@@ -4,7 +4,7 @@
 import pytest
 
 import torchclf as tc
-from torchclf.config import ConfigError, config_from_dict, load_config, parse_rule, rule_name
+from torchclf.runs.config import ConfigError, config_from_dict, load_config, parse_rule, rule_name
 from torchclf.planners import ApproxCLFSettings
 
 from helpers import CONFIGS
@@ -78,7 +78,7 @@ def test_config_record_is_json_ready():
 
 @pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.toml")), ids=lambda p: p.name)
 def test_every_shipped_config_builds_all_its_planners_and_filters(path):
-    from torchclf.experiment import methods_of
+    from torchclf.runs.experiment import methods_of
 
     config = load_config(path)
     system = config.make_system()

@@ -6,8 +6,8 @@ import pytest
 import torch
 
 import torchclf as tc
-from torchclf.config import ConfigError, config_from_dict, load_config, tomllib
-from torchclf.experiment import methods_of
+from torchclf.runs.config import ConfigError, config_from_dict, load_config, tomllib
+from torchclf.runs.experiment import methods_of
 from helpers import CONFIGS
 
 

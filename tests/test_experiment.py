@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from torchclf import cli
-from torchclf.config import config_from_dict, tomllib
-from torchclf.experiment import run_experiment
+from torchclf.runs import cli
+from torchclf.runs.config import config_from_dict, tomllib
+from torchclf.runs.experiment import run_experiment
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = """
@@ -132,8 +132,8 @@ def test_urdf_walker_reports_footprint_and_centre_based_stops(tmp_path):
 def test_progress_lines_redraw_on_a_terminal_and_thin_out_in_a_log():
     import io
 
-    from torchclf.experiment import ProgressLine
-    from torchclf.sweeps.run import SweepProgress
+    from torchclf.runs.experiment import ProgressLine
+    from torchclf.runs.sweeps.run import SweepProgress
 
     class Terminal(io.StringIO):
         def isatty(self):

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import torchclf as tc
-from torchclf.systems import Scene, URDFRobot, walker, walker_urdf
+from torchclf.models.systems import Scene, URDFRobot, walker, walker_urdf
 
 # pytorch-kinematics parses URDF offsets in float32: ~1e-8 relative error on non-representable offsets.
 FLOAT32_OFFSETS = 1e-6
@@ -96,5 +96,5 @@ def test_bad_links_and_joints_are_named():
 def test_importing_torchclf_does_not_import_pytorch_kinematics():
     import subprocess
     import sys
-    code = "import sys, torchclf; torchclf.systems.tunnel(); print('pytorch_kinematics' in sys.modules)"
+    code = "import sys, torchclf; torchclf.models.systems.tunnel(); print('pytorch_kinematics' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"

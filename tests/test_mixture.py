@@ -7,9 +7,9 @@ import pytest
 import torch
 
 import torchclf as tc
-from torchclf.gaussian_sum import GaussianSumSettings, GaussianSumUKF
-from torchclf.mixture import GaussianMixture, reduce, split
-from torchclf.particle import ParticleFilter
+from torchclf.filters.gaussian_sum import GaussianSumSettings, GaussianSumUKF
+from torchclf.beliefs.mixture import GaussianMixture, reduce, split
+from torchclf.filters.particle import ParticleFilter
 
 F64 = dict(dtype=torch.float64)
 
@@ -98,7 +98,7 @@ def test_the_nonlinearity_measure_is_zero_for_a_linear_h_and_no_crash_for_a_sing
 
 
 def test_systematic_resampling_keeps_each_particle_in_proportion_to_its_weight():
-    from torchclf.particle import ParticleBelief
+    from torchclf.filters.particle import ParticleBelief
 
     system = tc.systems.tunnel()
     pf = ParticleFilter(system, 10, seed=0)
@@ -113,7 +113,7 @@ def test_to_mixture_handles_empty_clusters_in_float32():
     system = tc.systems.tunnel(dtype=torch.float32)
     pf = ParticleFilter(system, 1000, seed=0)
     cloud = torch.cat([torch.full((500, 2), -3.0), torch.full((500, 2), 3.0)])[None] + 1e-3 * torch.randn(1, 1000, 2)
-    from torchclf.particle import ParticleBelief
+    from torchclf.filters.particle import ParticleBelief
     mixture = pf.to_mixture(ParticleBelief(cloud, torch.full((1, 1000), -math.log(1000))), 4)
     assert torch.isfinite(mixture.moments().mean).all() and torch.isfinite(mixture.moments().cov).all()
     with pytest.raises(ValueError, match="components and iterations must be integers >= 1"):
@@ -121,7 +121,7 @@ def test_to_mixture_handles_empty_clusters_in_float32():
 
 
 def test_particle_filter_settings_are_validated_and_each_simulation_seed_gets_its_own_noise():
-    from torchclf.estimator import FilterSettings
+    from torchclf.filters.estimator import FilterSettings
 
     system = tc.systems.tunnel()
     for bad in (dict(particles=1), dict(seed=2**64), dict(type="kalman"), dict(planning_components=0)):
@@ -301,7 +301,7 @@ def test_lqg_plans_on_the_most_probable_component_and_tree_planners_on_the_whole
 
 def test_a_one_component_gaussian_sum_estimator_gives_the_ukf_simulation():
     from torchclf.planners import LQG
-    from torchclf.simulate import simulate
+    from torchclf.sim.closed_loop import simulate
 
     system, settings = tc.systems.tunnel(), tc.UnscentedSettings.isas()
     bank = GaussianSumUKF(system, settings, GaussianSumSettings(max_components=1, split_threshold=None))
@@ -312,8 +312,8 @@ def test_a_one_component_gaussian_sum_estimator_gives_the_ukf_simulation():
 
 
 def test_estimator_types_from_a_scenario_file_run_end_to_end(tmp_path):
-    from torchclf.config import ConfigError, config_from_dict, tomllib
-    from torchclf.experiment import run_experiment
+    from torchclf.runs.config import ConfigError, config_from_dict, tomllib
+    from torchclf.runs.experiment import run_experiment
 
     text = ('[experiment]\nruns = 3\nsteps = 5\nmethods = ["LQG", "LQG-GM", "LQG-PF"]\n[estimator]\npreset = "isas"\n'
             '[planners.LQG-GM]\ntype = "LQG"\n[planners.LQG-GM.estimator]\ntype = "gaussian-sum"\nmax_components = 3\n'

@@ -6,10 +6,10 @@ import pytest
 import torch
 
 import torchclf as tc
-from torchclf.gaussian_sum import GaussianSumSettings, GaussianSumUKF
-from torchclf.measurements import Expected, GaussHermite, Hypotheses, SigmaPoints, aggregate
-from torchclf.mixture import GaussianMixture
-from torchclf.tree import check_tree_size, expand_tree
+from torchclf.filters.gaussian_sum import GaussianSumSettings, GaussianSumUKF
+from torchclf.tree.rules import Expected, GaussHermite, Hypotheses, SigmaPoints, aggregate
+from torchclf.beliefs.mixture import GaussianMixture
+from torchclf.tree.kernel import check_tree_size, expand_tree
 
 F64 = dict(dtype=torch.float64)
 
@@ -170,7 +170,7 @@ def test_tree_planners_plan_over_the_whole_mixture_and_size_their_tree_for_it():
 
 def test_simulation_records_keep_the_mixture_and_the_figures_draw_its_components(tmp_path):
     from torchclf.planners import LQG
-    from torchclf.simulate import SimulationResult, simulate
+    from torchclf.sim.closed_loop import SimulationResult, simulate
 
     system = tc.systems.tunnel()
     bank = GaussianSumUKF(system, tc.UnscentedSettings.isas(), GaussianSumSettings(max_components=3))
@@ -189,9 +189,9 @@ def test_simulation_records_keep_the_mixture_and_the_figures_draw_its_components
 
 
 def test_an_experiment_on_a_mixture_estimator_plots_its_components(tmp_path):
-    from torchclf.config import config_from_dict, tomllib
-    from torchclf.experiment import run_experiment
-    from torchclf.plots import fig4_trajectories
+    from torchclf.runs.config import config_from_dict, tomllib
+    from torchclf.runs.experiment import run_experiment
+    from torchclf.report.figures import fig4_trajectories
 
     text = ('[experiment]\nruns = 2\nsteps = 4\nmethods = ["ApproxCLF-GM", "LQG"]\n[estimator]\npreset = "isas"\n'
             'type = "gaussian-sum"\nmax_components = 3\nplanning_components = 2\n'

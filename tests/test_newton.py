@@ -9,7 +9,7 @@ import torch
 import torchclf as tc
 from torchclf.planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, LQGSettings
 from torchclf.planners.approx_clf import linearize_along, nominal_rollout, sequence_to_tree, successive_lqg
-from torchclf.planners.newton import (hessian_from_stencil, newton_continuation, newton_direction, truncated_cg,
+from torchclf.optimizers.newton import (hessian_from_stencil, newton_continuation, newton_direction, truncated_cg,
                                       projected_gradient_norm, stencil)
 
 from helpers import beliefs, linear_system
@@ -172,7 +172,7 @@ def test_a_per_root_gamma_tensor_is_the_float_gamma():
 
 
 def test_newton_plans_mixtures_in_float32_and_counts_its_stencil_in_the_size_check():
-    from torchclf.mixture import GaussianMixture
+    from torchclf.beliefs.mixture import GaussianMixture
 
     system = tc.systems.tunnel()
     means = torch.tensor([[[3.0, 0.1], [-3.0, -0.1]]], **F64)
@@ -239,7 +239,7 @@ def test_dominated_and_duplicate_candidates_stop_iterating():
     target = torch.ones(1, 1, 1, **F64)
 
     def evaluate(controls, gamma, tangent, rows):
-        from torchclf.planners.newton import SecondOrder
+        from torchclf.optimizers.newton import SecondOrder
         diff = controls - target
         R = controls.shape[0]
         return SecondOrder(cost=(diff**2).flatten(1).sum(-1), grad=2 * diff, hess=2 * torch.eye(1, **F64).expand(R, 1, 1),
@@ -383,7 +383,7 @@ def test_hessian_products_equal_double_backward_on_the_blended_model_with_multip
 
 @pytest.mark.parametrize("case", ["mixture, hypotheses, gammas 0 and 1", "chance constraint", "OLF"])
 def test_newton_cg_plans_as_exact_newton_on_every_kind_of_problem(case):
-    from torchclf.mixture import GaussianMixture
+    from torchclf.beliefs.mixture import GaussianMixture
 
     system = tc.systems.tunnel()
     common = dict(horizon=3, candidates=2, tolerance=1e-8, newton_iterations=20)

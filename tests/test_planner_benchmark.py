@@ -75,8 +75,8 @@ def test_compiled_variants_stand_beside_their_eager_twins(tmp_path):
 
 def test_the_sampled_beliefs_are_half_near_the_centre(monkeypatch):
     import torchclf as tc
-    from torchclf.config import load_config
-    from torchclf.experiment import methods_of
+    from torchclf.runs.config import load_config
+    from torchclf.runs.experiment import methods_of
 
     monkeypatch.setattr(planner_benchmark, "STEPS", (10,))
     monkeypatch.setattr(planner_benchmark, "PER_STEP", 10)

@@ -12,16 +12,16 @@ from pathlib import Path
 import pytest
 
 import torchclf
-import torchclf.config
-import torchclf.systems
-from torchclf.cli import main
-from torchclf.config import ConfigError, config_from_dict, tomllib
-from torchclf.experiment import run_experiment
+import torchclf.runs.config
+import torchclf.models.systems
+from torchclf.runs.cli import main
+from torchclf.runs.config import ConfigError, config_from_dict, tomllib
+from torchclf.runs.experiment import run_experiment
 from torchclf.planners import LQG, LQGSettings
-from torchclf.provenance import SEAL_KEY, check_seal, seal, system_record
-from torchclf.sweeps import load_sweep, run_sweep
-from torchclf.sweeps import run as sweep_run
-from torchclf.sweeps import spec as sweep_spec
+from torchclf.runs.provenance import SEAL_KEY, check_seal, seal, system_record
+from torchclf.runs.sweeps import load_sweep, run_sweep
+from torchclf.runs.sweeps import run as sweep_run
+from torchclf.runs.sweeps import spec as sweep_spec
 
 from helpers import TUNNEL
 
@@ -67,7 +67,7 @@ def copy_of(folder: Path, tmp_path: Path) -> Path:
 
 def changed_tunnel(**defaults):
     """The tunnel factory with other defaults, as if they had been changed in the code."""
-    return functools.partial(torchclf.systems.tunnel, **defaults)
+    return functools.partial(torchclf.models.systems.tunnel, **defaults)
 
 
 def test_the_resolved_system_holds_the_defaults_and_the_behaviour():
@@ -96,7 +96,7 @@ def test_sweep_resume_after_a_planner_default_changed_is_refused_and_keeps_every
     copy = copy_of(out, tmp_path)
     before = files(copy)
     changed = dataclasses.make_dataclass("LQGSettings", [("horizon", int, 7)], bases=(LQGSettings,), frozen=True)
-    monkeypatch.setitem(torchclf.config.PLANNER_TYPES, "LQG", (LQG, changed))
+    monkeypatch.setitem(torchclf.runs.config.PLANNER_TYPES, "LQG", (LQG, changed))
     with pytest.raises(ConfigError, match=r"4 of 8 tasks resolve differently now \(differing: "
                                           r"method_settings.settings.*LQG.*new --out folder"):
         run_sweep(load_sweep(path), copy, resume=True, progress=False)
@@ -116,7 +116,7 @@ def test_sweep_resume_under_another_version_is_refused_and_deletes_nothing(sweep
 def test_sweep_resume_after_a_system_default_changed_is_refused(sweep_folder, tmp_path, monkeypatch, fresh_resolution):
     path, out = sweep_folder
     copy = copy_of(out, tmp_path)
-    monkeypatch.setitem(torchclf.systems.SYSTEMS, "tunnel", changed_tunnel(measurement_noise=0.7))
+    monkeypatch.setitem(torchclf.models.systems.SYSTEMS, "tunnel", changed_tunnel(measurement_noise=0.7))
     with pytest.raises(ConfigError, match=r"8 of 8 tasks resolve differently now \(differing: (system.factory, )?system.arguments, "
                                           r"system.behaviour"):
         run_sweep(load_sweep(path), copy, resume=True, progress=False)
@@ -127,7 +127,7 @@ def test_run_resume_after_a_system_default_changed_is_refused(tmp_path, monkeypa
     config = config_from_dict(tomllib.loads(RUN), "run.toml")
     run_experiment(config, tmp_path / "out", progress=None)
     before = files(tmp_path / "out")
-    monkeypatch.setitem(torchclf.systems.SYSTEMS, "tunnel", changed_tunnel(measurement_noise=0.7))
+    monkeypatch.setitem(torchclf.models.systems.SYSTEMS, "tunnel", changed_tunnel(measurement_noise=0.7))
     changed = config_from_dict(tomllib.loads(RUN), "run.toml")
     with pytest.raises(ConfigError, match=r"resolves to another system now \(arguments, behaviour(, factory)? differ"):
         run_experiment(changed, tmp_path / "out", resume=True, progress=None)
@@ -140,7 +140,7 @@ def test_run_resume_without_results_json_never_overwrites_the_files_of_another_s
     run_experiment(config_from_dict(tomllib.loads(RUN), "run.toml"), tmp_path / "out", progress=None)
     (tmp_path / "out" / "results.json").unlink()
     before = files(tmp_path / "out")
-    monkeypatch.setitem(torchclf.systems.SYSTEMS, "tunnel", changed_tunnel(measurement_noise=0.7))
+    monkeypatch.setitem(torchclf.models.systems.SYSTEMS, "tunnel", changed_tunnel(measurement_noise=0.7))
     changed = config_from_dict(tomllib.loads(RUN), "run.toml")
     with pytest.raises(ConfigError, match=r"seed-0.json is the finished result of another system; resuming would "
                                           r"overwrite it. Nothing was changed"):
@@ -180,9 +180,9 @@ def test_an_interrupted_resume_keeps_the_finished_methods_in_results_json(tmp_pa
 
 # A. an interrupt inside a serial sweep's task
 def test_an_interrupt_in_a_serial_sweep_task_stops_the_sweep_and_pools_nothing_of_it(tmp_path, monkeypatch):
-    import torchclf.experiment
+    import torchclf.runs.experiment
 
-    real = torchclf.experiment.simulate
+    real = torchclf.runs.experiment.simulate
     calls = []
 
     def interrupted(*args, **kwargs):  # the second task is cut by Ctrl-C, which simulate turns into complete=False
@@ -192,7 +192,7 @@ def test_an_interrupt_in_a_serial_sweep_task_stops_the_sweep_and_pools_nothing_o
             result = dataclasses.replace(result, complete=False)
         return result
 
-    monkeypatch.setattr(torchclf.experiment, "simulate", interrupted)
+    monkeypatch.setattr(torchclf.runs.experiment, "simulate", interrupted)
     path = tmp_path / "sweep.toml"
     path.write_text(SWEEP)
     with pytest.raises(KeyboardInterrupt, match="keeps every finished task"):
@@ -427,7 +427,7 @@ def test_contradictory_options_are_refused(tmp_path, capsys):
 
 
 def test_two_default_output_folders_in_the_same_second_do_not_collide(tmp_path, monkeypatch):
-    from torchclf.cli import default_out
+    from torchclf.runs.cli import default_out
 
     monkeypatch.chdir(tmp_path)
     first = default_out()
@@ -482,7 +482,8 @@ def test_an_axis_on_a_method_whose_name_holds_a_dot(tmp_path):
 
 
 def test_one_run_all_failed_runs_few_steps_and_a_start_outside_the_limits_are_explained(tmp_path):
-    from torchclf.results import load_results, table_markdown
+    from torchclf.report.tables import table_markdown
+    from torchclf.runs.store import load_results
 
     one = tmp_path / "one.toml"
     one.write_text(RUN.replace("runs = 3", "runs = 1").replace("steps = 6", "steps = 4").replace("seeds = [0, 1]", "seed = 0") +
@@ -498,11 +499,11 @@ def test_one_run_all_failed_runs_few_steps_and_a_start_outside_the_limits_are_ex
 
 def test_an_infeasible_constraint_set_is_refused_when_the_system_is_built():
     with pytest.raises(ValueError, match=r"no state satisfies A x <= b"):
-        torchclf.systems.tunnel(state_constraints=([[1.0, 0.0], [-1.0, 0.0]], [-1.0, -1.0]))  # x <= -1 and x >= 1
+        torchclf.models.systems.tunnel(state_constraints=([[1.0, 0.0], [-1.0, 0.0]], [-1.0, -1.0]))  # x <= -1 and x >= 1
     with pytest.raises(ValueError, match=r"state_constraints\(3\): no state satisfies"):
-        torchclf.systems.tunnel(state_constraints=lambda k: ([[1.0, 0.0], [-1.0, 0.0]], [1.0, 1.0 if k < 3 else -2.0])
+        torchclf.models.systems.tunnel(state_constraints=lambda k: ([[1.0, 0.0], [-1.0, 0.0]], [1.0, 1.0 if k < 3 else -2.0])
                                 ).check_constraints(5)
-    torchclf.systems.tunnel(state_constraints=([[1.0, 0.0], [-1.0, 0.0]], [0.0, 0.0]))  # the line x = 0: feasible
+    torchclf.models.systems.tunnel(state_constraints=([[1.0, 0.0], [-1.0, 0.0]], [0.0, 0.0]))  # the line x = 0: feasible
 
 
 def test_a_particle_filter_beyond_memory_is_refused_before_anything_is_written(tmp_path, capsys):
@@ -514,8 +515,8 @@ def test_a_particle_filter_beyond_memory_is_refused_before_anything_is_written(t
 
 
 def test_a_method_whose_every_run_failed_shows_no_cost_instead_of_nan():
-    from torchclf.results import _ci
-    from torchclf.sweeps.report import _cost
+    from torchclf.report.tables import _ci
+    from torchclf.runs.sweeps.report import _cost
 
     assert _ci({"total_cost_mean": None, "total_cost_ci95": [None, None], "runs": 3, "runs_in_cost": 0}) == \
         "no run in the cost"
@@ -656,7 +657,8 @@ def test_a_resealed_summary_that_disagrees_with_its_per_run_records_is_refused(s
 
 
 def test_a_ratio_over_different_seeds_is_not_shown(tmp_path):
-    from torchclf.results import load_results, table_markdown
+    from torchclf.report.tables import table_markdown
+    from torchclf.runs.store import load_results
 
     config = config_from_dict(tomllib.loads(RUN), "run.toml")
     calls = []
@@ -696,8 +698,8 @@ def test_resume_says_which_seed_files_it_leaves_out(tmp_path, caplog):
 
 def test_results_from_before_seals_are_never_overwritten_and_an_inconsistent_results_json_is_rebuilt(
         sweep_folder, tmp_path, caplog):
-    from torchclf.provenance import SEAL_KEY
-    from torchclf.results import load_results
+    from torchclf.runs.provenance import SEAL_KEY
+    from torchclf.runs.store import load_results
 
     config = config_from_dict(tomllib.loads(RUN), "run.toml")
     out = tmp_path / "run"

@@ -8,13 +8,13 @@ import pytest
 import torch
 
 import torchclf as tc
-from torchclf import cli
-from torchclf.config import ConfigError, config_from_dict, tomllib
-from torchclf.experiment import run_experiment
+from torchclf.runs import cli
+from torchclf.runs.config import ConfigError, config_from_dict, load_config, tomllib
+from torchclf.runs.experiment import run_experiment
 from torchclf.planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, Oracle, PlanStatus
 from torchclf.planners.base import fallback_input
-from torchclf.simulate import Failure, paired_statistics, simulate
-from torchclf.tree import check_tree_size
+from torchclf.sim.closed_loop import Failure, paired_statistics, simulate
+from torchclf.tree.kernel import check_tree_size
 
 SMALL = '[experiment]\nruns = 3\nsteps = 10\nseed = 0\nmethods = ["LQG", "OLF"]\n[planners.OLF]\nhorizon = 2\niterations = 2\n'
 
@@ -356,7 +356,7 @@ def test_labels_that_would_share_or_escape_a_result_folder(tmp_path):
 
 
 def test_carriage_returns_and_failures_are_marked_in_every_table(tmp_path):
-    from torchclf.results import branching_markdown, table_markdown
+    from torchclf.report.tables import branching_markdown, table_markdown
 
     text = SMALL.replace('methods = ["LQG", "OLF"]', 'methods = ["a\\rb"]') + '[planners."a\\rb"]\ntype = "LQG"\n'
     results = run_experiment(config_from_dict(tomllib.loads(text), "s.toml"), tmp_path, progress=None)
@@ -396,15 +396,15 @@ def test_a_setting_the_chosen_planner_or_filter_ignores_is_refused(tmp_path, tab
     path = tmp_path / "c.toml"
     path.write_text(table)
     with pytest.raises(ConfigError, match=message):
-        config = tc.config.load_config(path)
+        config = load_config(path)
         run_experiment(config, tmp_path / "out", progress=None)
     assert not (tmp_path / "out").exists()
 
 
 # 13. invalid beliefs give NaN, never a confident 0
 def test_violation_probability_propagates_an_invalid_belief():
-    from torchclf.chance import violation_probability
-    from torchclf.mixture import GaussianMixture
+    from torchclf.beliefs.chance import violation_probability
+    from torchclf.beliefs.mixture import GaussianMixture
 
     A, b = torch.tensor([[1.0, 0.0]], dtype=torch.float64), torch.tensor([1.0], dtype=torch.float64)
     means = torch.tensor([[[0.0, 0.0], [0.5, 0.0]]], dtype=torch.float64)

@@ -10,12 +10,13 @@ import pytest
 import torch
 
 import torchclf as tc
-from torchclf import cli
-from torchclf.config import ConfigError, config_from_dict, load_config, tomllib
-from torchclf.experiment import methods_of, run_experiment
+from torchclf.runs import cli
+from torchclf.runs.config import ConfigError, config_from_dict, load_config, tomllib
+from torchclf.runs.experiment import methods_of, run_experiment
 from torchclf.planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, Oracle
-from torchclf.simulate import Failure, SimulationResult, simulate
-from torchclf.results import load_results, table_markdown
+from torchclf.sim.closed_loop import Failure, SimulationResult, simulate
+from torchclf.report.tables import table_markdown
+from torchclf.runs.store import load_results
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -213,7 +214,7 @@ def test_unknown_gain_scenario_runs_end_to_end(tmp_path, capsys):
                                torch.tensor([[2.0, 0.5], [1.0, -1.0]], dtype=torch.float64))
 
 
-GENERIC = ["config.py", "experiment.py", "results.py", "plots.py"]
+GENERIC = ["runs/config.py", "runs/experiment.py", "runs/store.py", "report/tables.py", "report/figures.py"]
 # what the tunnel is made of: its name, its walls and crash limit, its cost and start, the paper's stop counts
 TUNNEL = [r"tunnel", r"\b17\b", r"\b12(\.0)?\b", r"crash", r"\bwalls? at\b", r"0\.1, 1", r"\[5, 0\]", r"of 50",
           r"Chlebek", r"-0\.2", r"8\.47|9\.39|16\.75", r"\bcentre\b", r"urdf"]

@@ -7,7 +7,7 @@ import torch
 
 import torchclf as tc
 from torchclf.planners import LQG, DiscreteCLF, DiscreteCLFSettings, Planner
-from torchclf.simulate import paired_difference, simulate, standard_normal_draws
+from torchclf.sim.closed_loop import paired_difference, simulate, standard_normal_draws
 
 
 def fields(result):

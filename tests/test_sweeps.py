@@ -13,11 +13,11 @@ from pathlib import Path
 
 import pytest
 
-from torchclf.cli import main
-from torchclf.config import ConfigError, load_config
-from torchclf.experiment import run_experiment
-from torchclf.sweeps import load_sweep, run_sweep
-from torchclf.sweeps.report import write_sweep_report
+from torchclf.runs.cli import main
+from torchclf.runs.config import ConfigError, load_config
+from torchclf.runs.experiment import run_experiment
+from torchclf.runs.sweeps import load_sweep, run_sweep
+from torchclf.runs.sweeps.report import write_sweep_report
 
 from helpers import CONFIGS, TUNNEL
 
@@ -103,7 +103,7 @@ def test_a_killed_sweep_resumes_to_the_same_files(serial_sweep, tmp_path):
     path, serial = serial_sweep
     out = tmp_path / "killed"
     environment = {**os.environ, "OMP_NUM_THREADS": "1"}
-    process = subprocess.Popen([sys.executable, "-m", "torchclf.cli", "sweep", str(path), "--out", str(out)],
+    process = subprocess.Popen([sys.executable, "-m", "torchclf.runs.cli", "sweep", str(path), "--out", str(out)],
                                env=environment, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
     while not list(out.glob("tasks/**/seed-*.json")) and time.monotonic() < deadline and process.poll() is None:
@@ -117,16 +117,16 @@ def test_a_killed_sweep_resumes_to_the_same_files(serial_sweep, tmp_path):
 
 
 def test_a_failing_task_is_recorded_and_the_others_complete(tmp_path, monkeypatch, capsys):
-    import torchclf.experiment
+    import torchclf.runs.experiment
 
-    real = torchclf.experiment.simulate
+    real = torchclf.runs.experiment.simulate
 
     def flaky(system, planner, runs, steps, seed, **kwargs):
         if planner.name == "LQG" and seed == 1:
             raise RuntimeError("injected failure")
         return real(system, planner, runs, steps, seed, **kwargs)
 
-    monkeypatch.setattr(torchclf.experiment, "simulate", flaky)
+    monkeypatch.setattr(torchclf.runs.experiment, "simulate", flaky)
     path = write(tmp_path, SMALL.replace('"ApproxCLF", "LQG"', '"DiscreteCLF", "LQG"').replace(
         "planners.ApproxCLF.horizon", "planners.DiscreteCLF.horizon").replace("[2, 3]", "[1, 2]"))
     out = tmp_path / "out"
@@ -138,7 +138,7 @@ def test_a_failing_task_is_recorded_and_the_others_complete(tmp_path, monkeypatc
     assert summary["status"] == {"tasks": 8, "done": 6, "failed": 2, "missing": 0, "files_not_pooled": 0}
     assert "## Failed tasks" in (out / "sweep.md").read_text() and "injected failure" in (out / "sweep.md").read_text()
     assert summary["cells"][0]["methods"]["LQG"]["tasks_done"] == 1
-    monkeypatch.setattr(torchclf.experiment, "simulate", real)  # fixed: resume runs the failed tasks again
+    monkeypatch.setattr(torchclf.runs.experiment, "simulate", real)  # fixed: resume runs the failed tasks again
     assert main(["sweep", str(path), "--resume", str(out)]) == 0
     assert not list(out.glob("tasks/**/*.failed.json"))
     assert json.loads((out / "sweep.json").read_text())["status"]["done"] == 8
@@ -245,7 +245,7 @@ def test_a_rewritten_report_is_identical(serial_sweep, tmp_path):
 
 
 def test_an_interrupted_sweep_keeps_the_finished_tasks_and_reports_them(tmp_path, monkeypatch):
-    import torchclf.sweeps.run as sweep_run
+    import torchclf.runs.sweeps.run as sweep_run
 
     real, calls = sweep_run.run_task, []
 
@@ -289,7 +289,7 @@ def test_resume_accepts_the_same_sweep_under_another_path_spelling_and_writes_th
 
 
 def test_a_stale_result_does_not_stand_in_for_a_rerun_that_fails(serial_sweep, tmp_path, monkeypatch):
-    import torchclf.experiment
+    import torchclf.runs.experiment
 
     path, serial = serial_sweep
     copy = tmp_path / "copy"
@@ -302,7 +302,7 @@ def test_a_stale_result_does_not_stand_in_for_a_rerun_that_fails(serial_sweep, t
     def broken(*args, **kwargs):
         raise RuntimeError("injected failure")
 
-    monkeypatch.setattr(torchclf.experiment, "simulate", broken)
+    monkeypatch.setattr(torchclf.runs.experiment, "simulate", broken)
     assert main(["sweep", str(path), "--resume", str(copy)]) == 1
     # the stale file is kept (a finished result is replaced only by its rerun's) but never pooled
     assert stale.exists() and (copy / "tasks" / "cell-000" / "LQG" / "seed-0.failed.json").exists()

@@ -136,14 +136,14 @@ def _reference_cholesky(cov):
     library's ``cholesky_ex``, whose pass or fail on a singular matrix is a matter of rounding; it is checked
     against LAPACK below.)"""
     factors, oks = [], []
-    chol = tc.gaussian.cholesky_ex
+    chol = tc.beliefs.gaussian.cholesky_ex
     for matrix in cov.reshape(-1, *cov.shape[-2:]):
         factor, ok = chol(matrix)
         if not ok:
             sym = 0.5 * (matrix + matrix.T)
             scale = sym.diagonal().abs().mean().clamp_min(torch.finfo(cov.dtype).tiny)
             eye = torch.eye(matrix.shape[-1], dtype=cov.dtype)
-            for eps in tc.gaussian.JITTER:
+            for eps in tc.beliefs.gaussian.JITTER:
                 factor, ok = chol(sym + eps * scale * eye)
                 if ok:
                     break
@@ -178,7 +178,7 @@ def test_robust_cholesky_branch_free_repair_matches_reference(n, rng, monkeypatc
     assert torch.isfinite(leaf.grad).all()
     # the form compiled code runs (it selects the first factor where that succeeded) gives the same values
     monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
-    selected, selected_ok = tc.gaussian._repaired_cholesky(cov, *tc.gaussian.cholesky_ex(cov))
+    selected, selected_ok = tc.beliefs.gaussian._repaired_cholesky(cov, *tc.beliefs.gaussian.cholesky_ex(cov))
     assert selected_ok.tolist() == expected_ok.tolist()
     torch.testing.assert_close(selected, expected_factor, rtol=1e-10, atol=1e-12)
 
@@ -187,7 +187,7 @@ def test_robust_cholesky_branch_free_repair_matches_reference(n, rng, monkeypatc
 def test_unrolled_cholesky_matches_lapack(n, rng):
     A = torch.as_tensor(rng.normal(size=(10, n, n)))
     spd = A @ A.mT + 0.1 * torch.eye(n, dtype=torch.float64)
-    factor, ok = tc.gaussian.cholesky_ex(spd)
+    factor, ok = tc.beliefs.gaussian.cholesky_ex(spd)
     assert ok.all()
     torch.testing.assert_close(factor, torch.linalg.cholesky(spd), rtol=1e-12, atol=1e-12)
 

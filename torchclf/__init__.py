@@ -5,17 +5,17 @@ UKFs, or a particle filter) -> expand_tree -> planners -> simulate``; see the
 README and docs/architecture.md.
 """
 
-from .cost import Cost, QuadraticCost
-from .gaussian import Gaussian, robust_cholesky
-from .measurements import Expected, GaussHermite, Hypotheses, MeasurementRule, NoMeasurement, SigmaPoints, aggregate
-from .system import ReferenceResults, Scenario, System
-from .tree import BeliefTree, expand_tree, tree_control_count, tree_nodes
-from .ukf import UKF, MeasurementPrediction, UnscentedSettings
-from .mixture import GaussianMixture
-from .gaussian_sum import GaussianSumSettings, GaussianSumUKF
-from .particle import ParticleBelief, ParticleFilter
-from .estimator import FilterSettings, make_estimator
-from . import systems
+from .models.cost import Cost, QuadraticCost
+from .beliefs.gaussian import Gaussian, robust_cholesky
+from .tree.rules import Expected, GaussHermite, Hypotheses, MeasurementRule, NoMeasurement, SigmaPoints, aggregate
+from .models.system import ReferenceResults, Scenario, System
+from .tree.kernel import BeliefTree, expand_tree, tree_control_count, tree_nodes
+from .filters.ukf import UKF, MeasurementPrediction, UnscentedSettings
+from .beliefs.mixture import GaussianMixture
+from .filters.gaussian_sum import GaussianSumSettings, GaussianSumUKF
+from .filters.particle import ParticleBelief, ParticleFilter
+from .filters.estimator import FilterSettings, make_estimator
+from .models import systems
 
 __version__ = "0.1.0"
 

@@ -25,15 +25,15 @@ from pathlib import Path
 
 import torch
 
-from ..config import Config, load_config
-from ..experiment import Method, methods_of
-from ..gaussian import Gaussian
-from ..mixture import GaussianMixture
+from ..runs.config import Config, load_config
+from ..runs.experiment import Method, methods_of
+from ..beliefs.gaussian import Gaussian
+from ..beliefs.mixture import GaussianMixture
 from ..planners import LQG
 from ..planners.approx_clf import OPTIMIZERS
-from ..results import environment, write_json_atomic
-from ..simulate import simulate
-from ..system import System
+from ..runs.store import environment, write_json_atomic
+from ..sim.closed_loop import simulate
+from ..models.system import System
 
 STEPS = (5, 15, 25, 35)
 """Time steps at which beliefs are taken from the closed-loop runs."""

@@ -38,16 +38,16 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor
 
-from ..chance import ChancePenalty
-from ..gaussian import Gaussian
-from ..measurements import AGGREGATIONS, Expected, MeasurementRule, NoMeasurement
-from ..system import System
-from ..tree import CompiledDepthStep, check_tree_size, expand_tree, tree_control_count, tree_nodes
-from ..ukf import UKF
-from ..mixture import GaussianMixture
+from ..beliefs.chance import ChancePenalty
+from ..beliefs.gaussian import Gaussian
+from ..tree.rules import AGGREGATIONS, Expected, MeasurementRule, NoMeasurement
+from ..models.system import System
+from ..tree.kernel import CompiledDepthStep, check_tree_size, expand_tree, tree_control_count, tree_nodes
+from ..filters.ukf import UKF
+from ..beliefs.mixture import GaussianMixture
 from .base import MIXTURE_VIEWS, Planner, PlanResult, PlanStatus, check_belief_batch
 from .linearize import linearize_dynamics, linearize_measurement, riccati_gains
-from .newton import DIFFERENCES, SecondOrder, hessian_from_stencil, newton_continuation, stencil, stencil_size
+from ..optimizers.newton import DIFFERENCES, SecondOrder, hessian_from_stencil, newton_continuation, stencil, stencil_size
 from .lqg import require_quadratic_cost
 
 log = logging.getLogger(__name__)

@@ -10,11 +10,11 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
-from ..gaussian import Gaussian, cholesky_ex
-from ..mixture import GaussianMixture
+from ..beliefs.gaussian import Gaussian, cholesky_ex
+from ..beliefs.mixture import GaussianMixture
 
 if TYPE_CHECKING:
-    from ..system import System
+    from ..models.system import System
 
 
 MIXTURE_VIEWS = ("whole", "dominant")

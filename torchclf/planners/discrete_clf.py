@@ -8,13 +8,13 @@ from dataclasses import dataclass
 
 import torch
 
-from ..chance import ChancePenalty
-from ..gaussian import Gaussian
-from ..mixture import GaussianMixture
-from ..measurements import AGGREGATIONS, Expected, MeasurementRule
-from ..system import System
-from ..tree import check_tree_size, expand_tree, tree_nodes
-from ..ukf import UKF
+from ..beliefs.chance import ChancePenalty
+from ..beliefs.gaussian import Gaussian
+from ..beliefs.mixture import GaussianMixture
+from ..tree.rules import AGGREGATIONS, Expected, MeasurementRule
+from ..models.system import System
+from ..tree.kernel import check_tree_size, expand_tree, tree_nodes
+from ..filters.ukf import UKF
 from .base import MIXTURE_VIEWS, Planner, PlanResult, PlanStatus, check_belief_batch
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ..system import System
+from ..models.system import System
 
 
 def jacobians(function, *inputs: Tensor) -> list[Tensor]:

@@ -7,10 +7,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ..cost import QuadraticCost
-from ..gaussian import Gaussian
-from ..mixture import GaussianMixture
-from ..system import System
+from ..models.cost import QuadraticCost
+from ..beliefs.gaussian import Gaussian
+from ..beliefs.mixture import GaussianMixture
+from ..models.system import System
 from .base import Planner, PlanResult, PlanStatus, check_belief_batch
 from .linearize import dare_gain, linearize_dynamics, riccati_gains
 

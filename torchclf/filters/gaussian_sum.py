@@ -20,9 +20,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .gaussian import Gaussian, cholesky_ex
-from .mixture import GaussianMixture, reduce, split
-from .system import System
+from ..beliefs.gaussian import Gaussian, cholesky_ex
+from ..beliefs.mixture import GaussianMixture, reduce, split
+from ..models.system import System
 from .ukf import UKF, MeasurementPrediction, UnscentedSettings
 
 

@@ -44,12 +44,12 @@ from torch import Tensor
 
 from typing import Callable
 
-from ._validate import available_memory
-from .gaussian import Gaussian
-from .gaussian_sum import GaussianSumUKF
-from .measurements import Aggregation, MeasurementRule, aggregate
-from .mixture import GaussianMixture
-from .ukf import UKF
+from .._validate import available_memory
+from ..beliefs.gaussian import Gaussian
+from ..filters.gaussian_sum import GaussianSumUKF
+from .rules import Aggregation, MeasurementRule, aggregate
+from ..beliefs.mixture import GaussianMixture
+from ..filters.ukf import UKF
 
 log = logging.getLogger(__name__)
 

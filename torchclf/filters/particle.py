@@ -16,11 +16,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ._validate import available_memory
-from .gaussian import Gaussian, robust_cholesky
+from .._validate import available_memory
+from ..beliefs.gaussian import Gaussian, robust_cholesky
 from .gaussian_sum import log_likelihood
-from .mixture import GaussianMixture
-from .system import System
+from ..beliefs.mixture import GaussianMixture
+from ..models.system import System
 
 
 @dataclass(frozen=True, eq=False)

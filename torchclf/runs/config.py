@@ -3,7 +3,7 @@
 A file has up to four tables::
 
     [experiment]          # ExperimentSettings: runs, steps, seed, methods, dtype, device
-    [system]              # name = a key of torchclf.systems.SYSTEMS, and any keyword of that factory
+    [system]              # name = a key of torchclf.models.systems.SYSTEMS, and any keyword of that factory
     [estimator]           # UnscentedSettings of the simulator's UKF and every planner's: alpha, beta, kappa
     [planners.NAME]       # the settings dataclass of the planner NAME (or of `type`)
     [planners.NAME.estimator]  # this method's own UnscentedSettings (filter and planner model)
@@ -30,11 +30,11 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-from .measurements import Expected, GaussHermite, Hypotheses, MeasurementRule, NoMeasurement, SigmaPoints
-from .planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings, Oracle
-from .systems import DEFAULT_SYSTEM, SYSTEMS
-from .estimator import FilterSettings
-from .ukf import UnscentedSettings
+from ..tree.rules import Expected, GaussHermite, Hypotheses, MeasurementRule, NoMeasurement, SigmaPoints
+from ..planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings, Oracle
+from ..models.systems import DEFAULT_SYSTEM, SYSTEMS
+from ..filters.estimator import FilterSettings
+from ..filters.ukf import UnscentedSettings
 
 PLANNER_TYPES = {"LQG": (LQG, LQGSettings), "ApproxCLF": (ApproxCLF, ApproxCLFSettings),
                  "DiscreteCLF": (DiscreteCLF, DiscreteCLFSettings), "OLF": (OLF, ApproxCLFSettings),
@@ -344,7 +344,7 @@ def _estimator(table, where: str, base: UnscentedSettings, base_filter: FilterSe
     chosen_filter = _build(FilterSettings, {**dataclasses.asdict(base_filter), **filter_table}, where)
     unused = FilterSettings.unused_keys(chosen_filter.type, filter_table)
     if unused:  # a key the filter would ignore must not look like it changed anything
-        from .estimator import FILTER_KEYS
+        from ..filters.estimator import FILTER_KEYS
         raise ConfigError(f"{where} {unused[0]}: the filter type {chosen_filter.type!r} does not use it "
                           f"(its keys: {', '.join(FILTER_KEYS[chosen_filter.type]) or 'none besides type'})")
     if "preset" in table:

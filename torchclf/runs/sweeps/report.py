@@ -18,8 +18,8 @@ import torch
 from ..config import ConfigError
 from ..experiment import slug
 from ..provenance import digest, seal, seal_problem, summary_inconsistency
-from ..results import SCHEMA_VERSION, write_json_atomic
-from ..simulate import json_ready, paired_statistics
+from ..store import SCHEMA_VERSION, write_json_atomic
+from ...sim.closed_loop import json_ready, paired_statistics
 from .spec import task_key
 
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ._validate import check_finite, check_spd
+from .._validate import check_finite, check_spd
 
 # Relative jitter tried, in order, when a Cholesky factorisation fails. It is
 # bounded: a covariance that needs more than the last value is reported, not fixed.

@@ -34,10 +34,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ._ops import matmul
+from .._ops import matmul
 from .gaussian import Gaussian
 from .mixture import GaussianMixture
-from .system import StateConstraints
+from ..models.system import StateConstraints
 
 BOUNDS = ("union", "max")
 PENALTY_METHODS = ("penalty", "augmented-lagrangian", "prune")

@@ -30,10 +30,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._ops import matmul
-from .gaussian import Gaussian, robust_cholesky
-from .mixture import GaussianMixture
-from .ukf import UKF, MeasurementPrediction
+from .._ops import matmul
+from ..beliefs.gaussian import Gaussian, robust_cholesky
+from ..beliefs.mixture import GaussianMixture
+from ..filters.ukf import UKF, MeasurementPrediction
 
 Aggregation = Literal["mean", "worst"]
 AGGREGATIONS = ("mean", "worst")

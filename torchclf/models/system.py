@@ -11,7 +11,7 @@ from typing import Callable, Union
 import torch
 from torch import Tensor
 
-from ._validate import as_tensor, check_finite, check_shape, check_spd
+from .._validate import as_tensor, check_finite, check_shape, check_spd
 from .cost import Cost
 
 Dynamics = Callable[[Tensor, Tensor, int], Tensor]     # (x [..., n], u [..., m], k) -> [..., n]

@@ -86,7 +86,7 @@ class Task:
         """What identifies the task's result: resume and the report accept a file only if all of it matches. Besides
         the cell's document it holds what the document resolves to (``resolved``): the system with its defaults
         and behaviour, and the method's every setting, so a default changed in the code is a different task."""
-        from .. import __version__
+        from ... import __version__
 
         digest = hashlib.sha256(json.dumps(self.document, sort_keys=True).encode()).hexdigest()
         return {"document_hash": digest, "cell": self.cell, "values": self.values, "method": self.method,

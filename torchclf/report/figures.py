@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .results import FIG3_RUNS, last_value, partial_label
+from .tables import FIG3_RUNS, last_value, partial_label
 
 COLORS = {"ApproxCLF": "tab:green", "DiscreteCLF": "tab:blue", "LQG": "tab:red", "OLF": "tab:orange",
           "Oracle": "black"}

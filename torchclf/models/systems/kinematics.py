@@ -36,7 +36,7 @@ WALKER_LINKS = dict(joints=("lateral", "yaw"), sensor_link="sensor",
 
 def walker_urdf(sensor_offset: tuple[float, float] = (0.0, 0.0)) -> str:
     """The packaged walker URDF with its sensor mounted at ``sensor_offset`` (body frame, cm)."""
-    text = resources.files("torchclf.systems.robots").joinpath("walker.urdf").read_text()
+    text = resources.files("torchclf.models.systems.robots").joinpath("walker.urdf").read_text()
     if tuple(sensor_offset) == (0.0, 0.0):
         return text
     root = ElementTree.fromstring(text)

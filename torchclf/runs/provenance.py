@@ -105,7 +105,7 @@ def system_record(config, system=None) -> dict:
     """The resolved system of ``config``: its factory, every keyword with the defaults filled in, and the digest of
     its ``behaviour`` (and of its planning model's, where that is another system). ``system``: the built system, if
     the caller has it."""
-    from .systems import SYSTEMS
+    from ..models.systems import SYSTEMS
 
     options = dict(config.system)
     name = options.pop("name")
@@ -137,7 +137,7 @@ def method_record(config, method) -> dict:
 
 def seal(record: dict) -> dict:
     """``record`` with the digest of its content under ``SEAL_KEY``."""
-    from .simulate import json_ready
+    from ..sim.closed_loop import json_ready
 
     content = json_ready({k: v for k, v in record.items() if k != SEAL_KEY})  # NaN as null, as it is written
     return {**content, SEAL_KEY: digest(json.loads(json.dumps(content)))}  # as it reads back (keys as strings)

@@ -18,7 +18,7 @@ from datetime import datetime
 from pathlib import Path
 
 from .config import ConfigError, load_config
-from .results import ResultsError
+from .store import ResultsError
 
 log = logging.getLogger("torchclf")
 
@@ -112,8 +112,9 @@ def write_report(out: Path) -> list[Path]:
 
 
 def _write_report(out: Path) -> list[Path]:
-    from . import plots
-    from .results import DamagedResults, branching_markdown, load_results, table_markdown
+    from ..report import figures as plots
+    from ..report.tables import branching_markdown, table_markdown
+    from .store import DamagedResults, load_results
 
     if (out / "sweep.json").exists():
         from .sweeps import write_sweep_report

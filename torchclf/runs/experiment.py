@@ -27,14 +27,14 @@ from pathlib import Path
 from typing import Callable
 
 from .config import PLANNER_TYPES, Config, ConfigError, parse_rule, rule_name
-from .planners import ApproxCLFSettings, Planner
-from .results import SCHEMA_VERSION, DamagedResults, ResultsError, environment, load_results, write_json_atomic
-from .simulate import SimulationResult, json_ready as _finite, paired_statistics, simulate
+from ..planners import ApproxCLFSettings, Planner
+from .store import SCHEMA_VERSION, DamagedResults, ResultsError, environment, load_results, write_json_atomic
+from ..sim.closed_loop import SimulationResult, json_ready as _finite, paired_statistics, simulate
 from .progress import ProgressBar
 from .provenance import SEAL_KEY, check_seal, seal, seal_problem, system_record
-from .system import System
-from .estimator import FilterSettings, make_estimator
-from .ukf import UKF, UnscentedSettings
+from ..models.system import System
+from ..filters.estimator import FilterSettings, make_estimator
+from ..filters.ukf import UKF, UnscentedSettings
 
 log = logging.getLogger(__name__)
 
@@ -210,7 +210,7 @@ def config_hash(config: Config) -> str:
 def provenance(config: Config, method: Method, seed: int, system: dict | None = None) -> dict:
     """What produced one simulation file; resume accepts the file only if all of it matches. ``system``: the
     config's ``provenance.system_record`` (resolved system), if the caller has it."""
-    from . import __version__
+    from .. import __version__
 
     return {"config_hash": config_hash(config), "label": method.label, "settings": _settings_record(method),
             "estimator": dataclasses.asdict(method.estimator), "seed": seed, "torchclf": __version__,
@@ -434,7 +434,7 @@ def information_accounting(config: Config) -> list[dict]:
     """
     import torch
 
-    from .gaussian import Gaussian
+    from ..beliefs.gaussian import Gaussian
 
     system = config.make_system().model
     ukf = UKF(system, config.estimator)

@@ -29,7 +29,7 @@ from ..config import ConfigError, config_from_dict
 from ..experiment import check_writable, folder_contents, method_record, methods_of, run_method
 from ..progress import ProgressBar
 from ..provenance import SEAL_KEY, check_seal, seal, seal_problem
-from ..results import SCHEMA_VERSION, environment, write_json_atomic
+from ..store import SCHEMA_VERSION, environment, write_json_atomic
 from .spec import Sweep, Task, task_key
 
 log = logging.getLogger(__name__)

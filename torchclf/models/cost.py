@@ -12,8 +12,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ._ops import matmul
-from ._validate import as_tensor, check_psd, check_shape, check_finite
+from .._ops import matmul
+from .._validate import as_tensor, check_psd, check_shape, check_finite
 
 
 class Cost:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 from .gaussian_sum import GaussianSumSettings, GaussianSumUKF
 from .particle import ParticleFilter
-from .system import System
+from ..models.system import System
 from .ukf import UKF, UnscentedSettings
 
 FILTER_TYPES = ("ukf", "gaussian-sum", "particle")

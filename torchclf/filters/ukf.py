@@ -17,9 +17,9 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ._ops import matmul
-from .gaussian import Gaussian, cholesky_ex, robust_cholesky, symmetrize
-from .system import System
+from .._ops import matmul
+from ..beliefs.gaussian import Gaussian, cholesky_ex, robust_cholesky, symmetrize
+from ..models.system import System
 
 
 @dataclass(frozen=True)

@@ -18,11 +18,11 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from .gaussian import Gaussian, robust_cholesky
-from .mixture import GaussianMixture
-from .planners.base import Planner, PlanStatus
-from .system import System
-from .ukf import UKF
+from ..beliefs.gaussian import Gaussian, robust_cholesky
+from ..beliefs.mixture import GaussianMixture
+from ..planners.base import Planner, PlanStatus
+from ..models.system import System
+from ..filters.ukf import UKF
 
 log = logging.getLogger(__name__)
 Progress = Callable[[int, int, int], None]  # (steps done, steps, safety stops so far)

@@ -1,0 +1,1 @@
+"""Reports: the tables and figures drawn from a results file (no simulation here)."""
