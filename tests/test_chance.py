@@ -16,6 +16,7 @@ from torchclf.planners import LQG, ApproxCLF, ApproxCLFSettings, DiscreteCLF, Di
 from torchclf.sim.closed_loop import SimulationResult, simulate
 
 import brute_force
+from torchclf import ChanceConstraint, GradientDescent, NewtonCG, ProjectedNewton
 
 F64 = dict(dtype=torch.float64)
 
@@ -201,9 +202,7 @@ def test_the_tree_adds_the_penalty_with_each_nodes_path_probability():
 def test_the_constrained_optimum_keeps_the_violation_probability_at_epsilon_when_active():
     system, epsilon = integrator(lower_limit=2.0), 0.05
     belief = gaussian([[3.0]], [[[0.5]]])
-    settings = ApproxCLFSettings(horizon=1, candidates=1, continuation_steps=0, optimizer="newton", tolerance=1e-12,
-                                 chance_epsilon=epsilon, constraint_method="augmented-lagrangian",
-                                 constraint_weight=1e3, constraint_iterations=40, newton_iterations=20)
+    settings = ApproxCLFSettings(horizon=1, candidates=1, continuation_steps=0, optimizer=ProjectedNewton(iterations=20, tolerance=1e-12, fallback=None), chance=ChanceConstraint(epsilon=epsilon, method="augmented-lagrangian", weight=1e3, iterations=40))
     planner = ApproxCLF(system, settings)
     u = planner.plan(belief, 0).input
     # closed form: x1 ~ N(3 + u, 0.5 + 0.1); P(x1 < 2) = epsilon  <=>  3 + u = 2 + z_{1-eps} sqrt(0.6)
@@ -212,8 +211,7 @@ def test_the_constrained_optimum_keeps_the_violation_probability_at_epsilon_when
     assert abs(float(probability) - epsilon) <= 1e-6
     assert float(u) == pytest.approx(expected, abs=1e-5)
     # the unconstrained optimum would take x far below 2
-    free = ApproxCLF(system, ApproxCLFSettings(horizon=1, candidates=1, continuation_steps=0, optimizer="newton",
-                                               tolerance=1e-12)).plan(belief, 0).input
+    free = ApproxCLF(system, ApproxCLFSettings(horizon=1, candidates=1, continuation_steps=0, optimizer=ProjectedNewton(tolerance=1e-12, fallback=None))).plan(belief, 0).input
     assert float(free) < expected - 0.5
 
 
@@ -221,8 +219,7 @@ def test_the_constrained_optimum_keeps_the_violation_probability_at_epsilon_when
 def test_newton_and_the_lagrangian_on_a_batch_of_candidates_keep_every_node_and_match_single_plans():
     system, epsilon = integrator(lower_limit=2.0), 0.05
     beliefs = gaussian([[3.0], [4.0]], [[[0.5]], [[0.3]]])
-    settings = ApproxCLFSettings(horizon=3, candidates=3, continuation_steps=0, optimizer="newton", tolerance=1e-12,
-                                 chance_epsilon=epsilon, constraint_iterations=40, newton_iterations=20)
+    settings = ApproxCLFSettings(horizon=3, candidates=3, continuation_steps=0, optimizer=ProjectedNewton(iterations=20, tolerance=1e-12, fallback=None), chance=ChanceConstraint(epsilon=epsilon, iterations=40))
     batched = ApproxCLF(system, settings)
     result = batched.plan(beliefs, 0)
     for b in range(2):  # the rows, their multipliers and the stencil copies line up: a batch plans as its parts
@@ -237,9 +234,10 @@ def test_newton_and_the_lagrangian_on_a_batch_of_candidates_keep_every_node_and_
 def test_an_inactive_constraint_changes_nothing(method):
     system = integrator(lower_limit=-5.0)
     belief = gaussian([[3.0]], [[[0.5]]])
-    common = dict(horizon=3, candidates=2, continuation_steps=1, iterations=30, tolerance=1e-10)
+    common = dict(horizon=3, candidates=2, continuation_steps=1,
+                  optimizer=ProjectedNewton(tolerance=1e-10, fallback=NewtonCG(tolerance=1e-10)))
     free = ApproxCLF(system, ApproxCLFSettings(**common)).plan(belief, 0)
-    constrained = ApproxCLF(system, ApproxCLFSettings(**common, chance_epsilon=0.01, constraint_method=method)
+    constrained = ApproxCLF(system, ApproxCLFSettings(**common, chance=ChanceConstraint(epsilon=0.01, method=method))
                             ).plan(belief, 0)
     assert torch.allclose(constrained.input, free.input, atol=1e-9)
     assert torch.allclose(constrained.expected_cost, free.expected_cost, rtol=1e-12)
@@ -249,14 +247,14 @@ def test_an_inactive_constraint_changes_nothing(method):
 def test_the_penalty_method_lowers_the_violation_and_the_gradient_optimizer_agrees():
     system, epsilon = integrator(lower_limit=2.0), 0.05
     belief = gaussian([[3.0]], [[[0.5]]])
-    common = dict(horizon=2, candidates=1, continuation_steps=0, tolerance=1e-10, chance_epsilon=epsilon)
-    free = ApproxCLF(system, ApproxCLFSettings(horizon=2, candidates=1, continuation_steps=0, tolerance=1e-10))
-    penalty = ApproxCLF(system, ApproxCLFSettings(**common, constraint_method="penalty", iterations=200,
-                                                  optimizer="gradient"))
-    lagrangian = ApproxCLF(system, ApproxCLFSettings(**common, optimizer="newton", constraint_iterations=40,
-                                                     newton_iterations=20))
-    gradient = ApproxCLF(system, ApproxCLFSettings(**common, constraint_iterations=40, iterations=60,
-                                                   optimizer="gradient"))
+    common = dict(horizon=2, candidates=1, continuation_steps=0)
+    free = ApproxCLF(system, ApproxCLFSettings(**common, optimizer=ProjectedNewton(tolerance=1e-10, fallback=None)))
+    penalty = ApproxCLF(system, ApproxCLFSettings(**common, optimizer=GradientDescent(iterations=200, tolerance=1e-10),
+                                                  chance=ChanceConstraint(epsilon, method="penalty")))
+    lagrangian = ApproxCLF(system, ApproxCLFSettings(**common, optimizer=ProjectedNewton(
+        iterations=20, tolerance=1e-10, fallback=None), chance=ChanceConstraint(epsilon, iterations=40)))
+    gradient = ApproxCLF(system, ApproxCLFSettings(**common, optimizer=GradientDescent(iterations=60, tolerance=1e-10),
+                                                   chance=ChanceConstraint(epsilon, iterations=40)))
     first_step = lambda planner, u: float(planner.violation_probabilities(belief, u[:, None].expand(1, 2, 1), 0)[0])  # noqa: E731
     assert first_step(penalty, free.plan(belief, 0).input) > 0.3
     inputs = {name: planner.plan(belief, 0).input for name, planner in
@@ -268,26 +266,33 @@ def test_the_penalty_method_lowers_the_violation_and_the_gradient_optimizer_agre
 
 
 def test_chance_settings_are_validated():
-    for changes, message in [(dict(chance_epsilon=0.0), "chance_epsilon: must be in"),
-                             (dict(chance_epsilon=1.5), "chance_epsilon: must be in"),
-                             (dict(chance_epsilon=0.1, constraint_weight=0.0), "constraint_weight"),
-                             (dict(chance_epsilon=0.1, constraint_method="barrier"), "constraint_method"),
-                             (dict(chance_epsilon=0.1, constraint_method="prune"), "expected one of.*augmented"),
-                             (dict(chance_epsilon=0.1, constraint_bound="mean"), "constraint_bound"),
-                             (dict(constraint_iterations=-1), "constraint_iterations")]:
+    for changes, message in [(dict(epsilon=0.0), "ChanceConstraint.epsilon: must be in"),
+                             (dict(epsilon=1.5), "ChanceConstraint.epsilon: must be in"),
+                             (dict(epsilon=0.1, weight=0.0), "ChanceConstraint.weight"),
+                             (dict(epsilon=0.1, method="barrier"), "ChanceConstraint.method"),
+                             (dict(epsilon=0.1, bound="mean"), "ChanceConstraint.bound"),
+                             (dict(epsilon=0.1, iterations=-1), "ChanceConstraint.iterations")]:
         with pytest.raises(ValueError, match=message):
-            ApproxCLFSettings(**changes)
+            ChanceConstraint(**changes)
+    with pytest.raises(ValueError, match=r"ApproxCLFSettings.chance.method: expected one of \('augmented-lagrangian'"):
+        ApproxCLFSettings(chance=ChanceConstraint(0.1, method="prune"))
+    with pytest.raises(ValueError, match=r"LQGSettings.chance.method: expected one of \('back-off',\)"):
+        LQGSettings(chance=ChanceConstraint(0.1, method="penalty"))
+    # the planner's default method is filled in, so the records name it
+    assert ApproxCLFSettings(chance=ChanceConstraint(0.1)).chance.method == "augmented-lagrangian"
+    assert DiscreteCLFSettings(chance=ChanceConstraint(0.1)).chance.method == "prune"
+    assert LQGSettings(chance=ChanceConstraint(0.1)).chance.method == "back-off"
     plain = tc.System(dynamics=lambda x, u, k: x + u, measure=lambda x, k: x, process_noise=[[0.1]],
                       measurement_noise=[[0.1]], input_lower=[-1.0], input_upper=[1.0],
                       cost=tc.QuadraticCost([[1.0]], [[0.1]], **F64), initial_mean=torch.tensor([1.0], **F64),
                       initial_cov=[[0.5]])
-    for build in (lambda: ApproxCLF(plain, ApproxCLFSettings(chance_epsilon=0.1)),
-                  lambda: DiscreteCLF(plain, DiscreteCLFSettings(chance_epsilon=0.1, inputs=((0.0,),))),
-                  lambda: LQG(plain, LQGSettings(chance_epsilon=0.1))):
+    for build in (lambda: ApproxCLF(plain, ApproxCLFSettings(chance=ChanceConstraint(epsilon=0.1))),
+                  lambda: DiscreteCLF(plain, DiscreteCLFSettings(inputs=((0.0,),), chance=ChanceConstraint(epsilon=0.1))),
+                  lambda: LQG(plain, LQGSettings(chance=ChanceConstraint(epsilon=0.1)))):
         with pytest.raises(ValueError, match="needs a system with state_constraints"):
             build()
-    with pytest.raises(ValueError, match=r"DiscreteCLFSettings.constraint_method: expected one of \('prune', 'penalty'\)"):
-        DiscreteCLFSettings(chance_epsilon=0.1, constraint_method="augmented-lagrangian")
+    with pytest.raises(ValueError, match=r"DiscreteCLFSettings.chance.method: expected one of \('prune', 'penalty'\)"):
+        DiscreteCLFSettings(chance=ChanceConstraint(epsilon=0.1, method="augmented-lagrangian"))
 
 
 # ------------------------------------------------------------------ DiscreteCLF
@@ -305,8 +310,7 @@ def independent_penalty(belief, method, epsilon=0.02, weight=50.0, limit=12.0):
 def test_discrete_clf_with_constraints_matches_brute_force(method):
     system = tc.systems.tunnel()
     ukf = tc.UKF(system, tc.UnscentedSettings.isas())
-    settings = DiscreteCLFSettings(horizon=2, measurement_rule=tc.GaussHermite(2), chance_epsilon=0.02,
-                                   constraint_method=method, constraint_weight=50.0)
+    settings = DiscreteCLFSettings(horizon=2, measurement_rule=tc.GaussHermite(2), chance=ChanceConstraint(epsilon=0.02, method=method, weight=50.0))
     planner = DiscreteCLF(system, settings, ukf)
     belief = gaussian([[9.5, 0.15], [-10.0, -0.1], [0.5, 0.0]], [[[1.5, 0.05], [0.05, 0.03]]] * 3)
     result = planner.plan(belief, 0)
@@ -327,21 +331,21 @@ def test_lqg_tightening_backs_the_predicted_mean_off_the_constraint():
     system, epsilon = integrator(lower_limit=2.0), 0.05
     belief = gaussian([[3.0], [9.0]], [[[0.5]], [[0.5]]])
     plain = LQG(system).plan(belief, 0).input
-    tight = LQG(system, LQGSettings(chance_epsilon=epsilon)).plan(belief, 0).input
+    tight = LQG(system, LQGSettings(chance=ChanceConstraint(epsilon=epsilon))).plan(belief, 0).input
     predicted = gaussian((belief.mean + tight).tolist(), [[[0.6]], [[0.6]]])  # x+ ~ N(x + u, 0.5 + 0.1)
     p = violation_probability(predicted, torch.tensor([[-1.0]], **F64), torch.tensor([-2.0], **F64))
     assert torch.allclose(p, torch.full_like(p, epsilon), rtol=1e-12)  # LQG's step toward 0 would cross x = 2
     assert (tight > plain).all()
     corridor = integrator(lower_limit=2.0).replace(state_constraints=([[-1.0], [1.0]], [-2.0, 6.0]))  # 2 <= x <= 6
     for start in (3.0, 5.5):
-        u = LQG(corridor, LQGSettings(chance_epsilon=epsilon)).plan(gaussian([[start]], [[[0.5]]]), 0).input
+        u = LQG(corridor, LQGSettings(chance=ChanceConstraint(epsilon=epsilon))).plan(gaussian([[start]], [[[0.5]]]), 0).input
         margin = norm.isf(epsilon) * math.sqrt(0.6)
         assert 2.0 + margin - 1e-9 <= start + float(u) <= 6.0 - margin + 1e-9  # both walls, backed off
     narrow = corridor.replace(state_constraints=([[-1.0], [1.0]], [-2.0, 2.5]))  # no common input: finite, in bounds
-    u = LQG(narrow, LQGSettings(chance_epsilon=epsilon)).plan(gaussian([[3.0]], [[[0.5]]]), 0).input
+    u = LQG(narrow, LQGSettings(chance=ChanceConstraint(epsilon=epsilon))).plan(gaussian([[3.0]], [[[0.5]]]), 0).input
     assert torch.isfinite(u).all() and float(u.abs()) <= 10.0
     loose = integrator(lower_limit=-20.0)  # far away: the tightened input is LQG's
-    assert torch.equal(LQG(loose, LQGSettings(chance_epsilon=epsilon)).plan(belief, 0).input, LQG(loose).plan(belief, 0).input)
+    assert torch.equal(LQG(loose, LQGSettings(chance=ChanceConstraint(epsilon=epsilon))).plan(belief, 0).input, LQG(loose).plan(belief, 0).input)
 
 
 # ------------------------------------------------------------------ scenario files
@@ -355,13 +359,18 @@ state_constraints = { A = [[1.0, 0.0], [-1.0, 0.0]], b = [10.0, 10.0] }
 [planners.Safe]
 type = "ApproxCLF"
 horizon = 3
-chance_epsilon = 0.05
-constraint_method = "penalty"
+[planners.Safe.chance]
+epsilon = 0.05
+method = "penalty"
 """
     config = config_from_dict(tomllib.loads(text), "c.toml")
     assert config.make_system().state_constraints.at(0)[1].tolist() == [10.0, 10.0]
-    assert config.planners["Safe"][1].chance_epsilon == 0.05
+    assert config.planners["Safe"][1].chance == ChanceConstraint(0.05, method="penalty")
     with pytest.raises(ConfigError, match=r"c.toml: \[system\] System.state_constraints"):
         config_from_dict(tomllib.loads(text.replace("b = [10.0, 10.0]", "b = [10.0]")), "c.toml").make_system()
-    with pytest.raises(ConfigError, match=r"\[planners.Safe\] chance_epsilon"):
-        config_from_dict(tomllib.loads(text.replace("chance_epsilon = 0.05", "chance_epsilon = 2.0")), "c.toml")
+    with pytest.raises(ConfigError, match=r"\[planners.Safe.chance\] epsilon: ChanceConstraint.epsilon: must be in"):
+        config_from_dict(tomllib.loads(text.replace("epsilon = 0.05", "epsilon = 2.0")), "c.toml")
+    with pytest.raises(ConfigError, match=r"\[planners.Safe.chance\] iterations: method 'penalty' does not read it"):
+        config_from_dict(tomllib.loads(text + "iterations = 5\n"), "c.toml")
+    with pytest.raises(ConfigError, match=r"\[planners.Safe\]: chance_epsilon moved into the chance table"):
+        config_from_dict(tomllib.loads(text.replace("[planners.Safe.chance]\nepsilon", "chance_epsilon")), "c.toml")

@@ -18,6 +18,7 @@ from torchclf.sim.closed_loop import simulate
 from torchclf.tree.kernel import CompiledDepthStep
 
 from helpers import linear_system
+from torchclf import ProjectedNewton
 
 RTOL = 1e-12
 
@@ -100,7 +101,7 @@ def test_compiled_tree_equals_eager_on_a_mixture_with_hypotheses_branching_witho
 def test_compiled_planner_equals_eager_on_a_linear_gaussian_system(linear):
     belief = tc.Gaussian(torch.tensor([[1.0, -0.5], [2.0, 1.0], [-1.0, 0.3]], dtype=torch.float64),
                          linear.initial_cov.expand(3, 2, 2))
-    settings = ApproxCLFSettings(horizon=2, measurement_rule=GH3, optimizer="newton")
+    settings = ApproxCLFSettings(horizon=2, measurement_rule=GH3, optimizer=ProjectedNewton(fallback=None))
     compiled_planner = ApproxCLF(linear, replace(settings, compile=True))
     compiled, eager = compiled_planner.plan(belief, 0), ApproxCLF(linear, settings).plan(belief, 0)
     assert compiled_planner.compiled_step is not None and compiled_planner.compiles
@@ -111,8 +112,7 @@ def test_compiled_planner_equals_eager_on_a_linear_gaussian_system(linear):
 def test_simulate_with_compile_gives_the_eager_records(linear):
     records = {}
     for compile in (True, False):
-        planner = ApproxCLF(linear, ApproxCLFSettings(horizon=2, measurement_rule=GH3, optimizer="newton",
-                                                      compile=compile))
+        planner = ApproxCLF(linear, ApproxCLFSettings(horizon=2, measurement_rule=GH3, compile=compile, optimizer=ProjectedNewton(fallback=None)))
         records[compile] = simulate(linear, planner, runs=5, steps=10, seed=3)
         assert planner.compiles is compile
     for name in ("true_states", "means", "covs", "inputs", "stage_costs", "expected_costs"):

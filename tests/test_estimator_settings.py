@@ -80,8 +80,10 @@ def test_a_partial_override_keeps_the_other_keys_of_the_file_estimator():
 @pytest.mark.parametrize("table, message", [
     ("[estimator]\nalpha = 0.0\n", r"e.toml: \[estimator\] alpha: UnscentedSettings.alpha: must be > 0"),
     ("[estimator]\nalpah = 1.0\n", r"e.toml: \[estimator\]: unknown key 'alpah' \(allowed: alpha, beta, kappa, .*preset"),
-    ("[estimator]\ntype = \"kalman\"\n", r"e.toml: \[estimator\] type: FilterSettings.type: expected one of"),
-    ("[estimator]\nmax_components = 0\n", r"\[estimator\] max_components: FilterSettings.max_components"),
+    ("[estimator]\ntype = \"kalman\"\n", r"e.toml: \[estimator\] type: expected one of \('ukf', 'gaussian-sum'"),
+    ("[estimator]\ntype = \"gaussian-sum\"\nmax_components = 0\n",
+     r"\[estimator\] max_components: GaussianSumSettings.max_components"),
+    ("[estimator]\nmax_components = 3\n", r"\[estimator\] max_components: the filter type 'ukf' does not use it"),
     ("[estimator]\npreset = \"best\"\n", r"e.toml: \[estimator\] preset: unknown unscented preset 'best'"),
     ("[estimator]\nbeta = \"two\"\n", r"e.toml: \[estimator\] beta: expected a finite number, got 'two'"),
     ("[planners.LQG.estimator]\nkappa = nan\n", r"\[planners.LQG.estimator\] kappa"),

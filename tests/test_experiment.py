@@ -23,7 +23,6 @@ seed = 11
 methods = ["LQG", "ApproxCLF", "DiscreteCLF"]
 [planners.ApproxCLF]
 horizon = 3
-iterations = 4
 continuation_steps = 1
 [planners.DiscreteCLF]
 horizon = 2
@@ -32,7 +31,6 @@ horizon = 2
 rules = ["expected", "gauss-hermite-2"]
 [branching.settings]
 candidates = 2
-iterations = 2
 continuation_steps = 1
 """
 

@@ -121,12 +121,11 @@ def test_to_mixture_handles_empty_clusters_in_float32():
 
 
 def test_particle_filter_settings_are_validated_and_each_simulation_seed_gets_its_own_noise():
-    from torchclf.filters.estimator import FilterSettings
-
     system = tc.systems.tunnel()
-    for bad in (dict(particles=1), dict(seed=2**64), dict(type="kalman"), dict(planning_components=0)):
-        with pytest.raises(ValueError, match="FilterSettings"):
-            FilterSettings(**bad)
+    for bad in (dict(particles=1), dict(seed=2**64), dict(planning_components=0)):
+        with pytest.raises(ValueError, match="ParticleSettings"):
+            tc.ParticleSettings(**bad)
+    assert isinstance(tc.make_estimator(system, tc.UnscentedSettings(), tc.ParticleSettings(particles=50)), ParticleFilter)
     pf = ParticleFilter(system, 100, seed=5)
     start = tc.Gaussian(system.initial_mean[None], system.initial_cov[None])
     pf.reset(0)
@@ -292,7 +291,7 @@ def test_lqg_plans_on_the_most_probable_component_and_tree_planners_on_the_whole
     mixture = GaussianMixture(torch.tensor([[0.7, 0.3]], **F64).log(), torch.stack([heavy.mean, light.mean], 1),
                               torch.stack([heavy.cov, light.cov], 1))
     torch.testing.assert_close(LQG(system).plan(mixture, 0).input, LQG(system).plan(heavy, 0).input)
-    settings = tc.planners.ApproxCLFSettings(horizon=2, iterations=2)
+    settings = tc.planners.ApproxCLFSettings(horizon=2)
     whole = ApproxCLF(system, settings).plan(mixture, 0)
     assert whole.status.item() != 2 and torch.isfinite(whole.expected_cost).all()
     # the light hypothesis enters the plan: its expected cost differs from the heavy component's alone
@@ -340,7 +339,7 @@ def test_a_tree_planner_can_be_told_to_plan_on_the_most_probable_component():
     heavy = tc.Gaussian(torch.tensor([[-3.0, 0.1]], **F64), system.initial_cov[None])
     mixture = GaussianMixture(torch.tensor([[0.7, 0.3]], **F64).log(), torch.stack([heavy.mean, -heavy.mean], 1),
                               torch.stack([heavy.cov, heavy.cov], 1))
-    for make in (lambda m: ApproxCLF(system, ApproxCLFSettings(horizon=2, iterations=2, mixture=m)),
+    for make in (lambda m: ApproxCLF(system, ApproxCLFSettings(horizon=2, mixture=m)),
                  lambda m: DiscreteCLF(system, DiscreteCLFSettings(horizon=2, mixture=m))):
         torch.testing.assert_close(make("dominant").plan(mixture, 0).input, make("whole").plan(heavy, 0).input)
     with pytest.raises(ValueError, match=r"ApproxCLFSettings.mixture: expected one of \('whole', 'dominant'\)"):

@@ -155,7 +155,7 @@ def test_tree_planners_plan_over_the_whole_mixture_and_size_their_tree_for_it():
 
     system = tc.systems.tunnel()
     mixture = two_hypotheses(system, batch=2)
-    approx = ApproxCLF(system, ApproxCLFSettings(horizon=3, measurement_rule=Hypotheses(), iterations=3), components=2)
+    approx = ApproxCLF(system, ApproxCLFSettings(horizon=3, measurement_rule=Hypotheses()), components=2)
     assert approx.branches() == 2 and approx.tree_nodes() == 1 + 2 + 4 + 8
     result = approx.plan(mixture, 0)
     assert (result.status != 2).all() and torch.isfinite(result.expected_cost).all()
@@ -195,7 +195,7 @@ def test_an_experiment_on_a_mixture_estimator_plots_its_components(tmp_path):
 
     text = ('[experiment]\nruns = 2\nsteps = 4\nmethods = ["ApproxCLF-GM", "LQG"]\n[estimator]\npreset = "isas"\n'
             'type = "gaussian-sum"\nmax_components = 3\nplanning_components = 2\n'
-            '[planners.ApproxCLF-GM]\ntype = "ApproxCLF"\nhorizon = 2\niterations = 2\nmeasurement_rule = "hypotheses"\n'
+            '[planners.ApproxCLF-GM]\ntype = "ApproxCLF"\nhorizon = 2\nmeasurement_rule = "hypotheses"\n'
             '[planners.LQG.estimator]\ntype = "ukf"\n')
     results = run_experiment(config_from_dict(tomllib.loads(text), "m.toml"), tmp_path, progress=None)
     record = results["methods"]["ApproxCLF-GM"]
@@ -220,7 +220,7 @@ def test_whatever_an_unused_slot_holds_never_reaches_the_plan():
         dirty = expand_tree(tc.UKF(system), rule, poisoned, 2, controls=controls)
         assert bool(dirty.valid.all())
         torch.testing.assert_close(dirty.expected_cost, clean.expected_cost, rtol=0, atol=0)
-    for planner in (ApproxCLF(system, ApproxCLFSettings(horizon=2, iterations=2), components=3),
+    for planner in (ApproxCLF(system, ApproxCLFSettings(horizon=2), components=3),
                     DiscreteCLF(system, DiscreteCLFSettings(horizon=2), components=3)):
         torch.testing.assert_close(planner.plan(poisoned, 0).input, planner.plan(gaussian, 0).input)
         assert int(planner.plan(poisoned, 0).status) != 2
@@ -248,11 +248,11 @@ def test_planning_over_a_mixture_with_a_negligible_second_component_is_planning_
     gaussian = tc.Gaussian(torch.tensor([[3.0, 0.1], [-2.0, 0.0]], **F64), system.initial_cov.expand(2, 2, 2))
     mixture = GaussianMixture(torch.tensor([[0.0, -40.0]] * 2, **F64), torch.stack([gaussian.mean, -gaussian.mean], 1),
                               torch.stack([gaussian.cov, gaussian.cov], 1))
-    for planner in (ApproxCLF(system, ApproxCLFSettings(horizon=3, iterations=4)),
-                    ApproxCLF(system, ApproxCLFSettings(horizon=3, iterations=4, policy="sequence")),
-                    ApproxCLF(system, ApproxCLFSettings(horizon=3, iterations=4, measurement_rule=Hypotheses()),
+    for planner in (ApproxCLF(system, ApproxCLFSettings(horizon=3)),
+                    ApproxCLF(system, ApproxCLFSettings(horizon=3, policy="sequence")),
+                    ApproxCLF(system, ApproxCLFSettings(horizon=3, measurement_rule=Hypotheses()),
                               components=2),
-                    OLF(system, ApproxCLFSettings(horizon=3, iterations=4))):
+                    OLF(system, ApproxCLFSettings(horizon=3))):
         on_mixture = planner.plan(mixture, 0)
         planner.reset()
         on_gaussian = planner.plan(gaussian, 0)

@@ -19,7 +19,6 @@ preset = "isas"
 name = "tunnel"
 [planners.ApproxCLF]
 horizon = 3
-iterations = 2
 continuation_steps = 1
 [planners.Big]
 type = "ApproxCLF"

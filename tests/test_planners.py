@@ -8,11 +8,13 @@ import torch
 import torchclf as tc
 from torchclf.planners import (LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings,
                                LQGSettings, PlanStatus)
-from torchclf.planners.approx_clf import linearize_along, nominal_rollout, successive_lqg
+from torchclf.planners.approx_clf.candidates import successive_lqg
+from torchclf.planners.approx_clf.homotopy import linearize_along, nominal_rollout
 from torchclf.planners.linearize import riccati_gains
 
 from brute_force import q_values
 from helpers import A, B, H, Q, QN, R, beliefs, linear_system  # noqa: F401
+from torchclf import GradientDescent, NewtonCG, ProjectedNewton
 
 def test_lqg_gain_equals_dare():
     system = linear_system()
@@ -43,8 +45,7 @@ def test_finite_horizon_riccati_matches_a_numpy_recursion():
 def test_approx_clf_returns_the_lqg_input_on_a_linear_gaussian_system(rule):
     system = linear_system()
     horizon = 4
-    settings = ApproxCLFSettings(horizon=horizon, measurement_rule=rule, continuation_steps=0, iterations=300,
-                                 tolerance=1e-10, candidates=1)
+    settings = ApproxCLFSettings(horizon=horizon, measurement_rule=rule, continuation_steps=0, candidates=1, optimizer=ProjectedNewton(tolerance=1e-10, fallback=NewtonCG(tolerance=1e-10)))
     belief = beliefs(system, [[1.0, -0.5], [-2.0, 1.0]])
     approx = ApproxCLF(system, settings).plan(belief, 0)
     lqg = LQG(system, LQGSettings(horizon=horizon)).plan(belief, 0)
@@ -61,7 +62,7 @@ def tunnel_plan_pieces(means, horizon):
 def test_final_cost_is_never_above_the_initial_solution():
     means = [[5.0, 0.0], [1.0, 0.1], [0.3, -0.05], [-4.0, 0.2], [0.0, 0.0]]
     for rule in (tc.Expected(), tc.GaussHermite(3)):
-        settings = ApproxCLFSettings(horizon=4, measurement_rule=rule, candidates=1, iterations=5)
+        settings = ApproxCLFSettings(horizon=4, measurement_rule=rule, candidates=1)
         system, belief, lqg = tunnel_plan_pieces(means, 4)
         result = ApproxCLF(system, settings).plan(belief, 0)
         controls = lqg if rule.branches(1) == 1 else torch.cat([lqg[:, d:d + 1].expand(-1, 3**d, -1) for d in range(4)], 1)
@@ -93,7 +94,7 @@ def test_gamma_zero_reproduces_the_linearized_problems_lq_solution():
     Rbar = scipy.linalg.block_diag(*([Rs] * horizon))
     u_star = np.linalg.solve(F.T @ Qbar @ F + Rbar, -F.T @ Qbar @ g)
     assert np.all(np.abs(u_star) < 0.2)  # unconstrained optimum inside the bounds
-    settings = ApproxCLFSettings(horizon=horizon, gammas=(0.0,), candidates=1, iterations=400, tolerance=1e-12)
+    settings = ApproxCLFSettings(horizon=horizon, gammas=(0.0,), candidates=1, optimizer=ProjectedNewton(tolerance=1e-12, fallback=NewtonCG(tolerance=1e-12)))
     result = ApproxCLF(system, settings).plan(belief, 0)
     assert abs(result.input[0, 0].item() - u_star[0]) <= 1e-5
 
@@ -101,14 +102,14 @@ def test_gamma_zero_reproduces_the_linearized_problems_lq_solution():
 def test_multi_start_escapes_the_symmetric_centre():
     system = tc.systems.tunnel()
     belief = beliefs(system, [[1.0, 0.0]], scale=30.0)  # uncertain, slightly off-centre
-    single = ApproxCLF(system, ApproxCLFSettings(horizon=5, candidates=1, optimizer="gradient")).plan(belief, 0)
-    multi = ApproxCLF(system, ApproxCLFSettings(horizon=5, optimizer="gradient")).plan(belief, 0)
+    single = ApproxCLF(system, ApproxCLFSettings(horizon=5, candidates=1, optimizer=GradientDescent())).plan(belief, 0)
+    multi = ApproxCLF(system, ApproxCLFSettings(horizon=5, optimizer=GradientDescent())).plan(belief, 0)
     assert multi.expected_cost.item() < single.expected_cost.item()
 
 
 def test_warm_start_is_the_shifted_solution_and_reset_clears_it():
     system = tc.systems.tunnel()
-    planner = ApproxCLF(system, ApproxCLFSettings(horizon=4, iterations=2, continuation_steps=1))
+    planner = ApproxCLF(system, ApproxCLFSettings(horizon=4, continuation_steps=1))
     assert planner.warm_start is None
     planner.plan(beliefs(system, [[5.0, 0.0], [2.0, 0.1]]), 0)
     assert planner.warm_start.shape == (2, 4, 1)
@@ -140,8 +141,8 @@ def test_discrete_clf_equals_brute_force():
 
 
 @pytest.mark.parametrize("make", [lambda s: LQG(s), lambda s: DiscreteCLF(s),
-                                  lambda s: ApproxCLF(s, ApproxCLFSettings(horizon=3, iterations=2)),
-                                  lambda s: OLF(s, ApproxCLFSettings(horizon=3, iterations=2))])
+                                  lambda s: ApproxCLF(s, ApproxCLFSettings(horizon=3)),
+                                  lambda s: OLF(s, ApproxCLFSettings(horizon=3))])
 def test_inputs_stay_within_bounds_and_records_have_shapes(make, rng):
     system = tc.systems.tunnel()
     belief = beliefs(system, rng.normal(0, 6, size=(6, 2)) * [1.0, 0.1], scale=5.0)
@@ -157,7 +158,7 @@ def test_numerical_failure_is_reported_per_element():
     system = tc.systems.tunnel()
     cov = torch.stack([system.initial_cov, torch.tensor([[1.0, 3.0], [3.0, 1.0]], dtype=torch.float64)])
     belief = tc.Gaussian(torch.tensor([[2.0, 0.0], [2.0, 0.0]], dtype=torch.float64), cov)
-    result = ApproxCLF(system, ApproxCLFSettings(horizon=3, iterations=2)).plan(belief, 0)
+    result = ApproxCLF(system, ApproxCLFSettings(horizon=3)).plan(belief, 0)
     assert result.status.tolist()[1] == PlanStatus.NUMERICAL_FAILURE and result.status.tolist()[0] != PlanStatus.NUMERICAL_FAILURE
     assert torch.isfinite(result.input).all()
 
@@ -165,7 +166,8 @@ def test_numerical_failure_is_reported_per_element():
 @pytest.mark.parametrize("kwargs, message", [
     (dict(horizon=0), "horizon"), (dict(candidates=9), "candidates"), (dict(policy="bush"), "policy"),
     (dict(aggregation="median"), "aggregation"), (dict(gammas=(1.0, 0.0)), "gammas"),
-    (dict(step_size=0.0), "step_size"), (dict(measurement_rule="expected"), "measurement_rule"),
+    (dict(optimizer="gradient"), "optimizer"), (dict(measurement_rule="expected"), "measurement_rule"),
+    (dict(chance=0.05), "chance"),
 ])
 def test_approx_clf_settings_are_validated(kwargs, message):
     with pytest.raises(ValueError, match=message):

@@ -14,6 +14,7 @@ import pytest
 import torchclf
 import torchclf.runs.config
 import torchclf.models.systems
+from torchclf import NewtonCG, ProjectedNewton
 from torchclf.runs.cli import main
 from torchclf.runs.config import ConfigError, config_from_dict, tomllib
 from torchclf.runs.experiment import run_experiment
@@ -536,20 +537,37 @@ def test_an_edited_sweep_json_is_refused_by_table_and_rebuilt_by_resume(sweep_fo
     assert json.loads((copy / "sweep.json").read_text()) == json.loads((out / "sweep.json").read_text())
 
 
-def test_settings_that_the_chosen_optimizer_or_a_missing_chance_constraint_leave_unread_are_refused(tmp_path):
+def test_settings_that_the_chosen_optimizer_or_chance_method_leave_unread_are_refused(tmp_path):
     for table, message in [
-        ("[planners.DiscreteCLF]\nhorizon = 1\nconstraint_weight = 5.0\n",
-         r"\[planners.DiscreteCLF\] constraint_weight: it acts only with chance_epsilon"),
-        ("[planners.ApproxCLF]\noptimizer = \"gradient\"\nnewton_iterations = 3\n",
-         r"\[planners.ApproxCLF\] newton_iterations: optimizer = 'gradient' does not read it"),
-        ("[planners.ApproxCLF]\noptimizer = \"newton\"\nstep_size = 0.1\n", r"step_size: optimizer = 'newton'"),
-        ("[planners.ApproxCLF]\noptimizer = \"newton\"\ncg_iterations = 5\n", r"cg_iterations: optimizer = 'newton'"),
-        ("[branching]\n[branching.settings]\noptimizer = \"gradient\"\ncg_iterations = 5\n",
-         r"\[branching.settings\] cg_iterations"),
+        ("[planners.DiscreteCLF]\nhorizon = 1\n[planners.DiscreteCLF.chance]\nepsilon = 0.1\nweight = 5.0\n",
+         r"\[planners.DiscreteCLF.chance\] weight: method 'prune' does not read it"),
+        ("[planners.LQG.chance]\nepsilon = 0.1\nbound = \"max\"\n",
+         r"\[planners.LQG.chance\] bound: method 'back-off' does not read it"),
+        ("[planners.DiscreteCLF.chance]\nweight = 5.0\n", r"\[planners.DiscreteCLF.chance\]: epsilon is missing"),
+        ("[planners.ApproxCLF.optimizer]\ntype = \"gradient\"\niterations = 3\ncg_iterations = 3\n",
+         r"\[planners.ApproxCLF.optimizer\]: unknown key 'cg_iterations' \(allowed: armijo, continuation_steps, "),
+        ("[planners.ApproxCLF.optimizer]\ntype = \"newton\"\nstep_size = 0.1\n",
+         r"\[planners.ApproxCLF.optimizer\]: unknown key 'step_size'"),
+        ("[planners.ApproxCLF.optimizer]\ntype = \"newton-cg\"\ndifferences = \"central\"\n",
+         r"\[planners.ApproxCLF.optimizer\]: unknown key 'differences'"),
+        ("[planners.ApproxCLF.optimizer]\ntype = \"bfgs\"\n",
+         r"\[planners.ApproxCLF.optimizer\] type: expected one of \('auto', 'gradient', 'newton', 'newton-cg'\)"),
+        ("[planners.ApproxCLF]\noptimizer = \"newton\"\ncg_iterations = 5\n",
+         r"\[planners.ApproxCLF\]: cg_iterations moved into the optimizer table"),
+        ("[branching]\n[branching.settings.optimizer]\ntype = \"gradient\"\ncg_iterations = 5\n",
+         r"\[branching.settings.optimizer\]: unknown key 'cg_iterations'"),
     ]:
         with pytest.raises(ConfigError, match=message):
             config_from_dict(tomllib.loads(table), "c.toml")
-    config_from_dict(tomllib.loads("[planners.ApproxCLF]\nnewton_iterations = 3\niterations = 4\n"), "c.toml")  # auto
+    auto = config_from_dict(tomllib.loads("[planners.ApproxCLF.optimizer]\ntype = \"auto\"\niterations = 3\n"
+                                          "cg_iterations = 4\nmax_variables = 10\n"), "c.toml").planners["ApproxCLF"][1]
+    assert auto.optimizer == ProjectedNewton(iterations=3, max_variables=10, fallback=NewtonCG(iterations=3, cg_iterations=4))
+    strict = config_from_dict(tomllib.loads("[planners.ApproxCLF]\noptimizer = \"newton\"\n"), "c.toml")
+    assert strict.planners["ApproxCLF"][1].optimizer == ProjectedNewton(fallback=None)
+    with_fallback = config_from_dict(tomllib.loads("[planners.ApproxCLF.optimizer]\ntype = \"newton\"\n"
+                                                   "[planners.ApproxCLF.optimizer.fallback]\ncg_iterations = 7\n"),
+                                     "c.toml").planners["ApproxCLF"][1]
+    assert with_fallback.optimizer.fallback == NewtonCG(cg_iterations=7)
 
 
 def test_more_contradictory_or_dropped_options_are_refused(tmp_path, capsys):

@@ -16,7 +16,7 @@ from torchclf.planners.base import fallback_input
 from torchclf.sim.closed_loop import Failure, paired_statistics, simulate
 from torchclf.tree.kernel import check_tree_size
 
-SMALL = '[experiment]\nruns = 3\nsteps = 10\nseed = 0\nmethods = ["LQG", "OLF"]\n[planners.OLF]\nhorizon = 2\niterations = 2\n'
+SMALL = '[experiment]\nruns = 3\nsteps = 10\nseed = 0\nmethods = ["LQG", "OLF"]\n[planners.OLF]\nhorizon = 2\n'
 
 
 def small(**experiment):
@@ -115,8 +115,8 @@ BAD = {"nan mean": lambda m, c: (m.index_fill(0, torch.tensor([1]), math.nan), c
 
 
 PLANNERS = {"LQG": LQG, "Oracle": Oracle, "DiscreteCLF": DiscreteCLF,
-            "ApproxCLF": lambda s: ApproxCLF(s, ApproxCLFSettings(horizon=2, iterations=2)),
-            "OLF": lambda s: OLF(s, ApproxCLFSettings(horizon=2, iterations=2))}
+            "ApproxCLF": lambda s: ApproxCLF(s, ApproxCLFSettings(horizon=2)),
+            "OLF": lambda s: OLF(s, ApproxCLFSettings(horizon=2))}
 
 
 # the Oracle plans on the state alone, its belief has P = 0 by design: a non-PD covariance is not bad for it
@@ -378,14 +378,14 @@ def test_a_time_variant_constraint_that_turns_bad_later_is_refused_before_the_ru
     with pytest.raises(ValueError, match=message):
         simulate(system, LQG(system), runs=2, steps=8, seed=0)
     with pytest.raises(ValueError, match=message):  # also where only the planner's look-ahead reaches it
-        simulate(system, OLF(system, ApproxCLFSettings(horizon=4, iterations=1)), runs=2, steps=2, seed=0)
+        simulate(system, OLF(system, ApproxCLFSettings(horizon=4)), runs=2, steps=2, seed=0)
     simulate(system, LQG(system), runs=2, steps=2, seed=0)  # the steps before it are fine
 
 
 # 12. settings that the chosen planner or filter ignores
 @pytest.mark.parametrize("table, message", [
-    ("[experiment]\nmethods = [\"Oracle\"]\n[planners.Oracle]\nchance_epsilon = 0.05\n",
-     r"\[planners.Oracle\] Oracle: chance_epsilon = 0.05 is not honoured"),
+    ("[experiment]\nmethods = [\"Oracle\"]\n[planners.Oracle.chance]\nepsilon = 0.05\n",
+     r"\[planners.Oracle\] Oracle: a chance constraint \(epsilon = 0.05\) is not honoured"),
     ("[estimator]\nparticles = 500\n", r"\[estimator\] particles: the filter type 'ukf' does not use it"),
     ("[estimator]\ntype = \"particle\"\nsplit_threshold = 0.1\n",
      r"\[estimator\] split_threshold: the filter type 'particle' does not use it \(its keys: particles"),

@@ -17,6 +17,7 @@ from torchclf.planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCL
 from torchclf.sim.closed_loop import Failure, SimulationResult, simulate
 from torchclf.report.tables import table_markdown
 from torchclf.runs.store import load_results
+from torchclf import NewtonCG, ProjectedNewton
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -76,7 +77,6 @@ preset = "isas"
 crash_limit = 5.5  # the runs start at 5 cm: some stop
 [planners.ApproxCLF]
 horizon = 2
-iterations = 2
 continuation_steps = 1
 """
 
@@ -169,7 +169,7 @@ def test_simulate_records_invalid_estimator_updates():
 
 def test_plan_history_marks_each_column_with_its_gamma_and_pads_converged_elements_with_nan():
     system = tc.systems.tunnel()
-    planner = ApproxCLF(system, ApproxCLFSettings(horizon=3, iterations=6, gammas=(0.0, 0.5, 1.0), tolerance=1e-3))
+    planner = ApproxCLF(system, ApproxCLFSettings(horizon=3, gammas=(0.0, 0.5, 1.0), optimizer=ProjectedNewton(tolerance=1e-3, fallback=NewtonCG(tolerance=1e-3))))
     belief = tc.Gaussian(torch.tensor([[5.0, 0.0], [0.0, 0.0]], dtype=torch.float64), system.initial_cov.expand(2, 2, 2))
     result = planner.plan(belief, 0)
     gammas = result.history_gamma.tolist()
@@ -196,7 +196,8 @@ def test_unknown_gain_scenario_runs_end_to_end(tmp_path, capsys):
     path = tmp_path / "ug.toml"
     text = (ROOT / "configs" / "unknown_gain.toml").read_text()
     assert text.count("horizon = 5") == 2 and text.count("horizon = 4") == 1  # the ApproxCLF-type tables, made small
-    small = "horizon = 2\niterations = 2\ncontinuation_steps = 1"
+    small = "horizon = 2\ncontinuation_steps = 1"
+    text = text.replace('optimizer = "gradient"', 'optimizer = { type = "gradient", iterations = 2 }')
     path.write_text(text.replace("horizon = 5", small).replace("horizon = 4", small).replace("horizon = 3", "horizon = 2"))
     assert cli.main(["run", str(path), "--runs", "3", "--steps", "6", "--seeds", "0", "1", "--out", str(tmp_path / "r")]) == 0
     results = json.loads((tmp_path / "r" / "results.json").read_text())

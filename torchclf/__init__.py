@@ -1,27 +1,37 @@
 """torchclf: dual, approximately closed-loop MPC with batched UKF belief trees.
 
-The data flow is ``System -> Gaussian (or GaussianMixture) -> UKF (or a bank of
-UKFs, or a particle filter) -> expand_tree -> planners -> simulate``; see the
-README and docs/architecture.md.
+The packages follow the data flow ``models -> beliefs -> filters -> tree -> optimizers -> planners -> sim``,
+with ``report``, ``runs`` and ``bench`` on top; see docs/architecture.md.
 """
 
-from .models.cost import Cost, QuadraticCost
-from .beliefs.gaussian import Gaussian, robust_cholesky
-from .tree.rules import Expected, GaussHermite, Hypotheses, MeasurementRule, NoMeasurement, SigmaPoints, aggregate
-from .models.system import ReferenceResults, Scenario, System
-from .tree.kernel import BeliefTree, expand_tree, tree_control_count, tree_nodes
-from .filters.ukf import UKF, MeasurementPrediction, UnscentedSettings
-from .beliefs.mixture import GaussianMixture
-from .filters.gaussian_sum import GaussianSumSettings, GaussianSumUKF
-from .filters.particle import ParticleBelief, ParticleFilter
-from .filters.estimator import FilterSettings, make_estimator
 from .models import systems
+from .models.cost import Cost, QuadraticCost
+from .models.system import ReferenceResults, Scenario, StateConstraints, System
+from .beliefs.chance import ChanceConstraint
+from .beliefs.gaussian import Gaussian, robust_cholesky
+from .beliefs.mixture import GaussianMixture
+from .filters.estimator import FilterSettings, SingleUKF, make_estimator
+from .filters.gaussian_sum import GaussianSumSettings, GaussianSumUKF
+from .filters.particle import ParticleBelief, ParticleFilter, ParticleSettings
+from .filters.ukf import UKF, MeasurementPrediction, UnscentedSettings
+from .tree.kernel import BeliefTree, expand_tree, tree_control_count, tree_nodes
+from .tree.rules import Expected, GaussHermite, Hypotheses, MeasurementRule, NoMeasurement, SigmaPoints, aggregate
+from .optimizers.base import OptimizerResult
+from .optimizers.gradient import GradientDescent
+from .optimizers.newton import NewtonCG, ProjectedNewton
+from .planners import (OLF, LQG, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings, Oracle,
+                       PlanResult, PlanStatus, Planner)
+from .sim import SimulationResult, simulate
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "BeliefTree", "Cost", "Expected", "Gaussian", "GaussHermite", "GaussianMixture", "GaussianSumSettings",
-    "GaussianSumUKF", "FilterSettings", "Hypotheses", "MeasurementPrediction", "ParticleBelief", "ParticleFilter",
-    "MeasurementRule", "NoMeasurement", "QuadraticCost", "ReferenceResults", "Scenario", "SigmaPoints", "System",
-    "UKF", "UnscentedSettings", "aggregate", "expand_tree", "make_estimator", "robust_cholesky", "systems", "tree_control_count", "tree_nodes",
+    "ApproxCLF", "ApproxCLFSettings", "BeliefTree", "ChanceConstraint", "Cost", "DiscreteCLF", "DiscreteCLFSettings",
+    "Expected", "FilterSettings", "Gaussian", "GaussHermite", "GaussianMixture", "GaussianSumSettings",
+    "GaussianSumUKF", "GradientDescent", "Hypotheses", "LQG", "LQGSettings", "MeasurementPrediction",
+    "MeasurementRule", "NewtonCG", "NoMeasurement", "OLF", "OptimizerResult", "Oracle", "ParticleBelief",
+    "ParticleFilter", "ParticleSettings", "PlanResult", "PlanStatus", "Planner", "ProjectedNewton", "QuadraticCost",
+    "ReferenceResults", "Scenario", "SigmaPoints", "SingleUKF", "SimulationResult", "StateConstraints", "System",
+    "UKF", "UnscentedSettings", "aggregate", "expand_tree", "make_estimator", "robust_cholesky", "simulate", "systems",
+    "tree_control_count", "tree_nodes",
 ]

@@ -29,7 +29,7 @@ node". A node that cannot be reached (path weight 0) constrains nothing.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -87,6 +87,57 @@ def violation_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: Tens
     return violation_log_probability(belief, A, b, bound).exp()
 
 
+CHANCE_FIELDS = ("epsilon", "method", "weight", "bound", "iterations")
+
+
+@dataclass(frozen=True)
+class ChanceConstraint:
+    """A chance constraint, P(the predicted state violates the system's ``state_constraints``) <= ``epsilon``, and
+    how a planner enforces it. ApproxCLF, DiscreteCLF and LQG take one as ``chance``; each reads the fields its
+    method uses (``fields_read``)."""
+
+    epsilon: float
+    """The allowed violation probability, in (0, 1)."""
+    method: str | None = None
+    """ApproxCLF: "augmented-lagrangian" (default) or "penalty"; DiscreteCLF: "prune" (default) or "penalty";
+    LQG: "back-off" (its only one). None: the planner's default."""
+    weight: float = 1e3
+    """rho of the "penalty" and "augmented-lagrangian" methods, in cost units per squared probability."""
+    bound: str = "union"
+    """Several half-spaces in a tree planner: "union" (Boole's bound, conservative) or "max"."""
+    iterations: int = 3
+    """"augmented-lagrangian": multiplier updates, each followed by a solve at gamma = 1."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.epsilon, bool) or not isinstance(self.epsilon, (int, float)) or not 0 < self.epsilon < 1:
+            raise ValueError(f"ChanceConstraint.epsilon: must be in (0, 1), got {self.epsilon!r}")
+        if self.method is not None and self.method not in (*PENALTY_METHODS, "back-off"):
+            raise ValueError(f"ChanceConstraint.method: expected one of {(*PENALTY_METHODS, 'back-off')} or None, "
+                             f"got {self.method!r}")
+        if isinstance(self.weight, bool) or not isinstance(self.weight, (int, float)) or not self.weight > 0:
+            raise ValueError(f"ChanceConstraint.weight: must be > 0, got {self.weight!r}")
+        if self.bound not in BOUNDS:
+            raise ValueError(f"ChanceConstraint.bound: expected one of {BOUNDS}, got {self.bound!r}")
+        if not isinstance(self.iterations, int) or isinstance(self.iterations, bool) or self.iterations < 0:
+            raise ValueError(f"ChanceConstraint.iterations: must be an integer >= 0, got {self.iterations!r}")
+
+    def resolved(self, owner: str, methods: tuple[str, ...]) -> ChanceConstraint:
+        """This constraint with ``method`` set (None: ``methods[0]``), refused if ``owner`` does not offer it."""
+        method = self.method or methods[0]
+        if method not in methods:
+            raise ValueError(f"{owner}.chance.method: expected one of {methods}, got {method!r}")
+        return self if method == self.method else replace(self, method=method)
+
+    def fields_read(self) -> tuple[str, ...]:
+        """The fields the (resolved) method reads."""
+        return {"back-off": ("epsilon", "method"), "prune": ("epsilon", "method", "bound"),
+                "penalty": ("epsilon", "method", "weight", "bound")}.get(self.method, CHANCE_FIELDS)
+
+    def penalty(self, constraints: StateConstraints) -> ChancePenalty:
+        """The tree planners' penalty for the system's ``constraints`` (the method resolved)."""
+        return ChancePenalty(constraints, self.epsilon, self.weight, self.method, self.bound)
+
+
 @dataclass(frozen=True, eq=False)
 class ChancePenalty:
     """The penalty a tree planner adds at each node for P(violation) > epsilon (module docstring).
@@ -107,28 +158,13 @@ class ChancePenalty:
 
     def __post_init__(self) -> None:
         if not 0 < self.epsilon < 1:
-            raise ValueError(f"chance_epsilon: must be in (0, 1), got {self.epsilon!r}")
+            raise ValueError(f"epsilon: must be in (0, 1), got {self.epsilon!r}")
         if not self.weight > 0:
-            raise ValueError(f"constraint_weight: must be > 0, got {self.weight!r}")
+            raise ValueError(f"weight: must be > 0, got {self.weight!r}")
         if self.method not in PENALTY_METHODS:
-            raise ValueError(f"constraint_method: expected one of {PENALTY_METHODS}, got {self.method!r}")
+            raise ValueError(f"method: expected one of {PENALTY_METHODS}, got {self.method!r}")
         if self.bound not in BOUNDS:
-            raise ValueError(f"constraint_bound: expected one of {BOUNDS}, got {self.bound!r}")
-
-    @staticmethod
-    def check_settings(settings, methods: tuple[str, ...]) -> None:
-        """Validate a planner settings' chance-constraint fields (``chance_epsilon``, ``constraint_method``,
-        ``constraint_weight``, ``constraint_bound``); ``methods``: the constraint methods that planner offers."""
-        if settings.chance_epsilon is None:
-            return
-        name = type(settings).__name__
-        if settings.constraint_method not in methods:
-            raise ValueError(f"{name}.constraint_method: expected one of {methods}, got {settings.constraint_method!r}")
-        try:
-            ChancePenalty(StateConstraints(), settings.chance_epsilon, settings.constraint_weight,
-                          settings.constraint_method, settings.constraint_bound)
-        except ValueError as error:
-            raise ValueError(f"{name}.{error}") from None
+            raise ValueError(f"bound: expected one of {BOUNDS}, got {self.bound!r}")
 
     def probability(self, belief, k: int) -> Tensor:
         """P(violation) [...] of beliefs [...] at time k."""

@@ -25,12 +25,12 @@ from pathlib import Path
 
 import torch
 
-from ..runs.config import Config, load_config
+from ..optimizers.gradient import GradientDescent
+from ..runs.config import OPTIMIZERS, Config, load_config, optimizer_label, optimizer_of
 from ..runs.experiment import Method, methods_of
 from ..beliefs.gaussian import Gaussian
 from ..beliefs.mixture import GaussianMixture
 from ..planners import LQG
-from ..planners.approx_clf import OPTIMIZERS
 from ..runs.store import environment, write_json_atomic
 from ..sim.closed_loop import simulate
 from ..models.system import System
@@ -64,12 +64,14 @@ def variants(method: Method, compiled: bool = False) -> list[tuple[str, Method]]
             (f"{name}, compiled", dataclasses.replace(variant, settings=dataclasses.replace(variant.settings,
                                                                                            compile=True))))]
     # compared with every other optimizer (Newton is "not applicable" where its Hessian is too large)
-    others = [name for name in OPTIMIZERS if name not in ("auto", settings.optimizer)]
-    chosen = [("reference: " + settings.optimizer, method),
-              (LONG_GRADIENT, dataclasses.replace(
-                  method, settings=dataclasses.replace(settings, optimizer="gradient", iterations=40))),
+    configured = optimizer_label(settings.optimizer)
+    others = [name for name in OPTIMIZERS if name != configured]
+    long = dataclasses.replace(settings.optimizer, iterations=40) if isinstance(settings.optimizer, GradientDescent) \
+        else GradientDescent(iterations=40)
+    chosen = [("reference: " + configured, method),
+              (LONG_GRADIENT, dataclasses.replace(method, settings=dataclasses.replace(settings, optimizer=long))),
               *((other, dataclasses.replace(method, settings=dataclasses.replace(
-                  settings, optimizer=other, continuation_steps=None, gammas=None)))  # its own default schedule
+                  settings, optimizer=optimizer_of(other), continuation_steps=None, gammas=None)))  # its own schedule
                 for other in others)]
     return chosen
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import Tensor
@@ -28,7 +29,11 @@ from .ukf import UKF, MeasurementPrediction, UnscentedSettings
 
 @dataclass(frozen=True)
 class GaussianSumSettings:
-    """Settings of the Gaussian-sum UKF."""
+    """Settings of the Gaussian-sum UKF (filter type "gaussian-sum")."""
+
+    type: ClassVar[str] = "gaussian-sum"
+    mixture: ClassVar[bool] = True
+    """The planner sees a GaussianMixture."""
 
     max_components: int = 6
     """K, the components kept after every update."""
@@ -56,6 +61,15 @@ class GaussianSumSettings:
                              f"({self.max_components}) or None, got {self.planning_components!r}")
         if not (isinstance(self.prune, (int, float)) and 0 <= self.prune < 1):
             raise ValueError(f"GaussianSumSettings.prune: must be in [0, 1), got {self.prune!r}")
+
+    @property
+    def planner_components(self) -> int:
+        """K of the mixtures a planner is handed."""
+        return self.planning_components or self.max_components
+
+    def build(self, system: System, unscented: UnscentedSettings) -> GaussianSumUKF:
+        """The filter for ``system``, its components' UKFs with the ``unscented`` transform."""
+        return GaussianSumUKF(system, unscented, self)
 
 
 def log_likelihood(y: Tensor, mean: Tensor, cov: Tensor) -> Tensor:

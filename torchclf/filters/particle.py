@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import Tensor
@@ -59,6 +60,39 @@ class ParticleBelief:
 
 PARTICLE_COPIES = 6
 """Copies of the particle cloud alive at once in one filter step (an upper estimate)."""
+
+
+@dataclass(frozen=True)
+class ParticleSettings:
+    """Settings of the bootstrap particle filter (filter type "particle")."""
+
+    type: ClassVar[str] = "particle"
+    mixture: ClassVar[bool] = True
+    """The planner sees a GaussianMixture fitted to the particles."""
+
+    particles: int = 2000
+    """Particles per run."""
+    planning_components: int = 4
+    """The Gaussians fitted to the particles for the planner."""
+    seed: int = 0
+    """Seed of the filter's own random numbers."""
+
+    def __post_init__(self) -> None:
+        for name, minimum in (("particles", 2), ("planning_components", 1)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+                raise ValueError(f"ParticleSettings.{name}: must be an integer >= {minimum}, got {value!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**63:
+            raise ValueError(f"ParticleSettings.seed: must be an integer in [0, 2**63), got {self.seed!r}")
+
+    @property
+    def planner_components(self) -> int:
+        """K of the mixtures a planner is handed."""
+        return self.planning_components
+
+    def build(self, system: System, unscented=None) -> ParticleFilter:
+        """The filter for ``system`` (no unscented transform: ``unscented`` is accepted and not read)."""
+        return ParticleFilter(system, self.particles, seed=self.seed, planning_components=self.planning_components)
 
 
 class ParticleFilter:

@@ -39,6 +39,8 @@ from typing import Callable
 import torch
 from torch import Tensor
 
+from .base import ContinuationProblem, OptimizerResult, check_armijo, check_integer, check_positive
+
 LINE_SEARCH = (1.0, 0.5, 0.25, 0.1, 0.025)
 """Step lengths tried along the projected Newton path, in one batched forward pass."""
 
@@ -256,9 +258,10 @@ def _scatter(full: SecondOrder, rows: Tensor, part: SecondOrder) -> SecondOrder:
 
 
 def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, controls: Tensor, schedule: list[float],
-                        iterations: int, tolerance: float, armijo: float, lower: Tensor, upper: Tensor,
+                        lower: Tensor, upper: Tensor, *, iterations: int, tolerance: float, armijo: float,
                         predictor: bool = True, groups: Tensor | None = None, margin: float | None = None,
-                        skip: Tensor | None = None, product: Product | None = None, cg_iterations: int = 20):
+                        skip: Tensor | None = None, product: Product | None = None,
+                        cg_iterations: int = 20) -> OptimizerResult:
     """Projected Newton at each gamma of ``schedule``, with the tangent predictor between gammas.
 
     Only the rows still iterating are evaluated. With ``groups [R]`` (the robot of each candidate row) and a
@@ -271,9 +274,8 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
     ``evaluate(controls [r, T, m], gamma, tangent, rows [r])`` and ``evaluate_cost(controls [r, A, T, m], gamma,
     rows [r])`` evaluate the candidates ``rows`` (indices into the R rows). With ``product`` (Newton-CG) the
     evaluations carry no Hessian: every Newton step (and the tangent) is a ``truncated_cg`` solve of at most
-    ``cg_iterations`` Hessian-vector products. Returns controls [R, T, m], cost [R]
-    (at the last gamma), ok [R], Newton iterations [R], converged [R], the cost history (one [R] tensor per
-    iteration, NaN where an element did not iterate) and its gammas.
+    ``cg_iterations`` Hessian-vector products. The result's cost is at the last gamma, its iterations are Newton
+    iterations.
     """
     project = lambda u: torch.maximum(torch.minimum(u, upper), lower)  # noqa: E731
     R = controls.shape[0]
@@ -347,4 +349,142 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
             better = pair_ok[:, 1] & (~pair_ok[:, 0] | (pair_cost[:, 1] < pair_cost[:, 0]))
             controls = torch.where(better[:, None, None], predicted, controls)
     converged = last.ok & (projected_gradient_norm(controls, last.grad, lower, upper) <= tolerance)
-    return controls, last.cost, last.ok, total, converged, history, history_gamma
+    return OptimizerResult(controls, last.cost, last.ok, total, converged, tuple(history), tuple(history_gamma))
+
+
+def _check_newton(owner: str, settings) -> None:
+    check_integer(owner, "iterations", settings.iterations, 0)
+    check_positive(owner, "tolerance", settings.tolerance)
+    check_armijo(owner, settings.armijo)
+    if settings.hessian_step is not None:
+        check_positive(owner, "hessian_step", settings.hessian_step)
+    if not isinstance(settings.predictor, bool):
+        raise ValueError(f"{owner}.predictor: must be true or false, got {settings.predictor!r}")
+    if settings.dominance_margin is not None and (isinstance(settings.dominance_margin, bool)
+                                                  or not settings.dominance_margin >= 0):
+        raise ValueError(f"{owner}.dominance_margin: must be >= 0 or None, got {settings.dominance_margin!r}")
+    if settings.continuation_steps is not None:
+        check_integer(owner, "continuation_steps", settings.continuation_steps, 0)
+
+
+def _newton_steps(settings, mixture: bool) -> int:
+    if settings.continuation_steps is not None:
+        return settings.continuation_steps
+    return 1 if mixture else 0
+
+
+@dataclass(frozen=True)
+class NewtonCG:
+    """Projected Newton whose steps are truncated conjugate-gradient solves on Hessian-vector products (forward
+    differences of the exact gradient, one gradient evaluation each), for trees too large for a Hessian."""
+
+    iterations: int = 6
+    """Newton iterations per gamma."""
+    cg_iterations: int = 20
+    """The most conjugate-gradient steps (Hessian-vector products) per Newton step."""
+    tolerance: float = 1e-7
+    """A row stops when its projected gradient is shorter than this."""
+    armijo: float = 1e-4
+    """Sufficient-decrease constant of the line search."""
+    hessian_step: float | None = None
+    """The forward-difference step of the products and of d/dgamma, in input units; None: 1e-5 in float64, 3e-4
+    in float32."""
+    predictor: bool = True
+    """Predict the next gamma's solution along the tangent du/dgamma."""
+    dominance_margin: float | None = None
+    """A candidate more than this fraction above its robot's best candidate stops iterating (None: never)."""
+    continuation_steps: int | None = None
+    """Gamma steps where the planner's settings leave the schedule open; None: 0 (gamma = 1 alone) on a Gaussian
+    belief, 1 (gamma 0, then 1) on a mixture, where gamma = 1 alone more often ends in a worse local optimum."""
+
+    def __post_init__(self) -> None:
+        _check_newton("NewtonCG", self)
+        check_integer("NewtonCG", "cg_iterations", self.cg_iterations, 1)
+
+    def default_continuation_steps(self, mixture: bool) -> int:
+        return _newton_steps(self, mixture)
+
+    def copies(self, variables: int) -> int:
+        return 3  # the controls, and the tangent's two gamma copies
+
+    def step(self, dtype: torch.dtype) -> float:
+        """The finite-difference step in input units."""
+        if self.hessian_step is not None:
+            return self.hessian_step
+        return 1e-5 if dtype == torch.float64 else 3e-4
+
+    def minimize(self, problem: ContinuationProblem, controls: Tensor, schedule: list[float]) -> OptimizerResult:
+        step = self.step(problem.dtype)
+        evaluate, evaluate_cost = problem.second_order(step, None)
+        return newton_continuation(evaluate, evaluate_cost, controls, schedule, problem.lower, problem.upper,
+                                   iterations=self.iterations, tolerance=self.tolerance, armijo=self.armijo,
+                                   predictor=self.predictor, groups=problem.groups, margin=self.dominance_margin,
+                                   skip=problem.duplicates, product=problem.hessian_product(step),
+                                   cg_iterations=self.cg_iterations)
+
+
+@dataclass(frozen=True)
+class ProjectedNewton:
+    """Projected Newton with a finite-difference Hessian per candidate and the tangent predictor between gammas;
+    above ``max_variables`` tree controls it hands the plan to ``fallback``."""
+
+    iterations: int = 6
+    """Newton iterations per gamma."""
+    tolerance: float = 1e-7
+    """A row stops when its projected gradient is shorter than this."""
+    armijo: float = 1e-4
+    """Sufficient-decrease constant of the line search."""
+    hessian_step: float | None = None
+    """The finite-difference step of the Hessian and of d/dgamma, in input units; None: 1e-5 in float64, and in
+    float32 3e-4 (forward differences) or 3e-3 (central)."""
+    differences: str = "forward"
+    """"forward" (T*m + 1 copies of every candidate's tree) or "central" (2 T*m + 1, error O(step^2))."""
+    predictor: bool = True
+    """Predict the next gamma's solution along the tangent du/dgamma."""
+    max_variables: int = 64
+    """The most tree controls T*m per candidate (the Hessian is T*m x T*m, the stencil T*m + 1 or 2 T*m + 1
+    copies of the tree)."""
+    dominance_margin: float | None = None
+    """A candidate more than this fraction above its robot's best candidate stops iterating (None: never)."""
+    continuation_steps: int | None = None
+    """Gamma steps where the planner's settings leave the schedule open; None: 0 (gamma = 1 alone) on a Gaussian
+    belief, 1 (gamma 0, then 1) on a mixture, where gamma = 1 alone more often ends in a worse local optimum."""
+    fallback: NewtonCG | None = NewtonCG()
+    """The optimizer of trees above ``max_variables``; None: such a tree is refused."""
+
+    def __post_init__(self) -> None:
+        _check_newton("ProjectedNewton", self)
+        check_integer("ProjectedNewton", "max_variables", self.max_variables, 1)
+        if self.differences not in DIFFERENCES:
+            raise ValueError(f"ProjectedNewton.differences: expected one of {DIFFERENCES}, got {self.differences!r}")
+        if self.fallback is not None and not isinstance(self.fallback, NewtonCG):
+            raise ValueError(f"ProjectedNewton.fallback: expected NewtonCG(...) or None, got {self.fallback!r}")
+
+    def for_variables(self, variables: int):
+        """The optimizer of a tree with ``variables`` controls per candidate: this one, or its fallback."""
+        if variables <= self.max_variables:
+            return self
+        if self.fallback is None:
+            raise ValueError(f"ProjectedNewton needs a {variables} x {variables} Hessian per candidate here, more "
+                             f"than max_variables = {self.max_variables}; give it a fallback (NewtonCG), use "
+                             "GradientDescent, a smaller tree, or raise the limit")
+        return self.fallback
+
+    def default_continuation_steps(self, mixture: bool) -> int:
+        return _newton_steps(self, mixture)
+
+    def copies(self, variables: int) -> int:
+        return stencil_size(variables, self.differences) + 2  # the stencil, and the tangent's two gamma copies
+
+    def step(self, dtype: torch.dtype) -> float:
+        """The finite-difference step in input units."""
+        if self.hessian_step is not None:
+            return self.hessian_step
+        return 1e-5 if dtype == torch.float64 else (3e-4 if self.differences == "forward" else 3e-3)
+
+    def minimize(self, problem: ContinuationProblem, controls: Tensor, schedule: list[float]) -> OptimizerResult:
+        evaluate, evaluate_cost = problem.second_order(self.step(problem.dtype), self.differences)
+        return newton_continuation(evaluate, evaluate_cost, controls, schedule, problem.lower, problem.upper,
+                                   iterations=self.iterations, tolerance=self.tolerance, armijo=self.armijo,
+                                   predictor=self.predictor, groups=problem.groups, margin=self.dominance_margin,
+                                   skip=problem.duplicates)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..beliefs.chance import ChancePenalty
+from ..beliefs.chance import ChanceConstraint
 from ..beliefs.gaussian import Gaussian
 from ..beliefs.mixture import GaussianMixture
 from ..tree.rules import AGGREGATIONS, Expected, MeasurementRule
@@ -16,6 +16,9 @@ from ..models.system import System
 from ..tree.kernel import check_tree_size, expand_tree, tree_nodes
 from ..filters.ukf import UKF
 from .base import MIXTURE_VIEWS, Planner, PlanResult, PlanStatus, check_belief_batch
+
+CHANCE_METHODS = ("prune", "penalty")
+"""The chance-constraint methods DiscreteCLF offers, its default first."""
 
 
 @dataclass(frozen=True)
@@ -34,16 +37,10 @@ class DiscreteCLFSettings:
     mixture: str = "whole"
     """Given a GaussianMixture belief: "whole" (search over all its components), or "dominant" (its most
     probable component alone)."""
-    chance_epsilon: float | None = None
-    """A chance constraint: P(the predicted state violates the system's ``state_constraints``) <= epsilon for the
-    child of every (node, input) (``chance.py``); None: none."""
-    constraint_method: str = "prune"
-    """"prune": an input whose child violates costs ``chance.PRUNE_COST`` (so it is chosen only where every input
-    violates); "penalty": rho/2 max(0, P - epsilon)^2."""
-    constraint_weight: float = 1e3
-    """rho of the "penalty" method, in cost units per squared probability."""
-    constraint_bound: str = "union"
-    """Several half-spaces: "union" (Boole's bound) or "max"."""
+    chance: ChanceConstraint | None = None
+    """A chance constraint on the child of every (node, input) (``beliefs/chance.py``): method "prune" (default: an
+    input whose child violates costs ``chance.PRUNE_COST``, so it is chosen only where every input violates) or
+    "penalty" (rho/2 max(0, P - epsilon)^2). None: none."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
@@ -59,7 +56,10 @@ class DiscreteCLFSettings:
             raise ValueError(f"DiscreteCLFSettings.aggregation: expected one of {AGGREGATIONS}, got {self.aggregation!r}")
         if not isinstance(self.measurement_rule, MeasurementRule):
             raise ValueError(f"DiscreteCLFSettings.measurement_rule: expected a MeasurementRule, got {self.measurement_rule!r}")
-        ChancePenalty.check_settings(self, ("prune", "penalty"))
+        if self.chance is not None:
+            if not isinstance(self.chance, ChanceConstraint):
+                raise ValueError(f"DiscreteCLFSettings.chance: expected a ChanceConstraint or None, got {self.chance!r}")
+            object.__setattr__(self, "chance", self.chance.resolved("DiscreteCLFSettings", CHANCE_METHODS))
 
 
 def input_set(system: System, inputs=None, levels: int = 5) -> tuple[tuple[float, ...], ...]:
@@ -95,11 +95,11 @@ class DiscreteCLF(Planner):
         if outside.any():
             raise ValueError(f"DiscreteCLFSettings.inputs: {inputs[outside.any(-1)].tolist()} lie outside the input bounds")
         self.inputs = inputs
-        s = self.settings
-        if s.chance_epsilon is not None and system.state_constraints is None:
-            raise ValueError(f"DiscreteCLF: chance_epsilon = {s.chance_epsilon} needs a system with state_constraints")
-        self.penalty = None if s.chance_epsilon is None else ChancePenalty(
-            system.state_constraints, s.chance_epsilon, s.constraint_weight, s.constraint_method, s.constraint_bound)
+        chance = self.settings.chance
+        if chance is not None and system.state_constraints is None:
+            raise ValueError(f"DiscreteCLF: a chance constraint (epsilon = {chance.epsilon}) needs a system with "
+                             "state_constraints")
+        self.penalty = None if chance is None else chance.penalty(system.state_constraints)
 
     def branches(self) -> int:
         return self.settings.measurement_rule.branches(self.system.measurement_dim, self.components)

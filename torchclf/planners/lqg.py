@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ..beliefs.chance import ChanceConstraint
 from ..models.cost import QuadraticCost
 from ..beliefs.gaussian import Gaussian
 from ..beliefs.mixture import GaussianMixture
@@ -21,16 +22,18 @@ class LQGSettings:
 
     horizon: int | None = None
     """Finite Riccati horizon N, or None for the infinite-horizon gain (DARE)."""
-    chance_epsilon: float | None = None
-    """Constraint tightening, one step ahead: the input is corrected (on the dynamics linearized at the estimate,
+    chance: ChanceConstraint | None = None
+    """Constraint tightening (method "back-off", reading only ``epsilon``), one step ahead: the input is corrected (on the dynamics linearized at the estimate,
     by cyclic projections onto the half-spaces) so that the next predicted mean keeps each half-space of the
     system's ``state_constraints`` backed off by z_{1-epsilon} sqrt(a' P_pred a), i.e. P(a'x > b) <= epsilon per
     half-space for the predicted Gaussian (of the heaviest component, for a mixture). Where the backed-off
     half-spaces leave no common input the correction ends between them. None: plain certainty equivalence."""
 
     def __post_init__(self) -> None:
-        if self.chance_epsilon is not None and not 0 < self.chance_epsilon < 1:
-            raise ValueError(f"LQGSettings.chance_epsilon: must be in (0, 1), got {self.chance_epsilon!r}")
+        if self.chance is not None:
+            if not isinstance(self.chance, ChanceConstraint):
+                raise ValueError(f"LQGSettings.chance: expected a ChanceConstraint or None, got {self.chance!r}")
+            object.__setattr__(self, "chance", self.chance.resolved("LQGSettings", ("back-off",)))
         if self.horizon is not None and (not isinstance(self.horizon, int) or isinstance(self.horizon, bool)
                                          or self.horizon < 1):
             raise ValueError(f"LQGSettings.horizon: must be None or an integer >= 1, got {self.horizon!r}")
@@ -59,8 +62,9 @@ class LQG(Planner):
     def __init__(self, system: System, settings: LQGSettings | None = None):
         self.system, self.settings = system, settings or LQGSettings()
         self.cost = require_quadratic_cost(system, "LQG")
-        if self.settings.chance_epsilon is not None and system.state_constraints is None:
-            raise ValueError(f"LQG: chance_epsilon = {self.settings.chance_epsilon} needs a system with state_constraints")
+        if self.settings.chance is not None and system.state_constraints is None:
+            raise ValueError(f"LQG: a chance constraint (epsilon = {self.settings.chance.epsilon}) needs a system with "
+                             "state_constraints")
 
     def gain(self, mean, k: int):
         """Linearized LQR gain at the means [B, n]: K [B, m, n], cost-to-go P [B, n, n], ok [B]."""
@@ -83,7 +87,7 @@ class LQG(Planner):
         offset = mean - self.cost.target
         u = self.system.clip_input(-(gain @ offset.unsqueeze(-1)).squeeze(-1))
         u = torch.where(ok.unsqueeze(-1), u, self.system.clip_input(torch.zeros_like(u)))
-        if self.settings.chance_epsilon is not None and not self.perfect_information:
+        if self.settings.chance is not None and not self.perfect_information:
             u = self.tightened(belief, u, k)
         value = ((offset.unsqueeze(-2) @ P).squeeze(-2) * offset).sum(-1) + (P * belief.cov.detach()).sum((-2, -1))
         status = torch.where(ok, int(PlanStatus.CONVERGED), int(PlanStatus.NUMERICAL_FAILURE))
@@ -104,7 +108,7 @@ class LQG(Planner):
         predicted_cov = A @ cov @ A.mT + system.process_cov(f0, k)
         normals, offsets = system.state_constraints.at(k + 1)
         normals, offsets = normals.to(mean), offsets.to(mean)
-        z = -float(torch.special.ndtri(torch.tensor(self.settings.chance_epsilon, dtype=torch.float64)))
+        z = -float(torch.special.ndtri(torch.tensor(self.settings.chance.epsilon, dtype=torch.float64)))
         spread = ((normals @ predicted_cov) * normals).sum(-1).clamp_min(0.0).sqrt()   # [B, c]
         limits = offsets - z * spread
         du = torch.zeros_like(u)
@@ -131,7 +135,7 @@ class Oracle(LQG):
     perfect_information = True
 
     def __init__(self, system: System, settings: LQGSettings | None = None):
-        if settings is not None and settings.chance_epsilon is not None:
-            raise ValueError(f"Oracle: chance_epsilon = {settings.chance_epsilon} is not honoured: the Oracle applies "
-                             "the LQR gain to the true state and has no belief to back off; remove chance_epsilon")
+        if settings is not None and settings.chance is not None:
+            raise ValueError(f"Oracle: a chance constraint (epsilon = {settings.chance.epsilon}) is not honoured: the "
+                             "Oracle applies the LQR gain to the true state and has no belief to back off; remove it")
         super().__init__(system, settings)

@@ -30,16 +30,30 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-from ..tree.rules import Expected, GaussHermite, Hypotheses, MeasurementRule, NoMeasurement, SigmaPoints
-from ..planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings, Oracle
-from ..models.systems import DEFAULT_SYSTEM, SYSTEMS
-from ..filters.estimator import FilterSettings
+from ..beliefs.chance import ChanceConstraint
+from ..filters.estimator import FILTERS, FilterSettings, SingleUKF, filter_keys, filter_record
 from ..filters.ukf import UnscentedSettings
+from ..models.systems import DEFAULT_SYSTEM, SYSTEMS
+from ..optimizers.gradient import GradientDescent
+from ..optimizers.newton import NewtonCG, ProjectedNewton
+from ..planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings, Oracle
+from ..tree.rules import Expected, GaussHermite, Hypotheses, MeasurementRule, NoMeasurement, SigmaPoints
 
 PLANNER_TYPES = {"LQG": (LQG, LQGSettings), "ApproxCLF": (ApproxCLF, ApproxCLFSettings),
                  "DiscreteCLF": (DiscreteCLF, DiscreteCLFSettings), "OLF": (OLF, ApproxCLFSettings),
                  "Oracle": (Oracle, LQGSettings)}
 DTYPES = ("float64", "float32")
+OPTIMIZERS = {"gradient": GradientDescent, "newton": ProjectedNewton, "newton-cg": NewtonCG}
+"""The optimizer types as scenario files name them; "auto" is ProjectedNewton with its NewtonCG fallback."""
+OPTIMIZER_NAMES = ("auto", *OPTIMIZERS)
+MOVED_KEYS = {
+    "iterations": "optimizer", "step_size": "optimizer", "armijo": "optimizer", "tolerance": "optimizer",
+    "newton_iterations": "optimizer (iterations)", "hessian_step": "optimizer", "predictor": "optimizer",
+    "hessian_differences": "optimizer (differences)", "newton_max_variables": "optimizer (max_variables)",
+    "cg_iterations": "optimizer", "dominance_margin": "optimizer",
+    "chance_epsilon": "chance (epsilon)", "constraint_method": "chance (method)", "constraint_weight": "chance (weight)",
+    "constraint_bound": "chance (bound)", "constraint_iterations": "chance (iterations)"}
+"""Planner keys of older scenario files -> the table that holds them now."""
 
 
 def check_device(device: str) -> None:
@@ -147,8 +161,8 @@ class BranchingSettings:
     """Measurement rules to compare."""
     olf: bool = True
     """Also run OLF (no anticipated measurement) at the same horizon."""
-    settings: dict = field(default_factory=dict)
-    """ApproxCLFSettings fields shared by all compared planners (besides horizon and rule)."""
+    settings: ApproxCLFSettings = ApproxCLFSettings()
+    """The settings every compared planner shares (its horizon and rule are set per planner)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.horizon, int) or self.horizon < 1:
@@ -170,8 +184,8 @@ class Config:
     """The UKF of the simulator and of every planner ([estimator])."""
     planner_estimators: dict = field(default_factory=dict)
     """NAME -> UnscentedSettings overriding ``estimator`` for that method ([planners.NAME.estimator])."""
-    filter: FilterSettings = FilterSettings()
-    """The filter type of the simulator ([estimator] type = ...)."""
+    filter: FilterSettings = SingleUKF()
+    """The filter of the simulator ([estimator] type = ... and its keys)."""
     planner_filters: dict = field(default_factory=dict)
     """NAME -> FilterSettings overriding ``filter`` for that method."""
     source: str = "<defaults>"
@@ -208,20 +222,44 @@ class Config:
 
     def to_dict(self) -> dict:
         """A JSON-ready record of the whole configuration (rules spelled as in the file)."""
-        def settings_dict(settings):
-            out = {}
-            for f in dataclasses.fields(settings):
-                value = getattr(settings, f.name)
-                out[f.name] = rule_name(value) if isinstance(value, MeasurementRule) else value
-            return out
         return {"source": self.source, "experiment": dataclasses.asdict(self.experiment), "system": dict(self.system),
                 "estimator": {**dataclasses.asdict(self.estimator), **_filter_record(self.filter)},
-                "planners": {name: {"type": kind, **settings_dict(settings),
+                "planners": {name: {"type": kind, **settings_record(settings),
                                     **({"estimator": {**dataclasses.asdict(self.planner_estimators[name]),
                                                       **_filter_record(self.planner_filters[name])}}
                                        if name in self.planner_estimators else {})}
                              for name, (kind, settings) in self.planners.items()},
-                "branching": None if self.branching is None else dataclasses.asdict(self.branching)}
+                "branching": None if self.branching is None else {
+                    **{f.name: getattr(self.branching, f.name) for f in dataclasses.fields(self.branching)},
+                    "settings": settings_record(self.branching.settings)}}
+
+
+def optimizer_name(optimizer) -> str:
+    """The scenario-file type of an optimizer object: "gradient", "newton" or "newton-cg"."""
+    return next(name for name, cls in OPTIMIZERS.items() if isinstance(optimizer, cls))
+
+
+def optimizer_label(optimizer) -> str:
+    """The name a scenario file would use: as ``optimizer_name``, and "auto" for ProjectedNewton with a fallback."""
+    return "auto" if isinstance(optimizer, ProjectedNewton) and optimizer.fallback is not None else \
+        optimizer_name(optimizer)
+
+
+def settings_record(settings) -> dict:
+    """A planner's settings as a plain record: rules spelled as in scenario files, the optimizer and the chance
+    constraint as tables with their type (``{"type": "gradient", "iterations": 10, ...}``), tuples as lists."""
+    def plain(value):
+        if isinstance(value, MeasurementRule):
+            return rule_name(value)
+        if isinstance(value, (GradientDescent, ProjectedNewton, NewtonCG)):
+            return {"type": optimizer_name(value), **{f.name: plain(getattr(value, f.name))
+                                                      for f in dataclasses.fields(value)}}
+        if dataclasses.is_dataclass(value):
+            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, tuple):
+            return [plain(v) for v in value]
+        return value
+    return {f.name: plain(getattr(settings, f.name)) for f in dataclasses.fields(settings)}
 
 
 def _describe(hint) -> str:
@@ -268,11 +306,24 @@ def _build(cls, table: dict, where: str):
     """Instantiate a settings dataclass from a TOML table, naming any bad key or value."""
     known = {f.name for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(table) - known)
+    moved = [key for key in unknown if key in MOVED_KEYS and MOVED_KEYS[key].split(" ")[0] in known]
+    if moved:
+        key = moved[0]
+        table_name, _, field_name = MOVED_KEYS[key].partition(" ")
+        field_name = field_name.strip("()") or key
+        raise ConfigError(f"{where}: {key} moved into the {table_name} table: write [{where.split('[')[-1][:-1]}."
+                          f"{table_name}] {field_name} = ... (docs/changelog.md)")
     if unknown:
         raise ConfigError(f"{where}: unknown key {unknown[0]!r} (allowed: {', '.join(sorted(known))})")
     hints = typing.get_type_hints(cls)
     values = {}
     for key, value in table.items():
+        if key == "optimizer" and cls is ApproxCLFSettings:
+            values[key] = optimizer_of(value, f"{where} optimizer" if isinstance(value, str) else f"{where[:-1]}.optimizer]")
+            continue
+        if key == "chance" and cls in (ApproxCLFSettings, DiscreteCLFSettings, LQGSettings):
+            values[key] = _chance(value, f"{where[:-1]}.chance]")
+            continue
         problem = None if key == "measurement_rule" else _type_problem(value, hints.get(key))
         if problem:
             raise ConfigError(f"{where} {key}: {problem}, got {value!r}")
@@ -292,40 +343,63 @@ def _build(cls, table: dict, where: str):
         raise ConfigError(f"{where}{' ' + key if key else ''}: {message}") from None
 
 
-SECOND_ORDER_KEYS = ("newton_iterations", "hessian_step", "hessian_differences", "predictor", "newton_max_variables",
-                     "dominance_margin", "cg_iterations")
-"""ApproxCLFSettings fields that only the Newton optimizers read."""
+def optimizer_of(value, where: str = "optimizer"):
+    """``optimizer = "NAME"`` or a table ``{type = "NAME", ...fields}`` -> an optimizer object. "newton" alone is
+    ProjectedNewton without a fallback; "auto" (the default) is ProjectedNewton with a NewtonCG fallback, which
+    takes the shared fields and ``cg_iterations``."""
+    if isinstance(value, str):
+        value = {"type": value}
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where}: expected one of {OPTIMIZER_NAMES} or a table with type = ..., got {value!r}")
+    table = dict(value)
+    kind = table.pop("type", None)
+    if kind not in OPTIMIZER_NAMES:
+        raise ConfigError(f"{where} type: expected one of {OPTIMIZER_NAMES}, got {kind!r}")
+    if kind == "auto":
+        newton = {f.name for f in dataclasses.fields(ProjectedNewton)} - {"fallback"}
+        cg = {f.name for f in dataclasses.fields(NewtonCG)}
+        unknown = sorted(set(table) - newton - cg)
+        if unknown:
+            raise ConfigError(f"{where}: unknown key {unknown[0]!r} (allowed: {', '.join(sorted(newton | cg))})")
+        fallback = _build(NewtonCG, {k: v for k, v in table.items() if k in cg}, where)
+        newton_settings = _build(ProjectedNewton, {k: v for k, v in table.items() if k in newton}, where)
+        return dataclasses.replace(newton_settings, fallback=fallback)
+    if kind == "newton":
+        fallback = table.pop("fallback", None)
+        built = _build(ProjectedNewton, table, where)
+        return dataclasses.replace(built, fallback=None if fallback is None else _build(NewtonCG, _table_of(
+            fallback, f"{where[:-1]}.fallback]"), f"{where[:-1]}.fallback]"))
+    return _build(OPTIMIZERS[kind], table, where)
 
 
-def unused_keys(settings, keys) -> list[str]:
-    """The keys among ``keys`` (fields the user set) that ``settings`` as a whole does not read: a chance
-    constraint's options without ``chance_epsilon``; the optimizers' options where another optimizer is chosen."""
-    keys = set(keys)
-    unused = []
-    if getattr(settings, "chance_epsilon", 0) is None:
-        unused += sorted(k for k in keys if k.startswith("constraint_"))
-    optimizer = getattr(settings, "optimizer", "auto")
-    if optimizer == "gradient":
-        unused += [k for k in SECOND_ORDER_KEYS if k in keys]
-    elif optimizer in ("newton", "newton-cg"):
-        unused += [k for k in ("iterations", "step_size") if k in keys]
-        unused += [k for k in (("cg_iterations",) if optimizer == "newton" else ("hessian_differences",
-                                                                                 "newton_max_variables")) if k in keys]
-    return unused
+def _table_of(value, where: str) -> dict:
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where}: expected a table, got {value!r}")
+    return dict(value)
+
+
+def _chance(value, where: str) -> ChanceConstraint:
+    """``[planners.NAME.chance]`` -> a ChanceConstraint."""
+    table = _table_of(value, where)
+    if "epsilon" not in table:
+        raise ConfigError(f"{where}: epsilon is missing (the allowed violation probability)")
+    return _build(ChanceConstraint, table, where)
 
 
 def _refuse_unused(settings, table: dict, where: str) -> None:
-    unused = unused_keys(settings, table)
+    """A chance-constraint key the planner's method does not read must not look like it changed anything."""
+    chance = getattr(settings, "chance", None)
+    if chance is None or not isinstance(table.get("chance"), dict):
+        return
+    unused = [key for key in table["chance"] if key not in chance.fields_read()]
     if unused:
-        key = unused[0]
-        why = ("it acts only with chance_epsilon" if key.startswith("constraint_") else
-               f"optimizer = {settings.optimizer!r} does not read it")
-        raise ConfigError(f"{where} {key}: {why}; remove it (or set what it belongs to)")
+        raise ConfigError(f"{where[:-1]}.chance] {unused[0]}: method {chance.method!r} does not read it (it reads "
+                          f"{', '.join(chance.fields_read())}); remove it")
 
 
 def _filter_record(settings: FilterSettings) -> dict:
     """The filter keys of a config record: none for the plain UKF (so UKF records read as before)."""
-    return {} if settings.type == "ukf" else {"filter": dataclasses.asdict(settings)}
+    return {} if settings.type == "ukf" else {"filter": filter_record(settings)}
 
 
 def _estimator(table, where: str, base: UnscentedSettings, base_filter: FilterSettings | None = None
@@ -333,20 +407,23 @@ def _estimator(table, where: str, base: UnscentedSettings, base_filter: FilterSe
     """[estimator]: the unscented transform (``preset = "isas" | "julier" | "merwe"`` and/or alpha, beta, kappa;
     keys override the preset) and the filter (``type = "ukf" | "gaussian-sum" | "particle"`` and its keys,
     see ``FilterSettings``). Keys left out keep ``base`` / ``base_filter``."""
-    base_filter = base_filter or FilterSettings()
+    base_filter = base_filter or SingleUKF()
     if table is None:
         return base, base_filter
     if not isinstance(table, dict):
         raise ConfigError(f"{where}: expected a table, got {table!r}")
     table = dict(table)
-    filter_keys = {f.name for f in dataclasses.fields(FilterSettings)}
-    filter_table = {key: table.pop(key) for key in list(table) if key in filter_keys}
-    chosen_filter = _build(FilterSettings, {**dataclasses.asdict(base_filter), **filter_table}, where)
-    unused = FilterSettings.unused_keys(chosen_filter.type, filter_table)
+    every_filter_key = {"type", *(key for kind in FILTERS for key in filter_keys(kind))}
+    filter_table = {key: table.pop(key) for key in list(table) if key in every_filter_key}
+    kind = filter_table.pop("type", base_filter.type)
+    if kind not in FILTERS:
+        raise ConfigError(f"{where} type: expected one of {tuple(FILTERS)}, got {kind!r}")
+    unused = [key for key in filter_table if key not in filter_keys(kind)]
     if unused:  # a key the filter would ignore must not look like it changed anything
-        from ..filters.estimator import FILTER_KEYS
-        raise ConfigError(f"{where} {unused[0]}: the filter type {chosen_filter.type!r} does not use it "
-                          f"(its keys: {', '.join(FILTER_KEYS[chosen_filter.type]) or 'none besides type'})")
+        raise ConfigError(f"{where} {unused[0]}: the filter type {kind!r} does not use it "
+                          f"(its keys: {', '.join(filter_keys(kind)) or 'none besides type'})")
+    inherited = dataclasses.asdict(base_filter) if base_filter.type == kind else {}
+    chosen_filter = _build(FILTERS[kind], {**inherited, **filter_table}, where)
     if "preset" in table:
         try:
             base = UnscentedSettings.preset(table.pop("preset"))
@@ -360,7 +437,7 @@ def _estimator(table, where: str, base: UnscentedSettings, base_filter: FilterSe
     except ConfigError as error:
         if "unknown key" in str(error):  # name every key the table allows
             key = str(error).split("unknown key ")[1].split(" ")[0]
-            allowed = sorted({f.name for f in dataclasses.fields(UnscentedSettings)} | filter_keys | {"preset"})
+            allowed = sorted({f.name for f in dataclasses.fields(UnscentedSettings)} | every_filter_key | {"preset"})
             raise ConfigError(f"{where}: unknown key {key} (allowed: {', '.join(allowed)})") from None
         raise
 
@@ -416,9 +493,11 @@ def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None 
         shared = table.pop("settings", {})
         if "horizon" in shared or "measurement_rule" in shared:
             raise ConfigError(f"{source}: [branching.settings]: horizon and measurement_rule are set by [branching]")
-        _refuse_unused(_build(ApproxCLFSettings, shared, f"{source}: [branching.settings]"), shared,
-                       f"{source}: [branching.settings]")  # validates the keys early
-        branching = _build(BranchingSettings, {**table, "settings": shared}, f"{source}: [branching]")
+        if not isinstance(shared, dict):
+            raise ConfigError(f"{source}: [branching.settings]: expected a table, got {shared!r}")
+        settings = _build(ApproxCLFSettings, shared, f"{source}: [branching.settings]")
+        _refuse_unused(settings, shared, f"{source}: [branching.settings]")
+        branching = dataclasses.replace(_build(BranchingSettings, table, f"{source}: [branching]"), settings=settings)
     config = Config(experiment=experiment, system=system, planners=planners, branching=branching, source=source,
                     estimator=estimator, planner_estimators=planner_estimators,
                     filter=filter_settings, planner_filters=planner_filters)

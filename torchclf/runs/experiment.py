@@ -26,14 +26,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from .config import PLANNER_TYPES, Config, ConfigError, parse_rule, rule_name
-from ..planners import ApproxCLFSettings, Planner
+from .config import PLANNER_TYPES, Config, ConfigError, parse_rule, settings_record
+from ..planners import Planner
 from .store import SCHEMA_VERSION, DamagedResults, ResultsError, environment, load_results, write_json_atomic
 from ..sim.closed_loop import SimulationResult, json_ready as _finite, paired_statistics, simulate
 from .progress import ProgressBar
 from .provenance import SEAL_KEY, check_seal, seal, seal_problem, system_record
 from ..models.system import System
-from ..filters.estimator import FilterSettings, make_estimator
+from ..filters.estimator import FilterSettings, SingleUKF, filter_record, make_estimator
 from ..filters.ukf import UKF, UnscentedSettings
 
 log = logging.getLogger(__name__)
@@ -48,7 +48,7 @@ class Method:
     settings: object
     estimator: UnscentedSettings = UnscentedSettings()
     """The unscented settings of this method's filter and of its planner's model."""
-    filter: FilterSettings = FilterSettings()
+    filter: FilterSettings = SingleUKF()
     """The filter of the simulation: the UKF, the Gaussian-sum UKF or the particle filter."""
     group: str = "main"
     """"main" (Table I) or "branching"."""
@@ -81,11 +81,11 @@ def methods_of(config: Config, branching: bool) -> list[Method]:
         b = config.branching
         for text in b.rules:
             rule = parse_rule(text)
-            settings = ApproxCLFSettings(**{**b.settings, "horizon": b.horizon, "measurement_rule": rule, "policy": "tree"})
+            settings = dataclasses.replace(b.settings, horizon=b.horizon, measurement_rule=rule, policy="tree")
             methods.append(Method(f"ApproxCLF {text}", "ApproxCLF", settings, config.estimator, config.filter,
                                   group="branching"))
         if b.olf:
-            settings = ApproxCLFSettings(**{**b.settings, "horizon": b.horizon})
+            settings = dataclasses.replace(b.settings, horizon=b.horizon)
             methods.append(Method("OLF (no anticipation)", "OLF", settings, config.estimator, config.filter,
                                   group="branching"))
     labels = [m.label for m in methods]
@@ -100,10 +100,7 @@ def methods_of(config: Config, branching: bool) -> list[Method]:
 
 
 def _settings_record(method: Method) -> dict:
-    out = {"type": method.kind, "group": method.group}
-    for f in dataclasses.fields(method.settings):
-        value = getattr(method.settings, f.name)
-        out[f.name] = rule_name(value) if hasattr(value, "branches") else value
+    out = {"type": method.kind, "group": method.group, **settings_record(method.settings)}
     return json.loads(json.dumps(out))  # tuples as lists: comparable with a record read back
 
 
@@ -149,7 +146,7 @@ def method_record(method: Method, planner: Planner, results: list[SimulationResu
     std = first.covs[..., i, i].clamp_min(0).sqrt()
     return _finite({
         "label": method.label, "settings": _settings_record(method), "estimator": dataclasses.asdict(method.estimator),
-        "filter": dataclasses.asdict(method.filter),
+        "filter": filter_record(method.filter),
         "dual": planner.dual, "perfect_information": planner.perfect_information, "complete": pooled.complete,
         "wall_time_s": wall_time, "tree_nodes_per_root": planner.tree_nodes(), "branches": planner.branches(),
         "limit_stops": limit_stops(pooled, system), "seeds": [r.seed for r in results],
@@ -215,7 +212,7 @@ def provenance(config: Config, method: Method, seed: int, system: dict | None = 
     return {"config_hash": config_hash(config), "label": method.label, "settings": _settings_record(method),
             "estimator": dataclasses.asdict(method.estimator), "seed": seed, "torchclf": __version__,
             "system": system if system is not None else system_record(config),
-            **({} if method.filter.type == "ukf" else {"filter": dataclasses.asdict(method.filter)})}
+            **({} if method.filter.type == "ukf" else {"filter": filter_record(method.filter)})}
 
 
 def _load_seed(path: Path, expected: dict) -> tuple[SimulationResult | None, float]:

@@ -124,14 +124,13 @@ def system_record(config, system=None) -> dict:
 
 def method_record(config, method) -> dict:
     """Everything of one method of ``config`` that its numbers depend on, besides the system and the seed."""
-    from .config import rule_name
+    from ..filters.estimator import filter_record
+    from .config import settings_record
 
-    settings = {f.name: getattr(method.settings, f.name) for f in dataclasses.fields(method.settings)}
-    settings = {k: rule_name(v) if hasattr(v, "branches") else v for k, v in settings.items()}
     ex = config.experiment
     return _plain({  # numbers rounded as in the system's record: 1 and 1.0 are the same setting
-        "type": method.kind, "group": method.group, "settings": settings,
-        "estimator": dataclasses.asdict(method.estimator), "filter": dataclasses.asdict(method.filter),
+        "type": method.kind, "group": method.group, "settings": settings_record(method.settings),
+        "estimator": dataclasses.asdict(method.estimator), "filter": filter_record(method.filter),
         "experiment": {"runs": ex.runs, "steps": ex.steps, "dtype": ex.dtype, "device": ex.device}})
 
 
