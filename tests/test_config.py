@@ -13,7 +13,7 @@ from helpers import CONFIGS
 @pytest.mark.parametrize("name", ["tunnel.toml", "tunnel_quick.toml", "branching.toml"])
 def test_shipped_configs_load(name):
     config = load_config(CONFIGS / name)
-    assert config.experiment.runs >= 1 and config.branching is not None
+    assert config.experiment.runs >= 1 and config.experiment.methods
     assert config.make_system().name == "tunnel"
 
 
@@ -51,8 +51,7 @@ def test_keys_map_onto_settings_and_overrides_apply(tmp_path):
     ("[system]\nname = 'cartpole'\n", r"\[system\] name: unknown system 'cartpole'"),
     ("[system]\nwal = 3\n", r"\[system\]: unknown key 'wal'"),
     ("[system]\ncrash_limit = 20.0\n", r"\[system\] tunnel: crash_limit"),
-    ("[branching]\nrules = ['expected', 'gh']\n", r"\[branching\].*unknown measurement rule 'gh'"),
-    ("[branching.settings]\niteratons = 3\n", r"\[branching.settings\]: unknown key 'iteratons'"),
+    ("[branching]\nhorizon = 4\n", r"\[branching\] is gone: .*torchclf sweep configs/sweeps/branching.toml"),
     ("[experiment\n", r"not valid TOML"),
 ])
 def test_bad_config_names_file_and_key(tmp_path, text, message):
@@ -82,7 +81,7 @@ def test_every_shipped_config_builds_all_its_planners_and_filters(path):
 
     config = load_config(path)
     system = config.make_system()
-    methods = methods_of(config, branching=config.branching is not None)
+    methods = methods_of(config)
     assert methods
     for method in methods:
         planner = method.build(system.model)

@@ -61,7 +61,7 @@ def test_estimator_table_sets_every_method_and_a_planner_table_overrides_it():
     assert config.estimator == tc.UnscentedSettings.isas()
     assert config.estimator_of("LQG") == config.estimator_of("ApproxCLF") == tc.UnscentedSettings.isas()
     assert config.estimator_of("Wide") == tc.UnscentedSettings.julier()
-    methods = {m.label: m for m in methods_of(config, branching=False)}
+    methods = {m.label: m for m in methods_of(config)}
     assert methods["Wide"].estimator == tc.UnscentedSettings.julier()
     planner = methods["ApproxCLF"].build(config.make_system())
     assert planner.ukf.settings == tc.UnscentedSettings.isas()

@@ -12,7 +12,7 @@ import pytest
 
 from torchclf.runs import cli
 from torchclf.runs.config import config_from_dict, tomllib
-from torchclf.runs.experiment import run_experiment
+from torchclf.runs.experiment import information_accounting, run_experiment
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = """
@@ -26,12 +26,6 @@ horizon = 3
 continuation_steps = 1
 [planners.DiscreteCLF]
 horizon = 2
-[branching]
-horizon = 2
-rules = ["expected", "gauss-hermite-2"]
-[branching.settings]
-candidates = 2
-continuation_steps = 1
 """
 
 
@@ -76,26 +70,44 @@ def test_kill_midway_then_resume_gives_the_uninterrupted_results(tmp_path):
         assert (tmp_path / "killed" / name).exists()
 
 
-def test_results_record_config_seed_versions_and_branching(tmp_path):
+@pytest.mark.slow
+def test_the_branching_comparison_is_a_sweep_that_the_main_job_runs(tmp_path):
+    config = tmp_path / "small.toml"
+    config.write_text(SMALL.replace("runs = 3", "runs = 2").replace("steps = 6", "steps = 3"))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    job = benchmark("--config", str(config), "--branching", "--out", str(tmp_path / "out"), env=env)
+    output = job.communicate(timeout=600)[0].decode()
+    assert job.returncode == 0, output
+    folder = tmp_path / "out" / "branching"
+    summary = json.loads((folder / "sweep.json").read_text())
+    # at the main job's runs, steps and seed; the rules of configs/branching.toml and OLF, paired against OLF
+    assert summary["sweep"]["seeds"] == [11] and summary["status"]["done"] == 6
+    rows = summary["cells"][0]["methods"]
+    assert rows["ApproxCLF gauss-hermite-2"]["tree_nodes_per_root"] == 1 + 2 + 4 + 8 + 16 and rows["ApproxCLF gauss-hermite-2"]["runs"] == 2
+    assert rows["OLF (no anticipation)"]["branches"] is None and "paired_vs_reference" in rows["ApproxCLF expected"]
+    text = (folder / "sweep.md").read_text()
+    assert "## What each method plans over" in text and " ms |" in text
+    assert (folder / "sweep.png").exists() and "law of total variance" in (folder / "information.md").read_text()
+    assert "| gauss-hermite-5 | 5 |" in (folder / "information.md").read_text()
+
+
+def test_results_record_config_seed_versions_and_the_information_accounting(tmp_path):
     config = config_from_dict(tomllib.loads(SMALL), "small.toml")
-    results = run_experiment(config, tmp_path, branching=True, progress=None)
+    results = run_experiment(config, tmp_path, progress=None)
     assert results["seed"] == 11 and results["config"]["experiment"]["runs"] == 3
     assert {"torch", "numpy", "torchclf", "python", "machine"} <= set(results["environment"])
     method_file = json.loads((tmp_path / "methods" / "LQG" / "seed-11.json").read_text())
     assert method_file["seed"] == 11 and method_file["environment"]["torch"] and method_file["config"]["experiment"]
-    assert list(results["methods"]) == ["LQG", "ApproxCLF", "DiscreteCLF", "ApproxCLF expected",
-                                        "ApproxCLF gauss-hermite-2", "OLF (no anticipation)"]
-    branch = results["methods"]["ApproxCLF gauss-hermite-2"]
-    assert branch["branches"] == 2 and branch["tree_nodes_per_root"] == 1 + 2 + 4
-    assert len(branch["total_costs"]) == 3 and len(branch["stop_steps"]) == 3
-    rows = results["information_accounting"]
-    expected, hermite = rows[0], rows[1]
+    assert list(results["methods"]) == ["LQG", "ApproxCLF", "DiscreteCLF"]
+    tree = results["methods"]["ApproxCLF"]
+    assert tree["branches"] == 1 and tree["tree_nodes_per_root"] == 4  # depths 0..N
+    assert len(tree["total_costs"]) == 3 and len(tree["stop_steps"]) == 3
+    expected, hermite = information_accounting(config, ("expected", "gauss-hermite-2"))
     assert hermite["total"] == pytest.approx(hermite["no_measurement"], rel=1e-10)  # the law of total variance
     assert expected["spread"] == pytest.approx(0.0, abs=1e-12) and expected["total"] <= expected["no_measurement"]
     written = cli.write_report(tmp_path)
-    assert (tmp_path / "branching.md").exists() and (tmp_path / "branching.png").exists()
     assert "Paired differences" in (tmp_path / "table.md").read_text()
-    assert len(written) == 6
+    assert len(written) == 4
 
 
 def test_cli_run_plot_table_and_errors(tmp_path, capsys):
@@ -143,10 +155,12 @@ def test_progress_lines_redraw_on_a_terminal_and_thin_out_in_a_log():
         for done in range(1, 11):
             line(done, 10, done // 5)
     assert log.getvalue().count("\n") == 5 and "10/10 steps  stops so far 2" in log.getvalue()  # every fifth
-    assert terminal.getvalue().count("\r") == 10 and terminal.getvalue().endswith("\n")  # redrawn in place
+    assert "\r" not in log.getvalue()
+    drawn = terminal.getvalue()  # a tqdm bar, redrawn in place and ended with the last step
+    assert drawn.count("\r") >= 10 and drawn.endswith("\n") and "10/10" in drawn and "stops so far 2" in drawn
     sweep = io.StringIO()
     bar = SweepProgress(2, 1, sweep)
     task = type("T", (), {"method": "LQG", "cell": 0, "seed": 1})()
     bar(task, False)
     bar(task, True)
-    assert sweep.getvalue().splitlines()[-1].startswith("sweep [##############################]    2/2 tasks  1 done  1 failed")
+    assert sweep.getvalue().splitlines()[-1].startswith("sweep 2/2 tasks  1 done  1 failed")

@@ -63,7 +63,7 @@ def test_the_planner_job_compares_optimizers_on_closed_loop_beliefs(tmp_path, mo
 def test_compiled_variants_stand_beside_their_eager_twins(tmp_path):
     config = tmp_path / "p.toml"
     config.write_text(CONFIG)
-    method = next(m for m in planner_benchmark.methods_of(planner_benchmark.load_config(config), branching=False)
+    method = next(m for m in planner_benchmark.methods_of(planner_benchmark.load_config(config))
                   if m.label == "ApproxCLF")
     plain, both = planner_benchmark.variants(method), planner_benchmark.variants(method, compiled=True)
     assert [name for name, _ in both] == [f"{name}, {mode}" for name, _ in plain for mode in ("eager", "compiled")]
@@ -81,7 +81,7 @@ def test_the_sampled_beliefs_are_half_near_the_centre(monkeypatch):
     monkeypatch.setattr(planner_benchmark, "PER_STEP", 10)
     config = load_config(CONFIGS / "planners.toml")
     truth = config.make_system()
-    method = next(m for m in methods_of(config, branching=False) if m.label == "ApproxCLF-GM")
+    method = next(m for m in methods_of(config) if m.label == "ApproxCLF-GM")
     (k, belief), = planner_benchmark.sample_beliefs(config, method, truth, truth.model)
     assert k == 10 and isinstance(belief, tc.GaussianMixture) and belief.components == 2
     means = belief.moments().mean[:, 0].abs()

@@ -554,8 +554,6 @@ def test_settings_that_the_chosen_optimizer_or_chance_method_leave_unread_are_re
          r"\[planners.ApproxCLF.optimizer\] type: expected one of \('auto', 'gradient', 'newton', 'newton-cg'\)"),
         ("[planners.ApproxCLF]\noptimizer = \"newton\"\ncg_iterations = 5\n",
          r"\[planners.ApproxCLF\]: cg_iterations moved into the optimizer table"),
-        ("[branching]\n[branching.settings.optimizer]\ntype = \"gradient\"\ncg_iterations = 5\n",
-         r"\[branching.settings.optimizer\]: unknown key 'cg_iterations'"),
     ]:
         with pytest.raises(ConfigError, match=message):
             config_from_dict(tomllib.loads(table), "c.toml")

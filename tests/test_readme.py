@@ -1,5 +1,5 @@
 """The README and the guide: their Python examples run as written (in order, sharing one namespace), and every
-relative link in README.md and docs/ resolves."""
+relative link in README.md and docs/ (every page below it) resolves."""
 
 import re
 from pathlib import Path
@@ -9,7 +9,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 GUIDE = ROOT / "docs" / "guide.md"
-DOCS = [README, *sorted((ROOT / "docs").glob("*.md"))]
+DOCS = [README, *sorted((ROOT / "docs").rglob("*.md"))]  # the pages, docs/results/ and the API reference
 
 
 @pytest.mark.slow

@@ -260,8 +260,8 @@ def write_results(tmp_path, text):
     ("{not json", "not valid JSON"),
     ("[1, 2]", "expected a JSON object, got list"),
     ('{"schema": 1}', "schema version 1"),
-    ('{"schema": 2, "config": {}, "methods": {}, "seeds": [0]}', "missing key 'scenario'"),
-    ('{"schema": 2, "config": {"experiment": {"runs": 1, "steps": 1}}, "methods": {"A": {"label": "A"}}, '
+    ('{"schema": 3, "config": {}, "methods": {}, "seeds": [0]}', "missing key 'scenario'"),
+    ('{"schema": 3, "config": {"experiment": {"runs": 1, "steps": 1}}, "methods": {"A": {"label": "A"}}, '
      '"seeds": [0], "scenario": {}}', "methods\\['A'\\] misses 'settings'"),
     ("[" * 100000 + "]" * 100000, "nested too deeply"),
 ])
@@ -280,7 +280,6 @@ def test_labels_are_escaped_in_markdown(tmp_path):
 
 @pytest.mark.parametrize("text, message", [
     ('[experiment]\nmethods = "LQG"\n', r"\[experiment\] methods: expected a list of strings, got 'LQG'"),
-    ('[branching]\nrules = "expected"\n', r"\[branching\] rules: expected a list of strings, got 'expected'"),
     ("[planners.ApproxCLF]\nhorizon = true\n", r"\[planners.ApproxCLF\] horizon: expected an integer, got True"),
     ("[planners.ApproxCLF]\ngammas = ['a']\n", r"\[planners.ApproxCLF\] gammas: expected a list of finite numbers"),
     ("[planners.DiscreteCLF]\ninputs = [0.1, 0.2]\n", r"\[planners.DiscreteCLF\] inputs: expected a list of lists"),
@@ -356,15 +355,11 @@ def test_labels_that_would_share_or_escape_a_result_folder(tmp_path):
 
 
 def test_carriage_returns_and_failures_are_marked_in_every_table(tmp_path):
-    from torchclf.report.tables import branching_markdown, table_markdown
+    from torchclf.report.tables import table_markdown
 
     text = SMALL.replace('methods = ["LQG", "OLF"]', 'methods = ["a\\rb"]') + '[planners."a\\rb"]\ntype = "LQG"\n'
     results = run_experiment(config_from_dict(tomllib.loads(text), "s.toml"), tmp_path, progress=None)
     assert "| a b |" in table_markdown(results)
-    record = results["methods"]["a\rb"]
-    record["summary"]["failed_runs"] = 2
-    results["methods"] = {"y": {**record, "settings": {**record["settings"], "group": "branching"}}}
-    assert "failed runs (out of the cost)" in branching_markdown(results) and "| 0 of 3 | 2 |" in branching_markdown(results)
 
 
 # 11. a time-variant constraint that turns bad at a later step

@@ -86,7 +86,7 @@ def test_pooled_statistics_equal_a_hand_computation_from_per_seed_runs(tmp_path)
     results = run_experiment(config, tmp_path, progress=None)
     single = {seed: {m.label: simulate(config.make_system(), m.build(config.make_system()), 4, 5, seed,
                                        estimator=tc.UKF(config.make_system(), m.estimator))
-                     for m in methods_of(config, False)}
+                     for m in methods_of(config)}
               for seed in (3, 4)}
     for label in ("LQG", "ApproxCLF", "Oracle"):
         record = results["methods"][label]

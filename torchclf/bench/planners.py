@@ -160,7 +160,7 @@ def planner_job(config_path: Path, out: Path, method_names=None, compiled: bool 
     config = load_config(config_path)
     truth = config.make_system()
     system = truth.model
-    methods = [m for m in methods_of(config, branching=False)
+    methods = [m for m in methods_of(config)
                if method_names is None or m.label in method_names]
     started = time.perf_counter()
     rows = []

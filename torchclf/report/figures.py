@@ -1,4 +1,4 @@
-"""Figures from a results.json: Figs. 3-5 (sample runs, one run with its estimate, det P) and the branching comparison.
+"""Figures from a results.json: Figs. 3-5 (sample runs, one run with its estimate, det P).
 
 matplotlib is imported lazily and only through ``matplotlib.figure.Figure``
 (no pyplot, no global backend switch), so importing torchclf never touches a
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .tables import FIG3_RUNS, last_value, partial_label
+from .tables import FIG3_RUNS, partial_label
 
 COLORS = {"ApproxCLF": "tab:green", "DiscreteCLF": "tab:blue", "LQG": "tab:red", "OLF": "tab:orange",
           "Oracle": "black"}
@@ -39,7 +39,7 @@ def _color(label: str, index: int) -> str:
 def _main(results: dict) -> dict:
     """The main methods by their shown label (an interrupted method's marked with the seeds it holds)."""
     seeds = results.get("seeds", [results.get("seed")])
-    return {partial_label(k, v, seeds): v for k, v in results["methods"].items() if v["settings"]["group"] == "main"}
+    return {partial_label(k, v, seeds): v for k, v in results["methods"].items()}
 
 
 def _scenario(results: dict) -> dict:
@@ -151,39 +151,8 @@ def fig5_covariance(results: dict, path: Path) -> Path:
     return path
 
 
-def branching_figure(results: dict, path: Path) -> Path:
-    """Cost +- 95% CI, safety stops, det(P) at the end and planning time per branching method."""
-    methods = {k: v for k, v in results["methods"].items() if v["settings"]["group"] == "branching"}
-    labels = list(methods)
-    summaries = [methods[k]["summary"] for k in labels]
-    mean = np.array([s["total_cost_mean"] for s in summaries])
-    ci = np.array([s["total_cost_ci95"] for s in summaries], dtype=float)
-    fig = _figure(figsize=(11, 7))
-    axes = fig.subplots(2, 2)
-    x = np.arange(len(labels))
-    axes[0, 0].errorbar(x, mean, yerr=[mean - ci[:, 0], ci[:, 1] - mean], fmt="o", capsize=4)
-    axes[0, 0].set_title("total realized cost (mean, 95% CI)", fontsize=9)
-    axes[0, 1].bar(x, [s["safety_stops"] for s in summaries], color="tab:red")
-    axes[0, 1].set_title("safety stops", fontsize=9)
-    final_det = [last_value(s["mean_det_cov_per_step"]) for s in summaries]
-    axes[1, 0].bar(x, final_det, color="tab:purple")
-    axes[1, 0].set_title("mean det(P) at the last step (linear scale, from 0)", fontsize=9)
-    axes[1, 1].bar(x, [1e3 * s["median_planning_time_s"] for s in summaries], color="tab:gray")
-    axes[1, 1].set_yscale("log")
-    axes[1, 1].set_title("median planning time per step (ms, all runs batched)", fontsize=9)
-    for ax in axes.flat:
-        ax.set_xticks(x)
-        ax.set_xticklabels([f"{k}\n({methods[k]['tree_nodes_per_root']} nodes)" for k in labels], fontsize=7, rotation=20)
-    fig.suptitle("Measurement branching: what each extra branch buys and costs", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    return path
-
-
 def all_figures(results: dict, out: Path) -> list[Path]:
     out = Path(out)
     paths = [fig3_runs(results, out / "fig3_runs.png"), fig4_trajectories(results, out / "fig4_trajectories.png"),
              fig5_covariance(results, out / "fig5_covariance.png")]
-    if any(v["settings"]["group"] == "branching" for v in results["methods"].values()):
-        paths.append(branching_figure(results, out / "branching.png"))
     return paths

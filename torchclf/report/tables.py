@@ -1,5 +1,5 @@
 """The tables of a results file: Table I beside the scenario's reference numbers, the per-seed block, the paired
-differences, and the branching comparison (Markdown)."""
+differences, and the one-step information accounting (Markdown)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import math
 
 
 class ResultsError(ValueError):
-    """A results file that is cannot be used (not, or no longer, a torchclf results file, or one with nothing to tabulate); the message names the file and the problem."""
+    """A results file that cannot be used (not, or no longer, a torchclf results file, or one with nothing to
+    tabulate); the message names the file and the problem."""
 
 
 FIG3_RUNS = 10
@@ -87,7 +88,7 @@ def table_markdown(results: dict) -> str:
     state = scenario.get("plotted_state", 0)
     state_name = (scenario.get("state_label") or "x").split(" (")[0]
     limit_label = scenario.get("limit_stop_label")
-    main = {k: v for k, v in results["methods"].items() if v["settings"]["group"] == "main"}
+    main = results["methods"]
     if not main:
         raise ResultsError("no method has finished yet (the run was interrupted in its first method): nothing to "
                            "tabulate; continue it with --resume")
@@ -219,39 +220,25 @@ def table_markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
-def branching_markdown(results: dict, accounting: list[dict] | None = None) -> str:
-    """The measurement-branching comparison table and what it means."""
-    methods = {k: v for k, v in results["methods"].items() if v["settings"]["group"] == "branching"}
-    lines = ["# Measurement branching", "",
-             "| method | L | tree nodes per root | total cost (mean, 95% CI) | safety stops | failed runs (out of the cost) "
-             "| mean det(P) last step | median planning time per step |",
-             "|---|---|---|---|---|---|---|---|"]
-    for label, record in methods.items():
-        s = record["summary"]
-        det = last_value(s["mean_det_cov_per_step"])
-        lines.append(f"| {_escape(label)} | {record['branches'] or '-'} | {record['tree_nodes_per_root']} | {s['total_cost_mean']:.2f} "
-                     f"[{s['total_cost_ci95'][0]:.2f}, {s['total_cost_ci95'][1]:.2f}] | {s['safety_stops']} of {s['runs']} "
-                     f"| {s.get('failed_runs', 0)} | {det:.3g} | {1e3 * s['median_planning_time_s']:.0f} ms |")
-    lines += ["", "All methods use the same horizon, per-node tree controls and the same noise. Planning time is one "
-              "batched plan call for all runs.", ""]
-    if accounting:
-        lines += ["## Where the value of information goes (law of total variance)", "",
-                  "One UKF step from the belief below, then the expected quadratic state cost "
-                  "E_j E{g_N(x) | branch j} over the rule's branches j (for a quadratic cost E_j[m_j' Q m_j + tr(Q P_j)]; "
-                  "m is the predicted mean):", "",
-                  "| rule | L | covariance part E_j [E g(x_j) - g(m_j)] | branch means E_j g(m_j) - g(m) | sum | no measurement |",
-                  "|---|---|---|---|---|---|"]
-        for row in accounting:
-            lines.append(f"| {row['rule']} | {row['branches']} | {row['posterior_trace']:.5f} | {row['spread']:.5f} "
-                         f"| {row['total']:.5f} | {row['no_measurement']:.5f} |")
-        lines += ["", f"Belief: {accounting[0]['belief']}.", "",
-                  "With L >= 2 the branch means spread by exactly the covariance that the update removes "
-                  "(for a Gaussian-sum rule that matches S: E_j[K (y_j - y) (y_j - y)' K'] = K S K'), so the one-step "
-                  "expected cost equals the no-measurement cost: information has no value by itself. It pays "
-                  "only through better *future* control in each branch, which needs per-node controls and a "
-                  "horizon long enough for the branches to act differently. L = 1 (the expected measurement) has "
-                  "no spread, so it books the covariance drop K S K' as a gain: that is what makes the expected-"
-                  "measurement configuration seek information cheaply, and also what makes it optimistic. (Its one branch "
-                  "mean moves only where y = h(E{x}) differs from the unscented mean of h, e.g. at a kink of h "
-                  "that the sigma points straddle.)", ""]
+def information_markdown(accounting: list[dict]) -> str:
+    """The one-step information accounting of ``experiment.information_accounting`` and what it means."""
+    lines = ["# Where the value of information goes (law of total variance)", "",
+             "One UKF step from the belief below, then the expected quadratic state cost "
+             "E_j E{g_N(x) | branch j} over the rule's branches j (for a quadratic cost E_j[m_j' Q m_j + tr(Q P_j)]; "
+             "m is the predicted mean):", "",
+             "| rule | L | covariance part E_j [E g(x_j) - g(m_j)] | branch means E_j g(m_j) - g(m) | sum | no measurement |",
+             "|---|---|---|---|---|---|"]
+    for row in accounting:
+        lines.append(f"| {row['rule']} | {row['branches']} | {row['posterior_trace']:.5f} | {row['spread']:.5f} "
+                     f"| {row['total']:.5f} | {row['no_measurement']:.5f} |")
+    lines += ["", f"Belief: {accounting[0]['belief']}.", "",
+              "With L >= 2 the branch means spread by exactly the covariance that the update removes "
+              "(for a Gaussian-sum rule that matches S: E_j[K (y_j - y) (y_j - y)' K'] = K S K'), so the one-step "
+              "expected cost equals the no-measurement cost: information has no value by itself. It pays "
+              "only through better *future* control in each branch, which needs per-node controls and a "
+              "horizon long enough for the branches to act differently. L = 1 (the expected measurement) has "
+              "no spread, so it books the covariance drop K S K' as a gain: that is what makes the expected-"
+              "measurement configuration seek information cheaply, and also what makes it optimistic. (Its one branch "
+              "mean moves only where y = h(E{x}) differs from the unscented mean of h, e.g. at a kink of h "
+              "that the sigma points straddle.)", ""]
     return "\n".join(lines)

@@ -1,6 +1,6 @@
 """The ``torchclf`` command line: run a scenario, redraw its figures, print its table.
 
-    torchclf run CONFIG.toml [--runs N] [--steps N] [--seed S | --seeds S1 S2 ...] [--methods A B] [--branching]
+    torchclf run CONFIG.toml [--runs N] [--steps N] [--seed S | --seeds S1 S2 ...] [--methods A B]
                              [--out DIR] [--resume DIR]
     torchclf sweep SWEEP.toml [--backend serial|ray] [--address ADDR] [--workers N] [--out DIR] [--resume DIR]
                               [--runs N] [--steps N] [--seeds S1 S2 ...]
@@ -37,7 +37,6 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", choices=["closed-form", "urdf"],
                         help="shorthand for --system robot=VALUE (the tunnel walker: closed form, or the URDF body "
                              "with footprint-based safety stops)")
-    parser.add_argument("--branching", action="store_true", help="also run the measurement-branching comparison")
     parser.add_argument("--out", type=Path, help="output folder (default results/<timestamp>)")
     parser.add_argument("--resume", type=Path, metavar="DIR", help="continue an interrupted run in DIR")
 
@@ -100,7 +99,7 @@ def system_overrides(pairs: list[str]) -> dict:
 
 
 def write_report(out: Path) -> list[Path]:
-    """table.md, the figures and (with a branching comparison) branching.md, from OUT/results.json;
+    """table.md and the figures from OUT/results.json;
     for a sweep folder sweep.json, sweep.md and sweep.png from its task files. results.json and the task files are
     only read; a folder that cannot be written is a ConfigError."""
     out = Path(out)
@@ -113,7 +112,7 @@ def write_report(out: Path) -> list[Path]:
 
 def _write_report(out: Path) -> list[Path]:
     from ..report import figures as plots
-    from ..report.tables import branching_markdown, table_markdown
+    from ..report.tables import table_markdown
     from .store import DamagedResults, load_results
 
     if (out / "sweep.json").exists():
@@ -133,9 +132,6 @@ def _write_report(out: Path) -> list[Path]:
         results = load_results(results_path)
         (out / "table.md").write_text(table_markdown(results))
         written = [out / "table.md", *plots.all_figures(results, out)]
-        if results.get("branching"):
-            (out / "branching.md").write_text(branching_markdown(results, results.get("information_accounting")))
-            written.append(out / "branching.md")
     except ResultsError as error:
         hint = (f"; rebuild it from its simulation files with `torchclf run CONFIG --resume {out}`"
                 if isinstance(error, DamagedResults) and "--resume" not in str(error) and (out / "methods").is_dir()
@@ -146,7 +142,7 @@ def _write_report(out: Path) -> list[Path]:
     return written
 
 
-def run_from_args(config_path: Path, args, branching: bool | None = None) -> Path:
+def run_from_args(config_path: Path, args) -> Path:
     """Load the config with the command-line overrides, run it, write the report; return the output folder."""
     from .experiment import run_experiment
 
@@ -154,12 +150,9 @@ def run_from_args(config_path: Path, args, branching: bool | None = None) -> Pat
     config = load_config(config_path, overrides_of(args))
     out = args.resume or args.out or default_out()
     started = time.perf_counter()
-    run_experiment(config, out, branching=args.branching if branching is None else branching,
-                   resume=args.resume is not None)
+    run_experiment(config, out, resume=args.resume is not None)
     written = write_report(out)
-    for name in ("table.md", "branching.md"):
-        if (out / name).exists():
-            print((out / name).read_text())
+    print((out / "table.md").read_text())
     print(f"wall time {time.perf_counter() - started:.0f} s; wrote " + ", ".join(str(p) for p in [out / "results.json", *written]))
     return out
 

@@ -1,13 +1,12 @@
 """TOML scenario files. Keys map one-to-one onto the settings dataclasses.
 
-A file has up to four tables::
+A file has these tables::
 
     [experiment]          # ExperimentSettings: runs, steps, seed, methods, dtype, device
     [system]              # name = a key of torchclf.models.systems.SYSTEMS, and any keyword of that factory
     [estimator]           # UnscentedSettings of the simulator's UKF and every planner's: alpha, beta, kappa
     [planners.NAME]       # the settings dataclass of the planner NAME (or of `type`)
     [planners.NAME.estimator]  # this method's own UnscentedSettings (filter and planner model)
-    [branching]           # BranchingSettings; [branching.settings] holds ApproxCLFSettings fields
 
 Measurement rules are written as strings: "expected", "sigma-points",
 "gauss-hermite-Q" (Q points per dimension) and "none". An unknown key or a
@@ -152,34 +151,13 @@ class ExperimentSettings:
 
 
 @dataclass(frozen=True)
-class BranchingSettings:
-    """The measurement-branching comparison: ApproxCLF per rule (tree controls), plus OLF."""
-
-    horizon: int = 4
-    """The common horizon of every compared planner."""
-    rules: tuple[str, ...] = ("expected", "gauss-hermite-2", "gauss-hermite-3", "gauss-hermite-5", "sigma-points")
-    """Measurement rules to compare."""
-    olf: bool = True
-    """Also run OLF (no anticipated measurement) at the same horizon."""
-    settings: ApproxCLFSettings = ApproxCLFSettings()
-    """The settings every compared planner shares (its horizon and rule are set per planner)."""
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.horizon, int) or self.horizon < 1:
-            raise ValueError(f"horizon must be an integer >= 1, got {self.horizon!r}")
-        for rule in self.rules:
-            parse_rule(rule)
-
-
-@dataclass(frozen=True)
 class Config:
-    """A whole scenario: experiment, system, planners and (optionally) the branching comparison."""
+    """A whole scenario: experiment, system, estimator and planners."""
 
     experiment: ExperimentSettings = ExperimentSettings()
     system: dict = field(default_factory=lambda: {"name": DEFAULT_SYSTEM})
     planners: dict = field(default_factory=dict)
     """NAME -> (type name, settings dataclass instance)."""
-    branching: BranchingSettings | None = None
     estimator: UnscentedSettings = UnscentedSettings()
     """The UKF of the simulator and of every planner ([estimator])."""
     planner_estimators: dict = field(default_factory=dict)
@@ -228,10 +206,7 @@ class Config:
                                     **({"estimator": {**dataclasses.asdict(self.planner_estimators[name]),
                                                       **_filter_record(self.planner_filters[name])}}
                                        if name in self.planner_estimators else {})}
-                             for name, (kind, settings) in self.planners.items()},
-                "branching": None if self.branching is None else {
-                    **{f.name: getattr(self.branching, f.name) for f in dataclasses.fields(self.branching)},
-                    "settings": settings_record(self.branching.settings)}}
+                             for name, (kind, settings) in self.planners.items()}}
 
 
 def optimizer_name(optimizer) -> str:
@@ -399,7 +374,7 @@ def _refuse_unused(settings, table: dict, where: str) -> None:
 
 def _filter_record(settings: FilterSettings) -> dict:
     """The filter keys of a config record: none for the plain UKF (so UKF records read as before)."""
-    return {} if settings.type == "ukf" else {"filter": filter_record(settings)}
+    return {} if isinstance(settings, SingleUKF) else {"filter": filter_record(settings)}
 
 
 def _estimator(table, where: str, base: UnscentedSettings, base_filter: FilterSettings | None = None
@@ -444,8 +419,12 @@ def _estimator(table, where: str, base: UnscentedSettings, base_filter: FilterSe
 
 def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None = None) -> Config:
     """Validate a parsed TOML document (plus command-line overrides of [experiment])."""
-    allowed = {"experiment", "system", "planners", "branching", "estimator"}
+    allowed = {"experiment", "system", "planners", "estimator"}
     unknown = sorted(set(data) - allowed)
+    if "branching" in unknown:
+        raise ConfigError(f"{source}: [branching] is gone: the measurement-branching comparison is a sweep now "
+                          "(configs/branching.toml names its methods; torchclf sweep configs/sweeps/branching.toml, or "
+                          "scripts/benchmark.py --branching)")
     if "estimator_sweep" in unknown:
         raise ConfigError(f"{source}: [estimator_sweep] is gone: the unscented-transform comparison is a sweep now "
                           "(torchclf sweep configs/sweeps/ut.toml)")
@@ -487,18 +466,7 @@ def config_from_dict(data: dict, source: str = "<dict>", overrides: dict | None 
             raise ConfigError(f"{source}: [planners.{name}] type: unknown planner {kind!r} (known: {sorted(PLANNER_TYPES)})")
         planners[name] = (kind, _build(PLANNER_TYPES[kind][1], table, f"{source}: [planners.{name}]"))
         _refuse_unused(planners[name][1], table, f"{source}: [planners.{name}]")
-    branching = None
-    if "branching" in data:
-        table = dict(data["branching"])
-        shared = table.pop("settings", {})
-        if "horizon" in shared or "measurement_rule" in shared:
-            raise ConfigError(f"{source}: [branching.settings]: horizon and measurement_rule are set by [branching]")
-        if not isinstance(shared, dict):
-            raise ConfigError(f"{source}: [branching.settings]: expected a table, got {shared!r}")
-        settings = _build(ApproxCLFSettings, shared, f"{source}: [branching.settings]")
-        _refuse_unused(settings, shared, f"{source}: [branching.settings]")
-        branching = dataclasses.replace(_build(BranchingSettings, table, f"{source}: [branching]"), settings=settings)
-    config = Config(experiment=experiment, system=system, planners=planners, branching=branching, source=source,
+    config = Config(experiment=experiment, system=system, planners=planners, source=source,
                     estimator=estimator, planner_estimators=planner_estimators,
                     filter=filter_settings, planner_filters=planner_filters)
     for method in experiment.methods:

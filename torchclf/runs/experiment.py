@@ -28,7 +28,8 @@ from typing import Callable
 
 from .config import PLANNER_TYPES, Config, ConfigError, parse_rule, settings_record
 from ..planners import Planner
-from .store import SCHEMA_VERSION, DamagedResults, ResultsError, environment, load_results, write_json_atomic
+from .store import (SCHEMA_VERSION, DamagedResults, ResultsError, check_writable, environment, folder_contents,
+                    load_results, write_json_atomic)
 from ..sim.closed_loop import SimulationResult, json_ready as _finite, paired_statistics, simulate
 from .progress import ProgressBar
 from .provenance import SEAL_KEY, check_seal, seal, seal_problem, system_record
@@ -50,8 +51,6 @@ class Method:
     """The unscented settings of this method's filter and of its planner's model."""
     filter: FilterSettings = SingleUKF()
     """The filter of the simulation: the UKF, the Gaussian-sum UKF or the particle filter."""
-    group: str = "main"
-    """"main" (Table I) or "branching"."""
 
     def build(self, model: System) -> Planner:
         """The planner on ``model``; tree planners get this method's UKF as their model of the filter."""
@@ -71,23 +70,10 @@ class Method:
         return make_estimator(model, self.estimator, self.filter)
 
 
-def methods_of(config: Config, branching: bool) -> list[Method]:
-    """The main methods of the config, then (if asked and configured) the branching comparison."""
+def methods_of(config: Config) -> list[Method]:
+    """The methods of the config's [experiment] methods, in order."""
     methods = [Method(name, *config.planner_spec(name), estimator=config.estimator_of(name), filter=config.filter_of(name))
                for name in config.experiment.methods]
-    if branching:
-        if config.branching is None:
-            raise ConfigError(f"{config.source}: --branching needs a [branching] table")
-        b = config.branching
-        for text in b.rules:
-            rule = parse_rule(text)
-            settings = dataclasses.replace(b.settings, horizon=b.horizon, measurement_rule=rule, policy="tree")
-            methods.append(Method(f"ApproxCLF {text}", "ApproxCLF", settings, config.estimator, config.filter,
-                                  group="branching"))
-        if b.olf:
-            settings = dataclasses.replace(b.settings, horizon=b.horizon)
-            methods.append(Method("OLF (no anticipation)", "OLF", settings, config.estimator, config.filter,
-                                  group="branching"))
     labels = [m.label for m in methods]
     if len(set(labels)) != len(labels):
         raise ConfigError(f"{config.source}: method names repeat: {labels}")
@@ -100,7 +86,7 @@ def methods_of(config: Config, branching: bool) -> list[Method]:
 
 
 def _settings_record(method: Method) -> dict:
-    out = {"type": method.kind, "group": method.group, **settings_record(method.settings)}
+    out = {"type": method.kind, **settings_record(method.settings)}
     return json.loads(json.dumps(out))  # tuples as lists: comparable with a record read back
 
 
@@ -172,14 +158,13 @@ def slug(label: str) -> str:
 class ProgressLine:
     """A simulation's progress on stderr: method, steps, stops so far, elapsed time (``progress.ProgressBar``)."""
 
-    def __init__(self, label: str, stream=None, width: int = 30):
-        self.label, self.bar = label, ProgressBar(stream, width)
+    def __init__(self, label: str, stream=None):
+        self.label, self.bar = label, ProgressBar(stream)
 
     def __call__(self, done: int, steps: int, stops: int) -> None:
         if not self.bar.interactive and done != steps and done % max(steps // 5, 1):
             return  # in a log file: a line every fifth of the way, not a carriage-return storm
-        self.bar(done, steps, f"{done:>3}/{steps} steps  stops so far {stops:<3} {self.bar.elapsed:6.1f}s",
-                 prefix=f"{self.label:<28} ")
+        self.bar(done, steps, f"steps  stops so far {stops:<3} {self.bar.elapsed:6.1f}s", prefix=f"{self.label:<28} ")
 
 
 def _seed_path(out: Path, method: Method, seed: int) -> Path:
@@ -212,7 +197,7 @@ def provenance(config: Config, method: Method, seed: int, system: dict | None = 
     return {"config_hash": config_hash(config), "label": method.label, "settings": _settings_record(method),
             "estimator": dataclasses.asdict(method.estimator), "seed": seed, "torchclf": __version__,
             "system": system if system is not None else system_record(config),
-            **({} if method.filter.type == "ukf" else {"filter": filter_record(method.filter)})}
+            **({} if isinstance(method.filter, SingleUKF) else {"filter": filter_record(method.filter)})}
 
 
 def _load_seed(path: Path, expected: dict) -> tuple[SimulationResult | None, float]:
@@ -246,30 +231,6 @@ def _load_seed(path: Path, expected: dict) -> tuple[SimulationResult | None, flo
         raise ConfigError(f"{path}: its seal matches but its result cannot be read ({error})") from None
 
 
-def folder_contents(out: Path) -> list[str]:
-    """The names in an output folder ([] if it does not exist yet); ConfigError for a file, a dangling link or a
-    folder that cannot be read."""
-    if out.is_symlink() and not out.exists():
-        raise ConfigError(f"--out {out}: is a symbolic link to {out.readlink()}, which does not exist")
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out}: is a file, not a folder")
-    try:
-        return sorted(p.name for p in out.iterdir()) if out.exists() else []
-    except OSError as error:
-        raise ConfigError(f"--out {out}: cannot read the folder ({error.strerror or error})") from None
-
-
-def check_writable(out: Path) -> None:
-    """Create ``out`` if needed and prove it is writable (ConfigError naming it), before anything is computed."""
-    probe = out / ".write-probe"
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe.write_text("ok")
-        probe.unlink()
-    except OSError as error:
-        raise ConfigError(f"--out {out}: cannot write there ({error.strerror or error})") from None
-
-
 def _prepare_output(out: Path, resume: bool) -> None:
     """Refuse a non-empty --out folder (it is --resume's job; a --resume folder without results.json may hold
     only simulation files) and prove the folder is writable, before any simulation."""
@@ -283,20 +244,18 @@ def _prepare_output(out: Path, resume: bool) -> None:
     check_writable(out)
 
 
-def run_experiment(config: Config, out: Path, *, branching: bool = False, resume: bool = False,
+def run_experiment(config: Config, out: Path, *, resume: bool = False,
                    progress: Callable[[str], Callable] | None = ProgressLine) -> dict:
     """Simulate every method of the config on every seed (common random numbers) and write the results.
     Returns results.json's content."""
     out = Path(out)
-    methods = methods_of(config, branching)
+    methods = methods_of(config)
     system = config.make_system()
     model = system.model
     seeds = config.experiment.seed_list
     resolved_system = system_record(config, system)
     header = {"schema": SCHEMA_VERSION, "config": config.to_dict(), "system_resolved": resolved_system, "seed": seeds[0],
-              "seeds": list(seeds), "environment": environment(), "branching": branching,
-              "scenario": system.scenario.to_dict(),
-              "information_accounting": information_accounting(config) if branching else None}
+              "seeds": list(seeds), "environment": environment(), "scenario": system.scenario.to_dict()}
     results_path = out / "results.json"
     previous = None
     if resume and results_path.exists():
@@ -309,12 +268,10 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, resume
             log.warning("resume: %s; rebuilding it from the simulation files under %s", error, out / "methods")
     if previous is not None:
         same = isinstance(previous.get("config"), dict) and _what_it_runs(previous["config"]) == \
-            _what_it_runs(json.loads(json.dumps(header["config"]))) and previous.get("branching") == branching
+            _what_it_runs(json.loads(json.dumps(header["config"])))
         if not same:
             before_config = previous.get("config") if isinstance(previous.get("config"), dict) else {}
             paths = _differing_paths(_what_it_runs(before_config), _what_it_runs(json.loads(json.dumps(header["config"]))))
-            if previous.get("branching") != branching:
-                paths.append("--branching")
             raise ConfigError(f"--resume {out}: its config differs from the one given now in {', '.join(paths[:5])}"
                               + (f" and {len(paths) - 5} more" if len(paths) > 5 else "")
                               + " (the same file with another default in the code resolves differently too)")
@@ -340,7 +297,6 @@ def run_experiment(config: Config, out: Path, *, branching: bool = False, resume
     _prepare_output(out, resume)
     if resume and not results_path.exists():
         log.info("resume: no results.json in %s yet; continuing from its simulation files", out)
-    ex = config.experiment
     records: dict[str, dict] = {}
 
     def save() -> dict:
@@ -421,7 +377,7 @@ def paired(records: dict[str, dict]) -> list[dict]:
     return rows
 
 
-def information_accounting(config: Config) -> list[dict]:
+def information_accounting(config: Config, rules: tuple[str, ...] = ("expected", "gauss-hermite-3")) -> list[dict]:
     """One UKF step per rule from the scenario's probe belief: expected posterior cost split into the
     covariance part and the spread of the branch means, against no measurement.
 
@@ -447,7 +403,6 @@ def information_accounting(config: Config) -> list[dict]:
     prediction = ukf.predict_measurement(predicted, 1)
     no_measurement = float(ukf.expected_terminal_cost(predicted)[0])
     at_mean = float(system.cost.terminal(predicted.mean)[0])
-    rules = config.branching.rules if config.branching else ("expected", "gauss-hermite-3")
     rows = []
     for text in rules:
         rule = parse_rule(text)

@@ -1,4 +1,4 @@
-"""One progress line on a stream: redrawn in place on a terminal, a plain line per update in a log file."""
+"""One progress line on a stream: a tqdm bar on a terminal, a plain line per update in a log file (CI)."""
 
 from __future__ import annotations
 
@@ -7,13 +7,13 @@ import time
 
 
 class ProgressBar:
-    """``bar(done, total, text, prefix)`` draws ``prefix[####....] text``; ``elapsed`` is the seconds since it was made.
+    """``bar(done, total, text, prefix)``: a tqdm bar ``prefix`` with ``text`` beside it on a terminal; elsewhere each
+    call the caller lets through is one plain line ``prefix done/total text``, so callers thin their updates there
+    (``interactive``). ``elapsed`` is the seconds since it was made."""
 
-    On a terminal the line is redrawn in place (and ended at ``done == total``); elsewhere (a log file, CI) each
-    call the caller lets through is one line, so callers thin their updates there (``interactive``)."""
-
-    def __init__(self, stream=None, width: int = 30):
-        self.stream, self.width, self.start = stream or sys.stderr, width, time.perf_counter()
+    def __init__(self, stream=None):
+        self.stream, self.start = stream or sys.stderr, time.perf_counter()
+        self._bar = None
 
     @property
     def interactive(self) -> bool:
@@ -25,10 +25,18 @@ class ProgressBar:
         return time.perf_counter() - self.start
 
     def __call__(self, done: int, total: int, text: str, prefix: str = "") -> None:
-        filled = int(self.width * done / max(total, 1))
-        line = f"{prefix}[{'#' * filled}{'.' * (self.width - filled)}] {text}"
-        if self.interactive:
-            self.stream.write(f"\r{line}" + ("\n" if done == total else ""))
-        else:
-            self.stream.write(line + "\n")
-        self.stream.flush()
+        if not self.interactive:
+            self.stream.write(f"{prefix}{done}/{total} {text}\n")
+            self.stream.flush()
+            return
+        if self._bar is None:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total, desc=prefix.rstrip(), file=self.stream, leave=True, dynamic_ncols=True,
+                             bar_format="{desc} {bar} {n_fmt}/{total_fmt} {postfix}")
+        self._bar.n = done
+        self._bar.set_postfix_str(text, refresh=False)
+        self._bar.refresh()
+        if done >= total:
+            self._bar.close()
+            self._bar = None

@@ -129,7 +129,7 @@ def method_record(config, method) -> dict:
 
     ex = config.experiment
     return _plain({  # numbers rounded as in the system's record: 1 and 1.0 are the same setting
-        "type": method.kind, "group": method.group, "settings": settings_record(method.settings),
+        "type": method.kind, "settings": settings_record(method.settings),
         "estimator": dataclasses.asdict(method.estimator), "filter": filter_record(method.filter),
         "experiment": {"runs": ex.runs, "steps": ex.steps, "dtype": ex.dtype, "device": ex.device}})
 

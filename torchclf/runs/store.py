@@ -1,10 +1,10 @@
-"""Result files: what produced them (versions, machine) and atomic writes."""
+"""Result files and their folders: what produced them (versions, machine), reading them back, atomic writes, and
+the checks of an output folder before anything is computed."""
 
 from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import platform
 import sys
@@ -16,6 +16,7 @@ import torch
 
 from ..report.tables import ResultsError
 from .provenance import SEAL_KEY, check_seal, summary_inconsistency
+from .config import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -31,8 +32,9 @@ def environment() -> dict:
     }
 
 
-SCHEMA_VERSION = 2
-"""Version of the results.json / simulation-file layout (2: per-(method, seed) files, pooled summaries)."""
+SCHEMA_VERSION = 3
+"""Version of the results.json / simulation-file layout (2: per-(method, seed) files, pooled summaries; 3: settings
+with the optimizer and the chance constraint as tables, no branching group)."""
 
 _REQUIRED_METHOD_KEYS = ("label", "settings", "complete", "summary", "total_costs", "stop_steps", "trajectories")
 _REQUIRED_SUMMARY_KEYS = ("runs", "total_cost_mean", "total_cost_ci95", "mean_cost_per_step", "safety_stops",
@@ -95,8 +97,6 @@ def _schema_problem(data) -> str | None:
         missing = [key for key in _REQUIRED_SUMMARY_KEYS if key not in record["summary"]]
         if missing:
             return f"methods[{label!r}].summary misses {missing[0]!r}"
-        if "group" not in record["settings"]:
-            return f"methods[{label!r}].settings misses 'group'"
     return None
 
 
@@ -126,3 +126,27 @@ def write_json_atomic(path: str | Path, data, indent: int | None = 2) -> Path:
         Path(temporary).unlink(missing_ok=True)
         raise
     return path
+
+
+def folder_contents(out: Path) -> list[str]:
+    """The names in an output folder ([] if it does not exist yet); ConfigError for a file, a dangling link or a
+    folder that cannot be read."""
+    if out.is_symlink() and not out.exists():
+        raise ConfigError(f"--out {out}: is a symbolic link to {out.readlink()}, which does not exist")
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: is a file, not a folder")
+    try:
+        return sorted(p.name for p in out.iterdir()) if out.exists() else []
+    except OSError as error:
+        raise ConfigError(f"--out {out}: cannot read the folder ({error.strerror or error})") from None
+
+
+def check_writable(out: Path) -> None:
+    """Create ``out`` if needed and prove it is writable (ConfigError naming it), before anything is computed."""
+    probe = out / ".write-probe"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as error:
+        raise ConfigError(f"--out {out}: cannot write there ({error.strerror or error})") from None

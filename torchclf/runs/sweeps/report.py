@@ -19,6 +19,7 @@ from ..config import ConfigError
 from ..experiment import slug
 from ..provenance import digest, seal, seal_problem, summary_inconsistency
 from ..store import SCHEMA_VERSION, write_json_atomic
+from ...report.tables import last_value
 from ...sim.closed_loop import json_ready, paired_statistics
 from .spec import task_key
 
@@ -78,6 +79,18 @@ def _totals(records: list[dict]) -> torch.Tensor:
     return torch.tensor([math.nan if v is None else v for r in records for v in r["total_costs"]], dtype=torch.float64)
 
 
+def _tree(records: list[dict]) -> dict:
+    """What the method plans over: branches per node, tree nodes per root, and the mean det(P) of the last step
+    (over the runs of ``records``, each seed weighted by its runs)."""
+    if not records:
+        return {}
+    finals = [(last_value(r["summary"]["mean_det_cov_per_step"]), r["summary"]["runs"]) for r in records]
+    finals = [(value, runs) for value, runs in finals if value is not None and math.isfinite(value)]
+    weight = sum(runs for _, runs in finals)
+    return {"branches": records[0].get("branches"), "tree_nodes_per_root": records[0].get("tree_nodes_per_root"),
+            "det_cov_last": sum(v * runs for v, runs in finals) / weight if weight else math.nan}
+
+
 def _pool(definition: dict, records: dict, cells: list[int]) -> dict:
     """Per method: cost mean and CI, stops, runs and tasks over ``cells`` x seeds; paired against the reference."""
     reference = definition["reference"]
@@ -92,7 +105,7 @@ def _pool(definition: dict, records: dict, cells: list[int]) -> dict:
         half = 1.96 * float(finite.std()) / math.sqrt(n) if n > 1 else math.nan
         row = {"tasks": len(keys), "tasks_done": len(done), "runs": int(totals.shape[0]),
                "failed_runs": int(totals.shape[0] - n), "cost_mean": mean, "cost_ci95": [mean - half, mean + half],
-               "stops": sum(r["summary"]["safety_stops"] for r in done)}
+               "stops": sum(r["summary"]["safety_stops"] for r in done), **_tree(done)}
         if method != reference:
             pairs = [(records[(c, method, s)], records[(c, reference, s)]) for c in cells for s in definition["seeds"]
                      if (c, method, s) in records and (c, reference, s) in records]
@@ -147,6 +160,10 @@ def _paired(row: dict) -> str:
     return f"{paired['mean']:+.2f}{se}{' *' if paired['significant'] else ''}{subset}"
 
 
+def _number(value, spec: str) -> str:
+    return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else format(value, spec)
+
+
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
     return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header), *("| " + " | ".join(r) + " |" for r in rows)]
 
@@ -158,8 +175,23 @@ def _rows(entries: list[tuple[list[str], dict]]) -> list[list[str]]:
             for labels, methods in entries for method, row in methods.items()]
 
 
-def sweep_markdown(summary: dict) -> str:
-    """sweep.md: the status, one table per axis (a table of the cells too, with several axes), the failures."""
+def planning_times(out: Path) -> dict:
+    """{(cell, method): median planning time per step in s}, the median over the seeds' tasks, from timing.json
+    (this machine's wall times: kept out of the sealed sweep.json); {} where it is missing or unreadable."""
+    try:
+        tasks = json.loads((Path(out) / "timing.json").read_text())["tasks"]
+        per = {}
+        for key, timing in tasks.items():
+            cell, method, _ = key.split("/", 2)
+            per.setdefault((int(cell), method), []).append(float(timing["median_planning_time_s"]))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+    return {key: sorted(values)[len(values) // 2] for key, values in per.items()}
+
+
+def sweep_markdown(summary: dict, times: dict | None = None) -> str:
+    """sweep.md: the status, one table per axis (a table of the cells too, with several axes), what each method
+    plans over (and, with ``times`` from ``planning_times``, how long a plan takes), the failures."""
     d, status = summary["sweep"], summary["status"]
     reference = d["reference"]
     lines = [f"# Sweep {d['path']}", "",
@@ -183,6 +215,17 @@ def sweep_markdown(summary: dict) -> str:
         lines += ["## Cells", "", *_table(["cell", *d["axes"], *columns], _rows(
             [([f"{c['index']}", *(json.dumps(c["values"][a]) for a in d["axes"])], c["methods"])
              for c in summary["cells"]])), ""]
+    times = times or {}
+    planning = [[f"{c['index']}", method, str(row.get("branches") or "-"), str(row.get("tree_nodes_per_root", "-")),
+                 _number(row.get("det_cov_last"), ".3g"),
+                 f"{1e3 * times[(c['index'], method)]:.0f} ms" if (c["index"], method) in times else "-"]
+                for c in summary["cells"] for method, row in c["methods"].items() if row["tasks_done"]]
+    if planning:
+        lines += ["## What each method plans over", "", *_table(
+            ["cell", "method", "L", "tree nodes per root", "mean det(P) last step", "median planning time per step"],
+            planning), "", "Planning time: one batched plan call for all runs of a task, the median over its "
+                       "steps and then over the seeds, on the machine that ran the task (timing.json; not part of "
+                       "the sealed sweep.json).", ""]
     if summary["failures"]:
         lines += ["## Failed tasks", "", *_table(["cell", "method", "seed", "error", "file"], [
             [str(f.get("cell")), str(f.get("method")), str(f.get("seed")), str(f.get("error")).splitlines()[0]
@@ -193,15 +236,53 @@ def sweep_markdown(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def sweep_figure(summary: dict, path: Path) -> Path:
-    """sweep.png: per axis, the pooled cost with its 95% CI (top) and the stops (bottom) against the value
-    (a sweep without axes: the methods side by side)."""
+def methods_figure(summary: dict, path: Path, times: dict | None = None) -> Path:
+    """sweep.png of a sweep without axes: per method, the cost with its 95% CI, the safety stops, the mean det(P)
+    at the last step and (with ``times``) the median planning time, each labelled with its tree size."""
     import numpy as np
     from matplotlib.figure import Figure
 
+    rows = summary["cells"][0]["methods"]
+    labels = list(rows)
+    x = np.arange(len(labels))
+    number = lambda v: np.nan if v is None else v  # noqa: E731
+    mean = np.array([number(rows[m]["cost_mean"]) for m in labels], dtype=float)
+    low = np.array([number(rows[m]["cost_ci95"][0]) for m in labels], dtype=float)
+    high = np.array([number(rows[m]["cost_ci95"][1]) for m in labels], dtype=float)
+    times = times or {}
+    figure = Figure(figsize=(11, 7), layout="constrained")
+    grid = figure.subplots(2, 2)
+    grid[0, 0].errorbar(x, mean, yerr=[mean - low, high - mean], fmt="o", capsize=4)
+    grid[0, 0].set_title("total realized cost (mean, 95% CI)", fontsize=9)
+    grid[0, 1].bar(x, [rows[m]["stops"] for m in labels], color="tab:red")
+    grid[0, 1].set_title("safety stops", fontsize=9)
+    grid[0, 1].yaxis.get_major_locator().set_params(integer=True)
+    grid[1, 0].bar(x, [number(rows[m].get("det_cov_last")) for m in labels], color="tab:purple")
+    grid[1, 0].set_title("mean det(P) at the last step (linear scale, from 0)", fontsize=9)
+    timed = [1e3 * times.get((summary["cells"][0]["index"], m), np.nan) for m in labels]
+    grid[1, 1].bar(x, timed, color="tab:gray")
+    if np.isfinite(timed).any():
+        grid[1, 1].set_yscale("log")
+    grid[1, 1].set_title("median planning time per step (ms, all runs batched)", fontsize=9)
+    for ax in grid.flat:
+        ax.set_xticks(x, [f"{m}\n({rows[m].get('tree_nodes_per_root', '?')} nodes)" for m in labels], fontsize=7,
+                      rotation=20)
+        ax.grid(alpha=0.3)
+    figure.suptitle(f"{summary['sweep']['path']}: what each method buys and costs", fontsize=10)
+    figure.savefig(path, dpi=110)
+    return path
+
+
+def sweep_figure(summary: dict, path: Path, times: dict | None = None) -> Path:
+    """sweep.png: per axis, the pooled cost with its 95% CI (top) and the stops (bottom) against the value
+    (a sweep without axes: ``methods_figure``)."""
+    import numpy as np
+    from matplotlib.figure import Figure
+
+    if not summary["axes"]:
+        return methods_figure(summary, path, times)
     methods = summary["sweep"]["methods"]
-    axes = summary["axes"] or {"method": [{"value": m, "methods": {m: summary["cells"][0]["methods"][m]}}
-                                          for m in methods]}
+    axes = summary["axes"]
     figure = Figure(figsize=(4.2 * len(axes), 6.0), layout="constrained")
     grid = figure.subplots(2, len(axes), squeeze=False)
     for column, (axis, entries) in enumerate(axes.items()):
@@ -251,6 +332,7 @@ def write_sweep_report(out: str | Path) -> dict:
             f"{before} ({'no tasks/ folder' if not (out / 'tasks').is_dir() else 'task files are missing'}"
             "); the report is left as it is")
     write_json_atomic(out / "sweep.json", seal(summary))
-    (out / "sweep.md").write_text(sweep_markdown(summary))
-    sweep_figure(summary, out / "sweep.png")
+    times = planning_times(out)
+    (out / "sweep.md").write_text(sweep_markdown(summary, times))
+    sweep_figure(summary, out / "sweep.png", times)
     return summary

@@ -26,10 +26,10 @@ from pathlib import Path
 from typing import Iterator
 
 from ..config import ConfigError, config_from_dict
-from ..experiment import check_writable, folder_contents, method_record, methods_of, run_method
+from ..experiment import method_record, methods_of, run_method
 from ..progress import ProgressBar
 from ..provenance import SEAL_KEY, check_seal, seal, seal_problem
-from ..store import SCHEMA_VERSION, environment, write_json_atomic
+from ..store import SCHEMA_VERSION, check_writable, environment, folder_contents, write_json_atomic
 from .spec import Sweep, Task, task_key
 
 log = logging.getLogger(__name__)
@@ -52,7 +52,7 @@ def run_task(task: Task) -> dict:
         started = time.perf_counter()
         config = config_from_dict(task.document, task.source, {"seed": task.seed, "methods": (task.method,)})
         system = config.make_system()
-        method = methods_of(config, branching=False)[0]
+        method = methods_of(config)[0]
         planner = method.build(system.model)
         result = run_method(config, method, task.seed, system=system, planner=planner)
         if not result.complete:  # simulate returned on an interrupt: the task is not finished, the sweep stops
@@ -192,8 +192,8 @@ def ray_outcomes(tasks: list[Task]) -> Iterator[tuple[Task, dict]]:
 class SweepProgress:
     """A progress line on stderr: tasks done, failed and running, and the elapsed time."""
 
-    def __init__(self, total: int, running: int, stream=None, width: int = 30):
-        self.total, self.running, self.bar = total, running, ProgressBar(stream, width)
+    def __init__(self, total: int, running: int, stream=None):
+        self.total, self.running, self.bar = total, running, ProgressBar(stream)
         self.done = self.failed = 0
 
     def __call__(self, task: Task, failed: bool) -> None:
@@ -201,7 +201,7 @@ class SweepProgress:
         self.failed += failed
         finished = self.done + self.failed
         running = min(self.running, self.total - finished)
-        self.bar(finished, self.total, f"{finished:>4}/{self.total} tasks  {self.done} done  {self.failed} failed  "
+        self.bar(finished, self.total, f"tasks  {self.done} done  {self.failed} failed  "
                  f"{running} running  {self.bar.elapsed:7.1f}s  (last: {task.method}, cell {task.cell}, seed "
                  f"{task.seed}{', FAILED' if failed else ''})", prefix="sweep ")
 

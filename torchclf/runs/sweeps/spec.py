@@ -139,7 +139,7 @@ def resolved(document: dict, source: str, method: str) -> dict:
     key = (hashlib.sha256(json.dumps(document, sort_keys=True).encode()).hexdigest(), method)
     if key not in _RESOLVED:
         config = config_from_dict(document, source)
-        chosen = next(m for m in methods_of(config, branching=False) if m.label == method)
+        chosen = next(m for m in methods_of(config) if m.label == method)
         _RESOLVED[key] = {"system": system_record(config), "method_settings": method_record(config, chosen)}
     return _RESOLVED[key]
 
@@ -293,7 +293,7 @@ def _validate_cell(document: dict, label: str) -> None:
     config = config_from_dict(document, label)
     system = config.make_system()
     model = system.model
-    for method in methods_of(config, branching=False):
+    for method in methods_of(config):
         try:
             method.build(model).check_size(config.experiment.runs)
             estimator = method.build_estimator(model)
