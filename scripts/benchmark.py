@@ -16,7 +16,7 @@ versions, machine, pooled and per-seed summaries, per-run totals and stops),
 table.md, fig3_runs.png, fig4_trajectories.png, fig5_covariance.png. Each (method, seed)
 simulation is written as soon as it finishes. With --branching (and --paper) the
 measurement-branching comparison, configs/sweeps/branching.toml, runs as a sweep into
-OUT/branching/ (sweep.json, sweep.md, sweep.png) with the one-step information accounting
+OUT/branching/ (sweep.json, sweep.md, timing.md, sweep.png) with the one-step information accounting
 information.md. Sweeps over settings and seeds: ``torchclf sweep`` (configs/sweeps/).
 """
 
@@ -91,8 +91,9 @@ def branching_sweep(config: Path, out: Path, args) -> None:
     base = load_config(sweep.base)
     rules = tuple(rule_name for name in sweep.methods if (rule_name := _rule_of(base, name)) is not None)
     (out / "information.md").write_text(information_markdown(information_accounting(base, rules)))
-    print((out / "sweep.md").read_text())
-    print((out / "information.md").read_text())
+    for name in ("sweep.md", "timing.md", "information.md"):
+        if (out / name).exists():
+            print((out / name).read_text())
 
 
 def _rule_of(config, name: str) -> str | None:

@@ -85,8 +85,8 @@ def test_the_branching_comparison_is_a_sweep_that_the_main_job_runs(tmp_path):
     rows = summary["cells"][0]["methods"]
     assert rows["ApproxCLF gauss-hermite-2"]["tree_nodes_per_root"] == 1 + 2 + 4 + 8 + 16 and rows["ApproxCLF gauss-hermite-2"]["runs"] == 2
     assert rows["OLF (no anticipation)"]["branches"] is None and "paired_vs_reference" in rows["ApproxCLF expected"]
-    text = (folder / "sweep.md").read_text()
-    assert "## What each method plans over" in text and " ms |" in text
+    assert "## What each method plans over" in (folder / "sweep.md").read_text()
+    assert " ms |" in (folder / "timing.md").read_text()
     assert (folder / "sweep.png").exists() and "law of total variance" in (folder / "information.md").read_text()
     assert "| gauss-hermite-5 | 5 |" in (folder / "information.md").read_text()
 

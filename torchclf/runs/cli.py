@@ -122,7 +122,7 @@ def _write_report(out: Path) -> list[Path]:
         status = summary["status"]
         log.info("rewrote %s, sweep.md and sweep.png from %d task files (%d not pooled)", out / "sweep.json",
                  status["done"], status.get("files_not_pooled", 0))
-        return [out / "sweep.json", out / "sweep.md", out / "sweep.png"]
+        return [out / name for name in ("sweep.json", "sweep.md", "timing.md", "sweep.png") if (out / name).exists()]
     results_path = out / "results.json"
     if not out.is_dir():
         raise ConfigError(f"{out}: {'is a file, not a results folder' if out.exists() else 'no such folder'}")

@@ -160,6 +160,18 @@ def _paired(row: dict) -> str:
     return f"{paired['mean']:+.2f}{se}{' *' if paired['significant'] else ''}{subset}"
 
 
+def timing_markdown(summary: dict, times: dict) -> str:
+    """timing.md: the median planning time per step of every cell and method (``planning_times``)."""
+    rows = [[f"{c['index']}", method, str(row.get("tree_nodes_per_root", "-")),
+             f"{1e3 * times[(c['index'], method)]:.0f} ms"]
+            for c in summary["cells"] for method, row in c["methods"].items() if (c["index"], method) in times]
+    return "\n".join([f"# Planning time of {summary['sweep']['path']}", "", *_table(
+        ["cell", "method", "tree nodes per root", "median planning time per step"], rows), "",
+        "One batched plan call for all runs of a task: the median over its steps, then over the seeds, on the "
+        "machine that ran the task (from timing.json: wall times differ from run to run and are kept out of the "
+        "sealed sweep.json and sweep.md).", ""])
+
+
 def _number(value, spec: str) -> str:
     return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else format(value, spec)
 
@@ -189,9 +201,9 @@ def planning_times(out: Path) -> dict:
     return {key: sorted(values)[len(values) // 2] for key, values in per.items()}
 
 
-def sweep_markdown(summary: dict, times: dict | None = None) -> str:
+def sweep_markdown(summary: dict) -> str:
     """sweep.md: the status, one table per axis (a table of the cells too, with several axes), what each method
-    plans over (and, with ``times`` from ``planning_times``, how long a plan takes), the failures."""
+    plans over, the failures. Everything in it comes from the task records: the same whichever backend ran them."""
     d, status = summary["sweep"], summary["status"]
     reference = d["reference"]
     lines = [f"# Sweep {d['path']}", "",
@@ -215,17 +227,14 @@ def sweep_markdown(summary: dict, times: dict | None = None) -> str:
         lines += ["## Cells", "", *_table(["cell", *d["axes"], *columns], _rows(
             [([f"{c['index']}", *(json.dumps(c["values"][a]) for a in d["axes"])], c["methods"])
              for c in summary["cells"]])), ""]
-    times = times or {}
     planning = [[f"{c['index']}", method, str(row.get("branches") or "-"), str(row.get("tree_nodes_per_root", "-")),
-                 _number(row.get("det_cov_last"), ".3g"),
-                 f"{1e3 * times[(c['index'], method)]:.0f} ms" if (c["index"], method) in times else "-"]
+                 _number(row.get("det_cov_last"), ".3g")]
                 for c in summary["cells"] for method, row in c["methods"].items() if row["tasks_done"]]
     if planning:
         lines += ["## What each method plans over", "", *_table(
-            ["cell", "method", "L", "tree nodes per root", "mean det(P) last step", "median planning time per step"],
-            planning), "", "Planning time: one batched plan call for all runs of a task, the median over its "
-                       "steps and then over the seeds, on the machine that ran the task (timing.json; not part of "
-                       "the sealed sweep.json).", ""]
+            ["cell", "method", "L", "tree nodes per root", "mean det(P) last step"], planning), "",
+            "L: branches per tree node (- for a planner without anticipated measurements); the planning times are in "
+            "timing.md.", ""]
     if summary["failures"]:
         lines += ["## Failed tasks", "", *_table(["cell", "method", "seed", "error", "file"], [
             [str(f.get("cell")), str(f.get("method")), str(f.get("seed")), str(f.get("error")).splitlines()[0]
@@ -314,7 +323,8 @@ def sweep_figure(summary: dict, path: Path, times: dict | None = None) -> Path:
 
 
 def write_sweep_report(out: str | Path) -> dict:
-    """Rewrite sweep.json's results, sweep.md and sweep.png from the task files; returns sweep.json's content.
+    """Rewrite sweep.json's results, sweep.md and sweep.png (and timing.md from timing.json) from the task files;
+    returns sweep.json's content.
 
     Refuses (ConfigError, nothing written) where fewer task files are there than the sweep.json already there
     reports finished, e.g. in a copy of the report without its ``tasks/`` folder. (Files that are there but fail
@@ -332,7 +342,9 @@ def write_sweep_report(out: str | Path) -> dict:
             f"{before} ({'no tasks/ folder' if not (out / 'tasks').is_dir() else 'task files are missing'}"
             "); the report is left as it is")
     write_json_atomic(out / "sweep.json", seal(summary))
+    (out / "sweep.md").write_text(sweep_markdown(summary))
     times = planning_times(out)
-    (out / "sweep.md").write_text(sweep_markdown(summary, times))
+    if times:
+        (out / "timing.md").write_text(timing_markdown(summary, times))
     sweep_figure(summary, out / "sweep.png", times)
     return summary
