@@ -71,26 +71,51 @@ def main(argv=None) -> int:
     config = args.config or (configs / "tunnel.toml" if args.paper else configs / "tunnel_quick.toml")
 
     def job():
+        branching = branching_sweep(config, args) if args.branching or args.paper else None  # checked first
         out = run_from_args(config, args)
-        if args.branching or args.paper:
-            branching_sweep(config, out / "branching", args)
+        if branching is not None:
+            run_branching(*branching, out / "branching", resume=args.resume is not None)
     return exit_code("benchmark", job)
 
 
-def branching_sweep(config: Path, out: Path, args) -> None:
-    """configs/sweeps/branching.toml at the runs, steps and seeds of ``config`` (with the command line's
-    overrides), into ``out``, with the one-step information accounting of its rules in information.md."""
+def branching_sweep(config: Path, args):
+    """configs/sweeps/branching.toml at the runs, steps, seeds, dtype, device and [system] overrides of ``config``
+    (with the command line's): (the sweep, its base config). Refused, before anything runs, where ``config`` runs
+    another system or estimator than the sweep's base: its rows would not compare with the main table."""
+    from torchclf.runs.config import ConfigError
+    from torchclf.runs.sweeps import load_sweep
+
+    overrides = overrides_of(args)
+    main = load_config(config, overrides)
+    experiment = main.experiment
+    path = ROOT / "configs" / "sweeps" / "branching.toml"
+    sweep = load_sweep(path, runs=experiment.runs, steps=experiment.steps, seeds=experiment.seed_list,
+                       dtype=experiment.dtype, device=experiment.device, system=overrides["system"])
+    base = load_config(sweep.base, {k: overrides[k] for k in ("dtype", "device", "system")})
+    for table in ("system", "estimator"):
+        if main.to_dict()[table] != base.to_dict()[table]:
+            raise ConfigError(f"--branching runs configs/sweeps/branching.toml on the [{table}] of {sweep.base} "
+                              f"({base.to_dict()[table]}), but {config} has {main.to_dict()[table]}: its rows would not "
+                              "compare with the main table; run a sweep of your own (torchclf sweep) instead")
+    return sweep, base
+
+
+def run_branching(sweep, base, out: Path, resume: bool) -> None:
+    """Run the branching sweep into ``out``, with the one-step information accounting of its rules in
+    information.md and information.json (sealed, with its config and versions)."""
     from torchclf.report.tables import information_markdown
     from torchclf.runs.experiment import information_accounting
-    from torchclf.runs.sweeps import load_sweep, run_sweep
+    from torchclf.runs.provenance import seal
+    from torchclf.runs.store import environment, write_json_atomic
+    from torchclf.runs.sweeps import run_sweep
 
-    experiment = load_config(config, overrides_of(args)).experiment
-    sweep = load_sweep(ROOT / "configs" / "sweeps" / "branching.toml", runs=experiment.runs, steps=experiment.steps,
-                       seeds=experiment.seed_list)
-    run_sweep(sweep, out, resume=args.resume is not None and out.exists())
-    base = load_config(sweep.base)
-    rules = tuple(rule_name for name in sweep.methods if (rule_name := _rule_of(base, name)) is not None)
-    (out / "information.md").write_text(information_markdown(information_accounting(base, rules)))
+    run_sweep(sweep, out, resume=resume and out.exists())
+    rules = tuple(rule for name in sweep.methods if (rule := _rule_of(base, name)) is not None)
+    accounting = information_accounting(base, rules)
+    write_json_atomic(out / "information.json", seal({"kind": "information accounting", "config": base.to_dict(),
+                                                      "rules": list(rules), "environment": environment(),
+                                                      "rows": accounting}))
+    (out / "information.md").write_text(information_markdown(accounting))
     for name in ("sweep.md", "timing.md", "information.md"):
         if (out / name).exists():
             print((out / name).read_text())

@@ -26,20 +26,23 @@ def stage_of(name: str) -> int:
 
 
 def imports(path: Path) -> list[tuple[int, str]]:
-    """(line, first name under torchclf/) of every import of a torchclf module in the file, lazy ones included."""
+    """(line, first name under torchclf/) of every import of a torchclf module in the file, lazy ones included;
+    "torchclf" for the public API itself (``import torchclf``, ``from torchclf import X``), which gathers every
+    stage."""
     parts = path.relative_to(PACKAGE).with_suffix("").parts
-    package = parts[:-1] if path.name != "__init__.py" else parts[:-1]
+    package = parts[:-1]  # the package a module (or an __init__.py) is in, and relative imports start from
     found = []
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.ImportFrom) and node.level:
-            base = list(package[:len(package) - (node.level - 1)]) if node.level > 1 else list(package)
+            base = list(package[:len(package) - (node.level - 1)])
             target = base + (node.module.split(".") if node.module else [])
             names = [target[0]] if target else [alias.name for alias in node.names]
             found += [(node.lineno, name) for name in names]
-        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("torchclf."):
-            found.append((node.lineno, node.module.split(".")[1]))
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "torchclf":
+            found.append((node.lineno, (node.module.split(".") + ["torchclf"])[1] if "." in node.module else "torchclf"))
         elif isinstance(node, ast.Import):
-            found += [(node.lineno, a.name.split(".")[1]) for a in node.names if a.name.startswith("torchclf.")]
+            found += [(node.lineno, a.name.split(".")[1] if "." in a.name else "torchclf") for a in node.names
+                      if a.name.split(".")[0] == "torchclf"]
     return found
 
 
@@ -57,9 +60,10 @@ def test_no_stage_imports_a_later_one():
             continue  # the public API gathers every stage
         own = stage_of(path.relative_to(PACKAGE).parts[0].removesuffix(".py"))
         for line, name in imports(path):
-            if name in {"__version__", "torchclf"}:
+            if name == "__version__":
                 continue
-            if stage_of(name) > own:
+            stage = len(STAGES) - 1 if name == "torchclf" else stage_of(name)  # the API: the last stage's
+            if stage > own:
                 upward.append(f"{path.relative_to(PACKAGE)}:{line} ({STAGES[own][0]}) imports {name} "
-                              f"({STAGES[stage_of(name)][0]})")
+                              f"({STAGES[stage][0]})")
     assert not upward, "upward imports:\n" + "\n".join(upward)

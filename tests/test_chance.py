@@ -282,6 +282,15 @@ def test_chance_settings_are_validated():
     assert ApproxCLFSettings(chance=ChanceConstraint(0.1)).chance.method == "augmented-lagrangian"
     assert DiscreteCLFSettings(chance=ChanceConstraint(0.1)).chance.method == "prune"
     assert LQGSettings(chance=ChanceConstraint(0.1)).chance.method == "back-off"
+    # a field the method does not read is refused in Python too, and the records keep only what it reads
+    with pytest.raises(ValueError, match=r"LQGSettings.chance.weight: method 'back-off' does not read it"):
+        LQGSettings(chance=ChanceConstraint(0.1, weight=5.0))
+    with pytest.raises(ValueError, match=r"DiscreteCLFSettings.chance.iterations: method 'prune' does not read it"):
+        DiscreteCLFSettings(chance=ChanceConstraint(0.1, iterations=7))
+    from torchclf.runs.config import settings_record
+    assert settings_record(LQGSettings(chance=ChanceConstraint(0.1)))["chance"] == {"epsilon": 0.1, "method": "back-off"}
+    assert set(settings_record(ApproxCLFSettings(chance=ChanceConstraint(0.1)))["chance"]) == {
+        "epsilon", "method", "weight", "bound", "iterations"}
     plain = tc.System(dynamics=lambda x, u, k: x + u, measure=lambda x, k: x, process_noise=[[0.1]],
                       measurement_noise=[[0.1]], input_lower=[-1.0], input_upper=[1.0],
                       cost=tc.QuadraticCost([[1.0]], [[0.1]], **F64), initial_mean=torch.tensor([1.0], **F64),
@@ -310,7 +319,8 @@ def independent_penalty(belief, method, epsilon=0.02, weight=50.0, limit=12.0):
 def test_discrete_clf_with_constraints_matches_brute_force(method):
     system = tc.systems.tunnel()
     ukf = tc.UKF(system, tc.UnscentedSettings.isas())
-    settings = DiscreteCLFSettings(horizon=2, measurement_rule=tc.GaussHermite(2), chance=ChanceConstraint(epsilon=0.02, method=method, weight=50.0))
+    settings = DiscreteCLFSettings(horizon=2, measurement_rule=tc.GaussHermite(2), chance=ChanceConstraint(
+        epsilon=0.02, method=method, **({"weight": 50.0} if method == "penalty" else {})))
     planner = DiscreteCLF(system, settings, ukf)
     belief = gaussian([[9.5, 0.15], [-10.0, -0.1], [0.5, 0.0]], [[[1.5, 0.05], [0.05, 0.03]]] * 3)
     result = planner.plan(belief, 0)
@@ -370,7 +380,8 @@ method = "penalty"
         config_from_dict(tomllib.loads(text.replace("b = [10.0, 10.0]", "b = [10.0]")), "c.toml").make_system()
     with pytest.raises(ConfigError, match=r"\[planners.Safe.chance\] epsilon: ChanceConstraint.epsilon: must be in"):
         config_from_dict(tomllib.loads(text.replace("epsilon = 0.05", "epsilon = 2.0")), "c.toml")
-    with pytest.raises(ConfigError, match=r"\[planners.Safe.chance\] iterations: method 'penalty' does not read it"):
+    with pytest.raises(ConfigError, match=r"\[planners.Safe\] chance: ApproxCLFSettings.chance.iterations: method 'penalty' "
+                                          r"does not read it"):
         config_from_dict(tomllib.loads(text + "iterations = 5\n"), "c.toml")
     with pytest.raises(ConfigError, match=r"\[planners.Safe\]: chance_epsilon moved into the chance table"):
         config_from_dict(tomllib.loads(text.replace("[planners.Safe.chance]\nepsilon", "chance_epsilon")), "c.toml")

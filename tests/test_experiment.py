@@ -89,6 +89,15 @@ def test_the_branching_comparison_is_a_sweep_that_the_main_job_runs(tmp_path):
     assert " ms |" in (folder / "timing.md").read_text()
     assert (folder / "sweep.png").exists() and "law of total variance" in (folder / "information.md").read_text()
     assert "| gauss-hermite-5 | 5 |" in (folder / "information.md").read_text()
+    from torchclf.runs.provenance import seal_problem
+    information = json.loads((folder / "information.json").read_text())
+    assert seal_problem(information) is None and information["rules"][0] == "expected" and information["environment"]
+    # a scenario with another system or filter is refused before its main job runs
+    other = benchmark("--config", str(ROOT / "configs" / "tunnel_beliefs.toml"), "--branching", "--runs", "1",
+                      "--steps", "1", "--out", str(tmp_path / "other"), env=env)
+    output = other.communicate(timeout=300)[0].decode()
+    assert other.returncode != 0 and "--branching runs configs/sweeps/branching.toml on the [estimator]" in output
+    assert not (tmp_path / "other").exists()
 
 
 def test_results_record_config_seed_versions_and_the_information_accounting(tmp_path):

@@ -161,6 +161,13 @@ def test_optimizer_settings_are_validated():
         ProjectedNewton(fallback=GradientDescent())
     with pytest.raises(ValueError, match="GradientDescent.step_size: must be > 0"):
         GradientDescent(step_size=0.0)
+    # the default fallback takes the Newton settings a NewtonCG has too; an explicit one is kept
+    shared = ProjectedNewton(iterations=10, tolerance=1e-10, armijo=1e-3, hessian_step=1e-4, predictor=False,
+                             dominance_margin=0.5, continuation_steps=2)
+    assert shared.fallback == NewtonCG(iterations=10, tolerance=1e-10, armijo=1e-3, hessian_step=1e-4, predictor=False,
+                                       dominance_margin=0.5, continuation_steps=2)
+    assert ProjectedNewton(iterations=10, fallback=NewtonCG(cg_iterations=3)).fallback == NewtonCG(cg_iterations=3)
+    assert ProjectedNewton() == ProjectedNewton(fallback=NewtonCG()) and ProjectedNewton(fallback=None).fallback is None
     ApproxCLF(tc.systems.tunnel(), ApproxCLFSettings(gammas=(1.0, 1.0), optimizer=ProjectedNewton(fallback=None))).plan(
         beliefs(tc.systems.tunnel(), [[1.0, 0.0]]), 0)  # a repeated gamma needs no tangent (and no linearization)
 

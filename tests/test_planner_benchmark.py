@@ -95,3 +95,22 @@ def test_quality_counts_failed_plans_instead_of_averaging_them():
 
     summary = planner_benchmark.quality(torch.tensor([1.0, float("nan"), 2.0]), torch.tensor([1.0, 1.0, 4.0]))
     assert summary["failed_plans"] == 1 and summary["mean_change"] == -0.25 and summary["share_not_higher"] == 1.0
+
+
+def test_the_timing_jobs_never_overwrite_a_finished_result(tmp_path):
+    from torchclf.runs.config import ConfigError
+
+    (tmp_path / "planners.json").write_text("{}")
+    with pytest.raises(ConfigError, match=r"holds planners.json of an earlier job; choose a new folder"):
+        planner_benchmark.planner_job(CONFIGS / "planners.toml", tmp_path)
+    assert (tmp_path / "planners.json").read_text() == "{}"
+
+
+def test_kernel_rows_are_json_records():
+    import json
+
+    from torchclf.bench.kernel import kernel_timing, ops_per_ukf_step
+
+    rows = kernel_timing([1], [1], [1])
+    assert rows and json.loads(json.dumps(rows)) == rows
+    assert all(isinstance(count, int) for count in ops_per_ukf_step().values())

@@ -14,7 +14,7 @@ import pytest
 import torchclf
 import torchclf.runs.config
 import torchclf.models.systems
-from torchclf import NewtonCG, ProjectedNewton
+from torchclf import ApproxCLFSettings, GradientDescent, NewtonCG, ProjectedNewton
 from torchclf.runs.cli import main
 from torchclf.runs.config import ConfigError, config_from_dict, tomllib
 from torchclf.runs.experiment import run_experiment
@@ -540,9 +540,9 @@ def test_an_edited_sweep_json_is_refused_by_table_and_rebuilt_by_resume(sweep_fo
 def test_settings_that_the_chosen_optimizer_or_chance_method_leave_unread_are_refused(tmp_path):
     for table, message in [
         ("[planners.DiscreteCLF]\nhorizon = 1\n[planners.DiscreteCLF.chance]\nepsilon = 0.1\nweight = 5.0\n",
-         r"\[planners.DiscreteCLF.chance\] weight: method 'prune' does not read it"),
+         r"\[planners.DiscreteCLF\] chance: DiscreteCLFSettings.chance.weight: method 'prune' does not read it"),
         ("[planners.LQG.chance]\nepsilon = 0.1\nbound = \"max\"\n",
-         r"\[planners.LQG.chance\] bound: method 'back-off' does not read it"),
+         r"\[planners.LQG\] chance: LQGSettings.chance.bound: method 'back-off' does not read it"),
         ("[planners.DiscreteCLF.chance]\nweight = 5.0\n", r"\[planners.DiscreteCLF.chance\]: epsilon is missing"),
         ("[planners.ApproxCLF.optimizer]\ntype = \"gradient\"\niterations = 3\ncg_iterations = 3\n",
          r"\[planners.ApproxCLF.optimizer\]: unknown key 'cg_iterations' \(allowed: armijo, continuation_steps, "),
@@ -566,6 +566,24 @@ def test_settings_that_the_chosen_optimizer_or_chance_method_leave_unread_are_re
                                                    "[planners.ApproxCLF.optimizer.fallback]\ncg_iterations = 7\n"),
                                      "c.toml").planners["ApproxCLF"][1]
     assert with_fallback.optimizer.fallback == NewtonCG(cg_iterations=7)
+    untyped = config_from_dict(tomllib.loads("[planners.ApproxCLF.optimizer]\niterations = 3\n"), "c.toml")
+    assert untyped.planners["ApproxCLF"][1].optimizer == ProjectedNewton(iterations=3)  # no type: the default's
+    # the hint for an old flat key names the optimizer it belonged to
+    with pytest.raises(ConfigError, match=r'iterations moved into the optimizer table: write optimizer = '
+                                          r'\{ type = "gradient", iterations = ... \}'):
+        config_from_dict(tomllib.loads("[planners.ApproxCLF]\noptimizer = \"gradient\"\niterations = 3\n"), "c.toml")
+    with pytest.raises(ConfigError, match=r'newton_iterations moved .* write optimizer = \{ type = "auto", iterations'):
+        config_from_dict(tomllib.loads("[planners.ApproxCLF]\nnewton_iterations = 3\n"), "c.toml")
+
+
+@pytest.mark.parametrize("optimizer", [GradientDescent(iterations=3, step_size=0.1), ProjectedNewton(iterations=4),
+                                       ProjectedNewton(differences="central", fallback=None),
+                                       ProjectedNewton(fallback=NewtonCG(cg_iterations=5)), NewtonCG(iterations=2)])
+def test_a_recorded_optimizer_reads_back_as_the_same_optimizer(optimizer):
+    from torchclf.runs.config import optimizer_of, settings_record
+
+    record = settings_record(ApproxCLFSettings(optimizer=optimizer))["optimizer"]
+    assert optimizer_of(json.loads(json.dumps(record))) == optimizer
 
 
 def test_more_contradictory_or_dropped_options_are_refused(tmp_path, capsys):

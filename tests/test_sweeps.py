@@ -310,3 +310,24 @@ def test_a_stale_result_does_not_stand_in_for_a_rerun_that_fails(serial_sweep, t
                                                                        "files_not_pooled": 1}
     report = (copy / "sweep.md").read_text()
     assert "1 task files not pooled" in report and "`tasks/cell-000/LQG/seed-0.json` | its provenance is not" in report
+
+
+def test_an_axis_reaches_into_an_optimizer_the_base_names_and_overrides_reach_every_cell(tmp_path):
+    # tunnel.toml names its optimizer (optimizer = "gradient"): the axis makes it a table with that type
+    sweep = load_sweep(write(tmp_path, SMALL.replace('"planners.ApproxCLF.horizon" = [2, 3]',
+                                                     '"planners.ApproxCLF.optimizer.iterations" = [2, 7]')),
+                       dtype="float32", system={"measurement_noise": 0.5})
+    planners = [load_config_of(cell).planners["ApproxCLF"][1] for cell in sweep.cells]
+    assert [type(p.optimizer).__name__ for p in planners] == ["GradientDescent", "GradientDescent"]
+    assert [p.optimizer.iterations for p in planners] == [2, 7]
+    assert all(cell.document["experiment"]["dtype"] == "float32" and cell.document["system"]["measurement_noise"] == 0.5
+               for cell in sweep.cells)
+    with pytest.raises(ConfigError, match=r"the \[system\] override measurement_noise and the axis"):
+        load_sweep(write(tmp_path, SMALL.replace('seeds = [0, 1]', 'seeds = [0, 1]\n"system.measurement_noise" = [1.0, 2.0]'),
+                         "both.toml"), system={"measurement_noise": 0.5})
+
+
+def load_config_of(cell):
+    from torchclf.runs.config import config_from_dict
+
+    return config_from_dict(cell.document, "cell")

@@ -10,7 +10,7 @@ from .models.system import ReferenceResults, Scenario, StateConstraints, System
 from .beliefs.chance import ChanceConstraint
 from .beliefs.gaussian import Gaussian, robust_cholesky
 from .beliefs.mixture import GaussianMixture
-from .filters.estimator import FilterSettings, SingleUKF, make_estimator
+from .filters.estimator import SingleUKF, make_estimator
 from .filters.gaussian_sum import GaussianSumSettings, GaussianSumUKF
 from .filters.particle import ParticleBelief, ParticleFilter, ParticleSettings
 from .filters.ukf import UKF, MeasurementPrediction, UnscentedSettings
@@ -27,7 +27,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "ApproxCLF", "ApproxCLFSettings", "BeliefTree", "ChanceConstraint", "Cost", "DiscreteCLF", "DiscreteCLFSettings",
-    "Expected", "FilterSettings", "Gaussian", "GaussHermite", "GaussianMixture", "GaussianSumSettings",
+    "Expected", "Gaussian", "GaussHermite", "GaussianMixture", "GaussianSumSettings",
     "GaussianSumUKF", "GradientDescent", "Hypotheses", "LQG", "LQGSettings", "MeasurementPrediction",
     "MeasurementRule", "NewtonCG", "NoMeasurement", "OLF", "OptimizerResult", "Oracle", "ParticleBelief",
     "ParticleFilter", "ParticleSettings", "PlanResult", "PlanStatus", "Planner", "ProjectedNewton", "QuadraticCost",

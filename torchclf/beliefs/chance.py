@@ -126,7 +126,13 @@ class ChanceConstraint:
         method = self.method or methods[0]
         if method not in methods:
             raise ValueError(f"{owner}.chance.method: expected one of {methods}, got {method!r}")
-        return self if method == self.method else replace(self, method=method)
+        chosen = self if method == self.method else replace(self, method=method)
+        defaults = ChanceConstraint(self.epsilon)
+        for name in CHANCE_FIELDS:
+            if name not in chosen.fields_read() and getattr(chosen, name) != getattr(defaults, name):
+                raise ValueError(f"{owner}.chance.{name}: method {method!r} does not read it (it reads "
+                                 f"{', '.join(chosen.fields_read())}); leave it out")
+        return chosen
 
     def fields_read(self) -> tuple[str, ...]:
         """The fields the (resolved) method reads."""

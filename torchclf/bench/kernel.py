@@ -13,7 +13,8 @@ import torch
 
 import torchclf as tc
 from ..runs.cli import default_out
-from ..runs.store import environment, write_json_atomic
+from ..runs.config import optimizer_label
+from ..runs.store import check_new_output, environment, write_json_atomic
 
 MAX_NODES = 10**6          # skip trees with more nodes (all roots, all depths)
 NAIVE_EXPANSIONS = 1500    # node expansions the per-node loop times before extrapolating
@@ -231,7 +232,7 @@ def compiled_timing(batches=(1, 50)) -> list[dict]:
                     planner.plan(root, 0)
                     times.append(time.perf_counter() - tick)
                 row[f"{mode}_plan_ms"] = 1e3 * statistics.median(times)
-                row["optimizer"] = planner.optimizer()
+                row["optimizer"] = optimizer_label(planner.optimizer())
             rows.append(row)
             log.info("%s B=%d: fwd+bwd eager %.2f ms, compiled %.2f ms; plan eager %.1f ms, compiled %.1f ms "
                      "(compile %.1f s)", label, batch, row["eager_fwd_bwd_ms"], row["compiled_fwd_bwd_ms"],
@@ -264,6 +265,7 @@ def compiled_table(rows: list[dict]) -> str:
 
 def kernel_job(args) -> int:
     out = args.out or default_out("kernel-")
+    check_new_output(out, ("kernel.json", "kernel.md"))
     started = time.perf_counter()
     rows = kernel_timing(args.horizons, args.branches, args.batches, getattr(torch, args.dtype or "float64"))
     ops = ops_per_ukf_step(getattr(torch, args.dtype or "float64"))

@@ -31,7 +31,7 @@ from ..runs.experiment import Method, methods_of
 from ..beliefs.gaussian import Gaussian
 from ..beliefs.mixture import GaussianMixture
 from ..planners import LQG
-from ..runs.store import environment, write_json_atomic
+from ..runs.store import check_new_output, environment, write_json_atomic
 from ..sim.closed_loop import simulate
 from ..models.system import System
 
@@ -158,6 +158,7 @@ def _summary(change: torch.Tensor) -> dict:
 
 def planner_job(config_path: Path, out: Path, method_names=None, compiled: bool = False) -> dict:
     config = load_config(config_path)
+    check_new_output(Path(out), ("planners.json", "planners.md"))
     truth = config.make_system()
     system = truth.model
     methods = [m for m in methods_of(config)

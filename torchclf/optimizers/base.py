@@ -98,5 +98,9 @@ class Optimizer(Protocol):
     def default_continuation_steps(self, mixture: bool) -> int:
         """Continuation steps (gamma = 0, 1/s, ..., 1) where the planner's settings leave them open."""
 
+    def for_variables(self, variables: int) -> Optimizer:
+        """The optimizer that plans a tree of ``variables`` controls per candidate (itself, or a fallback); raises
+        ValueError where none fits."""
+
     def copies(self, variables: int) -> int:
         """How many copies of each row's tree one evaluation holds (for the memory check)."""

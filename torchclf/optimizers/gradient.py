@@ -36,6 +36,10 @@ class GradientDescent:
     def default_continuation_steps(self, mixture: bool) -> int:
         return self.continuation_steps
 
+    def for_variables(self, variables: int) -> GradientDescent:
+        """The optimizer of a tree with ``variables`` controls per candidate: this one, for any size."""
+        return self
+
     def copies(self, variables: int) -> int:
         return 1
 

@@ -1,13 +1,13 @@
-"""ApproxCLF's second-order optimizers: projected Newton steps with a predictor-corrector along gamma.
+"""The second-order optimizers of the tree controls: projected Newton steps with a predictor-corrector along gamma.
 
-"newton": the tree controls are few (T*m = 8 at N = 8, L = 1), so a full Hessian per candidate is
+``ProjectedNewton``: the tree controls are few (T*m = 8 at N = 8, L = 1), so a full Hessian per candidate is
 affordable. It comes from finite differences (forward by default, or central) of the exact (autograd)
 gradient: the T*m (or 2*T*m) perturbed copies of every candidate ride along as one more batch dimension,
 so one batched forward + backward pass of the kernel gives the cost, the gradient and the Hessian of every
 candidate at once (eager PyTorch at this size is bound by the number of ops, not their width). With the
 gamma-perturbed copies it also gives d(gradient)/d(gamma).
 
-"newton-cg", for trees whose Hessian is too large (Gauss-Hermite 3 at N = 5: 121 controls): the same
+``NewtonCG``, for trees whose Hessian is too large (Gauss-Hermite 3 at N = 5: 121 controls): the same
 iteration, but each step is a truncated conjugate-gradient solve (``truncated_cg``) whose Hessian-vector
 products are forward differences of the exact gradient along the CG direction, one gradient evaluation
 each. (Double backward would give exact products, but it does not run through the compiled depth step.)
@@ -404,6 +404,10 @@ class NewtonCG:
     def default_continuation_steps(self, mixture: bool) -> int:
         return _newton_steps(self, mixture)
 
+    def for_variables(self, variables: int) -> NewtonCG:
+        """The optimizer of a tree with ``variables`` controls per candidate: this one, for any size."""
+        return self
+
     def copies(self, variables: int) -> int:
         return 3  # the controls, and the tangent's two gamma copies
 
@@ -421,6 +425,19 @@ class NewtonCG:
                                    predictor=self.predictor, groups=problem.groups, margin=self.dominance_margin,
                                    skip=problem.duplicates, product=problem.hessian_product(step),
                                    cg_iterations=self.cg_iterations)
+
+
+class _Shared:
+    """The default of ``ProjectedNewton.fallback``: a NewtonCG with the ProjectedNewton's shared fields."""
+
+    def __repr__(self) -> str:
+        return "NewtonCG(<the shared fields>)"
+
+
+SHARED = _Shared()
+SHARED_FIELDS = ("iterations", "tolerance", "armijo", "hessian_step", "predictor", "dominance_margin",
+                 "continuation_steps")
+"""The fields a ProjectedNewton passes on to the NewtonCG fallback it builds."""
 
 
 @dataclass(frozen=True)
@@ -449,14 +466,17 @@ class ProjectedNewton:
     continuation_steps: int | None = None
     """Gamma steps where the planner's settings leave the schedule open; None: 0 (gamma = 1 alone) on a Gaussian
     belief, 1 (gamma 0, then 1) on a mixture, where gamma = 1 alone more often ends in a worse local optimum."""
-    fallback: NewtonCG | None = NewtonCG()
-    """The optimizer of trees above ``max_variables``; None: such a tree is refused."""
+    fallback: NewtonCG | None = SHARED
+    """The optimizer of trees above ``max_variables``; None: such a tree is refused. Left out: ``NewtonCG`` with this
+    optimizer's iterations, tolerance, armijo, hessian_step, predictor, dominance_margin and continuation_steps."""
 
     def __post_init__(self) -> None:
         _check_newton("ProjectedNewton", self)
         check_integer("ProjectedNewton", "max_variables", self.max_variables, 1)
         if self.differences not in DIFFERENCES:
             raise ValueError(f"ProjectedNewton.differences: expected one of {DIFFERENCES}, got {self.differences!r}")
+        if self.fallback is SHARED:
+            object.__setattr__(self, "fallback", NewtonCG(**{name: getattr(self, name) for name in SHARED_FIELDS}))
         if self.fallback is not None and not isinstance(self.fallback, NewtonCG):
             raise ValueError(f"ProjectedNewton.fallback: expected NewtonCG(...) or None, got {self.fallback!r}")
 

@@ -57,6 +57,9 @@ def check_options(args) -> None:
         raise ConfigError(f"--robot {args.robot} and --system robot=...: give one of them")
     if getattr(args, "seed", None) is not None and getattr(args, "seeds", None):
         raise ConfigError(f"--seed {args.seed} and --seeds {' '.join(map(str, args.seeds))}: give one of them")
+    if getattr(args, "branching", None) and getattr(args, "command", None) == "run":
+        raise ConfigError("--branching: the branching comparison is a sweep now: torchclf sweep "
+                          "configs/sweeps/branching.toml (or python scripts/benchmark.py --branching)")
     resume, out = getattr(args, "resume", None), getattr(args, "out", None)
     if resume is not None and out is not None and Path(resume).resolve() != Path(out).resolve():
         raise ConfigError(f"--resume {resume} and --out {out}: a resumed run writes into its own folder; give one")
@@ -187,6 +190,7 @@ def main(argv=None) -> int:
     run = commands.add_parser("run", help="run a scenario file")
     run.add_argument("config", type=Path)
     add_run_arguments(run)
+    run.add_argument("--branching", action="store_true", help=argparse.SUPPRESS)  # gone: refused with the sweep
     sweep = commands.add_parser("sweep", help="run a sweep file: axes x methods x seeds, serially or on Ray")
     sweep.add_argument("sweep", type=Path)
     sweep.add_argument("--backend", choices=["serial", "ray"], help="serial (the default) or ray")

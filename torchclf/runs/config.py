@@ -46,13 +46,17 @@ OPTIMIZERS = {"gradient": GradientDescent, "newton": ProjectedNewton, "newton-cg
 """The optimizer types as scenario files name them; "auto" is ProjectedNewton with its NewtonCG fallback."""
 OPTIMIZER_NAMES = ("auto", *OPTIMIZERS)
 MOVED_KEYS = {
-    "iterations": "optimizer", "step_size": "optimizer", "armijo": "optimizer", "tolerance": "optimizer",
-    "newton_iterations": "optimizer (iterations)", "hessian_step": "optimizer", "predictor": "optimizer",
-    "hessian_differences": "optimizer (differences)", "newton_max_variables": "optimizer (max_variables)",
-    "cg_iterations": "optimizer", "dominance_margin": "optimizer",
-    "chance_epsilon": "chance (epsilon)", "constraint_method": "chance (method)", "constraint_weight": "chance (weight)",
-    "constraint_bound": "chance (bound)", "constraint_iterations": "chance (iterations)"}
-"""Planner keys of older scenario files -> the table that holds them now."""
+    "iterations": ("optimizer", "gradient", "iterations"), "step_size": ("optimizer", "gradient", "step_size"),
+    "armijo": ("optimizer", None, "armijo"), "tolerance": ("optimizer", None, "tolerance"),
+    "newton_iterations": ("optimizer", "auto", "iterations"), "hessian_step": ("optimizer", "auto", "hessian_step"),
+    "predictor": ("optimizer", "auto", "predictor"), "hessian_differences": ("optimizer", "newton", "differences"),
+    "newton_max_variables": ("optimizer", "auto", "max_variables"), "cg_iterations": ("optimizer", "auto", "cg_iterations"),
+    "dominance_margin": ("optimizer", "auto", "dominance_margin"),
+    "chance_epsilon": ("chance", None, "epsilon"), "constraint_method": ("chance", None, "method"),
+    "constraint_weight": ("chance", None, "weight"), "constraint_bound": ("chance", None, "bound"),
+    "constraint_iterations": ("chance", None, "iterations")}
+"""Planner keys of older scenario files -> (the table that holds them now, the optimizer type they belonged to
+(None: any), their name there)."""
 
 
 def check_device(device: str) -> None:
@@ -226,6 +230,8 @@ def settings_record(settings) -> dict:
     def plain(value):
         if isinstance(value, MeasurementRule):
             return rule_name(value)
+        if isinstance(value, ChanceConstraint):  # the fields its method reads
+            return {name: getattr(value, name) for name in value.fields_read()}
         if isinstance(value, (GradientDescent, ProjectedNewton, NewtonCG)):
             return {"type": optimizer_name(value), **{f.name: plain(getattr(value, f.name))
                                                       for f in dataclasses.fields(value)}}
@@ -281,13 +287,18 @@ def _build(cls, table: dict, where: str):
     """Instantiate a settings dataclass from a TOML table, naming any bad key or value."""
     known = {f.name for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(table) - known)
-    moved = [key for key in unknown if key in MOVED_KEYS and MOVED_KEYS[key].split(" ")[0] in known]
+    moved = [key for key in unknown if key in MOVED_KEYS and MOVED_KEYS[key][0] in known]
     if moved:
         key = moved[0]
-        table_name, _, field_name = MOVED_KEYS[key].partition(" ")
-        field_name = field_name.strip("()") or key
-        raise ConfigError(f"{where}: {key} moved into the {table_name} table: write [{where.split('[')[-1][:-1]}."
-                          f"{table_name}] {field_name} = ... (docs/changelog.md)")
+        table_name, kind, name = MOVED_KEYS[key]
+        if table_name == "optimizer":
+            given = table.get("optimizer")
+            kind = kind or (given if isinstance(given, str) else "auto")
+            write = f'optimizer = {{ type = "{kind}", {name} = ... }}'
+        else:
+            write = f"chance = {{ epsilon = ..., {name} = ... }}" if name != "epsilon" else "chance = { epsilon = ... }"
+        raise ConfigError(f"{where}: {key} moved into the {table_name} table: write {write} instead "
+                          "(docs/changelog.md)")
     if unknown:
         raise ConfigError(f"{where}: unknown key {unknown[0]!r} (allowed: {', '.join(sorted(known))})")
     hints = typing.get_type_hints(cls)
@@ -327,7 +338,7 @@ def optimizer_of(value, where: str = "optimizer"):
     if not isinstance(value, dict):
         raise ConfigError(f"{where}: expected one of {OPTIMIZER_NAMES} or a table with type = ..., got {value!r}")
     table = dict(value)
-    kind = table.pop("type", None)
+    kind = table.pop("type", "auto")  # a table without a type: the default optimizer with these fields
     if kind not in OPTIMIZER_NAMES:
         raise ConfigError(f"{where} type: expected one of {OPTIMIZER_NAMES}, got {kind!r}")
     if kind == "auto":
@@ -342,8 +353,12 @@ def optimizer_of(value, where: str = "optimizer"):
     if kind == "newton":
         fallback = table.pop("fallback", None)
         built = _build(ProjectedNewton, table, where)
-        return dataclasses.replace(built, fallback=None if fallback is None else _build(NewtonCG, _table_of(
-            fallback, f"{where[:-1]}.fallback]"), f"{where[:-1]}.fallback]"))
+        if fallback is None:
+            return dataclasses.replace(built, fallback=None)
+        fallback = _table_of(fallback, f"{where[:-1]}.fallback]")
+        if fallback.pop("type", "newton-cg") != "newton-cg":  # a record names it; only NewtonCG can be one
+            raise ConfigError(f"{where[:-1]}.fallback] type: the fallback is a NewtonCG (\"newton-cg\")")
+        return dataclasses.replace(built, fallback=_build(NewtonCG, fallback, f"{where[:-1]}.fallback]"))
     return _build(OPTIMIZERS[kind], table, where)
 
 

@@ -104,8 +104,8 @@ def run_method(config: Config, method: Method, seed: int, *, system: System | No
                planner: Planner | None = None, progress: Callable | None = None) -> SimulationResult:
     """One simulation of ``method`` of ``config`` on ``seed``: ``config.experiment.runs`` closed loops of its
     ``steps`` on the true system (``system``, built from the config if not given), planned on its model by
-    ``planner`` (built from the method if not given) with the method's own filter. ``torchclf run``, the sweeps'
-    tasks and the planner benchmark all simulate through it."""
+    ``planner`` (built from the method if not given) with the method's own filter. ``torchclf run`` and the sweeps'
+    tasks simulate through it (the planner benchmark's LQG runs only sample beliefs to plan on)."""
     system = system if system is not None else config.make_system()
     model = system.model
     planner = planner if planner is not None else method.build(model)

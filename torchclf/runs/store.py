@@ -150,3 +150,12 @@ def check_writable(out: Path) -> None:
         probe.unlink()
     except OSError as error:
         raise ConfigError(f"--out {out}: cannot write there ({error.strerror or error})") from None
+
+
+def check_new_output(out: Path, names: tuple[str, ...]) -> None:
+    """Before a timing job measures anything: ``out`` is a writable folder that holds none of the files it will
+    write (a finished result is never overwritten); ConfigError naming the folder otherwise."""
+    held = [name for name in names if name in folder_contents(out)]
+    if held:
+        raise ConfigError(f"--out {out}: holds {held[0]} of an earlier job; choose a new folder")
+    check_writable(out)

@@ -45,7 +45,7 @@ from ...beliefs.mixture import GaussianMixture
 from ...filters.ukf import UKF
 from ...models.system import System
 from ...optimizers.base import Evaluation, OptimizerResult
-from ...optimizers.newton import ProjectedNewton, SecondOrder, hessian_from_stencil, stencil, stencil_size
+from ...optimizers.newton import SecondOrder, hessian_from_stencil, stencil, stencil_size
 from ...tree.kernel import CompiledDepthStep, check_tree_size, expand_tree, tree_control_count, tree_nodes
 from ...tree.rules import NoMeasurement
 from ..base import Planner, PlanResult, PlanStatus, check_belief_batch
@@ -242,14 +242,12 @@ class ApproxCLF(Planner):
     def optimizer(self, branches: int | None = None):
         """The optimizer object that plans with ``branches`` (default: the planner's) per node: the setting's, or
         its fallback where the tree is too large for it. Raises where neither fits."""
-        chosen = self.settings.optimizer
-        if isinstance(chosen, ProjectedNewton):
-            try:
-                return chosen.for_variables(self._variables(self._branches if branches is None else branches))
-            except ValueError as error:
-                raise ValueError(f"ApproxCLFSettings.optimizer: {error} (horizon {self.settings.horizon}, "
-                                 f"{self._branches if branches is None else branches} branches)") from None
-        return chosen
+        branches = self._branches if branches is None else branches
+        try:
+            return self.settings.optimizer.for_variables(self._variables(branches))
+        except ValueError as error:
+            raise ValueError(f"ApproxCLFSettings.optimizer: {error} (horizon {self.settings.horizon}, {branches} "
+                             "branches)") from None
 
     def reset(self) -> None:
         self._warm = None
@@ -391,7 +389,7 @@ class ApproxCLF(Planner):
         start_cost, _, start_ok, _ = problem.evaluate(start)
         result = optimizer.minimize(problem, start, schedule)
         if self._chance is not None and s.chance.method == "augmented-lagrangian" and s.chance.iterations:
-            more = self._augmented_lagrangian(problem.with_penalty(self._chance), result.controls, optimizer)
+            more = self._augmented_lagrangian(problem, result.controls, optimizer)
             result = replace(more, iterations=result.iterations + more.iterations,
                              history=result.history + more.history,
                              history_gamma=result.history_gamma + more.history_gamma)

@@ -194,7 +194,8 @@ def planning_times(out: Path) -> dict:
         tasks = json.loads((Path(out) / "timing.json").read_text())["tasks"]
         per = {}
         for key, timing in tasks.items():
-            cell, method, _ = key.split("/", 2)
+            cell, rest = key.split("/", 1)  # cell/method/seed, and a method's label may hold a "/"
+            method = rest.rsplit("/", 1)[0]
             per.setdefault((int(cell), method), []).append(float(timing["median_planning_time_s"]))
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return {}

@@ -173,6 +173,8 @@ def _set(document: dict, key: str, value, where: str) -> None:
     parts = key_parts(key, document)
     table = document
     for depth, part in enumerate(parts[:-1]):
+        if part == "optimizer" and isinstance(table.get(part), str):  # optimizer = "gradient": its table
+            table[part] = {"type": table[part]}
         table = table.setdefault(part, {})
         if not isinstance(table, dict):
             raise ConfigError(f"{where}: {'.'.join(parts[:depth + 1])!r} is a value in the base, not a table")
@@ -197,8 +199,10 @@ def _check_axis(key: str, values, where: str) -> None:
 
 
 def load_sweep(path: str | Path, runs: int | None = None, steps: int | None = None,
-               seeds: tuple[int, ...] | None = None) -> Sweep:
-    """Read and validate a sweep file (``runs``, ``steps``, ``seeds``: command-line overrides).
+               seeds: tuple[int, ...] | None = None, dtype: str | None = None, device: str | None = None,
+               system: dict | None = None) -> Sweep:
+    """Read and validate a sweep file (``runs``, ``steps``, ``seeds``, ``dtype``, ``device`` and [system] keywords
+    ``system``: command-line overrides of the whole sweep).
 
     Every cell is checked as a scenario file, and every method of every cell is built and size-checked,
     so a bad value fails here, naming the cell, not in the middle of the sweep."""
@@ -222,7 +226,13 @@ def load_sweep(path: str | Path, runs: int | None = None, steps: int | None = No
         if value is not None and f"experiment.{name}" in data.get("sweep", {}):
             raise ConfigError(f"{where}: --{name} {value} and the axis \"experiment.{name}\" contradict each other; "
                               "drop one")
-    experiment.update({k: v for k, v in {"runs": runs, "steps": steps}.items() if v is not None})
+    experiment.update({k: v for k, v in {"runs": runs, "steps": steps, "dtype": dtype, "device": device}.items()
+                       if v is not None})
+    for key in system or {}:
+        if f"system.{key}" in data.get("sweep", {}):
+            raise ConfigError(f"{where}: the [system] override {key} and the axis \"system.{key}\" contradict each "
+                              "other; drop one")
+    document.setdefault("system", {}).update(system or {})
     table = dict(data.get("sweep", {}))
     if not table:
         raise ConfigError(f"{where}: no [sweep] table (it names the axes, e.g. \"planners.ApproxCLF.horizon\" = [4, 8])")
