@@ -73,7 +73,8 @@ def test_kill_midway_then_resume_gives_the_uninterrupted_results(tmp_path):
 @pytest.mark.slow
 def test_the_branching_comparison_is_a_sweep_that_the_main_job_runs(tmp_path):
     config = tmp_path / "small.toml"
-    config.write_text(SMALL.replace("runs = 3", "runs = 2").replace("steps = 6", "steps = 3"))
+    # the branching sweep's system and filter (the tunnel, the ISAS UKF), at the main job's runs, steps and seed
+    config.write_text(SMALL.replace("runs = 3", "runs = 2").replace("steps = 6", "steps = 3") + '[estimator]\npreset = "isas"\n')
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     job = benchmark("--config", str(config), "--branching", "--out", str(tmp_path / "out"), env=env)
     output = job.communicate(timeout=600)[0].decode()

@@ -394,7 +394,7 @@ def test_hessian_products_equal_double_backward_on_the_blended_model_with_multip
     controls = sequence_to_tree(sequence, 2) + 0.05 * torch.randn(2, 7, 1, generator=generator, **F64)
     problem = planner.problem(belief, 0, terms, candidates=1)
     penalty = problem.penalty
-    tree = problem.evaluate(controls)[3]
+    tree = problem.evaluate(controls).tree
     penalty = dataclasses_replace(penalty, multipliers=penalty.updated_multipliers(
         [penalty.excess(b, d + 1) for d, b in enumerate(tree.predicted)]))
     problem = problem.with_penalty(penalty)

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -55,6 +56,19 @@ from .homotopy import HomotopyModel, linearize_along, nominal_rollout
 from .settings import AUTO_COMPILE_CALLS, ApproxCLFSettings
 
 log = logging.getLogger(__name__)
+
+
+class TreeEvaluation(NamedTuple):
+    """The kernel's verdict on R rows of controls."""
+
+    cost: Tensor
+    """[R] expected cost (with the chance-constraint penalty, if any)."""
+    grad: Tensor | None
+    """[R, T, m] its gradient, 0 on rows that are not ``ok``; None if not asked for."""
+    ok: Tensor
+    """[R] bool: cost (and gradient) finite and the tree valid."""
+    tree: object
+    """The ``BeliefTree``."""
 
 
 def _take(value, rows: Tensor):
@@ -115,8 +129,8 @@ class TreeProblem:
         chosen = [m if rows is None else m[rows] for m in penalty.multipliers]
         return replace(penalty, multipliers=tuple(m.repeat_interleave(copies, 0) for m in chosen))
 
-    def evaluate(self, controls: Tensor, gradient: bool = False, gamma: float = 1.0):
-        """Cost [R], gradient [R, T, m] (or None), validity [R] and the tree of all rows at ``gamma``."""
+    def evaluate(self, controls: Tensor, gradient: bool = False, gamma: float = 1.0) -> TreeEvaluation:
+        """All rows at ``gamma``."""
         ukf = self.planner._model_ukf(self.terms, self.k, gamma, 1)
         return self.planner._evaluate(ukf, self.roots, controls, self.k, gradient, self.penalty)
 
@@ -281,8 +295,7 @@ class ApproxCLF(Planner):
 
     def _evaluate(self, ukf: UKF, roots: Gaussian | GaussianMixture, controls: Tensor, k: int, gradient: bool,
                   penalty: ChancePenalty | None = None):
-        """Expected cost [R] (with the chance-constraint ``penalty``, if any), its gradient [R, T, m] (or None),
-        validity [R] and the tree."""
+        """The ``TreeEvaluation`` of the controls [R, T, m] from the roots [R] at step k on ``ukf``'s model."""
         s = self.settings
         with torch.enable_grad() if gradient else torch.no_grad():
             leaf = controls.detach().requires_grad_(gradient)
@@ -299,7 +312,7 @@ class ApproxCLF(Planner):
         if grad is not None:
             ok = ok & torch.isfinite(grad).flatten(1).all(-1)
             grad = torch.where(ok[:, None, None], grad, torch.zeros_like(grad))
-        return cost.detach(), grad, ok, tree
+        return TreeEvaluation(cost.detach(), grad, ok, tree)
 
     def _control_weights(self, tree) -> Tensor:
         """[R, T, 1] path probability of the node each control belongs to ([N, 1] ones for a shared sequence).
@@ -346,7 +359,7 @@ class ApproxCLF(Planner):
         result = None
         for _ in range(self.settings.chance.iterations):
             penalty = problem.penalty
-            tree = problem.evaluate(controls)[3]
+            tree = problem.evaluate(controls).tree
             excess = [penalty.excess(belief, problem.k + d + 1) for d, belief in enumerate(tree.predicted)]
             problem = replace(problem, penalty=replace(penalty, multipliers=penalty.updated_multipliers(excess)),
                               duplicates=_duplicates(controls, self.settings.candidates))
@@ -361,7 +374,7 @@ class ApproxCLF(Planner):
         [B, T, m] (or a sequence [B, N, m]) from ``belief`` [B] at step k; needs a chance constraint."""
         if self._chance is None:
             raise ValueError(f"{type(self).__name__}: violation_probabilities needs a chance constraint")
-        tree = self._evaluate(self.ukf, belief, controls, k, gradient=False)[3]
+        tree = self._evaluate(self.ukf, belief, controls, k, gradient=False).tree
         return [self._chance.probability(p, k + d + 1).squeeze(-1) for d, p in enumerate(tree.predicted)]
 
     # -------------------------------------------------------------------- plan
