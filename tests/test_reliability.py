@@ -100,7 +100,7 @@ def test_failed_runs_and_plan_statuses_reach_results_json_and_table_md(tmp_path,
     results = run_experiment(config, tmp_path, progress=None)
     summary = results["methods"]["LQG"]["summary"]
     assert summary["failed_runs"] > 0 and summary["plan_status_counts"]["CONVERGED"] > 0
-    assert set(summary["plan_status_counts"]) == {"CONVERGED", "MAX_ITERATIONS", "NUMERICAL_FAILURE"}
+    assert set(summary["plan_status_counts"]) == {"CONVERGED", "MAX_ITERATIONS", "NUMERICAL_FAILURE", "DEADLINE"}
     cli.write_report(tmp_path)
     table = (tmp_path / "table.md").read_text()
     assert "Failed runs are kept out of the cost statistics" in table and "| numerical failure |" in table

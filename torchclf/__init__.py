@@ -21,12 +21,12 @@ from .optimizers.gradient import GradientDescent
 from .optimizers.newton import NewtonCG, ProjectedNewton
 from .planners import (OLF, LQG, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings, Oracle,
                        PlanResult, PlanStatus, Planner)
-from .sim import SimulationResult, simulate
+from .sim import Controller, SimulationResult, simulate
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "ApproxCLF", "ApproxCLFSettings", "BeliefTree", "ChanceConstraint", "Cost", "DiscreteCLF", "DiscreteCLFSettings",
+    "ApproxCLF", "ApproxCLFSettings", "BeliefTree", "ChanceConstraint", "Controller", "Cost", "DiscreteCLF", "DiscreteCLFSettings",
     "Expected", "Gaussian", "GaussHermite", "GaussianMixture", "GaussianSumSettings",
     "GaussianSumUKF", "GradientDescent", "Hypotheses", "LQG", "LQGSettings", "MeasurementPrediction",
     "MeasurementRule", "NewtonCG", "NoMeasurement", "OLF", "OptimizerResult", "Oracle", "ParticleBelief",

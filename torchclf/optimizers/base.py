@@ -62,6 +62,8 @@ class OptimizerResult:
     """One [R] cost per iteration (NaN where a row did not iterate)."""
     history_gamma: tuple[float, ...] = ()
     """The gamma of each ``history`` entry."""
+    expired: bool = False
+    """The problem's deadline stopped the optimizer (its cost is then at the last gamma it reached)."""
 
 
 class ContinuationProblem(Protocol):
@@ -77,6 +79,9 @@ class ContinuationProblem(Protocol):
     """[R] bool: the row starts where an earlier row of its group starts (it need not iterate)."""
     dtype: torch.dtype
     """The controls' dtype (finite-difference steps depend on it)."""
+
+    def expired(self) -> bool:
+        """Whether the plan's deadline has passed (optimizers check it before every iteration)."""
 
     def objective(self, gamma: float) -> Callable[[Tensor, bool], Evaluation]:
         """``evaluate(controls [R, T, m], gradient) -> Evaluation`` on the model at ``gamma`` (built once)."""

@@ -49,15 +49,18 @@ class GradientDescent:
         gammas: list[float] = []
         total = torch.zeros(controls.shape[0], dtype=torch.int64, device=controls.device)
         for gamma in schedule:
-            controls, cost, ok, iterations, converged, costs = self.descend(problem, controls, gamma)
+            controls, cost, ok, iterations, converged, costs, expired = self.descend(problem, controls, gamma)
             history += costs
             gammas += [gamma] * len(costs)
             total = total + iterations
-        return OptimizerResult(controls, cost, ok, total, converged, tuple(history), tuple(gammas))
+            if expired:
+                break
+        return OptimizerResult(controls, cost, ok, total, converged, tuple(history), tuple(gammas), expired=expired)
 
     def descend(self, problem: ContinuationProblem, controls: Tensor, gamma: float):
         """Projected gradient descent at one gamma. Returns controls [R, T, m], cost [R], ok [R], iterations [R],
-        converged [R] and one [R] cost per iteration (NaN for rows that did not iterate)."""
+        converged [R], one [R] cost per iteration (NaN for rows that did not iterate), and whether the deadline
+        stopped it."""
         lower, upper = problem.lower, problem.upper
         project = lambda u: torch.maximum(torch.minimum(u, upper), lower)  # noqa: E731
         evaluate = problem.objective(gamma)
@@ -67,9 +70,12 @@ class GradientDescent:
         step = torch.full_like(cost, self.step_size)
         active = ok.clone()
         iterations = torch.zeros_like(cost, dtype=torch.int64)
-        history = []
+        history, expired = [], False
         for _ in range(self.iterations):
             if not bool(active.any()):
+                break
+            if problem.expired():
+                expired = True
                 break
             trial = project(controls - step[:, None, None] * grad / scale)
             then = evaluate(trial, True)
@@ -84,4 +90,4 @@ class GradientDescent:
             projected_step = (controls - project(controls - grad / scale)).flatten(1).norm(dim=-1)
             active = active & (projected_step > self.tolerance) & (step > self.tolerance)
         converged = ok & ~active
-        return controls, cost, ok, iterations, converged, history
+        return controls, cost, ok, iterations, converged, history, expired

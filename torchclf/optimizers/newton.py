@@ -261,7 +261,7 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
                         lower: Tensor, upper: Tensor, *, iterations: int, tolerance: float, armijo: float,
                         predictor: bool = True, groups: Tensor | None = None, margin: float | None = None,
                         skip: Tensor | None = None, product: Product | None = None,
-                        cg_iterations: int = 20) -> OptimizerResult:
+                        cg_iterations: int = 20, expired: Callable[[], bool] | None = None) -> OptimizerResult:
     """Projected Newton at each gamma of ``schedule``, with the tangent predictor between gammas.
 
     Only the rows still iterating are evaluated. With ``groups [R]`` (the robot of each candidate row) and a
@@ -274,8 +274,9 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
     ``evaluate(controls [r, T, m], gamma, tangent, rows [r])`` and ``evaluate_cost(controls [r, A, T, m], gamma,
     rows [r])`` evaluate the candidates ``rows`` (indices into the R rows). With ``product`` (Newton-CG) the
     evaluations carry no Hessian: every Newton step (and the tangent) is a ``truncated_cg`` solve of at most
-    ``cg_iterations`` Hessian-vector products. The result's cost is at the last gamma, its iterations are Newton
-    iterations.
+    ``cg_iterations`` Hessian-vector products. ``expired()`` (the plan's deadline) is asked before every
+    iteration; once it is true the optimizer stops where it is. The result's cost is at the last gamma reached,
+    its iterations are Newton iterations.
     """
     project = lambda u: torch.maximum(torch.minimum(u, upper), lower)  # noqa: E731
     R = controls.shape[0]
@@ -283,7 +284,7 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
     shorter = torch.tensor(LINE_SEARCH[1:], dtype=controls.dtype, device=controls.device)
     total = torch.zeros(R, dtype=torch.int64, device=controls.device)
     history, history_gamma = [], []
-    last = None
+    last, stopped = None, False
     for index, gamma in enumerate(schedule):
         next_gamma = schedule[index + 1] if index + 1 < len(schedule) else None
         tangent = predictor and next_gamma is not None and next_gamma != gamma
@@ -295,6 +296,9 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
             hess_ok = last.ok if last.hess_ok is None else last.hess_ok
             active = active & last.ok & hess_ok & (projected_gradient_norm(controls, last.grad, lower, upper) > tolerance)
             if not bool(active.any()):
+                break
+            if expired is not None and expired():
+                stopped = True
                 break
             rows = torch.nonzero(active).flatten()
             u, grad, cost = controls[rows], last.grad[rows], last.cost[rows]
@@ -336,6 +340,8 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
                 best = torch.full((int(groups.max()) + 1,), float("inf"), dtype=last.cost.dtype, device=groups.device)
                 best = best.scatter_reduce(0, groups, torch.where(last.ok, last.cost, torch.inf), "amin")
                 active = active & (last.cost <= best[groups] + margin * best[groups].abs())
+        if stopped:
+            break
         if tangent:  # predict the solution at the next gamma; keep it where it lowers that gamma's cost
             free = free_variables(controls, last.grad, lower, upper)
             if product is None:
@@ -349,7 +355,8 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
             better = pair_ok[:, 1] & (~pair_ok[:, 0] | (pair_cost[:, 1] < pair_cost[:, 0]))
             controls = torch.where(better[:, None, None], predicted, controls)
     converged = last.ok & (projected_gradient_norm(controls, last.grad, lower, upper) <= tolerance)
-    return OptimizerResult(controls, last.cost, last.ok, total, converged, tuple(history), tuple(history_gamma))
+    return OptimizerResult(controls, last.cost, last.ok, total, converged, tuple(history), tuple(history_gamma),
+                           expired=stopped)
 
 
 def _check_newton(owner: str, settings) -> None:
@@ -424,7 +431,7 @@ class NewtonCG:
                                    iterations=self.iterations, tolerance=self.tolerance, armijo=self.armijo,
                                    predictor=self.predictor, groups=problem.groups, margin=self.dominance_margin,
                                    skip=problem.duplicates, product=problem.hessian_product(step),
-                                   cg_iterations=self.cg_iterations)
+                                   cg_iterations=self.cg_iterations, expired=problem.expired)
 
 
 class _Shared:
@@ -507,4 +514,4 @@ class ProjectedNewton:
         return newton_continuation(evaluate, evaluate_cost, controls, schedule, problem.lower, problem.upper,
                                    iterations=self.iterations, tolerance=self.tolerance, armijo=self.armijo,
                                    predictor=self.predictor, groups=problem.groups, margin=self.dominance_margin,
-                                   skip=problem.duplicates)
+                                   skip=problem.duplicates, expired=problem.expired)

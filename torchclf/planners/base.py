@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import TYPE_CHECKING
@@ -27,6 +28,8 @@ class PlanStatus(IntEnum):
     CONVERGED = 0
     MAX_ITERATIONS = 1
     NUMERICAL_FAILURE = 2
+    DEADLINE = 3
+    """The optimizer stopped at the plan's deadline with its best input so far."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,8 +115,16 @@ class Planner:
     def check_size(self, batch: int) -> None:
         """Raise ValueError, with the numbers, if planning for ``batch`` beliefs would not fit in memory."""
 
-    def plan(self, belief: Gaussian, k: int) -> PlanResult:
-        """Plan for a belief batch [B] at time step k; the input is always finite and within the bounds."""
+    def plan(self, belief: Gaussian, k: int, deadline: float | None = None) -> PlanResult:
+        """Plan for a belief batch [B] at time step k; the input is always finite and within the bounds.
+
+        ``deadline``: seconds from now. An iterative planner stops optimizing there and returns its best input so
+        far, with status ``DEADLINE``; a planner of fixed cost (LQG, DiscreteCLF, the Oracle) is not changed by it.
+        None: no deadline."""
+        if deadline is not None and (isinstance(deadline, bool) or not isinstance(deadline, (int, float))
+                                     or not deadline >= 0):
+            raise ValueError(f"plan: deadline must be a number of seconds >= 0 or None, got {deadline!r}")
+        until = None if deadline is None else time.perf_counter() + deadline
         batch = check_belief_batch(belief, self.system.state_dim)
         belief = belief.detach()
         mixture = isinstance(belief, GaussianMixture)
@@ -132,7 +143,7 @@ class Planner:
                     usable, stand_in)
             else:
                 belief = Gaussian(belief.mean, belief.cov).where(usable, stand_in)
-        result = self._plan(belief, k)
+        result = self._plan(belief, k, until)
         ok = usable & torch.isfinite(result.input).all(-1) & (result.status != int(PlanStatus.NUMERICAL_FAILURE))
         if bool(ok.all()):
             return result
@@ -144,8 +155,9 @@ class Planner:
             expected_cost=torch.where(ok, result.expected_cost, torch.full_like(result.expected_cost, float("nan"))),
             history=result.history, history_gamma=result.history_gamma)
 
-    def _plan(self, belief: Gaussian, k: int) -> PlanResult:
-        """The planner proper, on a batch [B] of usable beliefs."""
+    def _plan(self, belief: Gaussian, k: int, until: float | None = None) -> PlanResult:
+        """The planner proper, on a batch [B] of usable beliefs; ``until``: the deadline as a ``time.perf_counter()``
+        reading (None: none)."""
         raise NotImplementedError
 
     def prepare(self, calls: int) -> None:

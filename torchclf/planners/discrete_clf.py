@@ -111,7 +111,8 @@ class DiscreteCLF(Planner):
         check_tree_size(self.settings.horizon, self.branches(), batch, self.system.state_dim, self.system.dtype,
                         controls_per_node=self.inputs.shape[0], device=self.system.device, components=self.components)
 
-    def _plan(self, belief: Gaussian | GaussianMixture, k: int) -> PlanResult:
+    def _plan(self, belief: Gaussian | GaussianMixture, k: int, until: float | None = None) -> PlanResult:
+        # one tree search of fixed size: a deadline does not change it
         s = self.settings
         batch = check_belief_batch(belief, self.system.state_dim)
         with torch.no_grad():

@@ -78,7 +78,8 @@ class LQG(Planner):
                                  cost.state_weight, cost.input_weight, cost.terminal_weight)
         return gains[:, 0], P, torch.isfinite(gains[:, 0]).flatten(-2).all(-1)
 
-    def _plan(self, belief: Gaussian | GaussianMixture, k: int) -> PlanResult:
+    def _plan(self, belief: Gaussian | GaussianMixture, k: int, until: float | None = None) -> PlanResult:
+        # a gain and a matrix product: a deadline does not change it
         if isinstance(belief, GaussianMixture):  # certainty equivalence on the most probable hypothesis:
             belief = belief.dominant()            # the moments of a mirror pair sit at the centre, which is useless
         batch = check_belief_batch(belief, self.system.state_dim)

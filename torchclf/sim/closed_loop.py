@@ -23,6 +23,7 @@ from ..beliefs.mixture import GaussianMixture
 from ..planners.base import Planner, PlanStatus
 from ..models.system import System
 from ..filters.ukf import UKF
+from .controller import Controller
 
 log = logging.getLogger(__name__)
 Progress = Callable[[int, int, int], None]  # (steps done, steps, safety stops so far)
@@ -271,6 +272,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
              progress: Progress | None = None) -> SimulationResult:
     """Simulate ``runs`` closed loops of ``steps`` steps, all as one batch.
 
+    The simulator is the true system plus a ``Controller`` (the filter and the planner, as a robot runs them).
     Each step: plan on the current estimate; apply the input to the true
     system with process noise; measure with measurement noise; UKF predict and
     update. A run whose true state fails ``system.safe`` (``is_safe``, else the state constraints) stops there; the
@@ -285,6 +287,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
     for checked in {id(system): system, id(system.model): system.model}.values():
         checked.check_constraints(steps + lookahead)
     ukf = estimator or UKF(system)
+    controller = Controller(system, planner, ukf)  # the filter and the planner, as on a robot
     dtype, device = system.dtype, system.device
     n, m, p = system.state_dim, system.input_dim, system.measurement_dim
     z0, zw, zv = (t.to(dtype=dtype, device=device) for t in standard_normal_draws(runs, steps, n, p, seed))
@@ -303,16 +306,14 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
     mixtures: dict[str, Tensor] = {}  # the mixture records, allocated at the first step that has one
 
     x = system.initial_mean + _scaled(system.initial_cov, z0)[0]
-    ukf.reset(seed)
-    belief = ukf.initial(Gaussian(system.initial_mean.expand(runs, n), system.initial_cov.expand(runs, n, n)))
-    estimate = ukf.estimate(belief)
+    controller.reset(Gaussian(system.initial_mean.expand(runs, n), system.initial_cov.expand(runs, n, n)), seed)
+    estimate = controller.estimate
     active = torch.ones(runs, dtype=torch.bool, device=device)
     violations = None if system.state_constraints is None else torch.full((runs, steps + 1), nan, dtype=torch.float64)
     if system.has_safety_check:
         unsafe = ~system.safe(x, 0)
         stop_step[unsafe.cpu()] = 0
         active = active & ~unsafe
-    planner.reset()
     planner.prepare(steps)
     done, complete = 0, True
     try:
@@ -323,12 +324,13 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
             means[:, k] = torch.where(keep, estimate.mean, nan)
             covs[:, k] = torch.where(keep.unsqueeze(-1), estimate.cov, nan)
             # a perfect-information reference (Oracle) is handed the true state, with zero covariance
+            belief = controller.belief
             seen = Gaussian(x, torch.zeros_like(estimate.cov)) if planner.perfect_information else ukf.planning_belief(belief)
             _record_mixture(mixtures, belief if isinstance(belief, GaussianMixture) else seen, k, steps, active)
             tick = time.perf_counter()
-            result = planner.plan(seen, k)
+            u = controller.plan(seen, k)
             planning_time[k] = time.perf_counter() - tick
-            u = system.clip_input(result.input.detach())
+            result = controller.last_plan
             with torch.no_grad():
                 inputs[:, k] = torch.where(keep, u, nan)
                 stage_costs[:, k] = torch.where(active, system.cost.stage(x, u, k), nan)
@@ -340,7 +342,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
                 x_next = predicted_true + process
                 noise, noise_ok = _scaled(system.measurement_cov(x_next, k + 1), zv[:, k])
                 y = system.measure(x_next, k + 1) + noise
-                posterior = ukf.update(ukf.predict(belief, u, k), y, k + 1)
+                posterior = controller.filtered(y, k + 1)
                 posterior_estimate = ukf.estimate(posterior)
                 estimator_valid[:, k] = (posterior_estimate.valid | ~active).cpu()
                 # a run that breaks numerically ends here as a failed run, never as a cheap total
@@ -356,7 +358,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
                 active = active & (failure == 0).to(device)
                 keep = active.unsqueeze(-1)
                 x = torch.where(keep, x_next, x)
-                belief = posterior.where(active, belief)
+                controller.commit(posterior, active)
                 estimate = posterior_estimate.where(active, estimate)
                 if system.has_safety_check:
                     crashed = active & ~system.safe(x, k + 1)

@@ -34,6 +34,7 @@ gamma = 1 every component sees the exact model.
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass, replace
 from typing import NamedTuple
 
@@ -105,6 +106,11 @@ class TreeProblem:
     """[R] the robot of each row."""
     duplicates: Tensor
     """[R] the row starts where an earlier candidate of its robot starts."""
+    until: float | None = None
+    """The plan's deadline as a ``time.perf_counter()`` reading; None: none."""
+
+    def expired(self) -> bool:
+        return self.until is not None and time.perf_counter() >= self.until
 
     @property
     def lower(self) -> Tensor:
@@ -339,7 +345,7 @@ class ApproxCLF(Planner):
         return self.ukf.with_system(HomotopyModel(self.system, terms, k, gamma).system())
 
     def problem(self, roots, k: int, terms: dict | None = None, candidates: int | None = None,
-                start: Tensor | None = None) -> TreeProblem:
+                start: Tensor | None = None, until: float | None = None) -> TreeProblem:
         """The optimizers' problem for the roots [R] (``candidates`` consecutive rows per robot; default the
         setting) at step k, with the homotopy's linearization ``terms`` (None: gamma = 1 only). Rows whose
         ``start`` controls [R, T, m] equal an earlier candidate's of the same robot are marked duplicates."""
@@ -348,7 +354,7 @@ class ApproxCLF(Planner):
         groups = torch.arange(R, device=device) // K
         duplicates = torch.zeros(R, dtype=torch.bool, device=device) if start is None else \
             _duplicates(start, K)
-        return TreeProblem(self, roots, k, terms, self._chance, groups, duplicates)
+        return TreeProblem(self, roots, k, terms, self._chance, groups, duplicates, until)
 
     def _augmented_lagrangian(self, problem: TreeProblem, controls: Tensor, optimizer):
         """``chance.iterations`` multiplier updates lambda <- max(0, lambda + rho g) at the node excesses g of the
@@ -358,6 +364,10 @@ class ApproxCLF(Planner):
         history, gammas = (), ()
         result = None
         for _ in range(self.settings.chance.iterations):
+            if problem.expired():  # the multiplier updates left are not done: no row has converged
+                return None if result is None else replace(result, iterations=total, history=history,
+                                                           history_gamma=gammas, expired=True,
+                                                           converged=torch.zeros_like(result.converged))
             penalty = problem.penalty
             tree = problem.evaluate(controls).tree
             excess = [penalty.excess(belief, problem.k + d + 1) for d, belief in enumerate(tree.predicted)]
@@ -378,7 +388,7 @@ class ApproxCLF(Planner):
         return [self._chance.probability(p, k + d + 1).squeeze(-1) for d, p in enumerate(tree.predicted)]
 
     # -------------------------------------------------------------------- plan
-    def _plan(self, belief: Gaussian | GaussianMixture, k: int) -> PlanResult:
+    def _plan(self, belief: Gaussian | GaussianMixture, k: int, until: float | None = None) -> PlanResult:
         s, system = self.settings, self.system
         batch = check_belief_batch(belief, system.state_dim)
         belief = belief.detach()
@@ -398,19 +408,27 @@ class ApproxCLF(Planner):
             terms = linearize_along(system, states, flat_sequences, k)
 
         start = self._controls_for(flat_sequences, branches)
-        problem = self.problem(roots, k, terms, K, start)
+        problem = self.problem(roots, k, terms, K, start, until)
         start_cost, _, start_ok, _ = problem.evaluate(start)
         result = optimizer.minimize(problem, start, schedule)
+        more = None
         if self._chance is not None and s.chance.method == "augmented-lagrangian" and s.chance.iterations:
             more = self._augmented_lagrangian(problem, result.controls, optimizer)
+            if more is None:  # the deadline came before the first multiplier update: the constraint is not solved
+                result = replace(result, expired=True, converged=torch.zeros_like(result.converged))
+        if more is not None:
             result = replace(more, iterations=result.iterations + more.iterations,
                              history=result.history + more.history,
-                             history_gamma=result.history_gamma + more.history_gamma)
+                             history_gamma=result.history_gamma + more.history_gamma,
+                             expired=result.expired or more.expired)
             # rank and report on one objective for every candidate: each candidate's multipliers are its own, and
             # -lambda^2 / (2 rho) would reward the ones that violated before; so the plain penalty (lambda = 0)
             cost, _, ok, _ = problem.evaluate(result.controls)
             result = replace(result, cost=cost, ok=ok)
             start_cost, _, start_ok, _ = problem.evaluate(start)
+        elif result.expired and schedule[-1] == 1.0:  # stopped early, maybe below gamma = 1: the exact model
+            cost, _, ok, _ = problem.evaluate(result.controls)    # ranks the candidates and guards the start
+            result = replace(result, cost=cost, ok=ok)
         return self._choose(result, start, start_cost, start_ok, sequences, schedule, branches, batch)
 
     def _choose(self, result: OptimizerResult, start: Tensor, start_cost: Tensor, start_ok: Tensor,
@@ -434,6 +452,8 @@ class ApproxCLF(Planner):
         self._warm = torch.cat([sequence[:, 1:], sequence[:, -1:]], dim=1).detach()  # shifted by one step
 
         status = torch.where(result.converged[pick], int(PlanStatus.CONVERGED), int(PlanStatus.MAX_ITERATIONS))
+        if result.expired:
+            status = torch.where(result.converged[pick], status, int(PlanStatus.DEADLINE))
         status = torch.where(failed, int(PlanStatus.NUMERICAL_FAILURE), status)
         history = torch.stack(result.history, dim=1)[pick] if result.history else None
         gammas = torch.tensor(result.history_gamma, dtype=torch.float64) if result.history else None

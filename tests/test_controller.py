@@ -1,0 +1,136 @@
+"""The online Controller: the same filter and planner code as simulate (bit for bit), skipped measurements, strict
+mode, and plan deadlines."""
+
+import math
+
+import pytest
+import torch
+
+import torchclf as tc
+from torchclf.sim.closed_loop import _scaled, standard_normal_draws
+
+F64 = dict(dtype=torch.float64)
+STEPS = 8
+
+
+def planner_and_filter(system, kind):
+    """A tree planner (its warm start carries from step to step) and the filter of ``kind``."""
+    if kind == "ukf":
+        estimator = tc.UKF(system, tc.UnscentedSettings.isas())
+        components = 1
+    else:
+        settings = tc.GaussianSumSettings(max_components=4, planning_components=2)
+        estimator = tc.GaussianSumUKF(system, tc.UnscentedSettings.isas(), settings)
+        components = settings.planner_components
+    planner = tc.ApproxCLF(system, tc.ApproxCLFSettings(horizon=2, optimizer=tc.GradientDescent(iterations=3),
+                                                        continuation_steps=1),
+                           tc.UKF(system, tc.UnscentedSettings.isas()), components=components)
+    return planner, estimator
+
+
+@pytest.mark.parametrize("kind", ["ukf", "gaussian-sum"])
+@pytest.mark.parametrize("batch", [1, 7])
+def test_a_controller_fed_the_measurements_by_hand_is_the_simulation_bit_for_bit(kind, batch):
+    system = tc.systems.tunnel()
+    planner, estimator = planner_and_filter(system, kind)
+    seed = 3
+    result = tc.simulate(system, planner, batch, STEPS, seed, estimator=estimator)
+    assert (result.stop_step == -1).all()  # every run goes the whole way: the records compare step by step
+
+    planner, estimator = planner_and_filter(system, kind)  # fresh objects: nothing shared with the simulation
+    controller = tc.Controller(system, planner, estimator)
+    n, p = system.state_dim, system.measurement_dim
+    z0, zw, zv = (t.to(**F64) for t in standard_normal_draws(batch, STEPS, n, p, seed))
+    x = system.initial_mean + _scaled(system.initial_cov, z0)[0]
+    if batch == 1:
+        controller.reset(seed=seed)  # one robot, unbatched: y [p] -> u [m]
+    else:
+        controller.reset(tc.Gaussian(system.initial_mean.expand(batch, n), system.initial_cov.expand(batch, n, n)),
+                         seed=seed)
+    u = controller.step()
+    for k in range(STEPS):
+        applied = u[None] if batch == 1 else u
+        assert applied.shape == (batch, 1) and torch.equal(applied, result.inputs[:, k]), k
+        assert torch.equal(controller.estimate.mean, result.means[:, k]) and torch.equal(controller.estimate.cov,
+                                                                                       result.covs[:, k]), k
+        if kind == "gaussian-sum":
+            assert torch.equal(controller.belief.weights, result.mixture_weights[:, k])
+        with torch.no_grad():
+            predicted = system.dynamics(x, applied, k)
+            x = predicted + _scaled(system.process_cov(predicted, k), zw[:, k])[0]
+            y = system.measure(x, k + 1) + _scaled(system.measurement_cov(x, k + 1), zv[:, k])[0]
+        u = controller.step(y[0] if batch == 1 else y)
+        assert controller.k == k + 1 and bool(controller.last_step.measured.all())
+    assert torch.equal(controller.estimate.mean, result.means[:, STEPS])
+    assert int(controller.skipped.sum()) == 0
+
+
+def test_a_bad_measurement_is_skipped_and_counted_and_strict_mode_raises_with_the_step():
+    system = tc.systems.tunnel()
+    controller = tc.Controller(system, tc.LQG(system))
+    n = system.state_dim
+    controller.reset(tc.Gaussian(system.initial_mean.expand(3, n), system.initial_cov.expand(3, n, n)))
+    first = controller.step()
+    before = controller.belief
+    u = controller.step(torch.tensor([[10.0], [math.nan], [math.inf]], **F64))
+    ukf = controller.estimator
+    prior = ukf.predict(before, first, 0)
+    updated = ukf.update(prior, torch.tensor([[10.0], [0.0], [0.0]], **F64), 1)
+    assert torch.equal(controller.belief.mean[0], updated.mean[0])  # the good one is folded in as usual
+    assert torch.equal(controller.belief.mean[1:], prior.mean[1:]) and torch.equal(controller.belief.cov[1:], prior.cov[1:])
+    assert controller.skipped.tolist() == [0, 1, 1] and controller.last_step.skipped.tolist() == [False, True, True]
+    assert torch.isfinite(u).all() and u.shape == (3, 1)
+    controller.step()  # no measurement at all: predicted only, and counted
+    assert controller.skipped.tolist() == [1, 2, 2] and controller.k == 2
+    strict = tc.Controller(system, tc.LQG(system), strict=True)
+    strict.reset()
+    strict.step()
+    strict.step(torch.tensor([1.0], **F64))
+    with pytest.raises(ValueError, match=r"the measurement of step 2 is not finite for robot\(s\) \[0\] \(strict mode\)"):
+        strict.step(torch.tensor([math.nan], **F64))
+
+
+def test_shapes_and_order_are_checked():
+    system = tc.systems.tunnel()
+    controller = tc.Controller(system, tc.LQG(system))
+    with pytest.raises(ValueError, match="call reset"):
+        controller.step()
+    controller.reset()
+    assert controller.step().shape == (1,)
+    with pytest.raises(ValueError, match=r"expected a measurement of shape \(1,\), got \(2,\)"):
+        controller.step(torch.zeros(2, **F64))
+    with pytest.raises(ValueError, match="k must be an integer after the last planned step 0"):
+        controller.step(torch.zeros(1, **F64), k=0)
+    oracle = tc.Controller(system, tc.Oracle(system))
+    oracle.reset()
+    with pytest.raises(ValueError, match="plans on the true state"):
+        oracle.step()
+
+
+@pytest.mark.parametrize("optimizer", [tc.GradientDescent(), tc.ProjectedNewton(), tc.NewtonCG()])
+def test_a_deadline_stops_the_optimizer_with_a_feasible_input_and_a_long_one_changes_nothing(optimizer):
+    system = tc.systems.tunnel()
+    belief = tc.Gaussian(torch.tensor([[2.0, 0.1], [-1.0, 0.0]], **F64), system.initial_cov.expand(2, 2, 2))
+    settings = tc.ApproxCLFSettings(horizon=4, optimizer=optimizer, measurement_rule=tc.GaussHermite(2))
+    free = tc.ApproxCLF(system, settings).plan(belief, 0)
+    tight = tc.ApproxCLF(system, settings).plan(belief, 0, deadline=0.0)
+    assert tight.status.tolist() == [int(tc.PlanStatus.DEADLINE)] * 2
+    assert torch.isfinite(tight.input).all() and (tight.input.abs() <= system.input_upper).all()
+    assert torch.isfinite(tight.expected_cost).all()
+    long = tc.ApproxCLF(system, settings).plan(belief, 0, deadline=1e4)
+    for name in ("input", "expected_cost", "status", "iterations"):
+        assert torch.equal(getattr(long, name), getattr(free, name)), name
+    controller = tc.Controller(system, tc.ApproxCLF(system, settings))
+    controller.reset()
+    controller.step(deadline=0.0)
+    assert controller.last_plan.status.tolist() == [int(tc.PlanStatus.DEADLINE)]
+    with pytest.raises(ValueError, match="deadline must be a number of seconds >= 0"):
+        tc.LQG(system).plan(belief, 0, deadline=-1.0)
+
+
+def test_a_deadline_on_the_augmented_lagrangian_keeps_the_constraint_penalty_in_the_ranking():
+    system = tc.systems.tunnel()
+    belief = tc.Gaussian(torch.tensor([[11.0, 0.2]], **F64), system.initial_cov[None])
+    settings = tc.ApproxCLFSettings(horizon=3, chance=tc.ChanceConstraint(0.05))
+    tight = tc.ApproxCLF(system, settings).plan(belief, 0, deadline=0.0)
+    assert tight.status.tolist() == [int(tc.PlanStatus.DEADLINE)] and torch.isfinite(tight.input).all()
