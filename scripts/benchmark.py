@@ -5,6 +5,7 @@
     python scripts/benchmark.py --paper         # configs/tunnel.toml: 50 x 50 on seed 0, all methods + branching
     python scripts/benchmark.py --paper --seeds 0 1 2   # the same on three seeds, pooled
     python scripts/benchmark.py --branching     # also run the branching sweep at the config's runs, steps, seeds
+    python scripts/benchmark.py --peers         # configs/peers.toml: MPPI and NMPC beside LQG and ApproxCLF (peers extra)
     python scripts/benchmark.py --config FILE   # any scenario file
     python scripts/benchmark.py --resume DIR    # continue an interrupted run
     python scripts/benchmark.py --kernel        # time the belief-tree kernel against a per-node loop
@@ -48,6 +49,8 @@ def main(argv=None) -> int:
     parser.add_argument("--branches", type=int, nargs="+", default=[1, 3, 5], help="--kernel: branch counts")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 50], help="--kernel: root batches")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 on shared machines)")
+    parser.add_argument("--peers", action="store_true",
+                        help="the peers' comparison: configs/peers.toml (MPPI, NMPC; needs pip install -e \".[peers]\")")
     parser.add_argument("--branching", action="store_true",
                         help="also run the measurement-branching sweep (configs/sweeps/branching.toml) into OUT/branching")
     add_run_arguments(parser)
@@ -68,7 +71,10 @@ def main(argv=None) -> int:
             planner_job(args.config or configs / "planners.toml", out, args.methods, compiled=args.compiled)
             print(f"wrote {out / 'planners.json'} and {out / 'planners.md'}")
         return exit_code("benchmark", job)
-    config = args.config or (configs / "tunnel.toml" if args.paper else configs / "tunnel_quick.toml")
+    if sum(map(bool, (args.paper, args.peers, args.config))) > 1:
+        parser.error("--paper, --peers and --config each name the scenario: give one")
+    config = args.config or (configs / "tunnel.toml" if args.paper else configs / "peers.toml" if args.peers
+                             else configs / "tunnel_quick.toml")
 
     def job():
         branching = branching_sweep(config, args) if args.branching or args.paper else None  # checked first

@@ -236,6 +236,9 @@ class System:
     """Label used in results."""
     scenario: Scenario = Scenario()
     """What the reports need (plotted state, limits, walls, reference numbers, input set)."""
+    symbolic_dynamics: Callable | None = None
+    """Optional: the same dynamics as a CasADi expression, ``(x, u, k, ca) -> x_next`` for CasADi symbols x [n] and
+    u [m] and the casadi module ``ca`` (so this stage does not import CasADi), for NMPC peers; None: none."""
 
     state_dim: int = field(init=False)
     input_dim: int = field(init=False)

@@ -36,11 +36,13 @@ from ..models.systems import DEFAULT_SYSTEM, SYSTEMS
 from ..optimizers.gradient import GradientDescent
 from ..optimizers.newton import NewtonCG, ProjectedNewton
 from ..planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings, Oracle
+from ..planners.peers import MPPI, NMPC, MPPISettings, NMPCSettings
 from ..tree.rules import Expected, GaussHermite, Hypotheses, MeasurementRule, NoMeasurement, SigmaPoints
 
 PLANNER_TYPES = {"LQG": (LQG, LQGSettings), "ApproxCLF": (ApproxCLF, ApproxCLFSettings),
                  "DiscreteCLF": (DiscreteCLF, DiscreteCLFSettings), "OLF": (OLF, ApproxCLFSettings),
-                 "Oracle": (Oracle, LQGSettings)}
+                 "Oracle": (Oracle, LQGSettings), "MPPI": (MPPI, MPPISettings), "NMPC": (NMPC, NMPCSettings)}
+"""The planner types scenario files name; MPPI and NMPC need the peers extra (imported when one is built)."""
 DTYPES = ("float64", "float32")
 OPTIMIZERS = {"gradient": GradientDescent, "newton": ProjectedNewton, "newton-cg": NewtonCG}
 """The optimizer types as scenario files name them; "auto" is ProjectedNewton with its NewtonCG fallback."""

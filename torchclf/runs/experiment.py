@@ -284,7 +284,7 @@ def run_experiment(config: Config, out: Path, *, resume: bool = False,
     planners = {}
     for method in methods:  # every planner is built and size-checked before anything is written
         try:
-            planners[method.label] = method.build(model)
+            planners[method.label] = method.build(model)  # an optional package it needs is named here
             planners[method.label].check_size(config.experiment.runs)
             horizon = getattr(method.settings, "horizon", 0) or 0
             for checked in (system, model):  # every step's constraints
@@ -292,7 +292,7 @@ def run_experiment(config: Config, out: Path, *, resume: bool = False,
             estimator = method.build_estimator(model)  # a filter that cannot be built is found now, not mid-run
             if hasattr(estimator, "check_size"):
                 estimator.check_size(config.experiment.runs)
-        except ValueError as error:
+        except (ValueError, ImportError) as error:
             raise ConfigError(f"{config.source}: [planners.{method.label}] {error}") from None
     _prepare_output(out, resume)
     if resume and not results_path.exists():

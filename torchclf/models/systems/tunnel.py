@@ -97,7 +97,8 @@ def tunnel(*, wall: float = 17.0, crash_limit: float = 12.0, input_bound: float 
         # by default |x| <= crash_limit as two half-spaces, which then also are the safety stop (no is_safe);
         # other constraints are the planners' set, and the crash stays at |x| > crash_limit
         state_constraints=([[1.0, 0.0], [-1.0, 0.0]], [crash_limit, crash_limit]) if state_constraints is None
-        else state_constraints, is_safe=None if state_constraints is None else crash_check)
+        else state_constraints, is_safe=None if state_constraints is None else crash_check,
+        symbolic_dynamics=lambda x, u, k, ca: ca.vertcat(x[0] + ca.sin(x[1] + u[0]), x[1] + u[0]))
     if robot == "closed-form":
         return closed_form
 

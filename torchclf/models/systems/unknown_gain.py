@@ -68,4 +68,4 @@ def unknown_gain(*, gain: float = 0.5, gain_variance: float = 0.25, gain_drift: 
         state_constraints=([[1.0, 0.0], [-1.0, 0.0]], [limit, limit]) if state_constraints is None
         else state_constraints,  # |x| <= limit, also the safety stop; other constraints keep that stop
         is_safe=None if state_constraints is None else (lambda x: x[..., 0].abs() <= limit),
-        scenario=scenario)
+        scenario=scenario, symbolic_dynamics=lambda x, u, k, ca: ca.vertcat(x[0] + x[1] * u[0], x[1]))

@@ -311,5 +311,5 @@ def _validate_cell(document: dict, label: str) -> None:
                 estimator.check_size(config.experiment.runs)
             for checked in (system, model):
                 checked.check_constraints(config.experiment.steps + (getattr(method.settings, "horizon", 0) or 0))
-        except ValueError as error:
+        except (ValueError, ImportError) as error:
             raise ConfigError(f"{label}: [planners.{method.label}] {error}") from None

@@ -1,0 +1,244 @@
+"""The tools people use today, as planners beside ours: MPPI (pytorch_mppi) and nonlinear MPC (do-mpc: CasADi and
+IPOPT), both certainty-equivalent on the estimate's mean (on a mixture: the most probable component's mean).
+
+They are optional (``pip install -e ".[peers]"``) and imported only when such a planner is built. Neither
+anticipates measurements, so neither can value information: in the tunnel, where the sensor cannot tell the
+walls apart at the centre, that is exactly what the comparison shows.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import warnings
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..beliefs.gaussian import Gaussian
+from ..models.system import System
+from .base import Planner, PlanResult, PlanStatus, check_belief_batch, full_status
+from .lqg import require_quadratic_cost
+
+PEERS_INSTALL = 'pip install -e ".[peers]"'
+
+
+def import_peer(module: str, package: str, planner: str):
+    """``module``, or an ImportError that says how to install it."""
+    try:
+        with warnings.catch_warnings():  # do-mpc announces the optional features it lacks (ONNX, OPC UA)
+            warnings.filterwarnings("ignore", category=UserWarning, module=module)
+            return importlib.import_module(module)
+    except ImportError:
+        raise ImportError(f"{planner} needs the optional package {package}: install the peers extra, {PEERS_INSTALL} "
+                          f"(or pip install {package})") from None
+
+
+def _positive_int(owner: str, name: str, value, minimum: int = 1) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
+        raise ValueError(f"{owner}.{name}: must be an integer >= {minimum}, got {value!r}")
+
+
+def _positive(owner: str, name: str, value) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (value > 0 and math.isfinite(value)):
+        raise ValueError(f"{owner}.{name}: must be a finite number > 0, got {value!r}")
+
+
+def _trajectory_cost(system: System, mean: Tensor, controls: Tensor, k: int) -> Tensor:
+    """The certainty-equivalent cost of the input sequence controls [B, N, m] from the means [B, n] at step k."""
+    cost, x, total = system.cost, mean, torch.zeros(mean.shape[0], dtype=mean.dtype, device=mean.device)
+    with torch.no_grad():
+        for d in range(controls.shape[1]):
+            total = total + cost.stage(x, controls[:, d], k + d)
+            x = system.dynamics(x, controls[:, d], k + d)
+        return total + cost.terminal(x)
+
+
+class _PeerPlanner(Planner):
+    """Certainty equivalence on the mean of the belief's heaviest component."""
+
+    @property
+    def mixture_view(self) -> str:
+        return "dominant"
+
+
+@dataclass(frozen=True)
+class MPPISettings:
+    """Settings of the MPPI peer (pytorch_mppi), planning on the estimate's mean. The defaults were chosen once on
+    seed 0 of configs/peers.toml (50 x 50, the tunnel): temperature in {0.1, 1}, noise in {0.05, 0.1}, the lowest
+    mean cost (65.79, 15 stops at 1 and 0.1; the others 66.13, 66.89, 71.61)."""
+
+    horizon: int = 10
+    """Planning horizon T."""
+    samples: int = 256
+    """Sampled input sequences K per plan."""
+    temperature: float = 1.0
+    """lambda: how sharply the sampled costs are weighted (smaller: closer to the best sample)."""
+    noise: float = 0.1
+    """Standard deviation of the input perturbations, in input units."""
+    seed: int = 0
+    """Seed of the samples: robot b at step k draws from seed, b and k, the same for every rerun."""
+
+    def __post_init__(self) -> None:
+        _positive_int("MPPISettings", "horizon", self.horizon)
+        _positive_int("MPPISettings", "samples", self.samples, 2)
+        _positive("MPPISettings", "temperature", self.temperature)
+        _positive("MPPISettings", "noise", self.noise)
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**31:
+            raise ValueError(f"MPPISettings.seed: must be an integer in [0, 2**31), got {self.seed!r}")
+
+
+class MPPI(_PeerPlanner):
+    """Model predictive path integral control (pytorch_mppi) on the estimate's mean, one sampler per robot (the
+    package plans one state at a time). Its samples come from torch's global generator, which each plan call
+    seeds from (seed, robot, step) inside ``torch.random.fork_rng``: reruns are identical and nothing else's
+    random numbers move."""
+
+    name = "MPPI"
+
+    def __init__(self, system: System, settings: MPPISettings | None = None):
+        self.system, self.settings = system, settings or MPPISettings()
+        require_quadratic_cost(system, "MPPI")
+        self._mppi = import_peer("pytorch_mppi", "pytorch-mppi", "MPPI")
+        self._samplers: list = []
+        self._step = -1  # the plan's time step, read by the samplers' model functions
+        self._calls = 0  # plan calls since the reset: each draws its own samples
+
+    def _sampler(self, index: int):
+        s, system = self.settings, self.system
+        m = system.input_dim
+
+        def dynamics(x, u, t):
+            return system.dynamics(x, u, self._step + t)
+
+        def running_cost(x, u, t):
+            return system.cost.stage(x, u, self._step + t)
+
+        def terminal_cost(states, actions):
+            return system.cost.terminal(states[..., -1, :])
+
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(s.seed * 1_000_003 + index)
+            return self._mppi.MPPI(
+                dynamics, running_cost, system.state_dim,
+                noise_sigma=(s.noise ** 2) * torch.eye(m, dtype=system.dtype, device=system.device),
+                num_samples=s.samples, horizon=s.horizon, device=system.device, terminal_state_cost=terminal_cost,
+                lambda_=s.temperature, u_min=system.input_lower, u_max=system.input_upper,
+                U_init=torch.zeros(s.horizon, m, dtype=system.dtype, device=system.device),
+                step_dependent_dynamics=True)
+
+    def reset(self) -> None:
+        self._samplers, self._step, self._calls = [], -1, 0
+
+    def _plan(self, belief: Gaussian, k: int, until: float | None = None) -> PlanResult:
+        # one sampling round per robot: a deadline does not change it
+        batch = check_belief_batch(belief, self.system.state_dim)
+        if len(self._samplers) != batch:
+            self._samplers = [self._sampler(b) for b in range(batch)]
+        mean = belief.mean.detach()
+        shift = k != self._step  # a new step moves the nominal sequence on; a replan at the same step refines it
+        self._step = k
+        inputs, plans = [], []
+        for b, sampler in enumerate(self._samplers):
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed((self.settings.seed * 1_000_003 + b) * 100_003 + k + self._calls * 7_919)
+                inputs.append(sampler.command(mean[b], shift_nominal_trajectory=shift).reshape(-1))
+            plans.append(sampler.U.clone())
+        self._calls += 1
+        u = self.system.clip_input(torch.stack(inputs))
+        cost = _trajectory_cost(self.system, mean, self.system.clip_input(torch.stack(plans)), k)
+        return PlanResult(input=u, status=full_status(batch, PlanStatus.CONVERGED, belief.device),
+                          iterations=torch.ones(batch, dtype=torch.int64, device=belief.device), expected_cost=cost)
+
+
+@dataclass(frozen=True)
+class NMPCSettings:
+    """Settings of the nonlinear MPC peer (do-mpc with IPOPT), planning on the estimate's mean."""
+
+    horizon: int = 10
+    """Planning horizon N."""
+    tolerance: float = 1e-8
+    """IPOPT's convergence tolerance."""
+    max_iterations: int = 200
+    """IPOPT's iteration limit per plan."""
+
+    def __post_init__(self) -> None:
+        _positive_int("NMPCSettings", "horizon", self.horizon)
+        _positive("NMPCSettings", "tolerance", self.tolerance)
+        _positive_int("NMPCSettings", "max_iterations", self.max_iterations)
+
+
+class NMPC(_PeerPlanner):
+    """Nonlinear MPC (do-mpc: a CasADi NLP solved by IPOPT) on the estimate's mean, the system's dynamics as its
+    ``symbolic_dynamics`` (at the plan's step: the shipped systems are time-invariant), its quadratic cost and
+    input bounds; one warm-started solver per robot."""
+
+    name = "NMPC"
+
+    def __init__(self, system: System, settings: NMPCSettings | None = None):
+        self.system, self.settings = system, settings or NMPCSettings()
+        self.cost = require_quadratic_cost(system, "NMPC")
+        if system.symbolic_dynamics is None:
+            raise ValueError(f"NMPC: the system {system.name!r} has no symbolic_dynamics (its dynamics as a CasADi "
+                             "expression), which do-mpc needs")
+        self._ca = import_peer("casadi", "casadi", "NMPC")
+        self._do_mpc = import_peer("do_mpc", "do-mpc", "NMPC")
+        self._solvers: list = []
+
+    def _solver(self):
+        ca, do_mpc, system, cost, s = self._ca, self._do_mpc, self.system, self.cost, self.settings
+        n, m = system.state_dim, system.input_dim
+        model = do_mpc.model.Model("discrete")
+        x = model.set_variable("_x", "x", shape=(n, 1))
+        u = model.set_variable("_u", "u", shape=(m, 1))
+        model.set_rhs("x", system.symbolic_dynamics(x, u, 0, ca))
+        model.setup()
+        numbers = lambda t: ca.DM(t.detach().cpu().double().numpy())  # noqa: E731
+        Q, R, QN, target = (numbers(t) for t in (cost.state_weight, cost.input_weight, cost.terminal_weight,
+                                                 cost.target.reshape(n, 1)))
+        offset = x - target
+        mpc = do_mpc.controller.MPC(model)
+        mpc.settings.n_horizon = s.horizon
+        mpc.settings.t_step = 1.0
+        mpc.settings.store_full_solution = False
+        mpc.settings.nlpsol_opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0,
+                                    "ipopt.tol": s.tolerance, "ipopt.max_iter": s.max_iterations}
+        mpc.set_objective(lterm=ca.mtimes([offset.T, Q, offset]) + ca.mtimes([u.T, R, u]),
+                          mterm=ca.mtimes([offset.T, QN, offset]))
+        mpc.set_rterm(u=0.0)
+        lower, upper = system.input_lower.cpu().double().numpy(), system.input_upper.cpu().double().numpy()
+        mpc.bounds["lower", "_u", "u"] = lower.reshape(m, 1)
+        mpc.bounds["upper", "_u", "u"] = upper.reshape(m, 1)
+        with warnings.catch_warnings():  # do-mpc's checks call numpy on CasADi values, which CasADi warns about
+            warnings.filterwarnings("ignore", category=FutureWarning, module="casadi")
+            mpc.setup()
+        return mpc
+
+    def reset(self) -> None:
+        self._solvers = []
+
+    def _plan(self, belief: Gaussian, k: int, until: float | None = None) -> PlanResult:
+        # one IPOPT solve per robot, to its tolerance: a deadline does not change it
+        import numpy as np
+
+        batch = check_belief_batch(belief, self.system.state_dim)
+        if len(self._solvers) != batch:
+            self._solvers = [self._solver() for _ in range(batch)]
+        mean = belief.mean.detach()
+        inputs, statuses, plans = [], [], []
+        for b, mpc in enumerate(self._solvers):
+            x0 = mean[b].cpu().double().numpy().reshape(-1, 1)
+            mpc.x0 = x0
+            if not getattr(mpc, "_torchclf_warm", False):  # the first solve starts from x0; later ones are warm
+                mpc.set_initial_guess()
+                mpc._torchclf_warm = True
+            inputs.append(np.asarray(mpc.make_step(x0)).reshape(-1))
+            success = bool(mpc.solver_stats.get("success", False))
+            statuses.append(int(PlanStatus.CONVERGED) if success else int(PlanStatus.MAX_ITERATIONS))
+            plans.append(np.stack([mpc.opt_x_num["_u", d, 0].full().reshape(-1) for d in range(self.settings.horizon)]))
+        options = dict(dtype=self.system.dtype, device=self.system.device)
+        u = self.system.clip_input(torch.tensor(np.stack(inputs), **options))
+        cost = _trajectory_cost(self.system, mean, self.system.clip_input(torch.tensor(np.stack(plans), **options)), k)
+        return PlanResult(input=u, status=torch.tensor(statuses, dtype=torch.int64, device=belief.device),
+                          iterations=torch.ones(batch, dtype=torch.int64, device=belief.device), expected_cost=cost)
