@@ -35,6 +35,7 @@ nav:
       - Measurement branching: results/branching.md
       - Planning speed: results/planners.md
       - Kernel timing: results/kernel.md
+      - Peers (MPPI, NMPC): results/peers.md
       - The quick job: results/quick_job.md
   - Examples: examples.md
   - API reference:

@@ -45,7 +45,7 @@ def test_keys_map_onto_settings_and_overrides_apply(tmp_path):
     ("[planners.ApproxCLF]\nhorizn = 3\n", r"\[planners.ApproxCLF\]: unknown key 'horizn'"),
     ("[planners.ApproxCLF]\nhorizon = -1\n", r"\[planners.ApproxCLF\] horizon"),
     ("[planners.ApproxCLF]\nmeasurement_rule = 'magic'\n", r"\[planners.ApproxCLF\] measurement_rule: unknown measurement rule"),
-    ("[planners.X]\ntype = 'MPPI'\n", r"\[planners.X\] type: unknown planner 'MPPI'"),
+    ("[planners.X]\ntype = 'iLQR'\n", r"\[planners.X\] type: unknown planner 'iLQR'"),
     ("[experiment]\nmethods = ['Nope']\n", r"unknown method 'Nope'"),
     ("[sistem]\nname = 'tunnel'\n", r"unknown table \[sistem\]"),
     ("[system]\nname = 'cartpole'\n", r"\[system\] name: unknown system 'cartpole'"),

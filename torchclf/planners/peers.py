@@ -65,9 +65,10 @@ class _PeerPlanner(Planner):
 
 @dataclass(frozen=True)
 class MPPISettings:
-    """Settings of the MPPI peer (pytorch_mppi), planning on the estimate's mean. The defaults were chosen once on
-    seed 0 of configs/peers.toml (50 x 50, the tunnel): temperature in {0.1, 1}, noise in {0.05, 0.1}, the lowest
-    mean cost (65.79, 15 stops at 1 and 0.1; the others 66.13, 66.89, 71.61)."""
+    """Settings of the MPPI peer (pytorch_mppi), planning on the estimate's mean. The defaults were chosen on
+    configs/peers.toml (50 x 50, the tunnel) over temperature in {0.1, 1} and noise in {0.05, 0.1}: the lowest mean
+    cost on seed 0 (65.79 against 66.13, 66.89, 71.61) and on seeds 0-2 pooled (59.04 against 62.09, 63.34,
+    68.90)."""
 
     horizon: int = 10
     """Planning horizon T."""
