@@ -82,12 +82,23 @@ def test_a_bad_measurement_is_skipped_and_counted_and_strict_mode_raises_with_th
     assert torch.isfinite(u).all() and u.shape == (3, 1)
     controller.step()  # no measurement at all: predicted only, and counted
     assert controller.skipped.tolist() == [1, 2, 2] and controller.k == 2
+    # a finite outlier that breaks the filter is rejected the same way (only predicted), never kept
+    wild = controller.step(torch.tensor([[11.0], [1e200], [12.0]], **F64))
+    assert torch.isfinite(controller.estimate.mean).all() and torch.isfinite(wild).all()
+    assert controller.last_step.skipped.tolist() == [False, True, False] and controller.skipped.tolist() == [1, 3, 2]
+    ungated = tc.Controller(system, tc.LQG(system), gate=None)  # without the gate the outlier is folded in
+    ungated.reset()
+    ungated.step()
+    ungated.step(torch.tensor([1e200], **F64))
+    assert ungated.skipped.tolist() == [0] and ungated.estimate.mean.abs().max() > 1e100
     strict = tc.Controller(system, tc.LQG(system), strict=True)
     strict.reset()
     strict.step()
-    strict.step(torch.tensor([1.0], **F64))
+    strict.step(torch.tensor([12.0], **F64))
     with pytest.raises(ValueError, match=r"the measurement of step 2 is not finite for robot\(s\) \[0\] \(strict mode\)"):
         strict.step(torch.tensor([math.nan], **F64))
+    with pytest.raises(ValueError, match=r"the measurement of step 2 is an outlier \(beyond the gate of 6.0 standard"):
+        strict.step(torch.tensor([1e200], **F64))
 
 
 def test_shapes_and_order_are_checked():
@@ -99,8 +110,27 @@ def test_shapes_and_order_are_checked():
     assert controller.step().shape == (1,)
     with pytest.raises(ValueError, match=r"expected a measurement of shape \(1,\), got \(2,\)"):
         controller.step(torch.zeros(2, **F64))
-    with pytest.raises(ValueError, match="k must be an integer after the last planned step 0"):
+    with pytest.raises(ValueError, match=r"k must be the step after the last planned one \(1\), got 0"):
         controller.step(torch.zeros(1, **F64), k=0)
+    with pytest.raises(ValueError, match=r"k must be the step after the last planned one \(1\), got 3"):
+        controller.step(torch.zeros(1, **F64), k=3)  # a jump would skip predictions
+    belief, k = controller.belief, controller.k
+    with pytest.raises(ValueError, match="deadline must be a number of seconds >= 0"):
+        controller.step(torch.tensor([3.0], **F64), deadline=-1.0)
+    assert controller.belief is belief and controller.k == k  # a refused step changes nothing
+    import numpy as np
+    u = controller.step(np.array([3.0]), k=np.int64(1), deadline=np.float32(1.0))  # numpy, as a ROS node passes
+    u += 100.0  # the caller's copy: the next prediction uses the input that was returned, unchanged
+    assert torch.equal(controller._input, controller.system.clip_input(controller.last_plan.input))
+    with pytest.raises(ValueError, match="the belief has 3 states, the system 2"):
+        controller.reset(tc.Gaussian(torch.zeros(3, **F64), torch.eye(3, **F64)))
+    mixture = tc.GaussianMixture(torch.zeros(1, 2, **F64), torch.zeros(1, 2, 2, **F64), torch.eye(2, **F64).expand(1, 2, 2, 2))
+    with pytest.raises(ValueError, match="a 2-component mixture, but the filter UKF holds no mixture"):
+        controller.reset(mixture)
+    bank = tc.Controller(system, tc.LQG(system), tc.GaussianSumUKF(system, tc.UnscentedSettings(),
+                                                                   tc.GaussianSumSettings(max_components=4)))
+    with pytest.raises(ValueError, match="a 2-component mixture, but the filter GaussianSumUKF holds 4 components"):
+        bank.reset(mixture)
     oracle = tc.Controller(system, tc.Oracle(system))
     oracle.reset()
     with pytest.raises(ValueError, match="plans on the true state"):
@@ -134,3 +164,35 @@ def test_a_deadline_on_the_augmented_lagrangian_keeps_the_constraint_penalty_in_
     settings = tc.ApproxCLFSettings(horizon=3, chance=tc.ChanceConstraint(0.05))
     tight = tc.ApproxCLF(system, settings).plan(belief, 0, deadline=0.0)
     assert tight.status.tolist() == [int(tc.PlanStatus.DEADLINE)] and torch.isfinite(tight.input).all()
+
+
+def test_a_deadline_before_the_last_gamma_converges_nothing(monkeypatch):
+    from torchclf.planners.approx_clf.planner import TreeProblem
+
+    system = tc.systems.tunnel()
+    belief = tc.Gaussian(torch.tensor([[2.0, 0.1], [-1.0, 0.0]], **F64), system.initial_cov.expand(2, 2, 2))
+    checks = {"n": 0}
+
+    def expires_after_25_checks(self):
+        checks["n"] += 1
+        return checks["n"] > 25
+
+    monkeypatch.setattr(TreeProblem, "expired", expires_after_25_checks)
+    plan = tc.ApproxCLF(system, tc.ApproxCLFSettings(horizon=4, optimizer=tc.GradientDescent(),
+                                                     continuation_steps=3)).plan(belief, 0)
+    assert float(plan.history_gamma[-1]) < 1.0  # stopped inside the continuation
+    assert plan.status.tolist() == [int(tc.PlanStatus.DEADLINE)] * 2  # not CONVERGED on a gamma < 1 model
+
+
+@pytest.mark.parametrize("filter_kind", ["gaussian-sum", "particle"])
+def test_a_bad_measurement_in_a_mixture_or_particle_filter_is_skipped_too(filter_kind):
+    system = tc.systems.tunnel()
+    estimator = tc.GaussianSumUKF(system, tc.UnscentedSettings.isas(), tc.GaussianSumSettings(max_components=4)) \
+        if filter_kind == "gaussian-sum" else tc.ParticleFilter(system, 200, seed=1)
+    controller = tc.Controller(system, tc.LQG(system), estimator)
+    n = system.state_dim
+    controller.reset(tc.Gaussian(system.initial_mean.expand(3, n), system.initial_cov.expand(3, n, n)))
+    controller.step()
+    u = controller.step(torch.tensor([[12.0], [math.nan], [12.5]], **F64))
+    assert torch.isfinite(u).all() and controller.skipped.tolist() == [0, 1, 0]
+    assert torch.isfinite(controller.estimate.mean).all()

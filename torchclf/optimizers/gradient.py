@@ -48,12 +48,14 @@ class GradientDescent:
         history: list[Tensor] = []
         gammas: list[float] = []
         total = torch.zeros(controls.shape[0], dtype=torch.int64, device=controls.device)
-        for gamma in schedule:
+        for index, gamma in enumerate(schedule):
             controls, cost, ok, iterations, converged, costs, expired = self.descend(problem, controls, gamma)
             history += costs
             gammas += [gamma] * len(costs)
             total = total + iterations
             if expired:
+                if index + 1 < len(schedule):  # stopped before the last gamma: nothing has converged on that model
+                    converged = torch.zeros_like(converged)
                 break
         return OptimizerResult(controls, cost, ok, total, converged, tuple(history), tuple(gammas), expired=expired)
 

@@ -355,6 +355,8 @@ def newton_continuation(evaluate: Evaluate, evaluate_cost: EvaluateCost, control
             better = pair_ok[:, 1] & (~pair_ok[:, 0] | (pair_cost[:, 1] < pair_cost[:, 0]))
             controls = torch.where(better[:, None, None], predicted, controls)
     converged = last.ok & (projected_gradient_norm(controls, last.grad, lower, upper) <= tolerance)
+    if stopped and index + 1 < len(schedule):  # stopped before the last gamma: nothing has converged on that model
+        converged = torch.zeros_like(converged)
     return OptimizerResult(controls, last.cost, last.ok, total, converged, tuple(history), tuple(history_gamma),
                            expired=stopped)
 

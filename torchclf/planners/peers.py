@@ -91,10 +91,11 @@ class MPPISettings:
 
 
 class MPPI(_PeerPlanner):
-    """Model predictive path integral control (pytorch_mppi) on the estimate's mean, one sampler per robot (the
-    package plans one state at a time). Its samples come from torch's global generator, which each plan call
-    seeds from (seed, robot, step) inside ``torch.random.fork_rng``: reruns are identical and nothing else's
-    random numbers move."""
+    """Model predictive path integral control (pytorch_mppi) on the estimate's mean, one sampler per robot (its
+    ``MPPI`` class plans one state; the package's ``MPPI_Batched`` is not used here). Its samples come from
+    torch's global generator, which each plan call seeds from (seed, robot, step) inside
+    ``torch.random.fork_rng``: reruns are identical and nothing else's random numbers move. Its status is always
+    CONVERGED (one sampling round, no convergence test) and a deadline does not change it."""
 
     name = "MPPI"
 
@@ -105,6 +106,7 @@ class MPPI(_PeerPlanner):
         self._samplers: list = []
         self._step = -1  # the plan's time step, read by the samplers' model functions
         self._calls = 0  # plan calls since the reset: each draws its own samples
+        self._devices = [system.device] if torch.device(system.device).type == "cuda" else []  # restored after
 
     def _sampler(self, index: int):
         s, system = self.settings, self.system
@@ -119,8 +121,8 @@ class MPPI(_PeerPlanner):
         def terminal_cost(states, actions):
             return system.cost.terminal(states[..., -1, :])
 
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(s.seed * 1_000_003 + index)
+        with torch.random.fork_rng(devices=self._devices):
+            torch.manual_seed((s.seed * 1_000_003 + index) % 2**63)
             return self._mppi.MPPI(
                 dynamics, running_cost, system.state_dim,
                 noise_sigma=(s.noise ** 2) * torch.eye(m, dtype=system.dtype, device=system.device),
@@ -142,8 +144,8 @@ class MPPI(_PeerPlanner):
         self._step = k
         inputs, plans = [], []
         for b, sampler in enumerate(self._samplers):
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed((self.settings.seed * 1_000_003 + b) * 100_003 + k + self._calls * 7_919)
+            with torch.random.fork_rng(devices=self._devices):
+                torch.manual_seed(((self.settings.seed * 1_000_003 + b) * 100_003 + k + self._calls * 7_919) % 2**63)
                 inputs.append(sampler.command(mean[b], shift_nominal_trajectory=shift).reshape(-1))
             plans.append(sampler.U.clone())
         self._calls += 1
@@ -171,9 +173,10 @@ class NMPCSettings:
 
 
 class NMPC(_PeerPlanner):
-    """Nonlinear MPC (do-mpc: a CasADi NLP solved by IPOPT) on the estimate's mean, the system's dynamics as its
-    ``symbolic_dynamics`` (at the plan's step: the shipped systems are time-invariant), its quadratic cost and
-    input bounds; one warm-started solver per robot."""
+    """Nonlinear MPC (do-mpc: a CasADi NLP solved by IPOPT, a local optimum) on the estimate's mean, the system's
+    dynamics as its ``symbolic_dynamics`` (at the plan's step: the shipped systems are time-invariant), its
+    quadratic cost and input bounds; one warm-started solver per robot. Status MAX_ITERATIONS where IPOPT did not
+    succeed; a deadline does not change it (IPOPT runs to its tolerance or iteration limit)."""
 
     name = "NMPC"
 

@@ -17,6 +17,8 @@ in ``last_step``; ``strict=True`` raises instead, naming the step.
 
 from __future__ import annotations
 
+import numbers
+import operator
 from dataclasses import dataclass
 
 import torch
@@ -48,11 +50,20 @@ class Controller:
     plans. ``belief`` is the filter's belief, ``last_plan`` the planner's ``PlanResult``, ``k`` the step it
     planned at last, ``skipped`` [B] the measurements it skipped so far. A planner with ``perfect_information``
     (the Oracle) needs the true state, which ``step`` does not have: ``simulate`` hands it to ``plan``.
+
+    ``gate``: a measurement component more than this many standard deviations from the filter's predicted
+    measurement (of its Gaussian estimate, S including R) is an outlier and skipped like a NaN one; None: no gate.
+    A row whose update still gives a non-finite or invalid estimate is skipped too.
     """
 
-    def __init__(self, system: System, planner: Planner, estimator=None, *, strict: bool = False):
+    def __init__(self, system: System, planner: Planner, estimator=None, *, strict: bool = False,
+                 gate: float | None = 6.0):
         if not isinstance(strict, bool):
             raise ValueError(f"Controller: strict must be true or false, got {strict!r}")
+        if gate is not None and (isinstance(gate, bool) or not isinstance(gate, numbers.Real) or not gate > 0):
+            raise ValueError(f"Controller: gate must be a number of standard deviations > 0 or None, got {gate!r}")
+        self.gate = None if gate is None else float(gate)
+        self._predictor = UKF(system)  # the predicted measurement of the filter's estimate, for the gate
         self.system, self.planner, self.strict = system, planner, strict
         self.estimator = estimator if estimator is not None else UKF(system)
         self.belief = None
@@ -78,6 +89,15 @@ class Controller:
         if not self._batched:  # one robot: a batch of one inside
             belief = GaussianMixture(belief.log_weights[None], belief.means[None], belief.covs[None]) \
                 if isinstance(belief, GaussianMixture) else Gaussian(belief.mean[None], belief.cov[None])
+        if belief.dim != system.state_dim:
+            raise ValueError(f"Controller.reset: the belief has {belief.dim} states, the system {system.state_dim}")
+        if isinstance(belief, GaussianMixture):  # taken as the filter's own belief: it must be one it can hold
+            slots = getattr(getattr(self.estimator, "gaussian_sum", None), "max_components", None)
+            if slots != belief.components:
+                raise ValueError(f"Controller.reset: a {belief.components}-component mixture, but the filter "
+                                 f"{type(self.estimator).__name__} holds " + (f"{slots} components: give it a "
+                                 "Gaussian (it starts its own mixture) or a mixture of that many" if slots else
+                                 "no mixture: give it a Gaussian"))
         self.estimator.reset(seed)
         self.belief = self.estimator.initial(belief) if isinstance(belief, Gaussian) else belief
         self.planner.reset()
@@ -95,13 +115,27 @@ class Controller:
             raise ValueError(f"Controller.step: {self.planner.name} plans on the true state, which a controller does "
                              "not have (simulate hands it to Controller.plan)")
         k = self.k + 1 if k is None else k
-        if not isinstance(k, int) or isinstance(k, bool) or k < 0 or (self._input is not None and k <= self.k):
-            raise ValueError(f"Controller.step: k must be an integer after the last planned step {self.k}, got {k!r}")
+        try:
+            k = operator.index(k)  # numpy integers too
+        except TypeError:
+            raise ValueError(f"Controller.step: k must be an integer, got {k!r}") from None
+        if isinstance(k, bool) or k < 0 or (self._input is not None and k != self.k + 1):
+            raise ValueError(f"Controller.step: k must be the step after the last planned one ({self.k + 1}), got "
+                             f"{k!r}: the filter predicts one step per call (pass y=None for a step without a "
+                             "measurement)")
+        if deadline is not None and (isinstance(deadline, bool) or not isinstance(deadline, numbers.Real)
+                                     or not float(deadline) >= 0):
+            raise ValueError(f"Controller.step: deadline must be a number of seconds >= 0 or None, got {deadline!r}")
+        deadline = None if deadline is None else float(deadline)
         batch = self.skipped.shape[0]
         measured = torch.zeros(batch, dtype=torch.bool)
         skipped = torch.zeros(batch, dtype=torch.bool)
+        belief = self.belief  # the new belief is kept only once the plan on it has returned
         if y is not None:
-            y = torch.as_tensor(y, dtype=self.system.dtype, device=self.system.device)
+            y = torch.as_tensor(y, device=self.system.device)
+            if y.is_complex():
+                raise ValueError("Controller.step: the measurement is complex; expected real numbers")
+            y = y.to(self.system.dtype)
             y = y if self._batched else y[None]
             if y.shape != (batch, self.system.measurement_dim):
                 raise ValueError(f"Controller.step: expected a measurement of shape "
@@ -111,19 +145,28 @@ class Controller:
             if self.strict and not bool(finite.all()):
                 raise ValueError(f"Controller.step: the measurement of step {k} is not finite for robot(s) "
                                  f"{torch.nonzero(~finite).flatten().tolist()} (strict mode)")
-            self.belief = self.folded(y, k, finite)
-            skipped, measured = (~finite).cpu(), finite.cpu()
-            self.skipped = self.skipped + skipped.long()
+            belief, used = self.folded(y, k, finite)
+            if self.strict and not bool((used | ~finite).all()):
+                raise ValueError(f"Controller.step: the measurement of step {k} is an outlier (beyond the gate of "
+                                 f"{self.gate} standard deviations) or breaks the filter for robot(s) "
+                                 f"{torch.nonzero(finite & ~used).flatten().tolist()} (strict mode)")
+            measured = used.cpu()
+            skipped = ~measured
         elif self._input is not None:  # no measurement this step: predict only, counted as skipped
             with torch.no_grad():
-                self.belief = self.estimator.predict(self.belief, self._input, k - 1)
+                belief = self.estimator.predict(self.belief, self._input, k - 1)
             skipped = torch.ones(batch, dtype=torch.bool)
-            self.skipped = self.skipped + 1
-        u = self.plan(self.estimator.planning_belief(self.belief), k, deadline)
+        u = self._plan_on(belief, k, deadline)
+        self.belief = belief
+        self.skipped = self.skipped + skipped.long()
         self.last_step = StepInfo(k, measured, skipped)
-        return u if self._batched else u[0]
+        return u.clone() if self._batched else u[0].clone()
 
     # ------------------------------------------------------ the loop's pieces
+    def _plan_on(self, belief, k: int, deadline: float | None) -> Tensor:
+        """``plan`` on the filter's planning belief of ``belief``."""
+        return self.plan(self.estimator.planning_belief(belief), k, deadline)
+
     def plan(self, belief, k: int, deadline: float | None = None) -> Tensor:
         """Plan on ``belief`` [B] at step ``k``; keeps the ``PlanResult`` and the input (clipped to the bounds), the
         next prediction's input. Returns the input [B, m]."""
@@ -142,13 +185,21 @@ class Controller:
             return self.estimator.update(prior, y, k)
 
     def folded(self, y: Tensor, k: int, finite: Tensor):
-        """``filtered``, with the rows whose measurement is not finite ([B] bool ``finite`` False) only predicted."""
-        if bool(finite.all()):
-            return self.filtered(y, k)
+        """``filtered``, and [B] bool: the rows whose measurement was used. A row whose measurement is not finite
+        ([B] bool ``finite`` False), beyond the ``gate``, or whose update gives no usable estimate (non-finite or
+        invalid), is only predicted."""
         with torch.no_grad():
             prior = self.belief if self._input is None else self.estimator.predict(self.belief, self._input, k - 1)
-            updated = self.estimator.update(prior, torch.where(finite[:, None], y, torch.zeros_like(y)), k)
-            return updated.where(finite, prior)
+            safe = y if bool(finite.all()) else torch.where(finite[:, None], y, torch.zeros_like(y))
+            if self.gate is not None:  # an outlier would move the belief where no later measurement brings it back
+                prediction = self._predictor.predict_measurement(self.estimator.estimate(prior), k)
+                spread = prediction.cov.diagonal(dim1=-2, dim2=-1).clamp_min(torch.finfo(y.dtype).tiny).sqrt()
+                finite = finite & ((safe - prediction.mean).abs() <= self.gate * spread).all(-1)
+            updated = self.estimator.update(prior, safe, k)
+            estimate = self.estimator.estimate(updated)
+            used = finite & estimate.valid & torch.isfinite(estimate.mean).all(-1) & \
+                torch.isfinite(estimate.cov).flatten(-2).all(-1)
+            return (updated if bool(used.all()) else updated.where(used, prior)), used
 
     def commit(self, belief, rows: Tensor) -> None:
         """Take ``belief`` [B] as the controller's belief for the ``rows`` [B] bool; the others keep theirs."""
