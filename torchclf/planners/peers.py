@@ -18,6 +18,7 @@ from torch import Tensor
 
 from ..beliefs.gaussian import Gaussian
 from ..models.system import System
+from ..optimizers.base import check_integer
 from .base import Planner, PlanResult, PlanStatus, check_belief_batch, full_status
 from .lqg import require_quadratic_cost
 
@@ -33,11 +34,6 @@ def import_peer(module: str, package: str, planner: str):
     except ImportError:
         raise ImportError(f"{planner} needs the optional package {package}: install the peers extra, {PEERS_INSTALL} "
                           f"(or pip install {package})") from None
-
-
-def _positive_int(owner: str, name: str, value, minimum: int = 1) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
-        raise ValueError(f"{owner}.{name}: must be an integer >= {minimum}, got {value!r}")
 
 
 def _positive(owner: str, name: str, value) -> None:
@@ -82,8 +78,8 @@ class MPPISettings:
     """Seed of the samples: robot b at step k draws from seed, b and k, the same for every rerun."""
 
     def __post_init__(self) -> None:
-        _positive_int("MPPISettings", "horizon", self.horizon)
-        _positive_int("MPPISettings", "samples", self.samples, 2)
+        check_integer("MPPISettings", "horizon", self.horizon, 1)
+        check_integer("MPPISettings", "samples", self.samples, 2)
         _positive("MPPISettings", "temperature", self.temperature)
         _positive("MPPISettings", "noise", self.noise)
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**31:
@@ -167,9 +163,9 @@ class NMPCSettings:
     """IPOPT's iteration limit per plan."""
 
     def __post_init__(self) -> None:
-        _positive_int("NMPCSettings", "horizon", self.horizon)
+        check_integer("NMPCSettings", "horizon", self.horizon, 1)
         _positive("NMPCSettings", "tolerance", self.tolerance)
-        _positive_int("NMPCSettings", "max_iterations", self.max_iterations)
+        check_integer("NMPCSettings", "max_iterations", self.max_iterations, 1)
 
 
 class NMPC(_PeerPlanner):

@@ -154,7 +154,7 @@ class Controller:
             skipped = ~measured
         elif self._input is not None:  # no measurement this step: predict only, counted as skipped
             with torch.no_grad():
-                belief = self.estimator.predict(self.belief, self._input, k - 1)
+                belief = self._prior(k)
             skipped = torch.ones(batch, dtype=torch.bool)
         u = self._plan_on(belief, k, deadline)
         self.belief = belief
@@ -177,11 +177,15 @@ class Controller:
         self.k = k
         return self._input
 
+    def _prior(self, k: int):
+        """The belief predicted to step k with the last input (before the first input: the belief itself)."""
+        return self.belief if self._input is None else self.estimator.predict(self.belief, self._input, k - 1)
+
     def filtered(self, y: Tensor, k: int):
         """The belief after the last input and the measurement y [B, p] of step k (not kept: ``commit``); before
         the first input, the update of the current belief alone."""
         with torch.no_grad():
-            prior = self.belief if self._input is None else self.estimator.predict(self.belief, self._input, k - 1)
+            prior = self._prior(k)
             return self.estimator.update(prior, y, k)
 
     def folded(self, y: Tensor, k: int, finite: Tensor):
@@ -189,7 +193,7 @@ class Controller:
         ([B] bool ``finite`` False), beyond the ``gate``, or whose update gives no usable estimate (non-finite or
         invalid), is only predicted."""
         with torch.no_grad():
-            prior = self.belief if self._input is None else self.estimator.predict(self.belief, self._input, k - 1)
+            prior = self._prior(k)
             safe = y if bool(finite.all()) else torch.where(finite[:, None], y, torch.zeros_like(y))
             if self.gate is not None:  # an outlier would move the belief where no later measurement brings it back
                 prediction = self._predictor.predict_measurement(self.estimator.estimate(prior), k)

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ...beliefs.chance import ChanceConstraint
+from ...optimizers.base import check_integer
 from ...optimizers.gradient import GradientDescent
 from ...optimizers.newton import NewtonCG, ProjectedNewton
 from ...tree.rules import AGGREGATIONS, Expected, MeasurementRule
@@ -60,13 +61,10 @@ class ApproxCLFSettings:
     none."""
 
     def __post_init__(self) -> None:
-        def positive_int(name, value, minimum=1):
-            if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
-                raise ValueError(f"ApproxCLFSettings.{name}: must be an integer >= {minimum}, got {value!r}")
-        positive_int("horizon", self.horizon)
+        check_integer("ApproxCLFSettings", "horizon", self.horizon, 1)
         if self.continuation_steps is not None:
-            positive_int("continuation_steps", self.continuation_steps, 0)
-        positive_int("linearization_passes", self.linearization_passes)
+            check_integer("ApproxCLFSettings", "continuation_steps", self.continuation_steps, 0)
+        check_integer("ApproxCLFSettings", "linearization_passes", self.linearization_passes, 1)
         if not isinstance(self.optimizer, OPTIMIZER_TYPES):
             raise ValueError("ApproxCLFSettings.optimizer: expected GradientDescent(...), ProjectedNewton(...) or "
                              f"NewtonCG(...), got {self.optimizer!r}")
