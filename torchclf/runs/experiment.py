@@ -30,7 +30,8 @@ from .config import PLANNER_TYPES, Config, ConfigError, parse_rule, settings_rec
 from ..planners import Planner
 from .store import (SCHEMA_VERSION, DamagedResults, ResultsError, check_writable, environment, folder_contents,
                     load_results, write_json_atomic)
-from ..sim.closed_loop import SimulationResult, json_ready as _finite, paired_statistics, simulate
+from ..sim.closed_loop import SimulationResult, json_ready as _finite, simulate
+from ..report.stats import paired_differences
 from .progress import ProgressBar
 from .provenance import SEAL_KEY, check_seal, seal, seal_problem, system_record
 from ..models.system import System
@@ -92,7 +93,9 @@ def _settings_record(method: Method) -> dict:
 
 def _seed_summary(summary: dict) -> dict:
     """The headline numbers of one seed's summary (its per-step lists stay in the seed's file)."""
-    keys = ("seed", "runs", "total_cost_mean", "total_cost_std", "total_cost_ci95", "safety_stops", "failed_runs",
+    keys = ("seed", "runs", "total_cost_mean", "total_cost_std", "total_cost_ci95", "total_cost_median",
+            "stop_adjusted_cost_mean", "stop_adjusted_cost_std", "stop_adjusted_cost_ci95", "stop_adjusted_cost_median",
+            "safety_stops", "failed_runs",
             "failed_run_indices", "runs_in_cost", "plan_status_counts", "invalid_estimator_updates",
             "median_planning_time_s")
     out = {key: summary[key] for key in keys if key in summary}
@@ -137,7 +140,8 @@ def method_record(method: Method, planner: Planner, results: list[SimulationResu
         "wall_time_s": wall_time, "tree_nodes_per_root": planner.tree_nodes(), "branches": planner.branches(),
         "limit_stops": limit_stops(pooled, system), "seeds": [r.seed for r in results],
         "summary": pooled.summary(), "per_seed": [_seed_summary(r.summary()) for r in results],
-        "total_costs": pooled.total_cost.tolist(), "stop_steps": pooled.stop_step.tolist(),
+        "total_costs": pooled.total_cost.tolist(), "stop_adjusted_costs": pooled.stop_adjusted_cost.tolist(),
+        "stop_steps": pooled.stop_step.tolist(),
         "trajectories": {"seed": first.seed, "true_state": first.true_states[..., i].tolist(),
                          "estimate": first.means[..., i].tolist(), "estimate_std": std.tolist(),
                          "input": first.inputs[..., system.scenario.plotted_input].tolist(),
@@ -194,7 +198,7 @@ def provenance(config: Config, method: Method, seed: int, system: dict | None = 
     config's ``provenance.system_record`` (resolved system), if the caller has it."""
     from .. import __version__
 
-    return {"config_hash": config_hash(config), "label": method.label, "settings": _settings_record(method),
+    return {"schema": SCHEMA_VERSION, "config_hash": config_hash(config), "label": method.label, "settings": _settings_record(method),
             "estimator": dataclasses.asdict(method.estimator), "seed": seed, "torchclf": __version__,
             "system": system if system is not None else system_record(config),
             **({} if isinstance(method.filter, SingleUKF) else {"filter": filter_record(method.filter)})}
@@ -358,23 +362,8 @@ def run_experiment(config: Config, out: Path, *, resume: bool = False,
 
 
 def paired(records: dict[str, dict]) -> list[dict]:
-    """Paired differences of total realized cost between every two completed methods with the same seeds:
-    paired within each seed (the same noise), then pooled over all runs; ``per_seed`` beside."""
-    import torch
-
-    labels = [label for label, r in records.items() if r["complete"]]
-    totals = {label: torch.tensor([math.nan if v is None else v for v in records[label]["total_costs"]],
-                                  dtype=torch.float64) for label in labels}
-    rows = []
-    for i, a in enumerate(labels):
-        for b in labels[i + 1:]:
-            seeds = records[a]["seeds"]
-            if records[b]["seeds"] != seeds or totals[a].shape != totals[b].shape:
-                continue
-            per_seed = [{"seed": seed, **paired_statistics(x, y)}
-                        for seed, x, y in zip(seeds, totals[a].chunk(len(seeds)), totals[b].chunk(len(seeds)))]
-            rows.append(_finite({"a": a, "b": b, **paired_statistics(totals[a], totals[b]), "per_seed": per_seed}))
-    return rows
+    """results.json's paired differences: ``report.stats.paired_differences`` of the stop-adjusted cost, Holm-marked."""
+    return [_finite(row) for row in paired_differences(records, "stop-adjusted")]
 
 
 def information_accounting(config: Config, rules: tuple[str, ...] = ("expected", "gauss-hermite-3")) -> list[dict]:

@@ -160,31 +160,48 @@ def check_seal(record: dict, path: str | Path, error=ValueError) -> None:
 
 
 def summary_inconsistency(record: dict) -> str | None:
-    """None if a method record's summary (runs, runs in the cost, safety stops, mean, std and 95% CI of the total
-    cost) agrees with its per-run ``total_costs`` and ``stop_steps``; else how it does not."""
+    """None if a method record's summary (runs, runs in the cost, safety stops, mean, std and 95% CI of the executed
+    and of the stop-adjusted cost) agrees with its per-run ``total_costs``, ``stop_adjusted_costs`` and
+    ``stop_steps``; else how it does not."""
     try:
         totals = [math.nan if v is None else float(v) for v in record["total_costs"]]
         summary = record["summary"]
-        finite = [v for v in totals if math.isfinite(v)]
-        n = len(finite)
+        n = sum(1 for v in totals if math.isfinite(v))
         stops = sum(1 for step in record["stop_steps"] if step is not None and step >= 0)
         counts = (("runs", len(totals)), ("runs_in_cost", n), ("safety_stops", stops))
         for key, value in counts:
             if key in summary and int(summary[key]) != value:
                 return f"its summary's {key} is {summary[key]}, its per-run records give {value}"
-        mean = sum(finite) / n if n else math.nan
-        std = math.sqrt(sum((v - mean) ** 2 for v in finite) / (n - 1)) if n > 1 else math.nan
-        half = 1.96 * std / math.sqrt(n) if n > 1 else math.nan
-        stated = summary.get("total_cost_ci95") or [None, None]
-        for key, expected, value in (("total_cost_mean", mean, summary.get("total_cost_mean")),
-                                     ("total_cost_std", std, summary.get("total_cost_std") if n > 1 else None),
-                                     ("total_cost_ci95", mean - half, stated[0] if n > 1 else None),
-                                     ("total_cost_ci95", mean + half, stated[1] if n > 1 else None)):
-            value = math.nan if value is None else float(value)
-            if math.isnan(expected) and math.isnan(value):
+        for runs_key, prefix in (("total_costs", "total_cost"), ("stop_adjusted_costs", "stop_adjusted_cost")):
+            if runs_key not in record and prefix == "stop_adjusted_cost":
                 continue
-            if not abs(expected - value) <= 1e-9 * max(1.0, abs(expected)):
-                return f"its summary's {key} {value} is not the {expected} of its per-run totals"
+            values = [math.nan if v is None else float(v) for v in record[runs_key]]
+            if len(values) != len(totals):
+                return f"its {runs_key} hold {len(values)} runs, its total_costs {len(totals)}"
+            problem = _moments_problem(summary, prefix, [v for v in values if math.isfinite(v)], runs_key)
+            if problem:
+                return problem
     except (KeyError, TypeError, ValueError) as error:
         return f"it misses its summary or per-run records ({type(error).__name__}: {error})"
+    return None
+
+
+def _moments_problem(summary: dict, prefix: str, finite: list[float], source: str) -> str | None:
+    """How the summary's ``prefix``_mean, _std and _ci95 differ from the moments of ``finite``, or None."""
+    if summary.get(f"{prefix}_mean") is None and prefix != "total_cost":
+        return None  # not known for this record (a stopped run of an old record)
+    n = len(finite)
+    mean = sum(finite) / n if n else math.nan
+    std = math.sqrt(sum((v - mean) ** 2 for v in finite) / (n - 1)) if n > 1 else math.nan
+    half = 1.96 * std / math.sqrt(n) if n > 1 else math.nan
+    stated = summary.get(f"{prefix}_ci95") or [None, None]
+    for key, expected, value in ((f"{prefix}_mean", mean, summary.get(f"{prefix}_mean")),
+                                 (f"{prefix}_std", std, summary.get(f"{prefix}_std") if n > 1 else None),
+                                 (f"{prefix}_ci95", mean - half, stated[0] if n > 1 else None),
+                                 (f"{prefix}_ci95", mean + half, stated[1] if n > 1 else None)):
+        value = math.nan if value is None else float(value)
+        if math.isnan(expected) and math.isnan(value):
+            continue
+        if not abs(expected - value) <= 1e-9 * max(1.0, abs(expected)):
+            return f"its summary's {key} {value} is not the {expected} of its per-run {source}"
     return None

@@ -32,11 +32,13 @@ def environment() -> dict:
     }
 
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """Version of the results.json / simulation-file layout (2: per-(method, seed) files, pooled summaries; 3: settings
-with the optimizer and the chance constraint as tables, no branching group)."""
+with the optimizer and the chance constraint as tables, no branching group; 4: the stop-adjusted cost per run,
+paired differences with bootstrap intervals and Holm marks)."""
 
-_REQUIRED_METHOD_KEYS = ("label", "settings", "complete", "summary", "total_costs", "stop_steps", "trajectories")
+_REQUIRED_METHOD_KEYS = ("label", "settings", "complete", "summary", "total_costs", "stop_adjusted_costs", "stop_steps",
+                         "trajectories")
 _REQUIRED_SUMMARY_KEYS = ("runs", "total_cost_mean", "total_cost_ci95", "mean_cost_per_step", "safety_stops",
                           "mean_det_cov_per_step", "mean_abs_estimate_per_step", "median_planning_time_s")
 

@@ -75,10 +75,15 @@ class SimulationResult:
     violations: Tensor | None = None
     """[runs, steps+1] float64: 1 where the true state x_k violates the system's state constraints, 0 where
     it keeps them, NaN once the run has stopped; None for a system without state constraints."""
+    stop_charges: Tensor | None = None
+    """[runs, steps] what a stopped run is charged for each step it did not run: the stage cost g_k(x_s, 0) at the
+    state x_s where it stopped, with zero input (clipped to the input bounds): the robot stands at the safety
+    limit. NaN for the steps a run executed and for runs that did not stop (``stop_charges_of``). None for
+    records written before the stop-adjusted cost existed."""
 
     FIELDS = ("true_states", "means", "covs", "inputs", "stage_costs", "expected_costs", "statuses",
               "planning_time", "stop_step", "estimator_valid", "failure", "failed_step",
-              "mixture_weights", "mixture_means", "mixture_covs", "violations")
+              "mixture_weights", "mixture_means", "mixture_covs", "violations", "stop_charges")
 
     @property
     def failed(self) -> Tensor:
@@ -128,7 +133,8 @@ class SimulationResult:
             stop_step=cat("stop_step"), complete=all(r.complete for r in results),
             estimator_valid=optional("estimator_valid"), failure=optional("failure"), failed_step=optional("failed_step"),
             mixture_weights=optional("mixture_weights"), mixture_means=optional("mixture_means"),
-            mixture_covs=optional("mixture_covs"), violations=optional("violations"))
+            mixture_covs=optional("mixture_covs"), violations=optional("violations"),
+            stop_charges=optional("stop_charges"))
 
     @property
     def runs(self) -> int:
@@ -145,6 +151,23 @@ class SimulationResult:
         return torch.where(self.failed.to(total.device), torch.full_like(total, float("nan")), total)
 
     @property
+    def stop_adjusted_cost(self) -> Tensor:
+        """[runs] the stop-adjusted cost: ``total_cost`` plus, for a run that stopped, the stage cost of standing at
+        the state where it stopped, with zero input, for every remaining step (``stop_charges``). Equals
+        ``total_cost`` for runs that did not stop; NaN for a failed run, and for a stopped run of an old record
+        that has no ``stop_charges``."""
+        total = self.total_cost
+        if self.stop_charges is None:
+            stopped = (self.stop_step >= 0).to(total.device) & (self.stop_step < self.steps).to(total.device)
+            return torch.where(stopped, torch.full_like(total, float("nan")), total)
+        return total + self.stop_charges.nan_to_num(0.0).sum(-1).to(total.dtype)
+
+    def cost(self, kind: str = "stop-adjusted") -> Tensor:
+        """[runs] ``stop_adjusted_cost`` ("stop-adjusted") or ``total_cost`` ("executed")."""
+        return {"stop-adjusted": lambda: self.stop_adjusted_cost, "executed": lambda: self.total_cost}[
+            check_cost_kind(kind)]()
+
+    @property
     def safety_stops(self) -> int:
         return int((self.stop_step >= 0).sum())
 
@@ -153,8 +176,9 @@ class SimulationResult:
         mean |estimate mean| per step and state [steps+1][n], planning time.
 
         The 95% CI is mean +- 1.96 std / sqrt(runs) (normal approximation).
-        Stopped runs contribute the cost of the steps they executed. Failed runs
-        are counted and listed, and kept out of the cost statistics.
+        In ``total_cost_*`` stopped runs contribute the cost of the steps they executed; ``stop_adjusted_cost_*``
+        (None for an old record without ``stop_charges``) charges them for standing where they stopped for the
+        remaining steps. Failed runs are counted and listed, and kept out of the cost statistics.
         """
         runs = self.runs
         failed = self.failed
@@ -162,6 +186,10 @@ class SimulationResult:
         counted = total.shape[0]
         std = float(total.std()) if counted > 1 else (0.0 if counted else float("nan"))
         half_width = 1.96 * std / math.sqrt(counted) if counted > 1 else float("nan")
+        adjusted = self.stop_adjusted_cost.double()[~failed.to(self.total_cost.device)]
+        adjusted_known = bool(torch.isfinite(adjusted).all()) and counted > 0
+        adjusted_std = float(adjusted.std()) if counted > 1 else 0.0
+        adjusted_half = 1.96 * adjusted_std / math.sqrt(counted) if counted > 1 else float("nan")
         codes = [] if self.failure is None else self.failure.tolist()
         statuses = self.statuses[self.statuses >= 0]
         det = torch.linalg.det(self.covs.double().nan_to_num(0.0))
@@ -171,6 +199,12 @@ class SimulationResult:
             "total_cost_mean": float(total.mean()) if counted else float("nan"), "total_cost_std": std,
             "total_cost_ci95": [float(total.mean()) - half_width, float(total.mean()) + half_width],
             "mean_cost_per_step": float(total.mean()) / max(self.steps, 1),
+            "total_cost_median": float(total.median()) if counted else float("nan"),
+            "stop_adjusted_cost_mean": float(adjusted.mean()) if adjusted_known else None,
+            "stop_adjusted_cost_std": adjusted_std if adjusted_known else None,
+            "stop_adjusted_cost_ci95": [float(adjusted.mean()) - adjusted_half, float(adjusted.mean()) + adjusted_half]
+            if adjusted_known else None,
+            "stop_adjusted_cost_median": float(adjusted.median()) if adjusted_known else None,
             "stage_cost_per_step": self.stage_costs.double().nanmean(0).tolist(),
             "safety_stops": self.safety_stops,
             "stop_steps": self.stop_step.tolist(),
@@ -240,11 +274,41 @@ def paired_statistics(a: Tensor, b: Tensor) -> dict:
             "pairs": pairs}
 
 
-def paired_difference(a: SimulationResult, b: SimulationResult) -> dict:
-    """``paired_statistics`` of total_cost(a) - total_cost(b): the same seed, so the same noise in each pair."""
+COST_KINDS = ("stop-adjusted", "executed")
+"""The per-run costs a comparison can use: the stop-adjusted cost (the default) or the executed cost."""
+
+
+def check_cost_kind(kind: str) -> str:
+    """``kind`` if it is one of ``COST_KINDS``; ValueError naming them otherwise."""
+    if kind not in COST_KINDS:
+        raise ValueError(f"cost must be one of {', '.join(map(repr, COST_KINDS))}, got {kind!r}")
+    return kind
+
+
+def paired_difference(a: SimulationResult, b: SimulationResult, cost: str = "stop-adjusted") -> dict:
+    """``paired_statistics`` of a's cost minus b's, run by run: the same seed, so the same noise in each pair.
+    ``cost``: "stop-adjusted" (``stop_adjusted_cost``, the default) or "executed" (``total_cost``)."""
+    check_cost_kind(cost)
     if a.runs != b.runs or a.seed != b.seed:
         raise ValueError(f"paired_difference: results are not paired (runs {a.runs} vs {b.runs}, seed {a.seed} vs {b.seed})")
-    return {"a": a.method, "b": b.method, **paired_statistics(a.total_cost, b.total_cost)}
+    return {"a": a.method, "b": b.method, "cost": cost, **paired_statistics(a.cost(cost), b.cost(cost))}
+
+
+def stop_charges_of(system: System, true_states: Tensor, stop_step: Tensor, steps: int) -> Tensor:
+    """[runs, steps] the charge of each step a stopped run did not run: g_k(x_s, u0) for k >= s, where s is its stop
+    step, x_s [n] the state that crossed the limit (``true_states`` [runs, >= s+1, n]) and u0 zero input clipped to
+    the input bounds; NaN for steps k < s and for runs that did not stop (s = -1)."""
+    runs, n = true_states.shape[0], true_states.shape[-1]
+    stopped = (stop_step >= 0) & (stop_step < steps)
+    index = stop_step.clamp(0, true_states.shape[1] - 1).to(true_states.device)
+    x_stop = true_states.gather(1, index.view(runs, 1, 1).expand(runs, 1, n)).squeeze(1).nan_to_num(0.0)
+    u0 = system.clip_input(torch.zeros(runs, system.input_dim, dtype=true_states.dtype, device=true_states.device))
+    charges = torch.full((runs, steps), float("nan"), dtype=true_states.dtype, device=true_states.device)
+    with torch.no_grad():
+        for k in range(steps):
+            charged = (stopped & (k >= stop_step)).to(true_states.device)
+            charges[:, k] = torch.where(charged, system.cost.stage(x_stop, u0, k), float("nan"))
+    return charges
 
 
 def standard_normal_draws(runs: int, steps: int, state_dim: int, measurement_dim: int, seed: int):
@@ -381,7 +445,8 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
         expected_costs=expected_costs[:, :done], statuses=statuses[:, :done], planning_time=planning_time[:done],
         stop_step=stop_step, complete=complete, estimator_valid=estimator_valid[:, :done], failure=failure,
         failed_step=failed_step, **{f"mixture_{name}": value[:, :done] for name, value in mixtures.items()},
-        violations=None if violations is None else violations[:, :done + 1])
+        violations=None if violations is None else violations[:, :done + 1],
+        stop_charges=stop_charges_of(system, true_states[:, :done + 1], stop_step, done))
 
 
 def _record_violations(records: Tensor | None, system: System, x: Tensor, k: int, alive: Tensor) -> None:

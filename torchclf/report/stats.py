@@ -1,0 +1,200 @@
+"""Statistics of per-run costs that survive heavy tails: the median, a stratified bootstrap of the mean and of
+paired differences, Holm's step-down correction over a table's comparisons, and the seed-to-seed spread.
+
+Runs are resampled *within* their seed (the stratum): each seed is its own block of common random numbers, and a
+method's pooled mean weights every seed by its runs. The bootstrap is seeded, so a table is bit-identical when it
+is written again from the same records.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from ..sim.closed_loop import check_cost_kind
+
+BOOTSTRAP_REPS = 10_000
+"""Bootstrap resamples per interval: enough for a p-value resolution of 2e-4, below Holm's smallest threshold for
+the 28 comparisons of an 8-method table (0.05 / 28 = 1.8e-3)."""
+BOOTSTRAP_SEED = 0
+"""The generator seed of every bootstrap: the same records give the same intervals."""
+SPREAD_LEVEL = 0.01
+"""The seed-to-seed spread is flagged when a chi-square test of the seed means against the within-seed standard
+errors rejects at this level (one test per method, so rare by chance)."""
+
+
+def _finite(values: Tensor, strata: Tensor) -> tuple[Tensor, Tensor]:
+    keep = torch.isfinite(values)
+    return values[keep].double(), strata[keep]
+
+
+def _strata(values: Tensor, strata) -> Tensor:
+    if strata is None:
+        return torch.zeros(values.shape[0], dtype=torch.int64)
+    strata = torch.as_tensor(strata, dtype=torch.int64)
+    if strata.shape != values.shape:
+        raise ValueError(f"strata must give one stratum per value: {tuple(strata.shape)} for {tuple(values.shape)}")
+    return strata
+
+
+def bootstrap_means(values: Tensor, strata=None, reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED) -> Tensor:
+    """[reps] means of resamples of ``values`` [n] (NaN dropped), drawn with replacement within each stratum
+    (``strata`` [n] integer labels, e.g. the seed of each run; None: one stratum), each stratum keeping its size."""
+    values = torch.as_tensor(values, dtype=torch.float64)
+    values, strata = _finite(values, _strata(values, strata))
+    if values.numel() == 0:
+        return torch.full((reps,), math.nan, dtype=torch.float64)
+    generator = torch.Generator().manual_seed(seed)
+    total = torch.zeros(reps, dtype=torch.float64)
+    for label in torch.unique(strata).tolist():  # sorted labels: the draws do not depend on the order of the runs
+        block = values[strata == label]
+        picks = torch.randint(block.shape[0], (reps, block.shape[0]), generator=generator)
+        total += block[picks].sum(-1)
+    return total / values.shape[0]
+
+
+def bootstrap_interval(values: Tensor, strata=None, level: float = 0.95, reps: int = BOOTSTRAP_REPS,
+                       seed: int = BOOTSTRAP_SEED) -> dict:
+    """The percentile bootstrap interval of the mean of ``values`` [n], resampled within ``strata``, and the
+    two-sided bootstrap p-value of "mean = 0" (twice the smaller share of resampled means on either side of 0,
+    with the +1 correction). {"low", "high", "p_value"}; NaN where fewer than two values are finite."""
+    values = torch.as_tensor(values, dtype=torch.float64)
+    if int(torch.isfinite(values).sum()) < 2:
+        return {"low": math.nan, "high": math.nan, "p_value": math.nan}
+    means = bootstrap_means(values, strata, reps, seed)
+    tail = (1.0 - level) / 2
+    low, high = torch.quantile(means, torch.tensor([tail, 1.0 - tail], dtype=torch.float64)).tolist()
+    below, above = int((means <= 0).sum()), int((means >= 0).sum())
+    p_value = min(1.0, 2 * (min(below, above) + 1) / (reps + 1))
+    return {"low": low, "high": high, "p_value": p_value}
+
+
+def cost_statistics(values: Tensor, strata=None) -> dict:
+    """Mean, standard error, normal 95% CI, median and the bootstrap 95% interval of the mean of ``values`` [n]
+    (NaN, a failed run, dropped), resampled within ``strata``."""
+    values = torch.as_tensor(values, dtype=torch.float64)
+    strata = _strata(values, strata)
+    finite, _ = _finite(values, strata)
+    n = finite.shape[0]
+    mean = float(finite.mean()) if n else math.nan
+    se = float(finite.std()) / math.sqrt(n) if n > 1 else math.nan
+    boot = bootstrap_interval(values, strata)
+    return {"mean": mean, "se": se, "ci95": [mean - 1.96 * se, mean + 1.96 * se],
+            "median": float(finite.median()) if n else math.nan, "bootstrap_ci95": [boot["low"], boot["high"]],
+            "runs": n}
+
+
+def paired_statistics(a: Tensor, b: Tensor, strata=None) -> dict:
+    """Statistics of a - b [n] over paired runs (the same noise): mean, standard error, normal 95% CI, median, the
+    bootstrap 95% interval (pairs resampled within ``strata``) and its p-value; a pair with a NaN (a failed run) is
+    left out and ``pairs`` counts the pairs used. "significant" is left to ``holm`` over a table's comparisons."""
+    difference = (torch.as_tensor(a, dtype=torch.float64) - torch.as_tensor(b, dtype=torch.float64))
+    strata = _strata(difference, strata)
+    boot = bootstrap_interval(difference, strata)
+    finite, _ = _finite(difference, strata)
+    pairs = finite.shape[0]
+    mean = float(finite.mean()) if pairs else math.nan
+    se = float(finite.std()) / math.sqrt(pairs) if pairs > 1 else math.nan
+    return {"mean": mean, "se": se, "ci95": [mean - 1.96 * se, mean + 1.96 * se],
+            "median": float(finite.median()) if pairs else math.nan,
+            "bootstrap_ci95": [boot["low"], boot["high"]], "p_value": boot["p_value"], "pairs": pairs}
+
+
+def holm(p_values: list[float], alpha: float = 0.05) -> list[bool]:
+    """Holm's step-down procedure: which hypotheses are rejected with family-wise error rate ``alpha``.
+
+    Sort the m p-values ascending; reject the i-th smallest (i = 1..m) while p_(i) <= alpha / (m - i + 1), and
+    stop at the first that is not. A NaN p-value (no test possible) is never rejected but counts in m."""
+    m = len(p_values)
+    order = sorted(range(m), key=lambda i: (math.isnan(p_values[i]), p_values[i]))
+    rejected = [False] * m
+    for rank, index in enumerate(order):
+        p = p_values[index]
+        if math.isnan(p) or p > alpha / (m - rank):
+            break
+        rejected[index] = True
+    return rejected
+
+
+def chi2_quantile(probability: float, df: int) -> float:
+    """The ``probability`` quantile of the chi-square distribution with ``df`` degrees of freedom (bisection on
+    its CDF, the regularized lower incomplete gamma function)."""
+    if not 0 < probability < 1 or df < 1:
+        raise ValueError(f"chi2_quantile: needs 0 < probability < 1 and df >= 1, got {probability}, {df}")
+    half = torch.tensor(df / 2, dtype=torch.float64)
+    low, high = 0.0, max(4.0 * df, 100.0)
+    for _ in range(200):
+        middle = (low + high) / 2
+        if float(torch.special.gammainc(half, torch.tensor(middle / 2, dtype=torch.float64))) < probability:
+            low = middle
+        else:
+            high = middle
+    return (low + high) / 2
+
+
+def seed_spread(means: list[float], standard_errors: list[float], level: float = SPREAD_LEVEL) -> dict:
+    """How far a method's per-seed means spread, against what their within-seed standard errors predict.
+
+    ``between_seed_std``: the standard deviation of the S seed means; ``predicted_std``: the root mean square of
+    their standard errors (the spread independent seeds would show). Under that prediction
+    (S - 1) s^2 / mean(SE^2) is about chi-square with S - 1 degrees of freedom; ``warn`` is True when it exceeds
+    the 1 - ``level`` quantile: a heavy tail (one seed drew a rare, costly run) or a setting that is unstable
+    across seeds. NaN and False with fewer than two seeds."""
+    pairs = [(m, se) for m, se in zip(means, standard_errors)
+             if m is not None and se is not None and math.isfinite(m) and math.isfinite(se)]
+    if len(pairs) < 2:
+        return {"between_seed_std": math.nan, "predicted_std": math.nan, "ratio": math.nan, "warn": False}
+    values = torch.tensor([m for m, _ in pairs], dtype=torch.float64)
+    between = float(values.std())
+    predicted = math.sqrt(sum(se * se for _, se in pairs) / len(pairs))
+    df = len(pairs) - 1
+    ratio = between / predicted if predicted > 0 else math.inf
+    return {"between_seed_std": between, "predicted_std": predicted, "ratio": ratio,
+            "warn": bool(df * ratio ** 2 > chi2_quantile(1 - level, df))}
+
+
+RECORD_KEYS = {"stop-adjusted": "stop_adjusted_costs", "executed": "total_costs"}
+"""Where a method record of results.json keeps each kind of per-run cost (``sim.closed_loop.COST_KINDS``)."""
+
+
+def record_costs(record: dict, cost: str = "stop-adjusted") -> tuple[Tensor, Tensor]:
+    """A method record's per-run costs [n] (seeds in order, None as NaN) and the seed of each run [n]."""
+    key = RECORD_KEYS[check_cost_kind(cost)]
+    if key not in record:
+        raise ValueError(f"the record of {record.get('label', 'a method')!r} holds no {key!r} (written by an older "
+                         "torchclf)")
+    values = torch.tensor([math.nan if v is None else float(v) for v in record[key]], dtype=torch.float64)
+    seeds = record.get("seeds") or [0]
+    per_seed = values.shape[0] // max(len(seeds), 1)
+    strata = torch.tensor([seed for seed in seeds for _ in range(per_seed)], dtype=torch.int64)
+    if strata.shape != values.shape:
+        raise ValueError(f"the record of {record.get('label', 'a method')!r} holds {values.shape[0]} runs, not a "
+                         f"multiple of its {len(seeds)} seeds")
+    return values, strata
+
+
+def paired_differences(records: dict[str, dict], cost: str = "stop-adjusted", alpha: float = 0.05) -> list[dict]:
+    """Paired differences of ``cost`` between every two complete method records with the same seeds and runs:
+    paired run by run within each seed (the same noise), then pooled (``paired_statistics``, resampled within
+    seeds), with the per-seed means and standard errors beside. "significant": rejected by ``holm`` over all the
+    rows at family-wise level ``alpha``."""
+    labels = [label for label, r in records.items() if r.get("complete", True)]
+    costs = {label: record_costs(records[label], cost) for label in labels}
+    rows = []
+    for i, a in enumerate(labels):
+        for b in labels[i + 1:]:
+            (x, strata), (y, other) = costs[a], costs[b]
+            if records[a]["seeds"] != records[b]["seeds"] or x.shape != y.shape:
+                continue
+            per_seed = []
+            for seed in records[a]["seeds"]:
+                d = (x - y)[strata == seed]
+                d = d[torch.isfinite(d)]
+                per_seed.append({"seed": seed, "mean": float(d.mean()) if d.numel() else math.nan,
+                                 "se": float(d.std()) / math.sqrt(d.numel()) if d.numel() > 1 else math.nan})
+            rows.append({"a": a, "b": b, "cost": cost, **paired_statistics(x, y, strata), "per_seed": per_seed})
+    for row, significant in zip(rows, holm([row["p_value"] for row in rows], alpha)):
+        row["significant"] = significant
+    return rows
