@@ -705,8 +705,10 @@ def test_a_ratio_over_different_seeds_is_not_shown(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         run_experiment(config, tmp_path / "out", progress=interrupt_in_the_second_method)
     table = table_markdown(load_results(tmp_path / "out" / "results.json"))
-    row = next(line for line in table.splitlines() if line.startswith("| LQG |"))
-    assert row.split("|")[4].strip() == "-"  # LQG over seeds 0, 1 against DiscreteCLF over seed 0 alone
+    head = next(line for line in table.splitlines() if line.startswith("| method |")).split("|")
+    row = next(line for line in table.splitlines() if line.startswith("| LQG |")).split("|")
+    column = next(i for i, name in enumerate(head) if name.strip().startswith("ratio to"))
+    assert row[column].strip() == "-"  # LQG over seeds 0, 1 against DiscreteCLF over seed 0 alone
     assert "Paired differences: none" in table and "| a | b | mean |" not in table
     assert calls == []
 

@@ -51,7 +51,8 @@ def test_a_simulation_file_from_another_seed_is_never_pooled_nor_overwritten_on_
     assert "not a readable simulation record" in caplog.text
     assert resumed["methods"]["OLF"]["total_costs"] == fresh["methods"]["OLF"]["total_costs"]
     record = json.loads((tmp_path / "b" / "methods" / "OLF" / "seed-1.json").read_text())
-    assert set(record["provenance"]) == {"config_hash", "label", "settings", "estimator", "seed", "torchclf", "system"}
+    assert set(record["provenance"]) == {"schema", "config_hash", "label", "settings", "estimator", "seed", "torchclf",
+                                         "system"}
 
 
 def test_a_file_from_another_torchclf_version_or_broken_is_run_again(tmp_path, caplog):
@@ -260,8 +261,8 @@ def write_results(tmp_path, text):
     ("{not json", "not valid JSON"),
     ("[1, 2]", "expected a JSON object, got list"),
     ('{"schema": 1}', "schema version 1"),
-    ('{"schema": 3, "config": {}, "methods": {}, "seeds": [0]}', "missing key 'scenario'"),
-    ('{"schema": 3, "config": {"experiment": {"runs": 1, "steps": 1}}, "methods": {"A": {"label": "A"}}, '
+    ('{"schema": 4, "config": {}, "methods": {}, "seeds": [0]}', "missing key 'scenario'"),
+    ('{"schema": 4, "config": {"experiment": {"runs": 1, "steps": 1}}, "methods": {"A": {"label": "A"}}, '
      '"seeds": [0], "scenario": {}}', "methods\\['A'\\] misses 'settings'"),
     ("[" * 100000 + "]" * 100000, "nested too deeply"),
 ])

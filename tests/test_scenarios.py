@@ -272,3 +272,49 @@ def test_system_keywords_from_the_command_line(tmp_path):
     with pytest.raises(ConfigError, match=r"unknown key 'robot' \(set on the command line\) for system 'unknown_gain'"):
         load_config(config, overrides={"system": {"robot": "urdf"}})
     assert cli.main(["run", str(config), "--system", "gain"]) == 2
+
+
+def _turnoff_runs(method_label: str, monkeypatch, nudge: float, gain: float | None = None, runs: int = 10,
+                  steps: int = 15) -> SimulationResult:
+    """One method of configs/unknown_gain_turnoff.toml on seed 0, the gain estimate of the filter's first update
+    moved by ``nudge`` (0: untouched)."""
+    from torchclf.beliefs.gaussian import Gaussian
+    from torchclf.runs.experiment import run_method
+    from torchclf.sim.controller import Controller
+
+    overrides = {"runs": runs, "steps": steps, **({} if gain is None else {"system": {"gain": gain}})}
+    config = load_config(Path(__file__).parent.parent / "configs" / "unknown_gain_turnoff.toml", overrides)
+    method = next(m for m in methods_of(config) if m.label == method_label)
+    filtered = Controller.filtered
+
+    def nudged(self, y, k):
+        belief = filtered(self, y, k)
+        if k == 1:  # the update after the first input
+            belief = Gaussian(belief.mean + torch.tensor([0.0, nudge], dtype=belief.mean.dtype), belief.cov)
+        return belief
+    with monkeypatch.context() as patch:
+        patch.setattr(Controller, "filtered", nudged)
+        return run_method(config, method, 0)
+
+
+@pytest.mark.parametrize("label", ["LQG", "DiscreteCLF", "DiscreteCLF GH-3", "Oracle",
+                                   pytest.param("OLF", marks=pytest.mark.slow),
+                                   pytest.param("ApproxCLF", marks=pytest.mark.slow),
+                                   pytest.param("ApproxCLF GH-3", marks=pytest.mark.slow)])
+def test_the_unknown_gain_turnoff_records_do_not_change_when_the_first_update_moves_by_1e_16(label, monkeypatch):
+    runs, steps = (10, 15) if label not in ("ApproxCLF", "ApproxCLF GH-3", "OLF") else (4, 10)
+    plain = _turnoff_runs(label, monkeypatch, 0.0, runs=runs, steps=steps)
+    for nudge in (1e-16, -1e-16):
+        moved = _turnoff_runs(label, monkeypatch, nudge, runs=runs, steps=steps)
+        assert torch.equal(moved.stop_step, plain.stop_step) and torch.equal(moved.statuses, plain.statuses)
+        assert torch.allclose(moved.inputs, plain.inputs, rtol=0, atol=1e-9), label
+        assert torch.allclose(moved.total_cost, plain.total_cost, rtol=1e-10, atol=0), label
+
+
+def test_at_a_prior_gain_estimate_of_exactly_zero_the_same_nudge_changes_lqg(monkeypatch):
+    """The check above can fail: at b_hat = 0 the certainty-equivalent Riccati equation is singular, and the sign
+    of a 1e-16 gain estimate decides which way LQG bursts (or whether it acts at all)."""
+    plain = _turnoff_runs("LQG", monkeypatch, 0.0, gain=0.0)
+    changes = [float((_turnoff_runs("LQG", monkeypatch, nudge, gain=0.0).total_cost - plain.total_cost).abs().max())
+               for nudge in (1e-16, -1e-16)]
+    assert max(changes) > 1.0

@@ -5,6 +5,17 @@ from __future__ import annotations
 
 import math
 
+import torch
+
+from ..sim.closed_loop import check_cost_kind
+from .stats import cost_statistics, paired_differences, record_costs, seed_spread
+
+COST_NAMES = {"stop-adjusted": "stop-adjusted cost", "executed": "executed cost"}
+STOP_ADJUSTED_DEFINITION = ("**Stop-adjusted cost**: a run that makes a safety stop at step s is charged, besides the "
+                            "cost of the steps it executed, the stage cost of standing at the state where it stopped, "
+                            "with zero input, for each remaining step s, ..., T-1; a run without a stop keeps its "
+                            "executed cost. A stop therefore costs what standing at the limit costs, and a method "
+                            "that stops often is not flattered by the steps it did not run.")
 
 class ResultsError(ValueError):
     """A results file that cannot be used (not, or no longer, a torchclf results file, or one with nothing to
@@ -80,9 +91,42 @@ def _seeds_text(results: dict) -> str:
     return f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {', '.join(str(v) for v in seeds)} pooled"
 
 
-def table_markdown(results: dict) -> str:
-    """Table I (pooled over seeds) beside the scenario's reference numbers, a per-seed block, the
-    paired differences and the cost definition. Everything scenario-specific comes from results["scenario"]."""
+def _interval(values) -> str:
+    low, high = values
+    return "-" if low is None or high is None or math.isnan(low) or math.isnan(high) else f"[{low:.2f}, {high:.2f}]"
+
+
+def _adjusted_ci(s: dict) -> str:
+    """"mean [low, high]" of the stop-adjusted cost (as ``_ci``)."""
+    if s.get("stop_adjusted_cost_mean") is None:
+        return "no run in the cost" if s.get("runs_in_cost") == 0 else "-"
+    low, high = s["stop_adjusted_cost_ci95"]
+    interval = " (one run: no interval)" if s.get("runs_in_cost", s["runs"]) == 1 else ""
+    return f"{s['stop_adjusted_cost_mean']:.2f}" + (interval if low is None or high is None else f" [{low:.2f}, {high:.2f}]")
+
+
+def _per_seed(record: dict, cost: str) -> list[dict]:
+    """Per seed of a method record: the mean, standard error and 95% CI of ``cost``, and its stops."""
+    values, strata = record_costs(record, cost)
+    out = []
+    for seed, summary in zip(record.get("seeds") or [], record.get("per_seed") or []):
+        block = values[strata == seed]
+        block = block[torch.isfinite(block)]
+        n = block.numel()
+        mean = float(block.mean()) if n else math.nan
+        se = float(block.std()) / math.sqrt(n) if n > 1 else math.nan
+        out.append({"seed": seed, "mean": mean, "se": se, "stops": summary.get("safety_stops"),
+                    "runs": summary.get("runs")})
+    return out
+
+
+def table_markdown(results: dict, cost: str = "stop-adjusted") -> str:
+    """Table I (pooled over seeds) beside the scenario's reference numbers, a per-seed block with the seed-to-seed
+    spread, the paired differences (bootstrap intervals, Holm-marked) and the cost definition. ``cost``: the cost
+    that the median, the bootstrap interval, the ratios, the per-seed block and the paired differences use,
+    "stop-adjusted" (the default) or "executed". Everything scenario-specific comes from results["scenario"]."""
+    check_cost_kind(cost)
+    cost_name = COST_NAMES[cost]
     scenario = results.get("scenario") or {}
     reference = scenario.get("reference")
     state = scenario.get("plotted_state", 0)
@@ -97,9 +141,11 @@ def table_markdown(results: dict) -> str:
     late = min(10, ex["steps"] // 2)  # "late" steps: from 10 on, or the second half of a shorter run
     baseline = next((label for label in main if reference and _reference_key(label, reference) == reference["baseline"]),
                     next((label for label, r in main.items() if r.get("dual")), next(iter(main), None)))
-    base_cost = main[baseline]["summary"]["total_cost_mean"] if baseline else None
+    statistics = {label: cost_statistics(*record_costs(record, cost)) for label, record in main.items()}
+    base_cost = statistics[baseline]["mean"] if baseline else None
     ref_head = (f" {reference['source']} cost | its ratio | its stops |" if reference else "")
-    head = (f"| method | total cost (mean, 95% CI) | per step | ratio to {baseline} | safety stops |"
+    head = (f"| method | executed cost (mean, 95% CI) | stop-adjusted cost (mean, 95% CI) | median | bootstrap 95% "
+            f"| per step | ratio to {baseline} | safety stops |"
             + (f" {limit_label} |" if limit_label else "") + ref_head
             + f" mean det P, last step | mean abs(estimate {state_name}), k >= {late} |")
     lines = [f"# Table I: {ex['runs']} runs x {ex['steps']} steps per seed, {_seeds_text(results)}, common random numbers",
@@ -113,11 +159,14 @@ def table_markdown(results: dict) -> str:
     for label, record in main.items():
         s = record["summary"]
         comparable = partial_label(label, record, seeds) == label and partial_label(baseline, main[baseline], seeds) == baseline
-        ratio = (f"{s['total_cost_mean'] / base_cost:.2f}" if base_cost and s["total_cost_mean"] is not None and comparable
+        chosen = statistics[label]
+        ratio = (f"{chosen['mean'] / base_cost:.2f}" if base_cost and math.isfinite(chosen["mean"]) and comparable
                  else "-")  # a ratio over different seeds would compare different noise
         name = partial_label(label, record, seeds) + (" (perfect state information: a floor, not a controller)"
                                                       if record.get("perfect_information") else "")
-        row = f"| {_escape(name)} | {_ci(s)} | {_number(s['mean_cost_per_step'], '.3f')} | {ratio} | {_stops(record)} |"
+        row = (f"| {_escape(name)} | {_ci(s)} | {_adjusted_ci(s)} | {_number(chosen['median'], '.2f')} | "
+               f"{_interval(chosen['bootstrap_ci95'])} | {_number(chosen['mean'] / max(ex['steps'], 1), '.3f')} | "
+               f"{ratio} | {_stops(record)} |")
         if limit_label:
             row += f" {record.get('limit_stops')} of {s['runs']} |"
         if reference:
@@ -125,11 +174,17 @@ def table_markdown(results: dict) -> str:
             if key is None:
                 row += " - | - | - |"
             else:
-                cost = reference["costs"][key]
-                row += f" {cost} | {cost / reference['costs'][reference['baseline']]:.2f} | {reference['stops'][key]} of {reference['runs']} |"
+                published = reference["costs"][key]
+                row += (f" {published} | {published / reference['costs'][reference['baseline']]:.2f} | "
+                        f"{reference['stops'][key]} of {reference['runs']} |")
         row += (f" {_number(last_value(s['mean_det_cov_per_step']), '.3g')} | "
                 f"{_number(_mean_abs_state(s, state, late), '.2f')} |")
         lines.append(row)
+    lines += ["", STOP_ADJUSTED_DEFINITION + f" The median, the bootstrap interval, the per-step cost, the ratios and "
+              f"the paired differences below are of the **{cost_name}**. 95% CI: mean +- 1.96 standard errors (normal "
+              "theory); bootstrap 95%: the percentile interval of the mean from 10,000 resamples of the runs, drawn "
+              "within each seed (seeded: the same records give the same interval), which heavy tails do not fool "
+              "as easily."]
     at_start = {label: sum(1 for step in r.get("stop_steps", []) if step == 0) for label, r in main.items()}
     if any(at_start.values()):
         lines += ["", "**Runs stopped at step 0** (their initial state was already outside the safety limits, so "
@@ -167,23 +222,43 @@ def table_markdown(results: dict) -> str:
             lines.append(f"| {_escape(label)} | {_stops(record)} | {s['runs_with_violation']} of {s['runs']} | "
                          f"{s['violation_rate_max']:.4f} ({peak}) | {mean:.4f} |")
     if len(seeds) > 1:
-        lines += ["", "Per seed (total cost mean [95% CI], safety stops):", "",
-                  "| method | " + " | ".join(f"seed {v}" for v in seeds) + " |", "|---|" + "---|" * len(seeds)]
+        lines += ["", f"Per seed ({cost_name}: mean [95% CI], safety stops), and the seed-to-seed spread: the standard "
+                  "deviation of the seed means against the one their within-seed standard errors predict:", "",
+                  "| method | " + " | ".join(f"seed {v}" for v in seeds) + " | between-seed SD | predicted |",
+                  "|---|" + "---|" * (len(seeds) + 2)]
+        flagged = []
         for label, record in main.items():
-            cells = [f"{_ci(p)}, {p['safety_stops']} of {p['runs']}" for p in record.get("per_seed", [])]
-            lines.append(f"| {_escape(label)} | " + " | ".join(cells) + " |")
-    paired_rows = [d for d in results.get("paired_differences", []) if d["a"] in main and d["b"] in main
-                   and d["se"] is not None]
+            blocks = _per_seed(record, cost)
+            cells = [f"{_number(b['mean'], '.2f')} {_interval([b['mean'] - 1.96 * b['se'], b['mean'] + 1.96 * b['se']])}"
+                     f", {b['stops']} of {b['runs']}" for b in blocks]
+            spread = seed_spread([b["mean"] for b in blocks], [b["se"] for b in blocks])
+            if spread["warn"]:
+                flagged.append(f"{_escape(label)} ({spread['between_seed_std']:.2f} against {spread['predicted_std']:.2f})")
+            lines.append(f"| {_escape(label)} | " + " | ".join(cells) + f" | {_number(spread['between_seed_std'], '.2f')}"
+                         f"{' **!**' if spread['warn'] else ''} | {_number(spread['predicted_std'], '.2f')} |")
+        if flagged:
+            lines += ["", "**The seed means spread more than their standard errors predict** (a chi-square test at 1%, "
+                      "one per method) for " + "; ".join(flagged) + ": a heavy tail (one seed drew rare, costly runs) "
+                      "or a setting that is unstable across seeds. The normal-theory interval of the pooled mean "
+                      "understates the uncertainty there; prefer the bootstrap interval and more seeds."]
+        else:
+            lines += ["", "No method's seed means spread more than their standard errors predict (a chi-square test "
+                      "at 1%, one per method)."]
+    paired_rows = [d for d in paired_differences(main, cost) if d["se"] is not None and math.isfinite(d["se"])]
     if not paired_rows:
         lines += ["", "Paired differences: none, they need two methods that completed the same seeds"
                   + (" (an interrupted method is left out)" if partial else "") + "."]
     else:
-        lines += ["", "Paired differences of total realized cost (a - b): paired within each seed (the same noise), "
-                  "then pooled over all runs:", "",
-                  "| a | b | mean | standard error | 95% CI | significant at 5% |" + (" per-seed means |" if len(seeds) > 1 else ""),
-                  "|---|---|---|---|---|---|" + ("---|" if len(seeds) > 1 else "")]
+        lines += ["", f"Paired differences of the {cost_name} (a - b): paired run by run within each seed (the same "
+                  "noise), then pooled over all runs. Significant: at 5% family-wise after Holm's correction over "
+                  f"the table's {len(paired_rows)} comparisons, on the bootstrap p-values (pairs resampled within "
+                  "seeds):", "",
+                  "| a | b | mean | standard error | 95% CI | bootstrap 95% | median | p (bootstrap) | significant (Holm) |"
+                  + (" per-seed means |" if len(seeds) > 1 else ""),
+                  "|---|---|---|---|---|---|---|---|---|" + ("---|" if len(seeds) > 1 else "")]
     for d in paired_rows:
-        row = (f"| {_escape(d['a'])} | {_escape(d['b'])} | {d['mean']:.2f} | {d['se']:.2f} | [{d['ci95'][0]:.2f}, {d['ci95'][1]:.2f}] "
+        row = (f"| {_escape(d['a'])} | {_escape(d['b'])} | {d['mean']:.2f} | {d['se']:.2f} | {_interval(d['ci95'])} "
+               f"| {_interval(d['bootstrap_ci95'])} | {d['median']:.2f} | {_number(d['p_value'], '.4f')} "
                f"| {'yes' if d['significant'] else 'no'} |")
         if len(seeds) > 1:
             row += " " + " / ".join(f"{p['mean']:.2f}" for p in d.get("per_seed", [])) + " |"
@@ -194,8 +269,9 @@ def table_markdown(results: dict) -> str:
         lines += ["", "**Oracle** applies the LQR gain to the *true* state (perfect state information) on the same "
                   "noise. With the state known only the process noise is left to fight, so it marks the floor of "
                   "the cost scale. Two caveats: its gain is the infinite-horizon one, so over a few steps a planner "
-                  "can come out cheaper; and a stopped run contributes only the steps it executed, so a method "
-                  "that stops often can undercut it. It is a reference, not a dual method or a feasible controller."]
+                  "can come out cheaper; and in the executed cost a stopped run contributes only the steps "
+                  "it executed, so a method that stops often can undercut it there (not in the stop-adjusted "
+                  "cost). It is a reference, not a dual method or a feasible controller."]
     lines.append("")
     lines += [note + "\n" for note in scenario.get("notes", ())]
     if reference:

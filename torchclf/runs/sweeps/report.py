@@ -19,8 +19,9 @@ from ..config import ConfigError
 from ..experiment import slug
 from ..provenance import digest, seal, seal_problem, summary_inconsistency
 from ..store import SCHEMA_VERSION, write_json_atomic
+from ...report.stats import RECORD_KEYS, bootstrap_interval, holm, paired_statistics
 from ...report.tables import last_value
-from ...sim.closed_loop import json_ready, paired_statistics
+from ...sim.closed_loop import json_ready
 from .spec import task_key
 
 
@@ -75,8 +76,15 @@ def _load(out: Path) -> tuple[dict, dict, list, list]:
     return definition, records, failures, refused
 
 
-def _totals(records: list[dict]) -> torch.Tensor:
-    return torch.tensor([math.nan if v is None else v for r in records for v in r["total_costs"]], dtype=torch.float64)
+def _totals(records: list[dict], cost: str = "executed") -> torch.Tensor:
+    """[runs] the per-run ``cost`` ("executed" or "stop-adjusted") of the task records, in order."""
+    return torch.tensor([math.nan if v is None else v for r in records for v in r[RECORD_KEYS[cost]]],
+                        dtype=torch.float64)
+
+
+def _strata(records: list[dict]) -> torch.Tensor:
+    """[runs] the task each run belongs to: the bootstrap resamples runs within a (cell, seed) task."""
+    return torch.tensor([index for index, r in enumerate(records) for _ in r["total_costs"]], dtype=torch.int64)
 
 
 def _tree(records: list[dict]) -> dict:
@@ -92,7 +100,9 @@ def _tree(records: list[dict]) -> dict:
 
 
 def _pool(definition: dict, records: dict, cells: list[int]) -> dict:
-    """Per method: cost mean and CI, stops, runs and tasks over ``cells`` x seeds; paired against the reference."""
+    """Per method over ``cells`` x seeds: the executed and the stop-adjusted cost (mean and 95% CI), the median and
+    the bootstrap interval of the stop-adjusted cost, stops, runs and tasks; paired against the reference on the
+    stop-adjusted cost, with the bootstrap p-value that ``holm`` marks per table."""
     reference = definition["reference"]
     out = {}
     for method in definition["methods"]:
@@ -103,14 +113,25 @@ def _pool(definition: dict, records: dict, cells: list[int]) -> dict:
         n = finite.shape[0]
         mean = float(finite.mean()) if n else math.nan
         half = 1.96 * float(finite.std()) / math.sqrt(n) if n > 1 else math.nan
+        adjusted = _totals(done, "stop-adjusted")
+        kept = adjusted[torch.isfinite(adjusted)]
+        adjusted_mean = float(kept.mean()) if kept.numel() else math.nan
+        adjusted_half = 1.96 * float(kept.std()) / math.sqrt(kept.numel()) if kept.numel() > 1 else math.nan
+        boot = bootstrap_interval(adjusted, _strata(done)) if done else {"low": math.nan, "high": math.nan}
         row = {"tasks": len(keys), "tasks_done": len(done), "runs": int(totals.shape[0]),
                "failed_runs": int(totals.shape[0] - n), "cost_mean": mean, "cost_ci95": [mean - half, mean + half],
+               "stop_adjusted_mean": adjusted_mean,
+               "stop_adjusted_ci95": [adjusted_mean - adjusted_half, adjusted_mean + adjusted_half],
+               "stop_adjusted_median": float(kept.median()) if kept.numel() else math.nan,
+               "stop_adjusted_bootstrap_ci95": [boot["low"], boot["high"]],
                "stops": sum(r["summary"]["safety_stops"] for r in done), **_tree(done)}
         if method != reference:
             pairs = [(records[(c, method, s)], records[(c, reference, s)]) for c in cells for s in definition["seeds"]
                      if (c, method, s) in records and (c, reference, s) in records]
             if pairs:
-                row["paired_vs_reference"] = paired_statistics(_totals([a for a, _ in pairs]), _totals([b for _, b in pairs]))
+                mine, theirs = [a for a, _ in pairs], [b for _, b in pairs]
+                row["paired_vs_reference"] = paired_statistics(_totals(mine, "stop-adjusted"),
+                                                               _totals(theirs, "stop-adjusted"), _strata(mine))
                 row["paired_tasks"] = [len(pairs), len(keys)]  # pairs formed of the (cell, seed) tasks asked for
         out[method] = row
     return out
@@ -140,24 +161,28 @@ def summarize(out: str | Path) -> dict:
     })
 
 
-def _cost(row: dict) -> str:
+def _cost(row: dict, prefix: str = "cost") -> str:
     if not row["tasks_done"]:
         return "-"
-    if row["cost_mean"] is None:
+    if row.get(f"{prefix}_mean") is None:
         return "no run in the cost (every run failed)"
-    low, high = row["cost_ci95"]
+    low, high = row[f"{prefix}_ci95"]
     ci = "" if low is None or high is None else f" [{low:.2f}, {high:.2f}]"
-    return f"{row['cost_mean']:.2f}{ci}"
+    return f"{row[f'{prefix}_mean']:.2f}{ci}"
 
 
-def _paired(row: dict) -> str:
+def _interval(values) -> str:
+    return "-" if not values or values[0] is None or values[1] is None else f"[{values[0]:.2f}, {values[1]:.2f}]"
+
+
+def _paired(row: dict, significant: bool) -> str:
     paired = row.get("paired_vs_reference")
     if not paired or paired["mean"] is None:
         return ""
     se = "" if paired["se"] is None else f" ({paired['se']:.2f})"
     formed, asked = row.get("paired_tasks", (None, None))
     subset = f", over {formed} of {asked} tasks" if formed is not None and formed < asked else ""
-    return f"{paired['mean']:+.2f}{se}{' *' if paired['significant'] else ''}{subset}"
+    return f"{paired['mean']:+.2f}{se} {_interval(paired.get('bootstrap_ci95'))}{' *' if significant else ''}{subset}"
 
 
 def timing_markdown(summary: dict, times: dict) -> str:
@@ -181,10 +206,17 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 
 def _rows(entries: list[tuple[list[str], dict]]) -> list[list[str]]:
-    return [[*labels, method, _cost(row), f"{row['stops']} of {row['runs']}",
+    """One table's rows; the paired differences are marked significant by Holm over the table's comparisons."""
+    flat = [(labels, method, row) for labels, methods in entries for method, row in methods.items()]
+    tested = [index for index, (_, _, row) in enumerate(flat) if (row.get("paired_vs_reference") or {}).get("mean")
+              is not None]
+    p_values = [flat[index][2]["paired_vs_reference"].get("p_value") for index in tested]
+    marks = dict(zip(tested, holm([math.nan if p is None else p for p in p_values])))
+    return [[*labels, method, _cost(row), _cost(row, "stop_adjusted"), _number(row.get("stop_adjusted_median"), ".2f"),
+             _interval(row.get("stop_adjusted_bootstrap_ci95")), f"{row['stops']} of {row['runs']}",
              f"**{row['failed_runs']} of {row['runs']}**" if row["failed_runs"] else "0",
-             f"{row['tasks_done']}/{row['tasks']}", _paired(row)]
-            for labels, methods in entries for method, row in methods.items()]
+             f"{row['tasks_done']}/{row['tasks']}", _paired(row, marks.get(index, False))]
+            for index, (labels, method, row) in enumerate(flat)]
 
 
 def planning_times(out: Path) -> dict:
@@ -213,11 +245,16 @@ def sweep_markdown(summary: dict) -> str:
              f"Tasks: {status['tasks']}; **{status['done']} done, {status['failed']} failed, {status['missing']} "
              "not run**" + (f"; **{status['files_not_pooled']} task files not pooled** (below)" if
                             status.get("files_not_pooled") else "") + ".", "",
-             "Cost: mean total realized cost over the pooled runs, with its 95% CI; failed runs (a NaN or inf in "
-             "the system, estimator or planner) are not in the cost and are counted apart; stops: safety stops. "
-             f"Paired: method - {reference}, run by run on the same noise within each cell and seed, pooled "
-             "(standard error; * where the 95% CI excludes 0).", ""]
-    columns = ["method", "cost [95% CI]", "stops", "failed runs", "tasks", f"paired vs {reference} (SE)"]
+             "Executed cost: mean total realized cost over the pooled runs, with its 95% CI. Stop-adjusted cost: a "
+             "run that made a safety stop is also charged, for each step it did not run, the stage cost of standing "
+             "where it stopped with zero input; its median and its bootstrap 95% interval (runs resampled within "
+             "each cell and seed) beside. Failed runs (a NaN or inf in the system, estimator or planner) are not in "
+             f"the cost and are counted apart; stops: safety stops. Paired: method - {reference} in stop-adjusted "
+             "cost, run by run on the same noise within each cell and seed, pooled (standard error, bootstrap 95% "
+             "interval; * where significant at 5% after a Holm correction over the table's comparisons, on the "
+             "bootstrap p-values).", ""]
+    columns = ["method", "executed cost [95% CI]", "stop-adjusted cost [95% CI]", "median", "bootstrap 95%", "stops",
+               "failed runs", "tasks", f"paired vs {reference} (SE) [bootstrap 95%]"]
     several = len(d["axes"]) > 1
     if d["mode"] == "grid":
         for axis, entries in summary["axes"].items():
@@ -247,7 +284,7 @@ def sweep_markdown(summary: dict) -> str:
 
 
 def methods_figure(summary: dict, path: Path, times: dict | None = None) -> Path:
-    """sweep.png of a sweep without axes: per method, the cost with its 95% CI, the safety stops, the mean det(P)
+    """sweep.png of a sweep without axes: per method, the stop-adjusted cost with its 95% CI, the safety stops, the mean det(P)
     at the last step and (with ``times``) the median planning time, each labelled with its tree size."""
     import numpy as np
     from matplotlib.figure import Figure
@@ -256,14 +293,14 @@ def methods_figure(summary: dict, path: Path, times: dict | None = None) -> Path
     labels = list(rows)
     x = np.arange(len(labels))
     number = lambda v: np.nan if v is None else v  # noqa: E731
-    mean = np.array([number(rows[m]["cost_mean"]) for m in labels], dtype=float)
-    low = np.array([number(rows[m]["cost_ci95"][0]) for m in labels], dtype=float)
-    high = np.array([number(rows[m]["cost_ci95"][1]) for m in labels], dtype=float)
+    mean = np.array([number(rows[m]["stop_adjusted_mean"]) for m in labels], dtype=float)
+    low = np.array([number(rows[m]["stop_adjusted_ci95"][0]) for m in labels], dtype=float)
+    high = np.array([number(rows[m]["stop_adjusted_ci95"][1]) for m in labels], dtype=float)
     times = times or {}
     figure = Figure(figsize=(11, 7), layout="constrained")
     grid = figure.subplots(2, 2)
     grid[0, 0].errorbar(x, mean, yerr=[mean - low, high - mean], fmt="o", capsize=4)
-    grid[0, 0].set_title("total realized cost (mean, 95% CI)", fontsize=9)
+    grid[0, 0].set_title("stop-adjusted cost (mean, 95% CI)", fontsize=9)
     grid[0, 1].bar(x, [rows[m]["stops"] for m in labels], color="tab:red")
     grid[0, 1].set_title("safety stops", fontsize=9)
     grid[0, 1].yaxis.get_major_locator().set_params(integer=True)
@@ -284,7 +321,7 @@ def methods_figure(summary: dict, path: Path, times: dict | None = None) -> Path
 
 
 def sweep_figure(summary: dict, path: Path, times: dict | None = None) -> Path:
-    """sweep.png: per axis, the pooled cost with its 95% CI (top) and the stops (bottom) against the value
+    """sweep.png: per axis, the pooled stop-adjusted cost with its 95% CI (top) and the stops (bottom) against the value
     (a sweep without axes: ``methods_figure``)."""
     import numpy as np
     from matplotlib.figure import Figure
@@ -304,9 +341,9 @@ def sweep_figure(summary: dict, path: Path, times: dict | None = None) -> Path:
             points = [(x[i], e["methods"][method]) for i, e in enumerate(entries) if method in e["methods"]]
             at = np.array([p for p, _ in points]) + (index - (len(methods) - 1) / 2) * 0.03 * width
             number = lambda v: np.nan if v is None else v  # noqa: E731
-            mean = np.array([number(r["cost_mean"]) for _, r in points])
-            low = np.array([number(r["cost_ci95"][0]) for _, r in points])
-            high = np.array([number(r["cost_ci95"][1]) for _, r in points])
+            mean = np.array([number(r["stop_adjusted_mean"]) for _, r in points])
+            low = np.array([number(r["stop_adjusted_ci95"][0]) for _, r in points])
+            high = np.array([number(r["stop_adjusted_ci95"][1]) for _, r in points])
             grid[0, column].errorbar(at, mean, yerr=[mean - low, high - mean], marker="o", capsize=3, label=method,
                                      color=f"C{index}")
             grid[1, column].plot(at, [r["stops"] for _, r in points], marker="o", color=f"C{index}")
@@ -315,7 +352,7 @@ def sweep_figure(summary: dict, path: Path, times: dict | None = None) -> Path:
             grid[row, column].grid(alpha=0.3)
         grid[1, column].yaxis.get_major_locator().set_params(integer=True)
         grid[0, column].set_title(axis, fontsize=9)
-        grid[0, column].set_ylabel("total cost (mean, 95% CI)")
+        grid[0, column].set_ylabel("stop-adjusted cost (mean, 95% CI)")
         grid[1, column].set_ylabel("safety stops")
         grid[1, column].set_xlabel(axis)
     grid[0, 0].legend(fontsize=8)
