@@ -8,6 +8,7 @@
     python scripts/benchmark.py --peers         # configs/peers.toml: MPPI and NMPC beside LQG and ApproxCLF (peers extra)
     python scripts/benchmark.py --config FILE   # any scenario file
     python scripts/benchmark.py --resume DIR    # continue an interrupted run
+    python scripts/benchmark.py --check DIR     # rerun DIR's recorded config into --out; are the numbers the same?
     python scripts/benchmark.py --kernel        # time the belief-tree kernel against a per-node loop
     python scripts/benchmark.py --planners      # latency and optimum quality of every planner (configs/planners.toml)
     python scripts/benchmark.py --planners --compiled   # the same, every variant eager and compiled side by side
@@ -53,6 +54,9 @@ def main(argv=None) -> int:
                         help="the peers' comparison: configs/peers.toml (MPPI, NMPC; needs pip install -e \".[peers]\")")
     parser.add_argument("--branching", action="store_true",
                         help="also run the measurement-branching sweep (configs/sweeps/branching.toml) into OUT/branching")
+    parser.add_argument("--check", type=Path, metavar="DIR",
+                        help="rerun the configuration recorded in DIR/results.json into --out (default "
+                             "results/check-<timestamp>) and report per method whether the numbers are the same")
     add_run_arguments(parser)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -62,6 +66,8 @@ def main(argv=None) -> int:
 
         return kernel_job(args)
     configs = ROOT / "configs"
+    if args.check:
+        return check_job(args)
     if args.planners:
         from torchclf.bench.planners import planner_job
 
@@ -82,6 +88,26 @@ def main(argv=None) -> int:
         if branching is not None:
             run_branching(*branching, out / "branching", resume=args.resume is not None)
     return exit_code("benchmark", job)
+
+
+def check_job(args) -> int:
+    """--check DIR: rerun, compare, print check.md; exit 1 where a method's numbers are not reproduced."""
+    from torchclf.runs.check import check_results, passed
+    from torchclf.runs.config import ConfigError
+
+    others = [f"--{name}" for name in ("paper", "peers", "config", "branching", "resume", "runs", "steps", "seed",
+                                       "seeds", "methods", "device", "dtype", "robot")
+              if getattr(args, name.replace("-", "_"), None) not in (None, False)] + (["--system"] if args.system else [])
+    outcome = {}
+
+    def job():
+        if others:
+            raise ConfigError(f"--check reruns exactly what {args.check} records: {', '.join(others)} would change it")
+        out = args.out or default_out("check-")
+        outcome["report"] = check_results(args.check, out)
+        print((out / "check.md").read_text())
+    code = exit_code("benchmark", job)
+    return code if code or passed(outcome["report"]) else 1
 
 
 def branching_sweep(config: Path, args):

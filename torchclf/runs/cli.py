@@ -101,19 +101,23 @@ def system_overrides(pairs: list[str]) -> dict:
     return out
 
 
-def write_report(out: Path) -> list[Path]:
-    """table.md and the figures from OUT/results.json;
-    for a sweep folder sweep.json, sweep.md and sweep.png from its task files. results.json and the task files are
-    only read; a folder that cannot be written is a ConfigError."""
+def write_report(out: Path, cost: str = "stop-adjusted") -> list[Path]:
+    """table.md and the figures from OUT/results.json, the comparisons in ``cost`` ("stop-adjusted" or
+    "executed"); for a sweep folder sweep.json, sweep.md and sweep.png from its task files (always both costs,
+    paired on the stop-adjusted one). results.json and the task files are only read; a folder that cannot be
+    written is a ConfigError."""
     out = Path(out)
+    if cost != "stop-adjusted" and (out / "sweep.json").exists():
+        raise ConfigError(f"--cost {cost}: a sweep report shows both costs and pairs the stop-adjusted one; --cost "
+                          "applies to the table of a results folder")
     try:
-        return _write_report(out)
+        return _write_report(out, cost)
     except OSError as error:
         raise ConfigError(f"{out}: cannot write the report there ({error.strerror or error}); its results are "
                           "unchanged") from None
 
 
-def _write_report(out: Path) -> list[Path]:
+def _write_report(out: Path, cost: str) -> list[Path]:
     from ..report import figures as plots
     from ..report.tables import table_markdown
     from .store import DamagedResults, load_results
@@ -133,7 +137,7 @@ def _write_report(out: Path) -> list[Path]:
         raise ConfigError(f"{out}: no results.json (run `torchclf run` first)")
     try:
         results = load_results(results_path)
-        (out / "table.md").write_text(table_markdown(results))
+        (out / "table.md").write_text(table_markdown(results, cost))
         written = [out / "table.md", *plots.all_figures(results, out)]
     except ResultsError as error:
         hint = (f"; rebuild it from its simulation files with `torchclf run CONFIG --resume {out}`"
@@ -202,7 +206,11 @@ def main(argv=None) -> int:
     sweep.add_argument("--steps", type=int, help="time steps per run")
     sweep.add_argument("--seeds", type=int, nargs="+", help="seeds (overrides [sweep] seeds)")
     for name, text in [("plot", "redraw the figures of a results folder"), ("table", "print the table of a results folder")]:
-        commands.add_parser(name, help=text).add_argument("results", type=Path)
+        report = commands.add_parser(name, help=text)
+        report.add_argument("results", type=Path)
+        report.add_argument("--cost", choices=["stop-adjusted", "executed"], default="stop-adjusted",
+                            help="the cost of the medians, bootstrap intervals, ratios and paired differences "
+                                 "(default: stop-adjusted)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
 
@@ -212,10 +220,10 @@ def main(argv=None) -> int:
         elif args.command == "sweep":
             sweep_from_args(args)
         elif args.command == "plot":
-            for path in write_report(args.results):
+            for path in write_report(args.results, args.cost):
                 print(path)
         else:
-            write_report(args.results)
+            write_report(args.results, args.cost)
             table = "sweep.md" if (args.results / "sweep.json").exists() else "table.md"
             print((args.results / table).read_text())
     return exit_code("torchclf", command)

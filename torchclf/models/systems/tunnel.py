@@ -34,8 +34,9 @@ def _cost_description(state_weight, input_weight) -> str:
     weight = f"diag({', '.join(f'{q[i][i]:g}' for i in range(len(q)))})" if diagonal else str(q)
     return (f"the realized cost on the true state: the sum over the executed steps of g(x_k, u_k) = x_k' {weight} x_k "
             f"+ {float(input_weight):g} u_k^2 (total), and that total divided by the number of steps (per step). "
-            "A run with a safety stop contributes the steps it executed. The paper does not define its 'average "
-            "cost', and its values cannot be a 50-step sum of this stage cost (with the paper's constants the "
+            "In the executed cost a run with a safety stop contributes the steps it executed; the stop-adjusted cost "
+            "also charges it g(x_s, 0) at its stop state x_s for each remaining step. The paper does not define its "
+            "'average cost', and its values cannot be a 50-step sum of this stage cost (with the paper's constants the "
             "noise-free, known-state optimum from x0 = [5, 0] is already about 13.5), so compare "
             "ratios and orderings, not absolute values.")
 

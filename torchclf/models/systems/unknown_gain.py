@@ -55,8 +55,9 @@ def unknown_gain(*, gain: float = 0.5, gain_variance: float = 0.25, gain_drift: 
         plotted_state=0, state_label="x", safety_limits=(-limit, limit),
         cost_description=(f"the realized cost on the true state: the sum over the executed steps of "
                           f"{position_weight:g} x_k^2 + {input_weight:g} u_k^2 (the gain b is not penalized). A run "
-                          f"whose |x| exceeds {limit:g} is stopped (the loop is lost) and contributes the steps it "
-                          "executed."),
+                          f"whose |x| exceeds {limit:g} is stopped (the loop is lost); in the executed cost it "
+                          "contributes the steps it executed, in the stop-adjusted cost also the stage cost at its stop "
+                          "state with zero input for each remaining step."),
         probe_belief=((position, gain), (position_variance, gain_variance)))
     return System(
         dynamics=dynamics, measure=measure,

@@ -1,0 +1,86 @@
+"""scripts/benchmark.py --check: rerun a results folder's recorded configuration and compare."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from torchclf.runs.check import check_results, compare, config_from_record, passed
+from torchclf.runs.config import ConfigError, load_config
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "scripts"))
+import benchmark  # noqa: E402
+
+SMALL = """
+[experiment]
+runs = 4
+steps = 30
+seeds = [0, 1]
+methods = ["LQG", "LQG-GM", "Oracle"]
+[estimator]
+preset = "isas"
+[system]
+name = "tunnel"
+[planners.LQG]
+[planners.LQG-GM]
+type = "LQG"
+[planners.LQG-GM.estimator]
+type = "gaussian-sum"
+planning_components = 2
+[planners.Oracle]
+"""
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "configs").glob("*.toml")), ids=lambda p: p.name)
+def test_every_shipped_scenario_reads_back_from_its_record(path):
+    config = load_config(path)
+    record = json.loads(json.dumps(config.to_dict()))
+    again = config_from_record(record, "results.json")
+    assert json.loads(json.dumps(again.to_dict()))["planners"] == record["planners"]
+
+
+def test_a_record_that_cannot_be_rerun_exactly_is_refused():
+    config = load_config(ROOT / "configs" / "unknown_gain.toml")
+    record = json.loads(json.dumps(config.to_dict()))
+    unknown = json.loads(json.dumps(record))
+    unknown["planners"]["LQG"]["iterations"] = 7  # a key LQG does not have
+    with pytest.raises(ConfigError, match="cannot be read back"):
+        config_from_record(unknown, "results.json")
+    record["planners"]["ApproxCLF"]["candidates"] = None  # read back as its default, 5: not what the record says
+    with pytest.raises(ConfigError, match="reads back differently at planners.ApproxCLF.candidates"):
+        config_from_record(record, "results.json")
+
+
+def test_check_reruns_and_finds_every_method_identical_on_this_machine(tmp_path, capsys):
+    (tmp_path / "small.toml").write_text(SMALL)
+    from torchclf.runs import cli
+    assert cli.main(["run", str(tmp_path / "small.toml"), "--out", str(tmp_path / "a")]) == 0
+    stored = (tmp_path / "a" / "results.json").read_text()
+    assert benchmark.main(["--check", str(tmp_path / "a"), "--out", str(tmp_path / "b")]) == 0
+    report = json.loads((tmp_path / "b" / "check.json").read_text())
+    assert report["same_platform"] and [row["verdict"] for row in report["methods"]] == ["identical"] * 3
+    assert "Passed." in (tmp_path / "b" / "check.md").read_text()
+    assert (tmp_path / "a" / "results.json").read_text() == stored  # only read
+    assert benchmark.main(["--check", str(tmp_path / "a"), "--out", str(tmp_path / "a" / "again")]) == 2
+    assert "outside" in capsys.readouterr().err
+    assert benchmark.main(["--check", str(tmp_path / "a"), "--runs", "3"]) == 2
+
+
+def _record(costs, stops=0):
+    return {"label": "A", "seeds": [0], "complete": True, "total_costs": costs, "stop_adjusted_costs": costs,
+            "stop_steps": [-1] * len(costs), "summary": {"safety_stops": stops}}
+
+
+def test_compare_names_a_difference_on_the_same_platform_and_uses_the_interval_elsewhere():
+    stored = {"methods": {"A": _record([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])}}
+    nudged = {"methods": {"A": _record([1.0, 2.0, 3.0, 4.0, 5.0, 6.0 + 1e-12])}}
+    far = {"methods": {"A": _record([10.0, 12.0, 13.0, 14.0, 15.0, 16.0])}}
+    assert compare(stored, stored, True)[0]["verdict"] == "identical"
+    row = compare(stored, nudged, True)[0]
+    assert row["verdict"] == "differs" and row["largest_run_difference"] == pytest.approx(1e-12, rel=1e-3)
+    assert compare(stored, nudged, False)[0]["verdict"] == "within interval"
+    assert compare(stored, far, False)[0]["verdict"] == "outside interval"
+    assert not passed({"methods": compare(stored, nudged, True)})
+    assert passed({"methods": compare(stored, nudged, False)})

@@ -1,0 +1,136 @@
+"""Check a results folder: rerun the configuration it records, resolved, and compare the fresh numbers with the
+stored ones, method by method.
+
+On the platform that produced them (the same operating system, machine, processor and torch) a seeded run is
+bit-for-bit reproducible, so anything but identical per-run costs and stops is a defect. Elsewhere floating-point
+rounding may differ; the check then asks whether the fresh pooled mean lies inside the stored bootstrap interval.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from ..report.stats import cost_statistics, record_costs
+from .config import Config, ConfigError, config_from_dict
+from .experiment import _differing_paths, run_experiment
+from .provenance import system_record
+from .store import environment, load_results, write_json_atomic
+
+PLATFORM_KEYS = ("platform", "machine", "processor", "torch")
+"""The environment entries that must agree for bit-identical numbers to be expected."""
+
+
+def _without_none(value):
+    if isinstance(value, dict):
+        return {key: _without_none(item) for key, item in value.items() if item is not None or key == "kappa"}
+    return value
+
+
+def config_from_record(record: dict, source: str) -> Config:
+    """The Config that a results file's resolved ``config`` record describes. Its None entries are defaults left
+    out, its filter tables are flattened into their [estimator] tables, a None kappa is "3-n". ConfigError, naming
+    the keys, where the rebuilt config would record anything else: the check must rerun exactly what was run."""
+    document = _without_none({key: value for key, value in record.items() if key != "source"})
+    own = [p["estimator"] for p in document.get("planners", {}).values() if p.get("estimator") is not None]
+    for table in [document.get("estimator") or {}, *own]:
+        table.update(table.pop("filter", {"type": "ukf"}))  # a record without a filter table is the plain UKF
+        if "kappa" in table and table["kappa"] is None:
+            table["kappa"] = "3-n"
+    try:
+        config = config_from_dict(document, source)
+    except ConfigError as error:
+        raise ConfigError(f"{source}: its recorded config cannot be read back ({error})") from None
+    rebuilt = {key: value for key, value in json.loads(json.dumps(config.to_dict())).items() if key != "source"}
+    differing = _differing_paths({key: value for key, value in record.items() if key != "source"}, rebuilt)
+    if differing:
+        raise ConfigError(f"{source}: its recorded config reads back differently at {', '.join(differing[:5])}: it "
+                          "cannot be rerun exactly by this torchclf")
+    return config
+
+
+def _same_platform(stored: dict, here: dict) -> bool:
+    return all(stored.get(key) == here.get(key) for key in PLATFORM_KEYS)
+
+
+def compare(stored: dict, fresh: dict, same_platform: bool) -> list[dict]:
+    """Per method of the stored results: "identical" (every run's executed and stop-adjusted cost and stop step
+    equal), "differs" (on the same platform: a defect), "within interval" / "outside interval" (another platform:
+    the fresh pooled stop-adjusted mean against the stored bootstrap 95% interval), or "not compared"."""
+    rows = []
+    for label, record in stored["methods"].items():
+        again = fresh["methods"].get(label)
+        if again is None or not record.get("complete", True) or not again.get("complete", True):
+            rows.append({"method": label, "verdict": "not compared", "why": "incomplete in one of the runs"})
+            continue
+        identical = all(record[key] == again[key] for key in ("total_costs", "stop_adjusted_costs", "stop_steps"))
+        before = cost_statistics(*record_costs(record))
+        after = cost_statistics(*record_costs(again))
+        low, high = before["bootstrap_ci95"]
+        row = {"method": label, "stored_mean": before["mean"], "fresh_mean": after["mean"],
+               "stored_bootstrap_ci95": [low, high], "stored_stops": record["summary"]["safety_stops"],
+               "fresh_stops": again["summary"]["safety_stops"],
+               "largest_run_difference": max((abs(a - b) for a, b in zip(*(
+                   [math.nan if v is None else v for v in r["stop_adjusted_costs"]] for r in (record, again)))
+                   if math.isfinite(a - b)), default=0.0)}
+        if identical:
+            row["verdict"] = "identical"
+        elif same_platform:
+            row["verdict"] = "differs"
+        else:
+            row["verdict"] = "within interval" if low <= after["mean"] <= high else "outside interval"
+        rows.append(row)
+    return rows
+
+
+def check_results(results_dir: Path, out: Path, progress=None) -> dict:
+    """Rerun the configuration of ``results_dir``/results.json into the new folder ``out`` and compare (``compare``).
+    Writes ``out``/check.json and check.md; returns check.json's content. Nothing in ``results_dir`` is written."""
+    results_dir, out = Path(results_dir), Path(out)
+    if results_dir.resolve() == out.resolve() or results_dir.resolve() in out.resolve().parents:
+        raise ConfigError(f"--out {out}: the fresh run must go outside {results_dir}, which is only read")
+    stored = load_results(results_dir / "results.json")
+    config = config_from_record(stored["config"], str(results_dir / "results.json"))
+    resolved = json.loads(json.dumps(system_record(config)))
+    if resolved != stored.get("system_resolved"):
+        parts = sorted(k for k in resolved if (stored.get("system_resolved") or {}).get(k) != resolved[k])
+        raise ConfigError(f"{results_dir}: its config resolves to another system now ({', '.join(parts)} differ: a "
+                          "default changed in the code?); its numbers cannot be reproduced by this torchclf")
+    fresh = run_experiment(config, out, **({} if progress is None else {"progress": progress}))
+    here = environment()
+    same = _same_platform(stored.get("environment") or {}, here)
+    report = {"kind": "check", "results": str(results_dir), "fresh": str(out), "same_platform": same,
+              "stored_environment": {k: (stored.get("environment") or {}).get(k) for k in PLATFORM_KEYS},
+              "environment": {k: here.get(k) for k in PLATFORM_KEYS}, "methods": compare(stored, fresh, same)}
+    write_json_atomic(out / "check.json", report)
+    (out / "check.md").write_text(check_markdown(report))
+    return report
+
+
+def passed(report: dict) -> bool:
+    """True where every compared method is identical, or within its interval on another platform."""
+    return all(row["verdict"] in ("identical", "within interval", "not compared") for row in report["methods"])
+
+
+def check_markdown(report: dict) -> str:
+    """check.md: per method the verdict, the stored and fresh stop-adjusted means, the stops."""
+    expectation = ("the same platform as the stored results: every number must be identical, bit for bit" if
+                   report["same_platform"] else "another platform than the stored results (" + ", ".join(
+                       f"{k} {report['stored_environment'][k]} there, {report['environment'][k]} here"
+                       for k in PLATFORM_KEYS if report["stored_environment"][k] != report["environment"][k])
+                   + "): rounding may differ, so a fresh mean inside the stored bootstrap 95% interval passes")
+    lines = [f"# Check of {report['results']}", "", f"Rerun into {report['fresh']} on {expectation}.", "",
+             "| method | verdict | stored mean | fresh mean | stored bootstrap 95% | stops (stored / fresh) "
+             "| largest per-run difference |", "|---|---|---|---|---|---|---|"]
+    for row in report["methods"]:
+        if row["verdict"] == "not compared":
+            lines.append(f"| {row['method']} | not compared ({row['why']}) | - | - | - | - | - |")
+            continue
+        low, high = row["stored_bootstrap_ci95"]
+        lines.append(f"| {row['method']} | **{row['verdict']}** | {row['stored_mean']:.4f} | {row['fresh_mean']:.4f} "
+                     f"| [{low:.2f}, {high:.2f}] | {row['stored_stops']} / {row['fresh_stops']} "
+                     f"| {row['largest_run_difference']:.3g} |")
+    lines += ["", "Means: the stop-adjusted cost pooled over the seeds. " + (
+        "Passed." if passed(report) else "**Failed**: see the verdicts above."), ""]
+    return "\n".join(lines)
