@@ -35,6 +35,7 @@ nav:
       - Measurement branching: results/branching.md
       - Planning speed: results/planners.md
       - Kernel timing: results/kernel.md
+      - The unknown gain: results/unknown_gain.md
       - Peers (MPPI, NMPC): results/peers.md
       - The quick job: results/quick_job.md
   - Examples: examples.md
@@ -47,6 +48,7 @@ nav:
       - optimizers: reference/optimizers.md
       - planners: reference/planners.md
       - sim: reference/sim.md
+      - report: reference/report.md
       - runs: reference/runs.md
   - Changelog: changelog.md
 

@@ -61,13 +61,13 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(args.threads)
+    if args.check:
+        return check_job(args)
     if args.kernel:
         from torchclf.bench.kernel import kernel_job
 
         return kernel_job(args)
     configs = ROOT / "configs"
-    if args.check:
-        return check_job(args)
     if args.planners:
         from torchclf.bench.planners import planner_job
 
@@ -95,10 +95,11 @@ def check_job(args) -> int:
     from torchclf.runs.check import check_results, passed
     from torchclf.runs.config import ConfigError
 
-    others = [f"--{name}" for name in ("paper", "peers", "config", "branching", "resume", "runs", "steps", "seed",
-                                       "seeds", "methods", "device", "dtype", "robot")
+    others = [f"--{name}" for name in ("paper", "peers", "config", "branching", "kernel", "planners", "compiled",
+                                       "resume", "runs", "steps", "seed", "seeds", "methods", "device", "dtype",
+                                       "robot")
               if getattr(args, name.replace("-", "_"), None) not in (None, False)] + (["--system"] if args.system else [])
-    outcome = {}
+    outcome = {"report": {"methods": []}}
 
     def job():
         if others:

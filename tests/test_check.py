@@ -66,6 +66,8 @@ def test_check_reruns_and_finds_every_method_identical_on_this_machine(tmp_path,
     assert benchmark.main(["--check", str(tmp_path / "a"), "--out", str(tmp_path / "a" / "again")]) == 2
     assert "outside" in capsys.readouterr().err
     assert benchmark.main(["--check", str(tmp_path / "a"), "--runs", "3"]) == 2
+    assert benchmark.main(["--check", str(tmp_path / "a"), "--kernel"]) == 2
+    assert "--kernel would change it" in capsys.readouterr().err
 
 
 def _record(costs, stops=0):
@@ -84,3 +86,10 @@ def test_compare_names_a_difference_on_the_same_platform_and_uses_the_interval_e
     assert compare(stored, far, False)[0]["verdict"] == "outside interval"
     assert not passed({"methods": compare(stored, nudged, True)})
     assert passed({"methods": compare(stored, nudged, False)})
+    assert compare(stored, {"methods": {}}, True)[0]["verdict"] == "missing"
+    assert not passed({"methods": compare(stored, {"methods": {}}, True)})
+    incomplete = {"methods": {"A": {**_record([1.0, 2.0]), "complete": False}}}
+    assert compare(incomplete, stored, True)[0]["verdict"] == "not compared"
+    assert not passed({"methods": compare(incomplete, stored, True)})  # nothing compared is no pass
+    single = {"methods": {"A": _record([1.0])}}
+    assert compare(single, {"methods": {"A": _record([1.5])}}, False)[0]["verdict"] == "not compared"

@@ -13,7 +13,7 @@ from torchclf.runs.config import ConfigError, config_from_dict, load_config, tom
 from torchclf.runs.experiment import run_experiment
 from torchclf.planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, Oracle, PlanStatus
 from torchclf.planners.base import fallback_input
-from torchclf.sim.closed_loop import Failure, paired_statistics, simulate
+from torchclf.sim.closed_loop import Failure, paired_normal_statistics, simulate
 from torchclf.tree.kernel import check_tree_size
 
 SMALL = '[experiment]\nruns = 3\nsteps = 10\nseed = 0\nmethods = ["LQG", "OLF"]\n[planners.OLF]\nhorizon = 2\n'
@@ -92,7 +92,7 @@ def test_a_run_that_turns_nan_is_counted_as_failed_and_kept_out_of_the_cost():
     assert summary["total_cost_mean"] == pytest.approx(float(result.total_cost[~failed].mean()))
     assert summary["failed_run_indices"] == torch.nonzero(failed).flatten().tolist()
     assert result.safety_stops == 0  # a NaN state is not a crash into the wall
-    assert paired_statistics(result.total_cost, result.total_cost * 0)["pairs"] == 6 - int(failed.sum())
+    assert paired_normal_statistics(result.total_cost, result.total_cost * 0)["pairs"] == 6 - int(failed.sum())
 
 
 def test_failed_runs_and_plan_statuses_reach_results_json_and_table_md(tmp_path, monkeypatch):

@@ -81,10 +81,15 @@ def test_an_old_record_without_stop_charges_has_no_stop_adjusted_cost_for_its_st
     result = simulate(system, tc.LQG(system), runs=50, steps=50, seed=0)
     old = SimulationResult(**{**{name: getattr(result, name) for name in SimulationResult.FIELDS},
                               "method": result.method, "seed": result.seed, "complete": True, "stop_charges": None})
-    stopped = old.stop_step >= 0
-    assert torch.isnan(old.stop_adjusted_cost[stopped]).all()
-    assert torch.equal(old.stop_adjusted_cost[~stopped], old.total_cost[~stopped])
-    assert old.summary()["stop_adjusted_cost_mean"] is None
+    with pytest.raises(ValueError, match="safety stops but no stop_charges"):
+        old.stop_adjusted_cost
+    with pytest.raises(ValueError, match="safety stops but no stop_charges"):
+        paired_difference(old, old)
+    assert paired_difference(old, old, "executed")["mean"] == 0
+    assert old.summary()["stop_adjusted_cost_mean"] is None and old.summary()["total_cost_mean"] > 0
+    unstopped = SimulationResult(**{**{name: getattr(old, name) for name in SimulationResult.FIELDS}, "method": "x",
+                                    "seed": 0, "complete": True, "stop_step": torch.full_like(old.stop_step, -1)})
+    assert torch.equal(unstopped.stop_adjusted_cost, unstopped.total_cost)
 
 
 def test_the_bootstrap_interval_covers_the_true_mean_at_the_nominal_rate():
@@ -100,6 +105,24 @@ def test_the_bootstrap_interval_covers_the_true_mean_at_the_nominal_rate():
     assert abs(covered / samples - 0.95) <= 3 * math.sqrt(0.95 * 0.05 / samples) + 0.01
 
 
+def test_small_seeds_keep_the_bootstrap_interval_honest():
+    """Two runs a seed: the plain within-seed bootstrap halves the variance (coverage about 0.83); rescaled, it
+    keeps the variance. One run a seed: nothing to resample within, so the runs are resampled as one block."""
+    generator = torch.Generator().manual_seed(2)
+    strata = torch.arange(10).repeat_interleave(2)
+    covered = sum(interval["low"] <= 0.0 <= interval["high"] for interval in (
+        bootstrap_interval(torch.randn(20, generator=generator, dtype=torch.float64), strata, reps=1000, seed=i)
+        for i in range(400)))
+    assert covered / 400 >= 0.89  # a percentile interval of 20 values falls a little short of 0.95 (t against z)
+    noise = torch.randn(5, generator=generator, dtype=torch.float64)
+    single = bootstrap_interval(noise, torch.arange(5))
+    assert single == bootstrap_interval(noise) and single["high"] - single["low"] > 0.5
+    values = torch.tensor([1.0, 3.0] * 3, dtype=torch.float64)
+    means = bootstrap_means(values, torch.tensor([0, 0, 1, 1, 2, 2]), reps=20000)
+    # each seed's mean has the unbiased variance s^2 / 2 = 1; the mean of three such: 1 / 3 (plain: 1 / 6)
+    assert float(means.var()) == pytest.approx(1 / 3, rel=0.05)
+
+
 def test_the_bootstrap_is_bit_identical_for_a_seed_and_resamples_within_strata():
     values = torch.tensor([1.0, 2.0, 3.0, 100.0, 101.0, 102.0], dtype=torch.float64)
     strata = torch.tensor([0, 0, 0, 1, 1, 1])
@@ -107,9 +130,10 @@ def test_the_bootstrap_is_bit_identical_for_a_seed_and_resamples_within_strata()
     assert first == second
     assert torch.equal(bootstrap_means(values, strata), bootstrap_means(values, strata))
     assert not torch.equal(bootstrap_means(values, strata, seed=1), bootstrap_means(values, strata))
-    # within strata each resample keeps three runs of each block: the mean never leaves [(1+100)/2, (3+102)/2]
+    # within strata each resample keeps three runs of each block: its sums stay in [3, 9] and [300, 306],
+    # widened by sqrt(3 / 2) about their centres 6 and 303, so the mean stays in [50.27, 52.73]
     means = bootstrap_means(values, strata, reps=2000)
-    assert means.min() >= 50.5 and means.max() <= 52.5
+    assert means.min() >= 50.27 and means.max() <= 52.73
     unstratified = bootstrap_means(values, None, reps=2000)
     assert unstratified.min() < 40 and unstratified.max() > 60
     with pytest.raises(ValueError, match="one stratum per value"):
@@ -121,7 +145,7 @@ def test_paired_statistics_drop_failed_pairs_and_give_a_p_value():
     b = a - 1.0 + torch.tensor([0.1, -0.1, 0.0, 0.05, -0.05, 0.0], dtype=torch.float64)
     out = paired_statistics(a, b)
     assert out["pairs"] == 5 and out["mean"] == pytest.approx(1.0)
-    assert out["bootstrap_ci95"][0] > 0.9 and out["p_value"] == pytest.approx(2 / 10_001)
+    assert out["bootstrap_ci95"][0] > 0.9 and 0 < out["p_value"] <= 2 / 10_001  # no resample near 0: normal tail
     same = paired_statistics(a, a)
     assert same["mean"] == 0 and same["p_value"] == 1.0
 
@@ -153,6 +177,8 @@ def test_the_seed_spread_warns_only_when_the_seed_means_spread_beyond_their_erro
     assert seed_spread([0.0, 1.06, 2 * 1.06], [0.5] * 3)["warn"] is False
     assert seed_spread([0.0, 1.08, 2 * 1.08], [0.5] * 3)["warn"] is True
     assert seed_spread([3.0], [0.5])["warn"] is False
+    assert seed_spread([1.0, 1.0, 1.0], [0.0, 0.0, 0.0])["warn"] is False  # no spread, none predicted
+    assert seed_spread([1.0, 2.0, 1.0], [0.0, 0.0, 0.0])["warn"] is True
 
 
 def test_paired_differences_of_records_are_holm_marked_and_use_the_chosen_cost():

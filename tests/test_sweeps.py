@@ -331,3 +331,27 @@ def load_config_of(cell):
     from torchclf.runs.config import config_from_dict
 
     return config_from_dict(cell.document, "cell")
+
+
+def test_the_report_shows_both_costs_marks_holm_and_refuses_an_older_schema(serial_sweep, tmp_path):
+    import shutil
+
+    from torchclf.runs.provenance import SEAL_KEY, seal
+
+    _, out = serial_sweep
+    summary = json.loads((out / "sweep.json").read_text())
+    rows = [e["methods"]["ApproxCLF"] for e in summary["axes"]["planners.ApproxCLF.horizon"]]
+    assert all(isinstance(row["paired_vs_reference"]["significant"], bool) for row in rows)
+    assert all("p_value" in row["paired_vs_reference"] and "stop_adjusted_mean" in row and "seed_spread" in row
+               for row in rows)
+    text = (out / "sweep.md").read_text()
+    assert "stop-adjusted cost [95% CI]" in text and "Holm correction" in text and "between-seed SD" in text
+    old = tmp_path / "old"
+    shutil.copytree(out, old)
+    content = json.loads((old / "sweep.json").read_text())
+    content.pop(SEAL_KEY)
+    (old / "sweep.json").write_text(json.dumps(seal({**content, "schema": 3})))
+    before = checksums(old)
+    with pytest.raises(ConfigError, match="schema version 3"):
+        write_sweep_report(old)
+    assert checksums(old) == before

@@ -41,25 +41,38 @@ def _strata(values: Tensor, strata) -> Tensor:
 
 def bootstrap_means(values: Tensor, strata=None, reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED) -> Tensor:
     """[reps] means of resamples of ``values`` [n] (NaN dropped), drawn with replacement within each stratum
-    (``strata`` [n] integer labels, e.g. the seed of each run; None: one stratum), each stratum keeping its size."""
+    (``strata`` [n] integer labels, e.g. the seed of each run; None: one stratum), each stratum keeping its size.
+
+    Each stratum's resampled deviation from its own mean is scaled by sqrt(n_s / (n_s - 1)), so that the
+    resampled mean has the unbiased variance sum_s n_s^2 (s_s^2 / n_s) / n^2 however small the strata (the plain
+    within-stratum bootstrap shrinks it by (n_s - 1) / n_s: 0.5 for two runs a seed). Where a stratum holds a
+    single value nothing can be resampled within it, and all values are resampled as one stratum."""
     values = torch.as_tensor(values, dtype=torch.float64)
     values, strata = _finite(values, _strata(values, strata))
     if values.numel() == 0:
         return torch.full((reps,), math.nan, dtype=torch.float64)
+    labels = torch.unique(strata)  # sorted labels: the draws do not depend on the order of the runs
+    if int(min((strata == label).sum() for label in labels)) < 2:
+        strata, labels = torch.zeros_like(strata), torch.zeros(1, dtype=torch.int64)
     generator = torch.Generator().manual_seed(seed)
     total = torch.zeros(reps, dtype=torch.float64)
-    for label in torch.unique(strata).tolist():  # sorted labels: the draws do not depend on the order of the runs
+    for label in labels.tolist():
         block = values[strata == label]
-        picks = torch.randint(block.shape[0], (reps, block.shape[0]), generator=generator)
-        total += block[picks].sum(-1)
+        size = block.shape[0]
+        picks = torch.randint(size, (reps, size), generator=generator)
+        center = block.sum()
+        total += center + math.sqrt(size / (size - 1)) * (block[picks].sum(-1) - center) if size > 1 else center
     return total / values.shape[0]
 
 
 def bootstrap_interval(values: Tensor, strata=None, level: float = 0.95, reps: int = BOOTSTRAP_REPS,
                        seed: int = BOOTSTRAP_SEED) -> dict:
-    """The percentile bootstrap interval of the mean of ``values`` [n], resampled within ``strata``, and the
-    two-sided bootstrap p-value of "mean = 0" (twice the smaller share of resampled means on either side of 0,
-    with the +1 correction). {"low", "high", "p_value"}; NaN where fewer than two values are finite."""
+    """The percentile bootstrap interval of the mean of ``values`` [n], resampled within ``strata``
+    (``bootstrap_means``), and the two-sided bootstrap p-value of "mean = 0": twice the smaller share of
+    resampled means on either side of 0, with the +1 correction; where no resample falls on the far side, the
+    normal tail of the resampled means beyond 0 (at most the share's floor 2 / (reps + 1)), so that a large table
+    can still pass Holm's smallest threshold. {"low", "high", "p_value"}; NaN where fewer than two values are
+    finite."""
     values = torch.as_tensor(values, dtype=torch.float64)
     if int(torch.isfinite(values).sum()) < 2:
         return {"low": math.nan, "high": math.nan, "p_value": math.nan}
@@ -68,6 +81,11 @@ def bootstrap_interval(values: Tensor, strata=None, level: float = 0.95, reps: i
     low, high = torch.quantile(means, torch.tensor([tail, 1.0 - tail], dtype=torch.float64)).tolist()
     below, above = int((means <= 0).sum()), int((means >= 0).sum())
     p_value = min(1.0, 2 * (min(below, above) + 1) / (reps + 1))
+    spread = float(means.std())
+    if min(below, above) == 0 and spread > 0:
+        p_value = min(p_value, math.erfc(abs(float(means.mean())) / spread / math.sqrt(2)))
+    elif min(below, above) == 0:
+        p_value = 0.0 if float(means.mean()) != 0 else 1.0  # every resample the same nonzero mean
     return {"low": low, "high": high, "p_value": p_value}
 
 
@@ -150,7 +168,7 @@ def seed_spread(means: list[float], standard_errors: list[float], level: float =
     between = float(values.std())
     predicted = math.sqrt(sum(se * se for _, se in pairs) / len(pairs))
     df = len(pairs) - 1
-    ratio = between / predicted if predicted > 0 else math.inf
+    ratio = between / predicted if predicted > 0 else (0.0 if between == 0 else math.inf)
     return {"between_seed_std": between, "predicted_std": predicted, "ratio": ratio,
             "warn": bool(df * ratio ** 2 > chi2_quantile(1 - level, df))}
 

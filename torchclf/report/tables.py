@@ -244,25 +244,29 @@ def table_markdown(results: dict, cost: str = "stop-adjusted") -> str:
         else:
             lines += ["", "No method's seed means spread more than their standard errors predict (a chi-square test "
                       "at 1%, one per method)."]
-    paired_rows = [d for d in paired_differences(main, cost) if d["se"] is not None and math.isfinite(d["se"])]
+    family = paired_differences(main, cost)
+    paired_rows = [d for d in family if d["se"] is not None and math.isfinite(d["se"])]
     if not paired_rows:
         lines += ["", "Paired differences: none, they need two methods that completed the same seeds"
                   + (" (an interrupted method is left out)" if partial else "") + "."]
     else:
         lines += ["", f"Paired differences of the {cost_name} (a - b): paired run by run within each seed (the same "
-                  "noise), then pooled over all runs. Significant: at 5% family-wise after Holm's correction over "
-                  f"the table's {len(paired_rows)} comparisons, on the bootstrap p-values (pairs resampled within "
-                  "seeds):", "",
+                  "noise), then pooled over all runs:", "",
                   "| a | b | mean | standard error | 95% CI | bootstrap 95% | median | p (bootstrap) | significant (Holm) |"
                   + (" per-seed means |" if len(seeds) > 1 else ""),
                   "|---|---|---|---|---|---|---|---|---|" + ("---|" if len(seeds) > 1 else "")]
-    for d in paired_rows:
-        row = (f"| {_escape(d['a'])} | {_escape(d['b'])} | {d['mean']:.2f} | {d['se']:.2f} | {_interval(d['ci95'])} "
-               f"| {_interval(d['bootstrap_ci95'])} | {d['median']:.2f} | {_number(d['p_value'], '.4f')} "
-               f"| {'yes' if d['significant'] else 'no'} |")
-        if len(seeds) > 1:
-            row += " " + " / ".join(f"{p['mean']:.2f}" for p in d.get("per_seed", [])) + " |"
-        lines.append(row)
+        for d in paired_rows:
+            row = (f"| {_escape(d['a'])} | {_escape(d['b'])} | {d['mean']:.2f} | {d['se']:.2f} | {_interval(d['ci95'])} "
+                   f"| {_interval(d['bootstrap_ci95'])} | {d['median']:.2f} | {_number(d['p_value'], '.4f')} "
+                   f"| {'yes' if d['significant'] else 'no'} |")
+            if len(seeds) > 1:
+                row += " " + " / ".join(f"{p['mean']:.2f}" for p in d.get("per_seed", [])) + " |"
+            lines.append(row)
+        lines += ["", f"**Significant** means significant at 5% family-wise after Holm's step-down correction over "
+                  f"the table's {len(family)} comparisons (every pair of methods that completed the same seeds"
+                  + (f"; {len(family) - len(paired_rows)} with fewer than two pairs are not shown and never "
+                     "significant" if len(family) > len(paired_rows) else "") + "), on the bootstrap p-values "
+                  "(pairs resampled within seeds): a difference significant on its own may not be here."]
     if scenario.get("cost_description"):
         lines += ["", "**How the cost is defined.** Our cost is " + scenario["cost_description"]]
     if any(r.get("perfect_information") for r in main.values()):

@@ -12,14 +12,17 @@ import json
 import math
 from pathlib import Path
 
+import torch
+
 from ..report.stats import cost_statistics, record_costs
 from .config import Config, ConfigError, config_from_dict
 from .experiment import _differing_paths, run_experiment
 from .provenance import system_record
 from .store import environment, load_results, write_json_atomic
 
-PLATFORM_KEYS = ("platform", "machine", "processor", "torch")
-"""The environment entries that must agree for bit-identical numbers to be expected."""
+PLATFORM_KEYS = ("platform", "machine", "processor", "cpu_model", "python", "torch", "numpy", "torch_threads")
+"""The environment entries that must agree for bit-identical numbers to be expected (on the CPU: a run on another
+device is compared by its interval)."""
 
 
 def _without_none(value):
@@ -50,19 +53,26 @@ def config_from_record(record: dict, source: str) -> Config:
     return config
 
 
-def _same_platform(stored: dict, here: dict) -> bool:
-    return all(stored.get(key) == here.get(key) for key in PLATFORM_KEYS)
+def _same_platform(stored: dict, here: dict, device: str | None) -> bool:
+    """Both on the CPU, and every ``PLATFORM_KEYS`` entry that the stored environment records is the same here."""
+    on_cpu = device is None or str(device).startswith("cpu")
+    return on_cpu and all(stored[key] == here.get(key) for key in PLATFORM_KEYS if key in stored)
 
 
 def compare(stored: dict, fresh: dict, same_platform: bool) -> list[dict]:
     """Per method of the stored results: "identical" (every run's executed and stop-adjusted cost and stop step
     equal), "differs" (on the same platform: a defect), "within interval" / "outside interval" (another platform:
-    the fresh pooled stop-adjusted mean against the stored bootstrap 95% interval), or "not compared"."""
+    the fresh pooled stop-adjusted mean against the stored bootstrap 95% interval; the stops are shown beside),
+    "missing" (the fresh run has no such complete method), or "not compared" (the stored method is incomplete, or
+    has no interval to compare with)."""
     rows = []
     for label, record in stored["methods"].items():
         again = fresh["methods"].get(label)
-        if again is None or not record.get("complete", True) or not again.get("complete", True):
-            rows.append({"method": label, "verdict": "not compared", "why": "incomplete in one of the runs"})
+        if not record.get("complete", True):
+            rows.append({"method": label, "verdict": "not compared", "why": "incomplete in the stored results"})
+            continue
+        if again is None or not again.get("complete", True):
+            rows.append({"method": label, "verdict": "missing", "why": "not complete in the fresh run"})
             continue
         identical = all(record[key] == again[key] for key in ("total_costs", "stop_adjusted_costs", "stop_steps"))
         before = cost_statistics(*record_costs(record))
@@ -78,6 +88,8 @@ def compare(stored: dict, fresh: dict, same_platform: bool) -> list[dict]:
             row["verdict"] = "identical"
         elif same_platform:
             row["verdict"] = "differs"
+        elif not (math.isfinite(low) and math.isfinite(high)):
+            row["verdict"], row["why"] = "not compared", "no interval (fewer than two runs in the cost)"
         else:
             row["verdict"] = "within interval" if low <= after["mean"] <= high else "outside interval"
         rows.append(row)
@@ -85,8 +97,9 @@ def compare(stored: dict, fresh: dict, same_platform: bool) -> list[dict]:
 
 
 def check_results(results_dir: Path, out: Path, progress=None) -> dict:
-    """Rerun the configuration of ``results_dir``/results.json into the new folder ``out`` and compare (``compare``).
-    Writes ``out``/check.json and check.md; returns check.json's content. Nothing in ``results_dir`` is written."""
+    """Rerun the configuration of ``results_dir``/results.json into the new folder ``out`` and compare (``compare``),
+    with the torch thread count the stored run recorded. Writes ``out``/check.json and check.md; returns
+    check.json's content. Nothing in ``results_dir`` is written."""
     results_dir, out = Path(results_dir), Path(out)
     if results_dir.resolve() == out.resolve() or results_dir.resolve() in out.resolve().parents:
         raise ConfigError(f"--out {out}: the fresh run must go outside {results_dir}, which is only read")
@@ -97,9 +110,16 @@ def check_results(results_dir: Path, out: Path, progress=None) -> dict:
         parts = sorted(k for k in resolved if (stored.get("system_resolved") or {}).get(k) != resolved[k])
         raise ConfigError(f"{results_dir}: its config resolves to another system now ({', '.join(parts)} differ: a "
                           "default changed in the code?); its numbers cannot be reproduced by this torchclf")
-    fresh = run_experiment(config, out, **({} if progress is None else {"progress": progress}))
-    here = environment()
-    same = _same_platform(stored.get("environment") or {}, here)
+    threads = torch.get_num_threads()
+    stored_threads = (stored.get("environment") or {}).get("torch_threads")
+    try:  # the same torch thread count as the stored run: a reduction split otherwise rounds otherwise
+        if isinstance(stored_threads, int) and stored_threads >= 1:
+            torch.set_num_threads(stored_threads)
+        fresh = run_experiment(config, out, **({} if progress is None else {"progress": progress}))
+        here = environment()
+    finally:
+        torch.set_num_threads(threads)
+    same = _same_platform(stored.get("environment") or {}, here, config.experiment.device)
     report = {"kind": "check", "results": str(results_dir), "fresh": str(out), "same_platform": same,
               "stored_environment": {k: (stored.get("environment") or {}).get(k) for k in PLATFORM_KEYS},
               "environment": {k: here.get(k) for k in PLATFORM_KEYS}, "methods": compare(stored, fresh, same)}
@@ -109,8 +129,11 @@ def check_results(results_dir: Path, out: Path, progress=None) -> dict:
 
 
 def passed(report: dict) -> bool:
-    """True where every compared method is identical, or within its interval on another platform."""
-    return all(row["verdict"] in ("identical", "within interval", "not compared") for row in report["methods"])
+    """True where at least one method was compared and every compared method is identical, or within its interval
+    on another platform; a method missing from the fresh run fails."""
+    verdicts = [row["verdict"] for row in report["methods"]]
+    return any(v in ("identical", "within interval") for v in verdicts) and \
+        all(v in ("identical", "within interval", "not compared") for v in verdicts)
 
 
 def check_markdown(report: dict) -> str:
@@ -124,13 +147,13 @@ def check_markdown(report: dict) -> str:
              "| method | verdict | stored mean | fresh mean | stored bootstrap 95% | stops (stored / fresh) "
              "| largest per-run difference |", "|---|---|---|---|---|---|---|"]
     for row in report["methods"]:
-        if row["verdict"] == "not compared":
-            lines.append(f"| {row['method']} | not compared ({row['why']}) | - | - | - | - | - |")
+        if row["verdict"] in ("not compared", "missing"):
+            lines.append(f"| {row['method']} | {row['verdict']} ({row['why']}) | - | - | - | - | - |")
             continue
         low, high = row["stored_bootstrap_ci95"]
         lines.append(f"| {row['method']} | **{row['verdict']}** | {row['stored_mean']:.4f} | {row['fresh_mean']:.4f} "
                      f"| [{low:.2f}, {high:.2f}] | {row['stored_stops']} / {row['fresh_stops']} "
                      f"| {row['largest_run_difference']:.3g} |")
     lines += ["", "Means: the stop-adjusted cost pooled over the seeds. " + (
-        "Passed." if passed(report) else "**Failed**: see the verdicts above."), ""]
+        "Passed." if passed(report) else "**Failed**: see the verdicts above (nothing compared fails too)."), ""]
     return "\n".join(lines)

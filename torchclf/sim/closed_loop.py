@@ -154,13 +154,19 @@ class SimulationResult:
     def stop_adjusted_cost(self) -> Tensor:
         """[runs] the stop-adjusted cost: ``total_cost`` plus, for a run that stopped, the stage cost of standing at
         the state where it stopped, with zero input, for every remaining step (``stop_charges``). Equals
-        ``total_cost`` for runs that did not stop; NaN for a failed run, and for a stopped run of an old record
-        that has no ``stop_charges``."""
+        ``total_cost`` for runs that did not stop; NaN for a failed run. ValueError for an old record that has
+        stopped runs but no ``stop_charges`` (its stop-adjusted cost is unknown: rerun it)."""
         total = self.total_cost
         if self.stop_charges is None:
-            stopped = (self.stop_step >= 0).to(total.device) & (self.stop_step < self.steps).to(total.device)
-            return torch.where(stopped, torch.full_like(total, float("nan")), total)
+            if self._charged_stops():
+                raise ValueError(f"{self.method}: the record has safety stops but no stop_charges (written before the "
+                                 "stop-adjusted cost existed); rerun it, or use cost='executed'")
+            return total
         return total + self.stop_charges.nan_to_num(0.0).sum(-1).to(total.dtype)
+
+    def _charged_stops(self) -> bool:
+        """Whether some run stopped before the last recorded step (a stop the stop-adjusted cost charges)."""
+        return bool(((self.stop_step >= 0) & (self.stop_step < self.steps)).any())
 
     def cost(self, kind: str = "stop-adjusted") -> Tensor:
         """[runs] ``stop_adjusted_cost`` ("stop-adjusted") or ``total_cost`` ("executed")."""
@@ -186,8 +192,9 @@ class SimulationResult:
         counted = total.shape[0]
         std = float(total.std()) if counted > 1 else (0.0 if counted else float("nan"))
         half_width = 1.96 * std / math.sqrt(counted) if counted > 1 else float("nan")
-        adjusted = self.stop_adjusted_cost.double()[~failed.to(self.total_cost.device)]
-        adjusted_known = bool(torch.isfinite(adjusted).all()) and counted > 0
+        adjusted_known = counted > 0 and (self.stop_charges is not None or not self._charged_stops())
+        adjusted = (self.stop_adjusted_cost if adjusted_known else self.total_cost).double()[
+            ~failed.to(self.total_cost.device)]
         adjusted_std = float(adjusted.std()) if counted > 1 else 0.0
         adjusted_half = 1.96 * adjusted_std / math.sqrt(counted) if counted > 1 else float("nan")
         codes = [] if self.failure is None else self.failure.tolist()
@@ -262,8 +269,9 @@ def _from_json(values):
     return float("nan") if values is None else values
 
 
-def paired_statistics(a: Tensor, b: Tensor) -> dict:
-    """Mean of a - b [runs] over paired runs, its standard error, 95% CI and whether it excludes 0.
+def paired_normal_statistics(a: Tensor, b: Tensor) -> dict:
+    """Normal theory for one comparison: mean of a - b [runs] over paired runs, its standard error, 95% CI and
+    whether it excludes 0 (a table of many comparisons uses ``report.stats``: bootstrap and Holm).
     A pair with a NaN (a failed run) is left out; ``pairs`` counts the pairs used."""
     difference = (a - b).double()
     difference = difference[torch.isfinite(difference)]
@@ -286,12 +294,12 @@ def check_cost_kind(kind: str) -> str:
 
 
 def paired_difference(a: SimulationResult, b: SimulationResult, cost: str = "stop-adjusted") -> dict:
-    """``paired_statistics`` of a's cost minus b's, run by run: the same seed, so the same noise in each pair.
+    """``paired_normal_statistics`` of a's cost minus b's, run by run: the same seed, so the same noise in each pair.
     ``cost``: "stop-adjusted" (``stop_adjusted_cost``, the default) or "executed" (``total_cost``)."""
     check_cost_kind(cost)
     if a.runs != b.runs or a.seed != b.seed:
         raise ValueError(f"paired_difference: results are not paired (runs {a.runs} vs {b.runs}, seed {a.seed} vs {b.seed})")
-    return {"a": a.method, "b": b.method, "cost": cost, **paired_statistics(a.cost(cost), b.cost(cost))}
+    return {"a": a.method, "b": b.method, "cost": cost, **paired_normal_statistics(a.cost(cost), b.cost(cost))}
 
 
 def stop_charges_of(system: System, true_states: Tensor, stop_step: Tensor, steps: int) -> Tensor:

@@ -19,7 +19,7 @@ from ..config import ConfigError
 from ..experiment import slug
 from ..provenance import digest, seal, seal_problem, summary_inconsistency
 from ..store import SCHEMA_VERSION, write_json_atomic
-from ...report.stats import RECORD_KEYS, bootstrap_interval, holm, paired_statistics
+from ...report.stats import RECORD_KEYS, bootstrap_interval, holm, paired_statistics, seed_spread
 from ...report.tables import last_value
 from ...sim.closed_loop import json_ready
 from .spec import task_key
@@ -42,6 +42,10 @@ def _load(out: Path) -> tuple[dict, dict, list, list]:
         hint = (f"rebuild it from its task files with `torchclf sweep SWEEP.toml --resume {out}`"
                 if (out / "tasks").is_dir() else "run `torchclf sweep` first")
         raise ConfigError(f"{out}: no readable sweep.json ({hint})") from None
+    if content.get("schema") != SCHEMA_VERSION:
+        raise ConfigError(f"{out / 'sweep.json'}: schema version {content.get('schema')!r}, this torchclf reads "
+                          f"{SCHEMA_VERSION} (its task records lack what the report needs): run the sweep again into "
+                          "a new --out folder")
     expected = definition.get("task_provenance")
     if not isinstance(expected, dict):
         raise ConfigError(f"{out}: sweep.json holds no task provenance (written by an older torchclf): its task "
@@ -65,6 +69,8 @@ def _load(out: Path) -> tuple[dict, dict, list, list]:
             problem = f"it is the record of another task (cell {key[0]}, {key[1]}, seed {key[2]})"
         elif expected.get(task_key(*key)) != digest(content.get("provenance")):
             problem = "its provenance is not this sweep's for that task (another sweep, version or setting)"
+        elif content.get("schema") != SCHEMA_VERSION:
+            problem = f"its schema version is {content.get('schema')!r}, not {SCHEMA_VERSION}"
         elif content.get("complete", True) is not True:
             problem = "its simulation was interrupted (complete: false)"
         else:
@@ -124,7 +130,8 @@ def _pool(definition: dict, records: dict, cells: list[int]) -> dict:
                "stop_adjusted_ci95": [adjusted_mean - adjusted_half, adjusted_mean + adjusted_half],
                "stop_adjusted_median": float(kept.median()) if kept.numel() else math.nan,
                "stop_adjusted_bootstrap_ci95": [boot["low"], boot["high"]],
-               "stops": sum(r["summary"]["safety_stops"] for r in done), **_tree(done)}
+               "stops": sum(r["summary"]["safety_stops"] for r in done), **_tree(done),
+               "seed_spread": _seed_spread(definition, records, cells, method)}
         if method != reference:
             pairs = [(records[(c, method, s)], records[(c, reference, s)]) for c in cells for s in definition["seeds"]
                      if (c, method, s) in records and (c, reference, s) in records]
@@ -135,6 +142,30 @@ def _pool(definition: dict, records: dict, cells: list[int]) -> dict:
                 row["paired_tasks"] = [len(pairs), len(keys)]  # pairs formed of the (cell, seed) tasks asked for
         out[method] = row
     return out
+
+
+def _seed_spread(definition: dict, records: dict, cells: list[int], method: str) -> dict:
+    """``seed_spread`` of the method's stop-adjusted cost: per seed, the mean and standard error over its runs in
+    ``cells`` (every seed pools the same cells, so the seed means share one expectation)."""
+    means, errors = [], []
+    for seed in definition["seeds"]:
+        done = [records[(c, method, seed)] for c in cells if (c, method, seed) in records]
+        values = _totals(done, "stop-adjusted") if done else torch.zeros(0, dtype=torch.float64)
+        values = values[torch.isfinite(values)]
+        n = values.numel()
+        means.append(float(values.mean()) if n else math.nan)
+        errors.append(float(values.std()) / math.sqrt(n) if n > 1 else math.nan)
+    return seed_spread(means, errors)
+
+
+def _mark(tables: list[dict]) -> None:
+    """Holm over one table's comparisons (every method row of ``tables``, each {method: row}): the rows' paired
+    differences get "significant"."""
+    tested = [row["paired_vs_reference"] for methods in tables for row in methods.values()
+              if (row.get("paired_vs_reference") or {}).get("mean") is not None]
+    for paired, significant in zip(tested, holm([math.nan if p.get("p_value") is None else p["p_value"]
+                                                 for p in tested])):
+        paired["significant"] = significant
 
 
 def summarize(out: str | Path) -> dict:
@@ -150,11 +181,15 @@ def summarize(out: str | Path) -> dict:
             c["index"] for c in cells if json.dumps(c["values"][axis]) == json.dumps(value)])} for value in values]
     if not cells:
         raise ConfigError(f"{out}: the sweep has no cells")
+    pooled_cells = [{**c, "methods": _pool(definition, records, [c["index"]])} for c in cells]
+    for entries in axes.values():  # each table of the report is one family of comparisons
+        _mark([e["methods"] for e in entries])
+    _mark([c["methods"] for c in pooled_cells])
     return json_ready({
         "schema": SCHEMA_VERSION, "kind": "sweep", "sweep": definition,
         "status": {"tasks": total, "done": len(records), "failed": len(failed_keys - set(records)),
                    "missing": total - len(records) - len(failed_keys - set(records)), "files_not_pooled": len(refused)},
-        "cells": [{**c, "methods": _pool(definition, records, [c["index"]])} for c in cells],
+        "cells": pooled_cells,
         "axes": axes,
         "failures": [f for f in failures if (f.get("cell"), f.get("method"), f.get("seed")) not in records],
         "not_pooled": refused,
@@ -205,18 +240,21 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
     return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header), *("| " + " | ".join(r) + " |" for r in rows)]
 
 
+def _spread(row: dict) -> str:
+    spread = row.get("seed_spread") or {}
+    if spread.get("between_seed_std") is None or not math.isfinite(spread["between_seed_std"]):
+        return "-"
+    return f"{spread['between_seed_std']:.2f} ({spread['predicted_std']:.2f}){' **!**' if spread['warn'] else ''}"
+
+
 def _rows(entries: list[tuple[list[str], dict]]) -> list[list[str]]:
-    """One table's rows; the paired differences are marked significant by Holm over the table's comparisons."""
-    flat = [(labels, method, row) for labels, methods in entries for method, row in methods.items()]
-    tested = [index for index, (_, _, row) in enumerate(flat) if (row.get("paired_vs_reference") or {}).get("mean")
-              is not None]
-    p_values = [flat[index][2]["paired_vs_reference"].get("p_value") for index in tested]
-    marks = dict(zip(tested, holm([math.nan if p is None else p for p in p_values])))
+    """One table's rows (``_mark`` has set the Holm marks of its paired differences)."""
     return [[*labels, method, _cost(row), _cost(row, "stop_adjusted"), _number(row.get("stop_adjusted_median"), ".2f"),
              _interval(row.get("stop_adjusted_bootstrap_ci95")), f"{row['stops']} of {row['runs']}",
              f"**{row['failed_runs']} of {row['runs']}**" if row["failed_runs"] else "0",
-             f"{row['tasks_done']}/{row['tasks']}", _paired(row, marks.get(index, False))]
-            for index, (labels, method, row) in enumerate(flat)]
+             f"{row['tasks_done']}/{row['tasks']}", _spread(row),
+             _paired(row, bool((row.get("paired_vs_reference") or {}).get("significant")))]
+            for labels, methods in entries for method, row in methods.items()]
 
 
 def planning_times(out: Path) -> dict:
@@ -252,9 +290,11 @@ def sweep_markdown(summary: dict) -> str:
              f"the cost and are counted apart; stops: safety stops. Paired: method - {reference} in stop-adjusted "
              "cost, run by run on the same noise within each cell and seed, pooled (standard error, bootstrap 95% "
              "interval; * where significant at 5% after a Holm correction over the table's comparisons, on the "
-             "bootstrap p-values).", ""]
+             "bootstrap p-values). Between-seed SD: the standard deviation of the method's seed means of the "
+             "stop-adjusted cost, with the one their standard errors predict in brackets; **!** where a chi-square "
+             "test rejects at 1% (a heavy tail, or a setting unstable across seeds).", ""]
     columns = ["method", "executed cost [95% CI]", "stop-adjusted cost [95% CI]", "median", "bootstrap 95%", "stops",
-               "failed runs", "tasks", f"paired vs {reference} (SE) [bootstrap 95%]"]
+               "failed runs", "tasks", "between-seed SD (predicted)", f"paired vs {reference} (SE) [bootstrap 95%]"]
     several = len(d["axes"]) > 1
     if d["mode"] == "grid":
         for axis, entries in summary["axes"].items():

@@ -87,10 +87,12 @@ class Task:
         the cell's document it holds what the document resolves to (``resolved``): the system with its defaults
         and behaviour, and the method's every setting, so a default changed in the code is a different task."""
         from ... import __version__
+        from ..store import SCHEMA_VERSION
 
         digest = hashlib.sha256(json.dumps(self.document, sort_keys=True).encode()).hexdigest()
-        return {"document_hash": digest, "cell": self.cell, "values": self.values, "method": self.method,
-                "seed": self.seed, "torchclf": __version__, **resolved(self.document, self.source, self.method)}
+        return {"schema": SCHEMA_VERSION, "document_hash": digest, "cell": self.cell, "values": self.values,
+                "method": self.method, "seed": self.seed, "torchclf": __version__,
+                **resolved(self.document, self.source, self.method)}
 
 
 @dataclass(frozen=True)
