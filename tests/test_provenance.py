@@ -770,3 +770,18 @@ def test_results_from_before_seals_are_never_overwritten_and_an_inconsistent_res
     with pytest.raises(ConfigError, match="carries no seal"):
         run_sweep(load_sweep(other), copy, resume=True, progress=False)
     assert files(copy) == before
+
+
+def test_the_behaviour_fingerprint_holds_the_scenario_numbers_and_not_its_words():
+    import dataclasses
+
+    import torchclf as tc
+    from torchclf.runs.provenance import behaviour, digest
+
+    system = tc.systems.unknown_gain()
+    reworded = dataclasses.replace(system.scenario, cost_description="other words", notes=("a note",),
+                                   state_label="position")
+    moved = dataclasses.replace(system.scenario, safety_limits=(-9.0, 9.0))
+    fingerprint = digest(behaviour(system))
+    assert digest(behaviour(dataclasses.replace(system, scenario=reworded))) == fingerprint
+    assert digest(behaviour(dataclasses.replace(system, scenario=moved))) != fingerprint

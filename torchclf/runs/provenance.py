@@ -72,9 +72,13 @@ def _probe(function):
         return f"raises {type(error).__name__}"
 
 
+SCENARIO_TEXT = ("state_label", "limit_stop_label", "cost_description", "notes")
+"""The scenario's words for the report: a reworded description changes no number, so it is not behaviour."""
+
+
 def behaviour(system) -> dict:
     """The rounded outputs of every function of ``system`` at fixed probe points (3 states and inputs around the
-    initial mean, the steps ``PROBE_STEPS``)."""
+    initial mean, the steps ``PROBE_STEPS``), its bounds and the numbers of its scenario (not its texts)."""
     mean, cov = system.initial_mean, system.initial_cov
     n, m = system.state_dim, system.input_dim
     spread = cov.diagonal().clamp_min(0).sqrt().clamp_min(1e-3)
@@ -85,7 +89,8 @@ def behaviour(system) -> dict:
     u = system.clip_input(raw)
     record = {"name": system.name, "initial_mean": _plain(mean), "initial_cov": _plain(cov),
               "input_lower": _plain(system.input_lower), "input_upper": _plain(system.input_upper),
-              "scenario": _plain({k: v for k, v in system.scenario.to_dict().items()}), "steps": {}}
+              "scenario": _plain({k: v for k, v in system.scenario.to_dict().items() if k not in SCENARIO_TEXT}),
+              "steps": {}}
     constraints = system.state_constraints
     for k in PROBE_STEPS:
         record["steps"][str(k)] = {
