@@ -84,6 +84,8 @@ def test_compare_names_a_difference_on_the_same_platform_and_uses_the_interval_e
     assert row["verdict"] == "differs" and row["largest_run_difference"] == pytest.approx(1e-12, rel=1e-3)
     assert compare(stored, nudged, False)[0]["verdict"] == "within interval"
     assert compare(stored, far, False)[0]["verdict"] == "outside interval"
+    shifted = {"methods": {"A": _record([1.5, 2.5, 3.5, 4.5, 5.5, 6.5])}}  # inside the interval, but every run moved
+    assert compare(stored, shifted, False)[0]["verdict"] == "outside interval"
     assert not passed({"methods": compare(stored, nudged, True)})
     assert passed({"methods": compare(stored, nudged, False)})
     assert compare(stored, {"methods": {}}, True)[0]["verdict"] == "missing"
@@ -93,3 +95,13 @@ def test_compare_names_a_difference_on_the_same_platform_and_uses_the_interval_e
     assert not passed({"methods": compare(incomplete, stored, True)})  # nothing compared is no pass
     single = {"methods": {"A": _record([1.0])}}
     assert compare(single, {"methods": {"A": _record([1.5])}}, False)[0]["verdict"] == "not compared"
+
+
+def test_an_environment_entry_the_stored_results_lack_is_not_the_same_platform():
+    from torchclf.runs.check import PLATFORM_KEYS, _same_platform
+
+    here = {key: f"value of {key}" for key in PLATFORM_KEYS}
+    assert _same_platform(dict(here), here, "cpu")
+    assert not _same_platform({k: v for k, v in here.items() if k != "cpu_model"}, here, "cpu")
+    assert not _same_platform({**here, "torch_threads": 2}, here, None)
+    assert not _same_platform(dict(here), here, "cuda")

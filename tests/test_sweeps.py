@@ -342,8 +342,11 @@ def test_the_report_shows_both_costs_marks_holm_and_refuses_an_older_schema(seri
     summary = json.loads((out / "sweep.json").read_text())
     rows = [e["methods"]["ApproxCLF"] for e in summary["axes"]["planners.ApproxCLF.horizon"]]
     assert all(isinstance(row["paired_vs_reference"]["significant"], bool) for row in rows)
-    assert all("p_value" in row["paired_vs_reference"] and "stop_adjusted_mean" in row and "seed_spread" in row
-               for row in rows)
+    assert all("p_value" in row["paired_vs_reference"] and "stop_adjusted_mean" in row for row in rows)
+    assert all(isinstance(row["seed_spread"]["warn"], bool) for row in rows)  # one cell per value of one axis
+    assert all(isinstance(c["methods"]["LQG"]["seed_spread"]["warn"], bool) for c in summary["cells"])
+    from torchclf.runs.sweeps.report import _seed_spread
+    assert _seed_spread(summary["sweep"], {}, [0, 1], "LQG") is None  # pooled over cells: no spread test
     text = (out / "sweep.md").read_text()
     assert "stop-adjusted cost [95% CI]" in text and "Holm correction" in text and "between-seed SD" in text
     old = tmp_path / "old"

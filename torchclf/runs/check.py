@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from ..report.stats import cost_statistics, record_costs
+from ..report.stats import cost_statistics, paired_statistics, record_costs
 from .config import Config, ConfigError, config_from_dict
 from .experiment import _differing_paths, run_experiment
 from .provenance import system_record
@@ -54,9 +54,10 @@ def config_from_record(record: dict, source: str) -> Config:
 
 
 def _same_platform(stored: dict, here: dict, device: str | None) -> bool:
-    """Both on the CPU, and every ``PLATFORM_KEYS`` entry that the stored environment records is the same here."""
+    """Both on the CPU, and every ``PLATFORM_KEYS`` entry recorded and the same (an entry the stored environment
+    lacks is unknown: not the same platform, so a rounding difference is not called a defect)."""
     on_cpu = device is None or str(device).startswith("cpu")
-    return on_cpu and all(stored[key] == here.get(key) for key in PLATFORM_KEYS if key in stored)
+    return on_cpu and all(key in stored and stored[key] == here.get(key) for key in PLATFORM_KEYS)
 
 
 def compare(stored: dict, fresh: dict, same_platform: bool) -> list[dict]:
@@ -64,7 +65,10 @@ def compare(stored: dict, fresh: dict, same_platform: bool) -> list[dict]:
     equal), "differs" (on the same platform: a defect), "within interval" / "outside interval" (another platform:
     the fresh pooled stop-adjusted mean against the stored bootstrap 95% interval; the stops are shown beside),
     "missing" (the fresh run has no such complete method), or "not compared" (the stored method is incomplete, or
-    has no interval to compare with)."""
+    has no interval to compare with). Across platforms a method passes only where the fresh pooled mean lies in
+    the stored bootstrap interval *and* the run-by-run difference fresh - stored (the same seeds, so the same
+    noise) has a bootstrap 95% interval that holds 0: a shift that every run shares fails even when it is small
+    against the spread between runs."""
     rows = []
     for label, record in stored["methods"].items():
         again = fresh["methods"].get(label)
@@ -78,8 +82,10 @@ def compare(stored: dict, fresh: dict, same_platform: bool) -> list[dict]:
         before = cost_statistics(*record_costs(record))
         after = cost_statistics(*record_costs(again))
         low, high = before["bootstrap_ci95"]
+        shift = paired_statistics(record_costs(again)[0], record_costs(record)[0], record_costs(record)[1])
         row = {"method": label, "stored_mean": before["mean"], "fresh_mean": after["mean"],
-               "stored_bootstrap_ci95": [low, high], "stored_stops": record["summary"]["safety_stops"],
+               "stored_bootstrap_ci95": [low, high], "shift_bootstrap_ci95": shift["bootstrap_ci95"],
+               "stored_stops": record["summary"]["safety_stops"],
                "fresh_stops": again["summary"]["safety_stops"],
                "largest_run_difference": max((abs(a - b) for a, b in zip(*(
                    [math.nan if v is None else v for v in r["stop_adjusted_costs"]] for r in (record, again)))
@@ -91,7 +97,9 @@ def compare(stored: dict, fresh: dict, same_platform: bool) -> list[dict]:
         elif not (math.isfinite(low) and math.isfinite(high)):
             row["verdict"], row["why"] = "not compared", "no interval (fewer than two runs in the cost)"
         else:
-            row["verdict"] = "within interval" if low <= after["mean"] <= high else "outside interval"
+            shift_low, shift_high = shift["bootstrap_ci95"]
+            inside = low <= after["mean"] <= high and not (shift_low > 0 or shift_high < 0)
+            row["verdict"] = "within interval" if inside else "outside interval"
         rows.append(row)
     return rows
 
@@ -136,23 +144,31 @@ def passed(report: dict) -> bool:
         all(v in ("identical", "within interval", "not compared") for v in verdicts)
 
 
+def _pair(values) -> str:
+    low, high = values
+    return "-" if not (math.isfinite(low) and math.isfinite(high)) else f"[{low:.3g}, {high:.3g}]"
+
+
 def check_markdown(report: dict) -> str:
     """check.md: per method the verdict, the stored and fresh stop-adjusted means, the stops."""
     expectation = ("the same platform as the stored results: every number must be identical, bit for bit" if
                    report["same_platform"] else "another platform than the stored results (" + ", ".join(
                        f"{k} {report['stored_environment'][k]} there, {report['environment'][k]} here"
                        for k in PLATFORM_KEYS if report["stored_environment"][k] != report["environment"][k])
-                   + "): rounding may differ, so a fresh mean inside the stored bootstrap 95% interval passes")
+                   + "; an entry not recorded there is unknown): rounding may differ, so a method passes where its "
+                   "fresh mean lies inside the stored bootstrap 95% interval and the run-by-run shift's interval "
+                   "holds 0")
     lines = [f"# Check of {report['results']}", "", f"Rerun into {report['fresh']} on {expectation}.", "",
-             "| method | verdict | stored mean | fresh mean | stored bootstrap 95% | stops (stored / fresh) "
-             "| largest per-run difference |", "|---|---|---|---|---|---|---|"]
+             "| method | verdict | stored mean | fresh mean | stored bootstrap 95% | fresh - stored, bootstrap 95% "
+             "| stops (stored / fresh) | largest per-run difference |", "|---|---|---|---|---|---|---|---|"]
     for row in report["methods"]:
         if row["verdict"] in ("not compared", "missing"):
-            lines.append(f"| {row['method']} | {row['verdict']} ({row['why']}) | - | - | - | - | - |")
+            lines.append(f"| {row['method']} | {row['verdict']} ({row['why']}) | - | - | - | - | - | - |")
             continue
         low, high = row["stored_bootstrap_ci95"]
         lines.append(f"| {row['method']} | **{row['verdict']}** | {row['stored_mean']:.4f} | {row['fresh_mean']:.4f} "
-                     f"| [{low:.2f}, {high:.2f}] | {row['stored_stops']} / {row['fresh_stops']} "
+                     f"| [{low:.2f}, {high:.2f}] | {_pair(row['shift_bootstrap_ci95'])} "
+                     f"| {row['stored_stops']} / {row['fresh_stops']} "
                      f"| {row['largest_run_difference']:.3g} |")
     lines += ["", "Means: the stop-adjusted cost pooled over the seeds. " + (
         "Passed." if passed(report) else "**Failed**: see the verdicts above (nothing compared fails too)."), ""]

@@ -283,7 +283,8 @@ def run_experiment(config: Config, out: Path, *, resume: bool = False,
         if before != json.loads(json.dumps(resolved_system)):
             parts = sorted(k for k in resolved_system if not isinstance(before, dict) or before.get(k) != resolved_system[k])
             raise ConfigError(f"--resume {out}: the same config resolves to another system now ({', '.join(parts)} "
-                              "differ: a default of the system changed in the code?); its results would not pool "
+                              "differ: a default of the system changed in the code, or a torchclf that fingerprints "
+                              "systems differently wrote it: see the changelog); its results would not pool "
                               "with new ones: run into a new --out folder")
     planners = {}
     for method in methods:  # every planner is built and size-checked before anything is written

@@ -144,9 +144,12 @@ def _pool(definition: dict, records: dict, cells: list[int]) -> dict:
     return out
 
 
-def _seed_spread(definition: dict, records: dict, cells: list[int], method: str) -> dict:
-    """``seed_spread`` of the method's stop-adjusted cost: per seed, the mean and standard error over its runs in
-    ``cells`` (every seed pools the same cells, so the seed means share one expectation)."""
+def _seed_spread(definition: dict, records: dict, cells: list[int], method: str) -> dict | None:
+    """``seed_spread`` of the method's stop-adjusted cost in one cell: per seed, the mean and standard error of its
+    task (a seed whose task is missing is left out). None over several cells: there the within-seed errors would
+    hold the differences between the cells, and predict too wide a spread."""
+    if len(cells) != 1:
+        return None
     means, errors = [], []
     for seed in definition["seeds"]:
         done = [records[(c, method, seed)] for c in cells if (c, method, seed) in records]
@@ -162,7 +165,8 @@ def _mark(tables: list[dict]) -> None:
     """Holm over one table's comparisons (every method row of ``tables``, each {method: row}): the rows' paired
     differences get "significant"."""
     tested = [row["paired_vs_reference"] for methods in tables for row in methods.values()
-              if (row.get("paired_vs_reference") or {}).get("mean") is not None]
+              if isinstance((row.get("paired_vs_reference") or {}).get("mean"), float)
+              and math.isfinite(row["paired_vs_reference"]["mean"])]
     for paired, significant in zip(tested, holm([math.nan if p.get("p_value") is None else p["p_value"]
                                                  for p in tested])):
         paired["significant"] = significant
@@ -290,9 +294,10 @@ def sweep_markdown(summary: dict) -> str:
              f"the cost and are counted apart; stops: safety stops. Paired: method - {reference} in stop-adjusted "
              "cost, run by run on the same noise within each cell and seed, pooled (standard error, bootstrap 95% "
              "interval; * where significant at 5% after a Holm correction over the table's comparisons, on the "
-             "bootstrap p-values). Between-seed SD: the standard deviation of the method's seed means of the "
-             "stop-adjusted cost, with the one their standard errors predict in brackets; **!** where a chi-square "
-             "test rejects at 1% (a heavy tail, or a setting unstable across seeds).", ""]
+             "bootstrap p-values). Between-seed SD (per cell; - where a row pools several cells): the standard "
+             "deviation of the method's seed means of the stop-adjusted cost, with the one their standard errors "
+             "predict in brackets; **!** where a chi-square test rejects at 1% (a heavy tail, or a setting unstable "
+             "across seeds).", ""]
     columns = ["method", "executed cost [95% CI]", "stop-adjusted cost [95% CI]", "median", "bootstrap 95%", "stops",
                "failed runs", "tasks", "between-seed SD (predicted)", f"paired vs {reference} (SE) [bootstrap 95%]"]
     several = len(d["axes"]) > 1
