@@ -55,7 +55,15 @@ class NaiveTree:
             branch.update(y_mean + np.sqrt(S[0, 0]) * node, k=depth + 1)
             children.append(self.value(branch.x, branch.P, depth + 1, index * 3 + j, control_of))
         children = np.array(children)
+        if self.aggregation.startswith("cvar-"):
+            return stage + rockafellar_uryasev(children, GH3_WEIGHTS, float(self.aggregation[5:]))
         return stage + (children @ GH3_WEIGHTS if self.aggregation == "mean" else children.max())
+
+
+def rockafellar_uryasev(values, weights, alpha):
+    """CVaR_alpha of a discrete cost = min over t of t + E[(V - t)+] / alpha (Rockafellar & Uryasev 2000); the
+    objective is piecewise linear in t with its minimum at one of the values."""
+    return min(t + weights @ np.maximum(values - t, 0.0) / alpha for t in values)
 
 
 def per_node_controls(rng, batch, horizon, branches):
@@ -63,7 +71,7 @@ def per_node_controls(rng, batch, horizon, branches):
 
 
 # ----------------------------------------------------------------------- tests
-@pytest.mark.parametrize("aggregation", ["mean", "worst"])
+@pytest.mark.parametrize("aggregation", ["mean", "worst", "cvar-0.3", "cvar-0.9"])
 def test_expected_cost_equals_naive_recursion(aggregation, rng):
     ref = ALL["tunnel"]()
     horizon, means = 3, [[2.0, 0.05], [-4.0, 0.1]]
@@ -187,3 +195,34 @@ def test_bad_controls_are_rejected_with_the_expected_shapes():
         tc.expand_tree(ukf, tc.Expected(), root, 0, controls=torch.zeros(1, 0, 1, dtype=torch.float64))
     with pytest.raises(ValueError, match="batch shape"):
         tc.expand_tree(ukf, tc.Expected(), root[0], 1, controls=torch.zeros(1, 1, 1, dtype=torch.float64))
+
+
+def test_cvar_is_the_mean_at_one_and_the_worst_branch_near_zero_on_a_tree(rng):
+    ref = ALL["tunnel"]()
+    horizon, means = 3, [[2.0, 0.05], [-4.0, 0.1]]
+    controls = per_node_controls(rng, 2, horizon, 3)
+    ukf, rule, root = tc.UKF(ref.system), tc.GaussHermite(3), roots(ref.system, means)
+    tree = {a: tc.expand_tree(ukf, rule, root, horizon, controls=controls, aggregation=a)
+            for a in ("mean", "worst", "cvar-1", "cvar-1e-9", "cvar-0.5")}
+    assert torch.allclose(tree["cvar-1"].expected_cost, tree["mean"].expected_cost, rtol=1e-12, atol=0)
+    assert torch.allclose(tree["cvar-1e-9"].expected_cost, tree["worst"].expected_cost, rtol=1e-12, atol=0)
+    assert (tree["mean"].expected_cost < tree["cvar-0.5"].expected_cost).all()
+    assert (tree["cvar-0.5"].expected_cost < tree["worst"].expected_cost).all()
+
+
+def test_cvar_by_hand_with_weights_per_node_and_zero_weight_branches():
+    from torchclf.tree.rules import aggregate
+
+    values = torch.tensor([[1.0, 2.0, 3.0], [5.0, 9.0, 4.0]], dtype=torch.float64)
+    weights = torch.tensor([[0.5, 0.3, 0.2], [0.5, 0.0, 0.5]], dtype=torch.float64)
+    # row 0, alpha 0.4: all of 3 (0.2) and 0.2 of 2: (0.6 + 0.4) / 0.4 = 2.5; row 1: 9 has no weight, so 0.4 of 5
+    assert aggregate(values, weights, "cvar-0.4").tolist() == pytest.approx([2.5, 5.0])
+    assert aggregate(values, weights, "cvar-1").tolist() == pytest.approx([1.7, 4.5])
+    controls = values.clone().requires_grad_()
+    aggregate(controls, weights, "cvar-0.4").sum().backward()
+    assert controls.grad.flatten().tolist() == pytest.approx([0.0, 0.5, 0.5, 1.0, 0.0, 0.0])
+    for bad in ("cvar-0", "cvar-1.5", "cvar-x", "cvar", "median"):
+        with pytest.raises(ValueError, match="cvar-ALPHA"):
+            aggregate(values, weights, bad)
+    with pytest.raises(ValueError, match="ApproxCLFSettings.aggregation"):
+        tc.planners.ApproxCLFSettings(aggregation="cvar-2")

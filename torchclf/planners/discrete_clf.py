@@ -11,7 +11,7 @@ import torch
 from ..beliefs.chance import ChanceConstraint
 from ..beliefs.gaussian import Gaussian
 from ..beliefs.mixture import GaussianMixture
-from ..tree.rules import AGGREGATIONS, Expected, MeasurementRule
+from ..tree.rules import Expected, MeasurementRule, check_aggregation
 from ..models.system import System
 from ..tree.kernel import check_tree_size, expand_tree, tree_nodes
 from ..filters.ukf import UKF
@@ -33,7 +33,8 @@ class DiscreteCLFSettings:
     measurement_rule: MeasurementRule = Expected()
     """Representative measurements per step."""
     aggregation: str = "mean"
-    """"mean" over branches, or "worst" (max)."""
+    """"mean" over branches, "worst" (max), or "cvar-ALPHA" (the mean of the costliest branches of probability
+    ALPHA, 0 < ALPHA <= 1: between the two)."""
     mixture: str = "whole"
     """Given a GaussianMixture belief: "whole" (search over all its components), or "dominant" (its most
     probable component alone)."""
@@ -52,8 +53,7 @@ class DiscreteCLFSettings:
             raise ValueError(f"DiscreteCLFSettings.inputs: every value must be a finite number, got {self.inputs!r}")
         if self.mixture not in MIXTURE_VIEWS:
             raise ValueError(f"DiscreteCLFSettings.mixture: expected one of {MIXTURE_VIEWS}, got {self.mixture!r}")
-        if self.aggregation not in AGGREGATIONS:
-            raise ValueError(f"DiscreteCLFSettings.aggregation: expected one of {AGGREGATIONS}, got {self.aggregation!r}")
+        check_aggregation(self.aggregation, "DiscreteCLFSettings.aggregation")
         if not isinstance(self.measurement_rule, MeasurementRule):
             raise ValueError(f"DiscreteCLFSettings.measurement_rule: expected a MeasurementRule, got {self.measurement_rule!r}")
         if self.chance is not None:

@@ -302,7 +302,8 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
         controls: [B, N, m] sequence or [B, T, m] per-node controls (module docstring).
         input_set: [M, m] finite inputs enumerated at every node (instead of controls).
         start_step: time index k of the root; depth d is at time k + d.
-        aggregation: "mean" (expectation over branches) or "worst" (max over branches).
+        aggregation: "mean" (expectation over branches), "worst" (max over branches) or "cvar-ALPHA" (the mean
+            of the costliest branches of probability ALPHA; ``rules.cvar``).
         stage_penalty: ``penalty(predicted [B, nodes_d, C], d, k + d + 1) -> [B, nodes_d, C]``, added to the
             stage cost of each node and control (e.g. ``chance.ChancePenalty``: a chance constraint on the
             predicted state); it then counts with the node's path probability like every cost.

@@ -3,8 +3,10 @@
 Given a predicted belief and its predicted measurement density N(y_hat, S), a
 rule returns points [..., L, p] and weights [L] (summing to 1). The belief
 tree branches on them (paper, Sec. III-A). ``aggregate`` combines the values
-of the L branches: the weighted mean (the expectation) by default, or the
-worst case (max), the paper's "worst measurement realization".
+of the L branches: the weighted mean (the expectation) by default, the
+worst case (max), the paper's "worst measurement realization", or between
+the two the conditional value at risk "cvar-ALPHA": the mean of the costliest
+branches that carry probability ALPHA.
 
 On a ``GaussianMixture`` prior with K components the predicted measurement
 density is a mixture too (one N(y_hat_i, S_i) per component, batch [..., K]),
@@ -22,10 +24,9 @@ K = 1 gives the Gaussian rules exactly.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Literal
-
 import numpy as np
 import torch
 from torch import Tensor
@@ -35,8 +36,33 @@ from ..beliefs.gaussian import Gaussian, robust_cholesky
 from ..beliefs.mixture import GaussianMixture
 from ..filters.ukf import UKF, MeasurementPrediction
 
-Aggregation = Literal["mean", "worst"]
-AGGREGATIONS = ("mean", "worst")
+Aggregation = str
+AGGREGATIONS = ("mean", "worst", "cvar-ALPHA")
+"""The aggregations over branches; ALPHA in (0, 1], e.g. "cvar-0.2"."""
+
+
+def cvar_level(aggregation: str) -> float | None:
+    """ALPHA of a "cvar-ALPHA" aggregation; None for "mean" and "worst". ValueError for anything else."""
+    if aggregation in ("mean", "worst"):
+        return None
+    text = aggregation.removeprefix("cvar-") if isinstance(aggregation, str) else ""
+    try:
+        alpha = float(text) if text and text != aggregation else math.nan
+    except ValueError:
+        alpha = math.nan
+    if not 0 < alpha <= 1:
+        raise ValueError(f"aggregation: expected \"mean\", \"worst\" or \"cvar-ALPHA\" with 0 < ALPHA <= 1 (e.g. "
+                         f"\"cvar-0.2\"), got {aggregation!r}")
+    return alpha
+
+
+def check_aggregation(aggregation: str, where: str = "aggregation") -> str:
+    """``aggregation`` if valid (``cvar_level``); ValueError naming ``where`` otherwise."""
+    try:
+        cvar_level(aggregation)
+    except ValueError as error:
+        raise ValueError(f"{where}: {str(error).removeprefix('aggregation: ')}") from None
+    return aggregation
 
 
 class MeasurementRule:
@@ -190,12 +216,25 @@ class NoMeasurement(MeasurementRule):
 
 
 def aggregate(values: Tensor, weights: Tensor, aggregation: Aggregation = "mean") -> Tensor:
-    """Combine branch values [..., L] with weights [L] (or per node [..., L]) -> [...]: weighted mean or
-    worst case (max; a branch of weight 0, an unused hypothesis, does not count)."""
+    """Combine branch values [..., L] with weights [L] (or per node [..., L]) -> [...]: weighted mean, worst case
+    (max; a branch of weight 0, an unused hypothesis, does not count), or "cvar-ALPHA" (``cvar``)."""
     if aggregation == "mean":
         return matmul(values, weights) if weights.ndim == 1 else (values * weights).sum(-1)
     if aggregation == "worst":
         if weights.ndim == 1:
             return values.amax(-1)
         return torch.where(weights > 0, values, torch.full_like(values, -torch.inf)).amax(-1)
-    raise ValueError(f"aggregation: expected one of {AGGREGATIONS}, got {aggregation!r}")
+    return cvar(values, weights, cvar_level(aggregation))
+
+
+def cvar(values: Tensor, weights: Tensor, alpha: float) -> Tensor:
+    """The conditional value at risk of branch values [..., L] (costs: the upper tail) with weights [L] or
+    [..., L] summing to 1: the mean of the costliest branches that together carry probability ``alpha``, the
+    last one taken in part. ``alpha = 1`` is the weighted mean; ``alpha -> 0`` the worst branch of positive
+    weight. Differentiable in the values (as the mean and the max are, between ties)."""
+    weights = weights.expand_as(values)
+    ordered, order = values.sort(-1, descending=True)
+    mass = weights.gather(-1, order)
+    before = mass.cumsum(-1) - mass  # probability of the costlier branches
+    taken = (alpha - before).clamp_min(0.0).minimum(mass)
+    return (ordered * taken).sum(-1) / taken.sum(-1)

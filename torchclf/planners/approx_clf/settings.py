@@ -9,7 +9,7 @@ from ...beliefs.chance import ChanceConstraint
 from ...optimizers.base import check_integer
 from ...optimizers.gradient import GradientDescent
 from ...optimizers.newton import NewtonCG, ProjectedNewton
-from ...tree.rules import AGGREGATIONS, Expected, MeasurementRule
+from ...tree.rules import Expected, MeasurementRule, check_aggregation
 from ..base import MIXTURE_VIEWS
 
 CANDIDATE_KINDS = ("lqg", "warm", "mirrored", "probe+", "probe-")
@@ -33,7 +33,8 @@ class ApproxCLFSettings:
     measurement_rule: MeasurementRule = Expected()
     """Representative measurements per step; ``Expected()`` is the paper's configuration."""
     aggregation: str = "mean"
-    """"mean" over branches, or "worst" (max)."""
+    """"mean" over branches, "worst" (max), or "cvar-ALPHA" (the mean of the costliest branches of probability
+    ALPHA, 0 < ALPHA <= 1: between the two)."""
     mixture: str = "whole"
     """Given a GaussianMixture belief: "whole" (plan over all its components), or "dominant" (plan on its
     most probable component alone)."""
@@ -76,8 +77,7 @@ class ApproxCLFSettings:
             raise ValueError(f"ApproxCLFSettings.measurement_rule: expected a MeasurementRule, got {self.measurement_rule!r}")
         if self.mixture not in MIXTURE_VIEWS:
             raise ValueError(f"ApproxCLFSettings.mixture: expected one of {MIXTURE_VIEWS}, got {self.mixture!r}")
-        if self.aggregation not in AGGREGATIONS:
-            raise ValueError(f"ApproxCLFSettings.aggregation: expected one of {AGGREGATIONS}, got {self.aggregation!r}")
+        check_aggregation(self.aggregation, "ApproxCLFSettings.aggregation")
         if self.policy not in ("tree", "sequence"):
             raise ValueError(f"ApproxCLFSettings.policy: expected 'tree' or 'sequence', got {self.policy!r}")
         if self.chance is not None:
