@@ -230,7 +230,7 @@ def test_newton_and_the_lagrangian_on_a_batch_of_candidates_keep_every_node_and_
         assert float(first) <= epsilon + 1e-6
 
 
-@pytest.mark.parametrize("method", ["penalty", "augmented-lagrangian"])
+@pytest.mark.parametrize("method", ["penalty", "augmented-lagrangian", "log-penalty"])
 def test_an_inactive_constraint_changes_nothing(method):
     system = integrator(lower_limit=-5.0)
     belief = gaussian([[3.0]], [[[0.5]]])
@@ -300,7 +300,7 @@ def test_chance_settings_are_validated():
                   lambda: LQG(plain, LQGSettings(chance=ChanceConstraint(epsilon=0.1)))):
         with pytest.raises(ValueError, match="needs a system with state_constraints"):
             build()
-    with pytest.raises(ValueError, match=r"DiscreteCLFSettings.chance.method: expected one of \('prune', 'penalty'\)"):
+    with pytest.raises(ValueError, match=r"DiscreteCLFSettings.chance.method: expected one of \('prune', 'penalty', 'log-penalty'\)"):
         DiscreteCLFSettings(chance=ChanceConstraint(epsilon=0.1, method="augmented-lagrangian"))
 
 
@@ -311,16 +311,18 @@ def independent_penalty(belief, method, epsilon=0.02, weight=50.0, limit=12.0):
     std = var ** 0.5
     p = norm.sf((limit - mean) / std) + norm.cdf((-limit - mean) / std)
     g = p - epsilon
+    if method == "log-penalty":  # on log P(safe), the two walls' probabilities of holding multiplied
+        g = math.log1p(-epsilon) - (norm.logcdf((limit - mean) / std) + norm.logcdf((mean + limit) / std))
     value = (g > 0) * PRUNE_COST if method == "prune" else 0.5 * weight * (g.clip(min=0.0) ** 2)
     return torch.as_tensor(value, **F64)
 
 
-@pytest.mark.parametrize("method", ["prune", "penalty"])
+@pytest.mark.parametrize("method", ["prune", "penalty", "log-penalty"])
 def test_discrete_clf_with_constraints_matches_brute_force(method):
     system = tc.systems.tunnel()
     ukf = tc.UKF(system, tc.UnscentedSettings.isas())
     settings = DiscreteCLFSettings(horizon=2, measurement_rule=tc.GaussHermite(2), chance=ChanceConstraint(
-        epsilon=0.02, method=method, **({"weight": 50.0} if method == "penalty" else {})))
+        epsilon=0.02, method=method, **({"weight": 50.0} if method != "prune" else {})))
     planner = DiscreteCLF(system, settings, ukf)
     belief = gaussian([[9.5, 0.15], [-10.0, -0.1], [0.5, 0.0]], [[[1.5, 0.05], [0.05, 0.03]]] * 3)
     result = planner.plan(belief, 0)
@@ -385,3 +387,35 @@ method = "penalty"
         config_from_dict(tomllib.loads(text + "iterations = 5\n"), "c.toml")
     with pytest.raises(ConfigError, match=r"\[planners.Safe\]: chance_epsilon moved into the chance table"):
         config_from_dict(tomllib.loads(text.replace("[planners.Safe.chance]\nepsilon", "chance_epsilon")), "c.toml")
+
+
+@pytest.mark.parametrize("violation", [0.999, 1 - 1e-12])
+def test_the_log_penalty_keeps_pulling_where_the_violation_is_deep(violation):
+    """x ~ N(m, 0.5) against x >= 2: where P(violation) -> 1 the quadratic penalty's pull on m fades with the
+    normal density; the log penalty's grows like the margin z (d/dz -log Phi(-z) -> z)."""
+    system, epsilon = integrator(lower_limit=2.0), 0.05
+    z = norm.isf(1 - violation)  # P(x < 2) = violation  <=>  m = 2 - z sqrt(0.5)
+    pulls = {}
+    for method in ("penalty", "log-penalty"):
+        mean = torch.tensor([[2.0 - z * math.sqrt(0.5)]], **F64, requires_grad=True)
+        belief = tc.Gaussian(mean, torch.tensor([[[0.5]]], **F64))
+        penalty = ChancePenalty(system.state_constraints, epsilon, 1e3, method)
+        assert float(penalty.probability(belief, 1).detach()) == pytest.approx(violation, rel=1e-9)
+        penalty(belief, 0, 1).sum().backward()
+        pulls[method] = -float(mean.grad)  # the penalty falls as the mean moves back inside
+    assert pulls["log-penalty"] > 0 and pulls["penalty"] >= 0
+    # -log P(safe) = -log Phi(-z): its slope in m is rho g phi(z) / (Phi(-z) sqrt(0.5)), with g = -log Phi(-z)
+    # + log(1 - epsilon); the quadratic's is rho (P - epsilon) phi(z) / sqrt(0.5)
+    g = -norm.logcdf(-z) + math.log1p(-epsilon)
+    assert pulls["log-penalty"] == pytest.approx(1e3 * g * math.exp(norm.logpdf(z) - norm.logcdf(-z)) / math.sqrt(0.5),
+                                                 rel=1e-6)
+    assert pulls["log-penalty"] > 1e3 * pulls["penalty"]
+
+
+def test_the_log_penalty_is_the_quadratic_penalty_near_the_threshold():
+    system, epsilon = integrator(lower_limit=2.0), 0.05
+    z = norm.isf(epsilon + 1e-4)  # P(violation) just above epsilon
+    belief = gaussian([[2.0 + z * math.sqrt(0.5)]], [[[0.5]]])
+    quadratic = float(ChancePenalty(system.state_constraints, epsilon, 1e3, "penalty")(belief, 0, 1))
+    logarithmic = float(ChancePenalty(system.state_constraints, epsilon, 1e3, "log-penalty")(belief, 0, 1))
+    assert quadratic > 0 and logarithmic == pytest.approx(quadratic / (1 - epsilon) ** 2, rel=1e-3)

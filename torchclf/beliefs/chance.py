@@ -19,6 +19,11 @@ the node, before its measurement), g = P(violation) - epsilon:
 - ``"penalty"``: rho/2 max(0, g)^2;
 - ``"augmented-lagrangian"``: (max(0, lambda + rho g)^2 - lambda^2) / (2 rho), with one multiplier lambda per
   node, updated lambda <- max(0, lambda + rho g) between solves (Powell-Hestenes-Rockafellar);
+- ``"log-penalty"``: rho/2 max(0, log(1 - epsilon) - log P(safe))^2, on the log of the probability of *keeping*
+  the constraints (``safe_log_probability``). Near the threshold it is the quadratic penalty (g / (1 - epsilon)
+  to first order); where a violation is deep, P(violation) -> 1 and the quadratic penalty's pull on the state
+  fades with the Gaussian density, but -log P(safe) grows like z^2 / 2 in the margin z, so its gradient keeps
+  growing like z;
 - ``"prune"`` (DiscreteCLF): a fixed cost ``PRUNE_COST`` wherever g > 0.
 
 The tree adds the penalty to the node's stage cost, so the planner's objective weighs each node's penalty
@@ -40,7 +45,7 @@ from .mixture import GaussianMixture
 from ..models.system import StateConstraints
 
 BOUNDS = ("union", "max")
-PENALTY_METHODS = ("penalty", "augmented-lagrangian", "prune")
+PENALTY_METHODS = ("penalty", "augmented-lagrangian", "log-penalty", "prune")
 NEGATIVE_VARIANCE = 1e-12
 """a'Pa below -this x |a|^2 max |P_ij| comes from a covariance that is not positive semi-definite (beyond rounding)."""
 PRUNE_COST = 1e6
@@ -82,6 +87,22 @@ def violation_log_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: 
     return torch.logsumexp(per_halfspace, -1).clamp_max(0.0)
 
 
+def safe_log_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: Tensor) -> Tensor:
+    """log P(the belief [...] keeps A x <= b) [...], finite and accurate deep into a violation: per component the
+    product of the half-spaces' probabilities of holding, sum_j log Phi(-z_j) (exact for one half-space, and for
+    half-spaces that no component nears at once, as the tunnel's two walls), then the log of the weighted sum over
+    a mixture's components. Outside a half-space a zero-variance belief gives -inf (the penalty clamps it at the
+    log of the smallest normal number)."""
+    mean, cov = (belief.means, belief.covs) if isinstance(belief, GaussianMixture) else (belief.mean, belief.cov)
+    flipped = halfspace_log_probabilities(mean, cov, -A, -b)  # log P(a'x < b): of holding, by symmetry
+    kept = flipped.sum(-1)  # [..., (K)]
+    if not isinstance(belief, GaussianMixture):
+        return kept
+    log_w = belief.log_weights - torch.logsumexp(belief.log_weights, -1, keepdim=True)
+    log_w = torch.where(torch.isfinite(log_w), log_w, torch.full_like(log_w, -math.inf))
+    return torch.logsumexp(log_w + kept, -1)
+
+
 def violation_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: Tensor, bound: str = "union") -> Tensor:
     """P(the belief [...] violates A x <= b) [...]: exact per half-space, combined by ``bound`` (module docstring)."""
     return violation_log_probability(belief, A, b, bound).exp()
@@ -99,10 +120,11 @@ class ChanceConstraint:
     epsilon: float
     """The allowed violation probability, in (0, 1)."""
     method: str | None = None
-    """ApproxCLF: "augmented-lagrangian" (default) or "penalty"; DiscreteCLF: "prune" (default) or "penalty";
-    LQG: "back-off" (its only one). None: the planner's default."""
+    """ApproxCLF: "augmented-lagrangian" (default), "penalty" or "log-penalty"; DiscreteCLF: "prune" (default),
+    "penalty" or "log-penalty"; LQG: "back-off" (its only one). None: the planner's default."""
     weight: float = 1e3
-    """rho of the "penalty" and "augmented-lagrangian" methods, in cost units per squared probability."""
+    """rho of the "penalty", "log-penalty" and "augmented-lagrangian" methods, in cost units per squared
+    probability (per squared log-probability for "log-penalty")."""
     bound: str = "union"
     """Several half-spaces in a tree planner: "union" (Boole's bound, conservative) or "max"."""
     iterations: int = 3
@@ -137,7 +159,8 @@ class ChanceConstraint:
     def fields_read(self) -> tuple[str, ...]:
         """The fields the (resolved) method reads."""
         return {"back-off": ("epsilon", "method"), "prune": ("epsilon", "method", "bound"),
-                "penalty": ("epsilon", "method", "weight", "bound")}.get(self.method, CHANCE_FIELDS)
+                "penalty": ("epsilon", "method", "weight", "bound"),
+                "log-penalty": ("epsilon", "method", "weight")}.get(self.method, CHANCE_FIELDS)
 
     def penalty(self, constraints: StateConstraints) -> ChancePenalty:
         """The tree planners' penalty for the system's ``constraints`` (the method resolved)."""
@@ -182,6 +205,12 @@ class ChancePenalty:
         return self.probability(belief, k) - self.epsilon
 
     def __call__(self, predicted, depth: int, k: int) -> Tensor:
+        if self.method == "log-penalty":
+            A, b = self.constraints.at(k)
+            safe = safe_log_probability(predicted, A, b)
+            safe = safe.clamp_min(math.log(torch.finfo(safe.dtype).tiny))  # a certain violation: large, finite
+            g = math.log1p(-self.epsilon) - safe
+            return 0.5 * self.weight * g.clamp_min(0.0) ** 2
         g = self.excess(predicted, k)
         if self.method == "prune":
             return torch.where(g > 0, torch.full_like(g, PRUNE_COST), torch.zeros_like(g))

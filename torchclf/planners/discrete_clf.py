@@ -17,7 +17,7 @@ from ..tree.kernel import check_tree_size, expand_tree, tree_nodes
 from ..filters.ukf import UKF
 from .base import MIXTURE_VIEWS, Planner, PlanResult, PlanStatus, check_belief_batch
 
-CHANCE_METHODS = ("prune", "penalty")
+CHANCE_METHODS = ("prune", "penalty", "log-penalty")
 """The chance-constraint methods DiscreteCLF offers, its default first."""
 
 
@@ -41,7 +41,8 @@ class DiscreteCLFSettings:
     chance: ChanceConstraint | None = None
     """A chance constraint on the child of every (node, input) (``beliefs/chance.py``): method "prune" (default: an
     input whose child violates costs ``chance.PRUNE_COST``, so it is chosen only where every input violates) or
-    "penalty" (rho/2 max(0, P - epsilon)^2). None: none."""
+    "penalty" (rho/2 max(0, P - epsilon)^2) or "log-penalty" (on log P(safe), which keeps pulling where a
+    violation is deep). None: none."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:

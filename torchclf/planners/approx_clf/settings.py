@@ -19,7 +19,7 @@ AUTO_COMPILE_CALLS = 1500
 graphs took 60-80 s. Over three runs of ``scripts/benchmark.py --kernel``, compiling saved 0.05-0.1 s per one-robot
 plan at N = 10 on one UKF (pays back after 600-1600 plans), 0.14-0.19 s on the K = 2 mixture on a busy machine but
 nothing on an idle one, and 1.0-1.3x on 50 robots: elsewhere it may never pay back."""
-CHANCE_METHODS = ("augmented-lagrangian", "penalty")
+CHANCE_METHODS = ("augmented-lagrangian", "penalty", "log-penalty")
 """The chance-constraint methods ApproxCLF offers, its default first."""
 OPTIMIZER_TYPES = (GradientDescent, ProjectedNewton, NewtonCG)
 
@@ -58,8 +58,8 @@ class ApproxCLFSettings:
     as ``simulate`` does) that it will plan at least ``AUTO_COMPILE_CALLS`` times, enough to pay the compile back."""
     chance: ChanceConstraint | None = None
     """A chance constraint at every tree node, in the path-weighted sense of ``beliefs/chance.py`` (the plan's
-    ``expected_cost`` then includes the penalty); method "augmented-lagrangian" (default) or "penalty". None:
-    none."""
+    ``expected_cost`` then includes the penalty); method "augmented-lagrangian" (default), "penalty" or
+    "log-penalty" (on log P(safe), which keeps pulling where a violation is deep). None: none."""
 
     def __post_init__(self) -> None:
         check_integer("ApproxCLFSettings", "horizon", self.horizon, 1)
