@@ -290,7 +290,7 @@ def test_chance_settings_are_validated():
     from torchclf.runs.config import settings_record
     assert settings_record(LQGSettings(chance=ChanceConstraint(0.1)))["chance"] == {"epsilon": 0.1, "method": "back-off"}
     assert set(settings_record(ApproxCLFSettings(chance=ChanceConstraint(0.1)))["chance"]) == {
-        "epsilon", "method", "weight", "bound", "iterations"}
+        "epsilon", "method", "weight", "bound", "iterations", "hypothesis_floor"}
     plain = tc.System(dynamics=lambda x, u, k: x + u, measure=lambda x, k: x, process_noise=[[0.1]],
                       measurement_noise=[[0.1]], input_lower=[-1.0], input_upper=[1.0],
                       cost=tc.QuadraticCost([[1.0]], [[0.1]], **F64), initial_mean=torch.tensor([1.0], **F64),
@@ -419,3 +419,47 @@ def test_the_log_penalty_is_the_quadratic_penalty_near_the_threshold():
     quadratic = float(ChancePenalty(system.state_constraints, epsilon, 1e3, "penalty")(belief, 0, 1))
     logarithmic = float(ChancePenalty(system.state_constraints, epsilon, 1e3, "log-penalty")(belief, 0, 1))
     assert quadratic > 0 and logarithmic == pytest.approx(quadratic / (1 - epsilon) ** 2, rel=1e-3)
+
+
+def _two_hypotheses(light: float = 0.1):
+    """x ~ 0.9 N(5, 0.1) + 0.1 N(2.6, 0.1) against x >= 2: the light hypothesis sits near the limit."""
+    return tc.GaussianMixture(torch.tensor([[1.0 - light, light]], **F64).log(), torch.tensor([[[5.0], [2.6]]], **F64),
+                              torch.tensor([[[[0.1]], [[0.1]]]], **F64))
+
+
+def test_the_per_hypothesis_constraint_holds_a_light_hypothesis_that_the_weighted_sum_lets_violate():
+    system, epsilon = integrator(lower_limit=2.0), 0.05
+    belief = _two_hypotheses(0.1)
+    common = dict(horizon=1, candidates=1, continuation_steps=0,
+                  optimizer=ProjectedNewton(iterations=30, tolerance=1e-12, fallback=None))
+    plans = {}
+    for name, floor in (("sum", None), ("each", 0.05)):
+        planner = ApproxCLF(system, ApproxCLFSettings(**common, chance=ChanceConstraint(
+            epsilon, iterations=40, hypothesis_floor=floor)), components=2)
+        u = planner.plan(belief, 0).input
+        # the light component's own violation after the input: x1 ~ N(2.6 + u, 0.1 + 0.1)
+        plans[name] = (float(u), float(norm.cdf((2.0 - 2.6 - float(u)) / math.sqrt(0.2))),
+                       float(planner.violation_probabilities(belief, u[:, None], 0)[0]))
+    u_sum, light_sum, mixture_sum = plans["sum"]
+    u_each, light_each, mixture_each = plans["each"]
+    assert mixture_sum == pytest.approx(epsilon, abs=1e-5) and light_sum > 0.3  # the sum dilutes the light one
+    assert light_each <= epsilon + 1e-5 and light_each == pytest.approx(epsilon, abs=1e-4)  # held at epsilon
+    assert u_each > u_sum
+    # with the floor above the light weight only the heavy component is held: its own P(x1 < 2) = epsilon
+    heavy = float(ApproxCLF(system, ApproxCLFSettings(**common, chance=ChanceConstraint(
+        epsilon, iterations=40, hypothesis_floor=0.2)), components=2).plan(belief, 0).input)
+    assert norm.cdf((2.0 - 5.0 - heavy) / math.sqrt(0.2)) == pytest.approx(epsilon, abs=1e-6) and heavy < u_sum
+
+
+def test_the_per_hypothesis_penalties_add_over_the_held_components():
+    system = integrator(lower_limit=2.0)
+    belief = _two_hypotheses(0.1)
+    for method in ("penalty", "log-penalty", "augmented-lagrangian"):
+        each = ChancePenalty(system.state_constraints, 0.05, 10.0, method, hypothesis_floor=0.05)
+        alone = [ChancePenalty(system.state_constraints, 0.05, 10.0, method)(
+            tc.Gaussian(belief.means[:, i], belief.covs[:, i]), 0, 1) for i in range(2)]
+        assert torch.allclose(each(belief, 0, 1), alone[0] + alone[1], rtol=1e-12)
+        floored = ChancePenalty(system.state_constraints, 0.05, 10.0, method, hypothesis_floor=0.5)
+        assert torch.allclose(floored(belief, 0, 1), alone[0], rtol=1e-12, atol=1e-300)
+    with pytest.raises(ValueError, match="hypothesis_floor: must be None or in"):
+        ChanceConstraint(0.05, hypothesis_floor=1.0)

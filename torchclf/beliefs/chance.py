@@ -29,6 +29,11 @@ the node, before its measurement), g = P(violation) - epsilon:
 The tree adds the penalty to the node's stage cost, so the planner's objective weighs each node's penalty
 with the node's path probability: that is the path-weighted sense of "P(violation) <= epsilon at every
 node". A node that cannot be reached (path weight 0) constrains nothing.
+
+On a mixture the constraint is on the mixture's probability, the weighted sum over its components, unless
+``hypothesis_floor`` is set: then every component whose weight exceeds the floor must keep its own
+P(violation | component i) <= epsilon (the robust, per-hypothesis view), and the penalties of the components add.
+A light hypothesis that heads for a wall is then held back although its weight dilutes it in the sum.
 """
 
 from __future__ import annotations
@@ -108,7 +113,7 @@ def violation_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: Tens
     return violation_log_probability(belief, A, b, bound).exp()
 
 
-CHANCE_FIELDS = ("epsilon", "method", "weight", "bound", "iterations")
+CHANCE_FIELDS = ("epsilon", "method", "weight", "bound", "iterations", "hypothesis_floor")
 
 
 @dataclass(frozen=True)
@@ -129,6 +134,9 @@ class ChanceConstraint:
     """Several half-spaces in a tree planner: "union" (Boole's bound, conservative) or "max"."""
     iterations: int = 3
     """"augmented-lagrangian": multiplier updates, each followed by a solve at gamma = 1."""
+    hypothesis_floor: float | None = None
+    """On a mixture: None constrains the mixture's P(violation), the weighted sum over the components; a number in
+    [0, 1) constrains P(violation | component) of every component whose weight exceeds it."""
 
     def __post_init__(self) -> None:
         if isinstance(self.epsilon, bool) or not isinstance(self.epsilon, (int, float)) or not 0 < self.epsilon < 1:
@@ -142,6 +150,7 @@ class ChanceConstraint:
             raise ValueError(f"ChanceConstraint.bound: expected one of {BOUNDS}, got {self.bound!r}")
         if not isinstance(self.iterations, int) or isinstance(self.iterations, bool) or self.iterations < 0:
             raise ValueError(f"ChanceConstraint.iterations: must be an integer >= 0, got {self.iterations!r}")
+        check_floor(self.hypothesis_floor, "ChanceConstraint.hypothesis_floor")
 
     def resolved(self, owner: str, methods: tuple[str, ...]) -> ChanceConstraint:
         """This constraint with ``method`` set (None: ``methods[0]``), refused if ``owner`` does not offer it."""
@@ -158,13 +167,29 @@ class ChanceConstraint:
 
     def fields_read(self) -> tuple[str, ...]:
         """The fields the (resolved) method reads."""
-        return {"back-off": ("epsilon", "method"), "prune": ("epsilon", "method", "bound"),
-                "penalty": ("epsilon", "method", "weight", "bound"),
-                "log-penalty": ("epsilon", "method", "weight")}.get(self.method, CHANCE_FIELDS)
+        return {"back-off": ("epsilon", "method"), "prune": ("epsilon", "method", "bound", "hypothesis_floor"),
+                "penalty": ("epsilon", "method", "weight", "bound", "hypothesis_floor"),
+                "log-penalty": ("epsilon", "method", "weight", "hypothesis_floor")}.get(self.method, CHANCE_FIELDS)
 
     def penalty(self, constraints: StateConstraints) -> ChancePenalty:
         """The tree planners' penalty for the system's ``constraints`` (the method resolved)."""
-        return ChancePenalty(constraints, self.epsilon, self.weight, self.method, self.bound)
+        return ChancePenalty(constraints, self.epsilon, self.weight, self.method, self.bound,
+                             hypothesis_floor=self.hypothesis_floor)
+
+
+def check_floor(floor, where: str) -> None:
+    """A hypothesis floor is None or a number in [0, 1); ValueError naming ``where`` otherwise."""
+    if floor is not None and (isinstance(floor, bool) or not isinstance(floor, (int, float)) or not 0 <= floor < 1):
+        raise ValueError(f"{where}: must be None or in [0, 1), got {floor!r}")
+
+
+def component_violation_log_probabilities(belief: GaussianMixture, A: Tensor, b: Tensor, bound: str = "union"
+                                          ) -> Tensor:
+    """log P(violation | component i) [..., K] of a mixture [...], each combined over the half-spaces by ``bound``."""
+    per_halfspace = halfspace_log_probabilities(belief.means, belief.covs, A, b)  # [..., K, c]
+    if bound == "max":
+        return per_halfspace.amax(-1)
+    return torch.logsumexp(per_halfspace, -1).clamp_max(0.0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,7 +208,10 @@ class ChancePenalty:
     method: str = "penalty"
     bound: str = "union"
     multipliers: tuple[Tensor, ...] | None = None
-    """The augmented Lagrangian's lambda per depth, each broadcasting against [B, nodes_d, C]; None: all 0."""
+    """The augmented Lagrangian's lambda per depth, each broadcasting against [B, nodes_d, C] (per hypothesis
+    [B, nodes_d, C, K]); None: all 0."""
+    hypothesis_floor: float | None = None
+    """None: the mixture's probability; else every component heavier than this keeps its own (module docstring)."""
 
     def __post_init__(self) -> None:
         if not 0 < self.epsilon < 1:
@@ -194,6 +222,16 @@ class ChancePenalty:
             raise ValueError(f"method: expected one of {PENALTY_METHODS}, got {self.method!r}")
         if self.bound not in BOUNDS:
             raise ValueError(f"bound: expected one of {BOUNDS}, got {self.bound!r}")
+        check_floor(self.hypothesis_floor, "hypothesis_floor")
+
+    def per_hypothesis(self, belief) -> bool:
+        """Whether this penalty constrains ``belief``'s components one by one."""
+        return self.hypothesis_floor is not None and isinstance(belief, GaussianMixture)
+
+    def _held(self, belief: GaussianMixture) -> Tensor:
+        """[..., K] bool: the components heavier than the floor (the ones constrained)."""
+        weights = (belief.log_weights - torch.logsumexp(belief.log_weights, -1, keepdim=True)).exp()
+        return weights > self.hypothesis_floor
 
     def probability(self, belief, k: int) -> Tensor:
         """P(violation) [...] of beliefs [...] at time k."""
@@ -201,23 +239,40 @@ class ChancePenalty:
         return violation_probability(belief, A, b, self.bound)
 
     def excess(self, belief, k: int) -> Tensor:
-        """g = P(violation) - epsilon [...]."""
-        return self.probability(belief, k) - self.epsilon
+        """g = P(violation) - epsilon [...]; per hypothesis [..., K], P(violation | component) - epsilon, and
+        -epsilon for a component at or below the floor (it constrains nothing)."""
+        if not self.per_hypothesis(belief):
+            return self.probability(belief, k) - self.epsilon
+        A, b = self.constraints.at(k)
+        probability = component_violation_log_probabilities(belief, A, b, self.bound).exp()
+        return torch.where(self._held(belief), probability, torch.zeros_like(probability)) - self.epsilon
+
+    def _log_excess(self, belief, k: int) -> Tensor:
+        """The log penalty's g = log(1 - epsilon) - log P(safe) [...] (per hypothesis [..., K], 0 below the floor)."""
+        A, b = self.constraints.at(k)
+        if self.per_hypothesis(belief):
+            flipped = halfspace_log_probabilities(belief.means, belief.covs, -A, -b).sum(-1)  # [..., K]
+        else:
+            flipped = safe_log_probability(belief, A, b)
+        safe = flipped.clamp_min(math.log(torch.finfo(flipped.dtype).tiny))  # a certain violation: large, finite
+        g = math.log1p(-self.epsilon) - safe
+        return torch.where(self._held(belief), g, torch.zeros_like(g)) if self.per_hypothesis(belief) else g
 
     def __call__(self, predicted, depth: int, k: int) -> Tensor:
         if self.method == "log-penalty":
-            A, b = self.constraints.at(k)
-            safe = safe_log_probability(predicted, A, b)
-            safe = safe.clamp_min(math.log(torch.finfo(safe.dtype).tiny))  # a certain violation: large, finite
-            g = math.log1p(-self.epsilon) - safe
-            return 0.5 * self.weight * g.clamp_min(0.0) ** 2
-        g = self.excess(predicted, k)
-        if self.method == "prune":
-            return torch.where(g > 0, torch.full_like(g, PRUNE_COST), torch.zeros_like(g))
-        if self.method == "penalty":
-            return 0.5 * self.weight * g.clamp_min(0.0) ** 2
-        lam = torch.zeros_like(g) if self.multipliers is None else self.multipliers[depth]
-        return ((lam + self.weight * g).clamp_min(0.0) ** 2 - lam ** 2) / (2.0 * self.weight)
+            value = 0.5 * self.weight * self._log_excess(predicted, k).clamp_min(0.0) ** 2
+        else:
+            g = self.excess(predicted, k)
+            if self.method == "prune":
+                value = torch.where(g > 0, torch.full_like(g, PRUNE_COST), torch.zeros_like(g))
+            elif self.method == "penalty":
+                value = 0.5 * self.weight * g.clamp_min(0.0) ** 2
+            else:
+                lam = torch.zeros_like(g) if self.multipliers is None else self.multipliers[depth]
+                value = ((lam + self.weight * g).clamp_min(0.0) ** 2 - lam ** 2) / (2.0 * self.weight)
+        if self.per_hypothesis(predicted):  # the components' penalties add (prune: once, if any violates)
+            value = value.amax(-1) if self.method == "prune" else value.sum(-1)
+        return value
 
     def updated_multipliers(self, excesses: list[Tensor]) -> tuple[Tensor, ...]:
         """lambda <- max(0, lambda + rho g) per depth, from the excesses g [B, nodes_d, C] at the current solution."""
