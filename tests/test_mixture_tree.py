@@ -258,3 +258,56 @@ def test_planning_over_a_mixture_with_a_negligible_second_component_is_planning_
         on_gaussian = planner.plan(gaussian, 0)
         torch.testing.assert_close(on_mixture.input, on_gaussian.input, rtol=0, atol=1e-6)
         torch.testing.assert_close(on_mixture.expected_cost, on_gaussian.expected_cost, rtol=1e-6, atol=0)
+
+
+def _first_depth_setup():
+    system = tc.systems.tunnel()
+    ukf = tc.UKF(system, tc.UnscentedSettings.isas())
+    means = torch.tensor([[[2.0, 0.1], [-2.0, -0.1]], [[4.0, 0.0], [-3.5, 0.05]]], **F64)
+    covs = torch.tensor([[[0.5, 0.02], [0.02, 0.03]]], **F64).expand(2, 2, 2, 2)
+    root = GaussianMixture(torch.tensor([[0.7, 0.3], [0.4, 0.6]], **F64).log(), means, covs)
+    return system, ukf, root
+
+
+@pytest.mark.parametrize("depths, same_as", [(3, "hypotheses"), (5, "hypotheses"), (0, "expected")])
+def test_first_depth_hypotheses_equals_the_full_trees_at_the_ends(depths, same_as):
+    from torchclf import FirstDepths
+
+    system, ukf, root = _first_depth_setup()
+    horizon = 3
+    reference = Hypotheses() if same_as == "hypotheses" else tc.Expected()
+    L = reference.branches(1, 2)
+    generator = torch.Generator().manual_seed(3)
+    controls = 0.2 * torch.rand(2, tc.tree_control_count(horizon, L), 1, generator=generator, **F64) - 0.1
+    switched = FirstDepths(Hypotheses(), depths, tc.Expected())
+    assert switched.depth_branches(1, 2, horizon) == (L,) * horizon
+    full = tc.expand_tree(ukf, reference, root, horizon, controls=controls)
+    mixed = tc.expand_tree(ukf, switched, root, horizon, controls=controls)
+    assert torch.equal(mixed.expected_cost, full.expected_cost)
+
+
+def test_first_depth_hypotheses_branch_only_where_told_and_plan():
+    from torchclf import FirstDepths
+    from torchclf.planners import ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings
+    from torchclf.runs.config import parse_rule, rule_name
+
+    system, ukf, root = _first_depth_setup()
+    rule = FirstDepths(Hypotheses(), 2, tc.Expected())
+    assert rule.depth_branches(1, 2, 4) == (2, 2, 1, 1)
+    assert tc.tree_nodes(4, rule.depth_branches(1, 2, 4)) == [1, 2, 4, 4, 4]
+    assert tc.tree_control_count(4, (2, 2, 1, 1)) == 1 + 2 + 4 + 4
+    sequence = torch.full((2, 4, 1), 0.05, **F64)
+    tree = tc.expand_tree(ukf, rule, root, 4, controls=sequence)
+    assert [w.shape[-1] for w in tree.branch_weights] == [2, 2, 1, 1]
+    per_node = tc.expand_tree(ukf, rule, root, 4, controls=torch.full((2, 11, 1), 0.05, **F64))
+    assert torch.allclose(per_node.expected_cost, tree.expected_cost, rtol=1e-13)
+    planner = ApproxCLF(system, ApproxCLFSettings(horizon=4, measurement_rule=rule), components=2)
+    result = planner.plan(root, 0)
+    assert result.input.shape == (2, 1) and torch.isfinite(result.expected_cost).all()
+    assert planner.branches() == [2, 2, 1, 1] and planner.tree_nodes() == 1 + 2 + 4 + 4 + 4
+    discrete = DiscreteCLF(system, DiscreteCLFSettings(horizon=3, measurement_rule=FirstDepths(Hypotheses(), 1)),
+                           ukf, components=2)
+    assert discrete.branches() == [2, 1, 1] and torch.isfinite(discrete.plan(root, 0).expected_cost).all()
+    assert parse_rule("hypotheses-2") == rule and rule_name(rule) == "hypotheses-2"
+    with pytest.raises(ValueError, match="FirstDepths.depths"):
+        FirstDepths(Hypotheses(), -1)

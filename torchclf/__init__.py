@@ -15,7 +15,7 @@ from .filters.gaussian_sum import GaussianSumSettings, GaussianSumUKF
 from .filters.particle import ParticleBelief, ParticleFilter, ParticleSettings
 from .filters.ukf import UKF, MeasurementPrediction, UnscentedSettings
 from .tree.kernel import BeliefTree, expand_tree, tree_control_count, tree_nodes
-from .tree.rules import Expected, GaussHermite, Hypotheses, MeasurementRule, NoMeasurement, SigmaPoints, aggregate
+from .tree.rules import Expected, FirstDepths, GaussHermite, Hypotheses, MeasurementRule, NoMeasurement, SigmaPoints, aggregate
 from .optimizers.base import OptimizerResult
 from .optimizers.gradient import GradientDescent
 from .optimizers.newton import NewtonCG, ProjectedNewton
@@ -28,7 +28,7 @@ __version__ = "0.1.0"
 __all__ = [
     "ApproxCLF", "ApproxCLFSettings", "BeliefTree", "ChanceConstraint", "Controller", "Cost", "DiscreteCLF", "DiscreteCLFSettings",
     "Expected", "Gaussian", "GaussHermite", "GaussianMixture", "GaussianSumSettings",
-    "GaussianSumUKF", "GradientDescent", "Hypotheses", "LQG", "LQGSettings", "MeasurementPrediction",
+    "FirstDepths", "GaussianSumUKF", "GradientDescent", "Hypotheses", "LQG", "LQGSettings", "MeasurementPrediction",
     "MeasurementRule", "NewtonCG", "NoMeasurement", "OLF", "OptimizerResult", "Oracle", "ParticleBelief",
     "ParticleFilter", "ParticleSettings", "PlanResult", "PlanStatus", "Planner", "ProjectedNewton", "QuadraticCost",
     "ReferenceResults", "Scenario", "SigmaPoints", "SingleUKF", "SimulationResult", "StateConstraints", "System",

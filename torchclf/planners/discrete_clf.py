@@ -102,14 +102,20 @@ class DiscreteCLF(Planner):
                              "state_constraints")
         self.penalty = None if chance is None else chance.penalty(system.state_constraints)
 
-    def branches(self) -> int:
-        return self.settings.measurement_rule.branches(self.system.measurement_dim, self.components)
+    def branches(self) -> int | list[int]:
+        """L per node, or L per depth where it varies (``FirstDepths``)."""
+        per_depth = self._depth_branches()
+        return per_depth[0] if len(set(per_depth)) == 1 else list(per_depth)
+
+    def _depth_branches(self) -> tuple[int, ...]:
+        return self.settings.measurement_rule.depth_branches(self.system.measurement_dim, self.components,
+                                                             self.settings.horizon)
 
     def tree_nodes(self) -> int:
-        return sum(tree_nodes(self.settings.horizon, self.branches(), self.inputs.shape[0]))
+        return sum(tree_nodes(self.settings.horizon, self._depth_branches(), self.inputs.shape[0]))
 
     def check_size(self, batch: int) -> None:
-        check_tree_size(self.settings.horizon, self.branches(), batch, self.system.state_dim, self.system.dtype,
+        check_tree_size(self.settings.horizon, self._depth_branches(), batch, self.system.state_dim, self.system.dtype,
                         controls_per_node=self.inputs.shape[0], device=self.system.device, components=self.components)
 
     def _plan(self, belief: Gaussian | GaussianMixture, k: int, until: float | None = None) -> PlanResult:

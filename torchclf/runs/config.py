@@ -37,7 +37,7 @@ from ..optimizers.gradient import GradientDescent
 from ..optimizers.newton import NewtonCG, ProjectedNewton
 from ..planners import LQG, OLF, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings, Oracle
 from ..planners.peers import MPPI, NMPC, MPPISettings, NMPCSettings
-from ..tree.rules import Expected, GaussHermite, Hypotheses, MeasurementRule, NoMeasurement, SigmaPoints
+from ..tree.rules import Expected, FirstDepths, GaussHermite, Hypotheses, MeasurementRule, NoMeasurement, SigmaPoints
 
 PLANNER_TYPES = {"LQG": (LQG, LQGSettings), "ApproxCLF": (ApproxCLF, ApproxCLFSettings),
                  "DiscreteCLF": (DiscreteCLF, DiscreteCLFSettings), "OLF": (OLF, ApproxCLFSettings),
@@ -95,7 +95,9 @@ class ConfigError(ValueError):
 
 
 def parse_rule(text: str) -> MeasurementRule:
-    """"expected" | "hypotheses" | "sigma-points" | "gauss-hermite-Q" | "none" -> a MeasurementRule."""
+    """"expected" | "hypotheses" | "hypotheses-D" | "sigma-points" | "gauss-hermite-Q" | "none" -> a MeasurementRule
+    ("hypotheses-D": ``FirstDepths(Hypotheses(), D)``, the hypotheses at the first D depths, then the expected
+    measurement)."""
     if isinstance(text, MeasurementRule):
         return text
     fixed = {"expected": Expected(), "hypotheses": Hypotheses(), "sigma-points": SigmaPoints(), "none": NoMeasurement()}
@@ -104,13 +106,22 @@ def parse_rule(text: str) -> MeasurementRule:
     match = re.fullmatch(r"gauss-hermite-(\d+)", str(text))
     if match:
         return GaussHermite(int(match.group(1)))
-    raise ValueError(f"unknown measurement rule {text!r}; use 'expected', 'hypotheses', 'sigma-points', 'gauss-hermite-Q' or 'none'")
+    match = re.fullmatch(r"hypotheses-(\d+)", str(text))
+    if match:
+        return FirstDepths(Hypotheses(), int(match.group(1)), Expected())
+    raise ValueError(f"unknown measurement rule {text!r}; use 'expected', 'hypotheses', 'hypotheses-D', 'sigma-points', "
+                     "'gauss-hermite-Q' or 'none'")
 
 
 def rule_name(rule: MeasurementRule) -> str:
     """The config spelling of a rule (inverse of ``parse_rule``)."""
     if isinstance(rule, GaussHermite):
         return f"gauss-hermite-{rule.points_per_dim}"
+    if isinstance(rule, FirstDepths):
+        if rule.rule != Hypotheses() or rule.then != Expected():
+            raise ValueError(f"{rule!r}: a scenario file spells only FirstDepths(Hypotheses(), D, Expected()), as "
+                             "\"hypotheses-D\"")
+        return f"hypotheses-{rule.depths}"
     return {Expected: "expected", Hypotheses: "hypotheses", SigmaPoints: "sigma-points", NoMeasurement: "none"}[type(rule)]
 
 

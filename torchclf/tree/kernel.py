@@ -54,14 +54,32 @@ from ..filters.ukf import UKF
 log = logging.getLogger(__name__)
 
 
-def tree_control_count(horizon: int, branches: int) -> int:
-    """T = sum_{d<N} L**d, the number of per-node controls of one root."""
-    return sum(branches**d for d in range(horizon))
+def branches_per_depth(horizon: int, branches) -> list[int]:
+    """L at each depth 0..N-1: ``branches`` is one L for every depth or a sequence of N (``FirstDepths``)."""
+    if isinstance(branches, int):
+        return [branches] * horizon
+    branches = [int(b) for b in branches]
+    if len(branches) != horizon:
+        raise ValueError(f"branches: expected one L per depth ({horizon}), got {branches}")
+    return branches
 
 
-def tree_nodes(horizon: int, branches: int, controls_per_node: int = 1) -> list[int]:
-    """Nodes per root at depths 0..N: ``(C*L)**d``."""
-    return [(controls_per_node * branches) ** d for d in range(horizon + 1)]
+def _nodes_per_depth(horizon: int, branches, controls_per_node: int = 1) -> list[int]:
+    """Nodes per root at depths 0..N: the products of C*L over the depths above."""
+    nodes = [1]
+    for L in branches_per_depth(horizon, branches):
+        nodes.append(nodes[-1] * controls_per_node * L)
+    return nodes
+
+
+def tree_control_count(horizon: int, branches) -> int:
+    """T = sum_{d<N} L**d (L_0 ... L_{d-1} where L varies by depth), the number of per-node controls of one root."""
+    return sum(_nodes_per_depth(horizon, branches)[:-1])
+
+
+def tree_nodes(horizon: int, branches, controls_per_node: int = 1) -> list[int]:
+    """Nodes per root at depths 0..N: ``(C*L)**d`` (the products over the depths where L varies)."""
+    return _nodes_per_depth(horizon, branches, controls_per_node)
 
 
 @dataclass(frozen=True, eq=False)
@@ -138,7 +156,7 @@ def _controls_per_depth(controls: Tensor, batch: int, horizon: int, branches: in
                          f"[B={batch}, T={per_node}, m={m}] (per-node tree controls), got {tuple(controls.shape)}")
     if controls.shape[1] == horizon:  # a sequence (also the per-node layout when L = 1)
         return [u[:, None, None, :] for u in controls.unbind(1)]
-    sizes = [branches**d for d in range(horizon)]
+    sizes = _nodes_per_depth(horizon, branches)[:-1]
     return [u.unsqueeze(-2) for u in controls.split(sizes, dim=1)]
 
 
@@ -319,11 +337,11 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
     if (controls is None) == (input_set is None):
         raise ValueError("expand_tree: pass exactly one of controls and input_set")
     components = root.components if isinstance(root, GaussianMixture) else 1
-    if step is not None and not step.matches(ukf, rule):
+    if step is not None and not step.matches(ukf, rule.at_depth(0)):
         raise ValueError("expand_tree: the compiled step was built for another filter or measurement rule")
     if isinstance(root, GaussianMixture):
         ukf, root = GaussianSumUKF.bank(ukf), root.with_unused_filled()  # whatever unused slots hold stays out
-    batch, branches = root.batch_shape[0], rule.branches(p, components)
+    batch, branches = root.batch_shape[0], rule.depth_branches(p, components, horizon)
     if controls is not None:
         per_depth = _controls_per_depth(controls, batch, horizon, branches, m)
         controls_per_node = 1
@@ -342,8 +360,9 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
     for depth, u in enumerate(per_depth):
         k = start_step + depth
         node = belief.unsqueeze(-1)  # [B, nodes, 1]: broadcasts against the C controls
-        if step is None:
-            stage, predicted, posterior, weights = depth_step(ukf, rule, node, u, k)
+        rule_here = rule.at_depth(depth)
+        if step is None or rule_here != step.rule:  # a depth of another rule (FirstDepths) runs eagerly
+            stage, predicted, posterior, weights = depth_step(ukf, rule_here, node, u, k)
         else:
             stage, predicted, posterior, weights = step(node, u, controls_per_node, k)
         stage = stage.expand(batch, -1, controls_per_node)  # [B, nodes, C]

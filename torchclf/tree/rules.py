@@ -75,6 +75,14 @@ class MeasurementRule:
         """L, the number of points for a p-dimensional measurement and a prior of ``components`` components."""
         raise NotImplementedError
 
+    def at_depth(self, depth: int) -> "MeasurementRule":
+        """The rule the tree applies at ``depth`` (0 at the root): this rule, except for ``FirstDepths``."""
+        return self
+
+    def depth_branches(self, measurement_dim: int, components: int, horizon: int) -> tuple[int, ...]:
+        """L at each depth 0..N-1 of a tree of ``horizon`` N."""
+        return tuple(self.at_depth(d).branches(measurement_dim, components) for d in range(horizon))
+
     def points(self, ukf: UKF, prior: Gaussian | GaussianMixture, prediction: MeasurementPrediction, k: int
                ) -> tuple[Tensor, Tensor]:
         """prior: predicted belief [...] -> points [..., L, p] and weights [L] (or [..., L] for a mixture prior)."""
@@ -158,6 +166,34 @@ class Hypotheses(MeasurementRule):
         if isinstance(prior, GaussianMixture):
             return ukf.system.measure(prior.means, k), prior.weights
         return Expected().points(ukf, prior, prediction, k)
+
+
+@dataclass(frozen=True)
+class FirstDepths(MeasurementRule):
+    """``rule`` at the first ``depths`` depths of the tree, ``then`` below: e.g. ``Hypotheses()`` where the
+    hypotheses are decided and ``Expected()`` after, so that a long horizon stays affordable (K**depths x the
+    nodes of the L = 1 tail, not K**N). ``depths`` = N gives ``rule``'s tree, 0 gives ``then``'s."""
+
+    rule: MeasurementRule = Hypotheses()
+    depths: int = 1
+    then: MeasurementRule = Expected()
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.depths, int) or isinstance(self.depths, bool) or self.depths < 0:
+            raise ValueError(f"FirstDepths.depths: must be an integer >= 0, got {self.depths!r}")
+        for name in ("rule", "then"):
+            if not isinstance(getattr(self, name), MeasurementRule) or isinstance(getattr(self, name), FirstDepths):
+                raise ValueError(f"FirstDepths.{name}: expected a (plain) MeasurementRule, got {getattr(self, name)!r}")
+
+    def at_depth(self, depth: int) -> MeasurementRule:
+        return self.rule if depth < self.depths else self.then
+
+    def branches(self, measurement_dim: int, components: int = 1) -> int:
+        """L at the root (the first depth); ``depth_branches`` gives every depth's."""
+        return self.at_depth(0).branches(measurement_dim, components)
+
+    def points(self, ukf, prior, prediction, k):
+        raise RuntimeError("FirstDepths has no points of its own: the tree asks at_depth(d) for each depth's rule")
 
 
 @dataclass(frozen=True)

@@ -7,6 +7,7 @@ import torch
 from torch import Tensor
 
 from ...models.system import System
+from ...tree.kernel import tree_nodes
 from ..linearize import riccati_gains
 from ..lqg import require_quadratic_cost
 from .homotopy import linearize_along, nominal_rollout
@@ -33,16 +34,17 @@ def successive_lqg(system: System, mean: Tensor, controls: Tensor, start: int, p
     return controls
 
 
-def sequence_to_tree(sequence: Tensor, branches: int) -> Tensor:
-    """[R, N, m] -> per-node controls [R, T, m]: every node at depth d gets u_d."""
-    return torch.cat([sequence[:, d:d + 1].expand(-1, branches**d, -1) for d in range(sequence.shape[1])], dim=1)
+def sequence_to_tree(sequence: Tensor, branches) -> Tensor:
+    """[R, N, m] -> per-node controls [R, T, m]: every node at depth d gets u_d (``branches``: L, or L per depth)."""
+    sizes = tree_nodes(sequence.shape[1], branches)[:-1]
+    return torch.cat([sequence[:, d:d + 1].expand(-1, size, -1) for d, size in enumerate(sizes)], dim=1)
 
 
-def tree_to_sequence(controls: Tensor, horizon: int, branches: int) -> Tensor:
+def tree_to_sequence(controls: Tensor, horizon: int, branches) -> Tensor:
     """Per-node controls [R, T, m] -> [R, N, m], the mean control of each depth (the warm start)."""
     if controls.shape[1] == horizon:
         return controls
-    parts = controls.split([branches**d for d in range(horizon)], dim=1)
+    parts = controls.split(tree_nodes(horizon, branches)[:-1], dim=1)
     return torch.stack([part.mean(1) for part in parts], dim=1)
 
 

@@ -224,7 +224,8 @@ class ApproxCLF(Planner):
         require_quadratic_cost(system, type(self).__name__)
         self.ukf = estimator.with_system(system) if estimator is not None else UKF(system)
         self.components = self.expected_components(components)
-        self._branches = self.settings.measurement_rule.branches(system.measurement_dim, self.components)
+        self._branches = self.settings.measurement_rule.depth_branches(system.measurement_dim, self.components,
+                                                                        self.settings.horizon)
         self._warm: Tensor | None = None  # [B, N, m] previous solution as a sequence
         self.optimizer(self._branches)  # refuses a tree too large for the optimizer
         chance = self.settings.chance
@@ -253,21 +254,21 @@ class ApproxCLF(Planner):
         """The compiled depth step of the exact model (None until the first compiled evaluation)."""
         return self._step
 
-    def _variables(self, branches: int) -> int:
+    def _variables(self, branches) -> int:
         """T*m, the controls of one candidate's tree."""
         per_node = self.settings.horizon if self.settings.policy == "sequence" else \
             tree_control_count(self.settings.horizon, branches)
         return per_node * self.system.input_dim
 
-    def optimizer(self, branches: int | None = None):
-        """The optimizer object that plans with ``branches`` (default: the planner's) per node: the setting's, or
+    def optimizer(self, branches=None):
+        """The optimizer object that plans with ``branches`` (default: the planner's) per node (L per depth): the setting's, or
         its fallback where the tree is too large for it. Raises where neither fits."""
         branches = self._branches if branches is None else branches
         try:
             return self.settings.optimizer.for_variables(self._variables(branches))
         except ValueError as error:
-            raise ValueError(f"ApproxCLFSettings.optimizer: {error} (horizon {self.settings.horizon}, {branches} "
-                             "branches)") from None
+            raise ValueError(f"ApproxCLFSettings.optimizer: {error} (horizon {self.settings.horizon}, "
+                             f"{_spelled(branches)} branches)") from None
 
     def reset(self) -> None:
         self._warm = None
@@ -277,8 +278,9 @@ class ApproxCLF(Planner):
         """Dual unless it anticipates no measurement (OLF, or ``measurement_rule=NoMeasurement()``)."""
         return not isinstance(self.settings.measurement_rule, NoMeasurement)
 
-    def branches(self) -> int | None:
-        return self._branches if self.dual else None
+    def branches(self) -> int | list[int] | None:
+        """L per node, or L per depth where it varies (``FirstDepths``); None for a planner that does not branch."""
+        return _spelled(self._branches) if self.dual else None
 
     def tree_nodes(self) -> int:
         return sum(tree_nodes(self.settings.horizon, self._branches))
@@ -294,7 +296,7 @@ class ApproxCLF(Planner):
         return self._warm
 
     # ------------------------------------------------------------------ pieces
-    def _controls_for(self, sequence: Tensor, branches: int) -> Tensor:
+    def _controls_for(self, sequence: Tensor, branches) -> Tensor:
         if self.settings.policy == "sequence":
             return sequence
         return sequence_to_tree(sequence, branches)
@@ -308,7 +310,7 @@ class ApproxCLF(Planner):
             step = None
             if self._compiling and ukf is self.ukf:  # the blended models of gamma < 1 are new per plan: eager
                 if self._step is None:
-                    self._step = CompiledDepthStep.shared(self.ukf, s.measurement_rule)
+                    self._step = CompiledDepthStep.shared(self.ukf, s.measurement_rule.at_depth(0))
                 step = self._step
             tree = expand_tree(ukf, s.measurement_rule, roots, s.horizon, controls=leaf, start_step=k,
                                aggregation=s.aggregation, stage_penalty=penalty, step=step)
@@ -394,7 +396,8 @@ class ApproxCLF(Planner):
         belief = belief.detach()
         mixture = isinstance(belief, GaussianMixture)
         anchor = belief.dominant().mean if mixture else belief.mean  # where the LQG start is linearized
-        branches = s.measurement_rule.branches(system.measurement_dim, belief.components if mixture else 1)
+        branches = s.measurement_rule.depth_branches(system.measurement_dim, belief.components if mixture else 1,
+                                                     s.horizon)
         optimizer = self.optimizer(branches)
         K = s.candidates
         sequences = candidate_sequences(system, anchor, k, s.horizon, K, s.linearization_passes, self._warm)
@@ -432,7 +435,7 @@ class ApproxCLF(Planner):
         return self._choose(result, start, start_cost, start_ok, sequences, schedule, branches, batch)
 
     def _choose(self, result: OptimizerResult, start: Tensor, start_cost: Tensor, start_ok: Tensor,
-                sequences: Tensor, schedule: list[float], branches: int, batch: int) -> PlanResult:
+                sequences: Tensor, schedule: list[float], branches, batch: int) -> PlanResult:
         """The safeguard against a worse optimum than the start, then the cheapest valid candidate per robot."""
         s, K = self.settings, self.settings.candidates
         controls, final_cost, final_ok = result.controls, result.cost, result.ok
@@ -470,3 +473,9 @@ class OLF(ApproxCLF):
                  components: int = 1):
         settings = replace(settings or ApproxCLFSettings(), measurement_rule=NoMeasurement(), policy="sequence")
         super().__init__(system, settings, estimator, components)
+
+
+def _spelled(branches) -> int | list[int]:
+    """L per depth as a record spells it: one number where every depth has the same."""
+    branches = list(branches) if not isinstance(branches, int) else [branches]
+    return branches[0] if len(set(branches)) <= 1 else branches
