@@ -389,12 +389,13 @@ method = "penalty"
         config_from_dict(tomllib.loads(text.replace("[planners.Safe.chance]\nepsilon", "chance_epsilon")), "c.toml")
 
 
-@pytest.mark.parametrize("violation", [0.999, 1 - 1e-12])
+@pytest.mark.parametrize("violation", [0.999, 1 - 1e-12, "z = 30"])
 def test_the_log_penalty_keeps_pulling_where_the_violation_is_deep(violation):
     """x ~ N(m, 0.5) against x >= 2: where P(violation) -> 1 the quadratic penalty's pull on m fades with the
     normal density; the log penalty's grows like the margin z (d/dz -log Phi(-z) -> z)."""
     system, epsilon = integrator(lower_limit=2.0), 0.05
-    z = norm.isf(1 - violation)  # P(x < 2) = violation  <=>  m = 2 - z sqrt(0.5)
+    z = 30.0 if violation == "z = 30" else norm.isf(1 - violation)  # P(x < 2) = Phi(z): m = 2 - z sqrt(0.5)
+    violation = norm.cdf(z)
     pulls = {}
     for method in ("penalty", "log-penalty"):
         mean = torch.tensor([[2.0 - z * math.sqrt(0.5)]], **F64, requires_grad=True)
@@ -403,7 +404,7 @@ def test_the_log_penalty_keeps_pulling_where_the_violation_is_deep(violation):
         assert float(penalty.probability(belief, 1).detach()) == pytest.approx(violation, rel=1e-9)
         penalty(belief, 0, 1).sum().backward()
         pulls[method] = -float(mean.grad)  # the penalty falls as the mean moves back inside
-    assert pulls["log-penalty"] > 0 and pulls["penalty"] >= 0
+    assert pulls["log-penalty"] > 0
     # -log P(safe) = -log Phi(-z): its slope in m is rho g phi(z) / (Phi(-z) sqrt(0.5)), with g = -log Phi(-z)
     # + log(1 - epsilon); the quadratic's is rho (P - epsilon) phi(z) / sqrt(0.5)
     g = -norm.logcdf(-z) + math.log1p(-epsilon)
@@ -453,13 +454,29 @@ def test_the_per_hypothesis_constraint_holds_a_light_hypothesis_that_the_weighte
 
 def test_the_per_hypothesis_penalties_add_over_the_held_components():
     system = integrator(lower_limit=2.0)
-    belief = _two_hypotheses(0.1)
+    # both components violate: 0.7 N(2.2, 0.1) + 0.3 N(1.9, 0.1) against x >= 2
+    belief = tc.GaussianMixture(torch.tensor([[0.7, 0.3]], **F64).log(), torch.tensor([[[2.2], [1.9]]], **F64),
+                                torch.tensor([[[[0.1]], [[0.1]]]], **F64))
     for method in ("penalty", "log-penalty", "augmented-lagrangian"):
         each = ChancePenalty(system.state_constraints, 0.05, 10.0, method, hypothesis_floor=0.05)
         alone = [ChancePenalty(system.state_constraints, 0.05, 10.0, method)(
             tc.Gaussian(belief.means[:, i], belief.covs[:, i]), 0, 1) for i in range(2)]
+        assert float(alone[0]) > 0 and float(alone[1]) > 0
         assert torch.allclose(each(belief, 0, 1), alone[0] + alone[1], rtol=1e-12)
-        floored = ChancePenalty(system.state_constraints, 0.05, 10.0, method, hypothesis_floor=0.5)
-        assert torch.allclose(floored(belief, 0, 1), alone[0], rtol=1e-12, atol=1e-300)
+        heavy_only = ChancePenalty(system.state_constraints, 0.05, 10.0, method, hypothesis_floor=0.5)
+        assert torch.allclose(heavy_only(belief, 0, 1), alone[0], rtol=1e-12)
+        nan = tc.GaussianMixture(torch.tensor([[float("nan"), 0.0]], **F64), belief.means, belief.covs)
+        assert torch.isnan(each(nan, 0, 1)).all()  # a NaN weight is never a confident 0
     with pytest.raises(ValueError, match="hypothesis_floor: must be None or in"):
         ChanceConstraint(0.05, hypothesis_floor=1.0)
+
+
+def test_a_hypothesis_floor_on_a_planner_that_plans_on_a_gaussian_is_refused():
+    system = integrator(lower_limit=2.0)
+    chance = ChanceConstraint(0.05, hypothesis_floor=0.05)
+    for build in (lambda: ApproxCLF(system, ApproxCLFSettings(chance=chance)),
+                  lambda: ApproxCLF(system, ApproxCLFSettings(chance=chance, mixture="dominant"), components=2),
+                  lambda: DiscreteCLF(system, DiscreteCLFSettings(chance=ChanceConstraint(0.05, hypothesis_floor=0.05))),
+                  ):
+        with pytest.raises(ValueError, match="hypothesis_floor constrains the components of a mixture"):
+            build()

@@ -221,8 +221,16 @@ def test_cvar_by_hand_with_weights_per_node_and_zero_weight_branches():
     controls = values.clone().requires_grad_()
     aggregate(controls, weights, "cvar-0.4").sum().backward()
     assert controls.grad.flatten().tolist() == pytest.approx([0.0, 0.5, 0.5, 1.0, 0.0, 0.0])
-    for bad in ("cvar-0", "cvar-1.5", "cvar-x", "cvar", "median"):
+    for bad in ("cvar-0", "cvar-1.5", "cvar-x", "cvar", "median", "cvar- 0.5", "cvar-+1", "cvar-0.2_5"):
         with pytest.raises(ValueError, match="cvar-ALPHA"):
             aggregate(values, weights, bad)
     with pytest.raises(ValueError, match="ApproxCLFSettings.aggregation"):
         tc.planners.ApproxCLFSettings(aggregation="cvar-2")
+
+
+def test_tree_sizes_take_one_branch_count_of_any_integer_type_or_one_per_depth():
+    assert tc.tree_control_count(3, np.int64(2)) == 7 == tc.tree_control_count(3, (2, 2, 2))
+    assert tc.tree_nodes(3, np.int64(2), 2) == [1, 4, 16, 64]
+    assert tc.tree_nodes(3, (3, 1, 2)) == [1, 3, 3, 6]
+    with pytest.raises(ValueError, match="one L per depth"):
+        tc.tree_control_count(3, (2, 2))

@@ -33,7 +33,10 @@ node". A node that cannot be reached (path weight 0) constrains nothing.
 On a mixture the constraint is on the mixture's probability, the weighted sum over its components, unless
 ``hypothesis_floor`` is set: then every component whose weight exceeds the floor must keep its own
 P(violation | component i) <= epsilon (the robust, per-hypothesis view), and the penalties of the components add.
-A light hypothesis that heads for a wall is then held back although its weight dilutes it in the sum.
+A light hypothesis that heads for a wall is then held back although its weight dilutes it in the sum. The
+held components' penalties add, so a mode that the filter splits into two components counts twice in the
+"penalty" and "log-penalty" methods (the augmented Lagrangian's solution does not depend on it), and a component
+whose weight crosses the floor adds or drops its own penalty there.
 """
 
 from __future__ import annotations
@@ -96,16 +99,20 @@ def safe_log_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: Tenso
     """log P(the belief [...] keeps A x <= b) [...], finite and accurate deep into a violation: per component the
     product of the half-spaces' probabilities of holding, sum_j log Phi(-z_j) (exact for one half-space, and for
     half-spaces that no component nears at once, as the tunnel's two walls), then the log of the weighted sum over
-    a mixture's components. Outside a half-space a zero-variance belief gives -inf (the penalty clamps it at the
-    log of the smallest normal number)."""
+    a mixture's components. Outside a half-space a zero-variance belief gives -inf (the penalty puts the log of
+    the smallest normal number there). On a mixture P(safe) cannot fall below the weight of the components that
+    keep the constraints, so for a light hypothesis deep in violation the pull fades as the quadratic penalty's
+    does: ``hypothesis_floor`` constrains each component on its own."""
     mean, cov = (belief.means, belief.covs) if isinstance(belief, GaussianMixture) else (belief.mean, belief.cov)
     flipped = halfspace_log_probabilities(mean, cov, -A, -b)  # log P(a'x < b): of holding, by symmetry
     kept = flipped.sum(-1)  # [..., (K)]
     if not isinstance(belief, GaussianMixture):
         return kept
     log_w = belief.log_weights - torch.logsumexp(belief.log_weights, -1, keepdim=True)
+    invalid = torch.isnan(log_w).any(-1)  # as violation_log_probability: NaN weights give NaN, not a number
     log_w = torch.where(torch.isfinite(log_w), log_w, torch.full_like(log_w, -math.inf))
-    return torch.logsumexp(log_w + kept, -1)
+    kept = torch.logsumexp(log_w + kept, -1)
+    return torch.where(invalid, torch.full_like(kept, math.nan), kept)
 
 
 def violation_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: Tensor, bound: str = "union") -> Tensor:
@@ -233,6 +240,10 @@ class ChancePenalty:
         weights = (belief.log_weights - torch.logsumexp(belief.log_weights, -1, keepdim=True)).exp()
         return weights > self.hypothesis_floor
 
+    def _nan_weights(self, belief: GaussianMixture) -> Tensor:
+        """[..., 1] bool: a NaN weight, which makes every component's constraint NaN (never a confident 0)."""
+        return torch.isnan(belief.log_weights).any(-1, keepdim=True)
+
     def probability(self, belief, k: int) -> Tensor:
         """P(violation) [...] of beliefs [...] at time k."""
         A, b = self.constraints.at(k)
@@ -245,7 +256,8 @@ class ChancePenalty:
             return self.probability(belief, k) - self.epsilon
         A, b = self.constraints.at(k)
         probability = component_violation_log_probabilities(belief, A, b, self.bound).exp()
-        return torch.where(self._held(belief), probability, torch.zeros_like(probability)) - self.epsilon
+        g = torch.where(self._held(belief), probability, torch.zeros_like(probability)) - self.epsilon
+        return torch.where(self._nan_weights(belief), torch.full_like(g, math.nan), g)
 
     def _log_excess(self, belief, k: int) -> Tensor:
         """The log penalty's g = log(1 - epsilon) - log P(safe) [...] (per hypothesis [..., K], 0 below the floor)."""
@@ -254,9 +266,15 @@ class ChancePenalty:
             flipped = halfspace_log_probabilities(belief.means, belief.covs, -A, -b).sum(-1)  # [..., K]
         else:
             flipped = safe_log_probability(belief, A, b)
-        safe = flipped.clamp_min(math.log(torch.finfo(flipped.dtype).tiny))  # a certain violation: large, finite
+        # a certain violation (-inf: a zero-variance belief outside) costs the log of the smallest normal number;
+        # a finite log P(safe), however deep, keeps its gradient (log_ndtr stays accurate far into the tail)
+        certain = torch.full_like(flipped, math.log(torch.finfo(flipped.dtype).tiny))
+        safe = torch.where(flipped == -math.inf, certain, flipped)
         g = math.log1p(-self.epsilon) - safe
-        return torch.where(self._held(belief), g, torch.zeros_like(g)) if self.per_hypothesis(belief) else g
+        if not self.per_hypothesis(belief):
+            return g
+        g = torch.where(self._held(belief), g, torch.zeros_like(g))
+        return torch.where(self._nan_weights(belief), torch.full_like(g, math.nan), g)
 
     def __call__(self, predicted, depth: int, k: int) -> Tensor:
         if self.method == "log-penalty":

@@ -100,6 +100,10 @@ class DiscreteCLF(Planner):
         if chance is not None and system.state_constraints is None:
             raise ValueError(f"DiscreteCLF: a chance constraint (epsilon = {chance.epsilon}) needs a system with "
                              "state_constraints")
+        if chance is not None and chance.hypothesis_floor is not None and (
+                self.components == 1 or self.settings.mixture == "dominant"):
+            raise ValueError("DiscreteCLF: chance.hypothesis_floor constrains the components of a mixture belief, but "
+                             "this planner plans on a Gaussian (components = 1 or mixture = \"dominant\"); leave it out")
         self.penalty = None if chance is None else chance.penalty(system.state_constraints)
 
     def branches(self) -> int | list[int]:

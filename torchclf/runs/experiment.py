@@ -395,7 +395,7 @@ def information_accounting(config: Config, rules: tuple[str, ...] = ("expected",
     at_mean = float(system.cost.terminal(predicted.mean)[0])
     rows = []
     for text in rules:
-        rule = parse_rule(text)
+        rule = parse_rule(text).at_depth(0)  # one step: the rule of the tree's first depth
         ys, weights = rule.points(ukf, predicted, prediction, 1)
         posterior = ukf.correct_branches(predicted, prediction, ys)  # [1, L]
         expected = ukf.expected_terminal_cost(posterior)[0]          # E g_N under each branch [L]

@@ -34,6 +34,7 @@ differentiable in the controls, so one backward pass gives every gradient.
 from __future__ import annotations
 
 import logging
+import numbers
 import time
 import weakref
 from dataclasses import dataclass
@@ -56,8 +57,8 @@ log = logging.getLogger(__name__)
 
 def branches_per_depth(horizon: int, branches) -> list[int]:
     """L at each depth 0..N-1: ``branches`` is one L for every depth or a sequence of N (``FirstDepths``)."""
-    if isinstance(branches, int):
-        return [branches] * horizon
+    if isinstance(branches, numbers.Integral):
+        return [int(branches)] * horizon
     branches = [int(b) for b in branches]
     if len(branches) != horizon:
         raise ValueError(f"branches: expected one L per depth ({horizon}), got {branches}")

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 from dataclasses import dataclass
 from functools import lru_cache
 import numpy as np
@@ -45,11 +46,8 @@ def cvar_level(aggregation: str) -> float | None:
     """ALPHA of a "cvar-ALPHA" aggregation; None for "mean" and "worst". ValueError for anything else."""
     if aggregation in ("mean", "worst"):
         return None
-    text = aggregation.removeprefix("cvar-") if isinstance(aggregation, str) else ""
-    try:
-        alpha = float(text) if text and text != aggregation else math.nan
-    except ValueError:
-        alpha = math.nan
+    match = re.fullmatch(r"cvar-(\d+(?:\.\d*)?(?:[eE]-?\d+)?)", aggregation) if isinstance(aggregation, str) else None
+    alpha = float(match.group(1)) if match else math.nan
     if not 0 < alpha <= 1:
         raise ValueError(f"aggregation: expected \"mean\", \"worst\" or \"cvar-ALPHA\" with 0 < ALPHA <= 1 (e.g. "
                          f"\"cvar-0.2\"), got {aggregation!r}")

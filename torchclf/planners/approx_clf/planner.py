@@ -232,6 +232,11 @@ class ApproxCLF(Planner):
         if chance is not None and system.state_constraints is None:
             raise ValueError(f"{type(self).__name__}: a chance constraint (epsilon = {chance.epsilon}) needs a system "
                              "with state_constraints (A x <= b)")
+        if chance is not None and chance.hypothesis_floor is not None and (
+                self.components == 1 or self.settings.mixture == "dominant"):
+            raise ValueError(f"{type(self).__name__}: chance.hypothesis_floor constrains the components of a mixture "
+                             "belief, but this planner plans on a Gaussian (components = 1 or mixture = \"dominant\"); "
+                             "leave it out")
         self._chance = None if chance is None else chance.penalty(system.state_constraints)
         self._compiling = self.settings.compile is True
         self._step: CompiledDepthStep | None = None
