@@ -82,14 +82,24 @@ def violation_log_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: 
         raise ValueError(f"violation bound: expected one of {BOUNDS}, got {bound!r}")
     if isinstance(belief, GaussianMixture):
         per_component = halfspace_log_probabilities(belief.means, belief.covs, A, b)  # [..., K, c]
-        log_w = belief.log_weights - torch.logsumexp(belief.log_weights, -1, keepdim=True)
-        # a NaN weight (or no finite weight at all) makes the whole belief invalid: NaN, never a confident 0
-        invalid = torch.isnan(log_w).any(-1, keepdim=True)
-        log_w = torch.where(torch.isfinite(log_w), log_w, torch.full_like(log_w, -math.inf))
+        log_w, invalid = _mixture_log_weights(belief)
         per_halfspace = torch.logsumexp(log_w.unsqueeze(-1) + per_component, dim=-2)  # [..., c]
         per_halfspace = torch.where(invalid, torch.full_like(per_halfspace, math.nan), per_halfspace)
     else:
         per_halfspace = halfspace_log_probabilities(belief.mean, belief.cov, A, b)
+    return _combined(per_halfspace, bound)
+
+
+def _mixture_log_weights(belief: GaussianMixture) -> tuple[Tensor, Tensor]:
+    """The normalized log weights [..., K] (non-finite ones as -inf) and [..., 1] bool: a NaN weight (or no finite
+    weight at all), which makes the whole belief invalid: NaN, never a confident 0."""
+    log_w = belief.log_weights - torch.logsumexp(belief.log_weights, -1, keepdim=True)
+    invalid = torch.isnan(log_w).any(-1, keepdim=True)
+    return torch.where(torch.isfinite(log_w), log_w, torch.full_like(log_w, -math.inf)), invalid
+
+
+def _combined(per_halfspace: Tensor, bound: str) -> Tensor:
+    """log P over several half-spaces [..., c] -> [...]: Boole's bound ("union") or the largest ("max")."""
     if bound == "max":
         return per_halfspace.amax(-1)
     return torch.logsumexp(per_halfspace, -1).clamp_max(0.0)
@@ -108,11 +118,9 @@ def safe_log_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: Tenso
     kept = flipped.sum(-1)  # [..., (K)]
     if not isinstance(belief, GaussianMixture):
         return kept
-    log_w = belief.log_weights - torch.logsumexp(belief.log_weights, -1, keepdim=True)
-    invalid = torch.isnan(log_w).any(-1)  # as violation_log_probability: NaN weights give NaN, not a number
-    log_w = torch.where(torch.isfinite(log_w), log_w, torch.full_like(log_w, -math.inf))
+    log_w, invalid = _mixture_log_weights(belief)
     kept = torch.logsumexp(log_w + kept, -1)
-    return torch.where(invalid, torch.full_like(kept, math.nan), kept)
+    return torch.where(invalid.squeeze(-1), torch.full_like(kept, math.nan), kept)
 
 
 def violation_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: Tensor, bound: str = "union") -> Tensor:
@@ -193,10 +201,7 @@ def check_floor(floor, where: str) -> None:
 def component_violation_log_probabilities(belief: GaussianMixture, A: Tensor, b: Tensor, bound: str = "union"
                                           ) -> Tensor:
     """log P(violation | component i) [..., K] of a mixture [...], each combined over the half-spaces by ``bound``."""
-    per_halfspace = halfspace_log_probabilities(belief.means, belief.covs, A, b)  # [..., K, c]
-    if bound == "max":
-        return per_halfspace.amax(-1)
-    return torch.logsumexp(per_halfspace, -1).clamp_max(0.0)
+    return _combined(halfspace_log_probabilities(belief.means, belief.covs, A, b), bound)  # [..., K, c] -> [..., K]
 
 
 @dataclass(frozen=True, eq=False)
@@ -235,14 +240,12 @@ class ChancePenalty:
         """Whether this penalty constrains ``belief``'s components one by one."""
         return self.hypothesis_floor is not None and isinstance(belief, GaussianMixture)
 
-    def _held(self, belief: GaussianMixture) -> Tensor:
-        """[..., K] bool: the components heavier than the floor (the ones constrained)."""
-        weights = (belief.log_weights - torch.logsumexp(belief.log_weights, -1, keepdim=True)).exp()
-        return weights > self.hypothesis_floor
-
-    def _nan_weights(self, belief: GaussianMixture) -> Tensor:
-        """[..., 1] bool: a NaN weight, which makes every component's constraint NaN (never a confident 0)."""
-        return torch.isnan(belief.log_weights).any(-1, keepdim=True)
+    def _held(self, g: Tensor, belief: GaussianMixture, free: float) -> Tensor:
+        """The per-component ``g`` [..., K] where a component is heavier than the floor (constrained), ``free``
+        where not, and NaN throughout for invalid weights (never a confident 0)."""
+        log_w, invalid = _mixture_log_weights(belief)
+        g = torch.where(log_w.exp() > self.hypothesis_floor, g, torch.full_like(g, free))
+        return torch.where(invalid, torch.full_like(g, math.nan), g)
 
     def probability(self, belief, k: int) -> Tensor:
         """P(violation) [...] of beliefs [...] at time k."""
@@ -256,8 +259,7 @@ class ChancePenalty:
             return self.probability(belief, k) - self.epsilon
         A, b = self.constraints.at(k)
         probability = component_violation_log_probabilities(belief, A, b, self.bound).exp()
-        g = torch.where(self._held(belief), probability, torch.zeros_like(probability)) - self.epsilon
-        return torch.where(self._nan_weights(belief), torch.full_like(g, math.nan), g)
+        return self._held(probability - self.epsilon, belief, -self.epsilon)
 
     def _log_excess(self, belief, k: int) -> Tensor:
         """The log penalty's g = log(1 - epsilon) - log P(safe) [...] (per hypothesis [..., K], 0 below the floor)."""
@@ -273,8 +275,7 @@ class ChancePenalty:
         g = math.log1p(-self.epsilon) - safe
         if not self.per_hypothesis(belief):
             return g
-        g = torch.where(self._held(belief), g, torch.zeros_like(g))
-        return torch.where(self._nan_weights(belief), torch.full_like(g, math.nan), g)
+        return self._held(g, belief, 0.0)
 
     def __call__(self, predicted, depth: int, k: int) -> Tensor:
         if self.method == "log-penalty":

@@ -13,7 +13,7 @@ from ..beliefs.gaussian import Gaussian
 from ..beliefs.mixture import GaussianMixture
 from ..tree.rules import Expected, MeasurementRule, check_aggregation
 from ..models.system import System
-from ..tree.kernel import check_tree_size, expand_tree, tree_nodes
+from ..tree.kernel import check_tree_size, expand_tree, spelled_branches, tree_nodes
 from ..filters.ukf import UKF
 from .base import MIXTURE_VIEWS, Planner, PlanResult, PlanStatus, check_belief_batch
 
@@ -108,8 +108,7 @@ class DiscreteCLF(Planner):
 
     def branches(self) -> int | list[int]:
         """L per node, or L per depth where it varies (``FirstDepths``)."""
-        per_depth = self._depth_branches()
-        return per_depth[0] if len(set(per_depth)) == 1 else list(per_depth)
+        return spelled_branches(self._depth_branches())
 
     def _depth_branches(self) -> tuple[int, ...]:
         return self.settings.measurement_rule.depth_branches(self.system.measurement_dim, self.components,

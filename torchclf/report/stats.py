@@ -89,35 +89,42 @@ def bootstrap_interval(values: Tensor, strata=None, level: float = 0.95, reps: i
     return {"low": low, "high": high, "p_value": p_value}
 
 
+def mean_and_error(values: Tensor) -> tuple[float, float, int]:
+    """The mean and standard error of the finite ``values`` [n] (NaN, a failed run, dropped), and how many."""
+    finite = values[torch.isfinite(values)]
+    n = finite.numel()
+    return (float(finite.mean()) if n else math.nan, float(finite.std()) / math.sqrt(n) if n > 1 else math.nan, n)
+
+
+def stratum_means(values: Tensor, strata: Tensor, labels) -> list[dict]:
+    """Per label of ``labels``: {"seed", "mean", "se"} of the finite ``values`` [n] whose ``strata`` [n] has it."""
+    out = []
+    for label in labels:
+        mean, se, _ = mean_and_error(values[strata == label])
+        out.append({"seed": label, "mean": mean, "se": se})
+    return out
+
+
 def cost_statistics(values: Tensor, strata=None) -> dict:
-    """Mean, standard error, normal 95% CI, median and the bootstrap 95% interval of the mean of ``values`` [n]
-    (NaN, a failed run, dropped), resampled within ``strata``."""
+    """Mean, standard error, normal 95% CI, median, the bootstrap 95% interval of the mean of ``values`` [n] (NaN,
+    a failed run, dropped; resampled within ``strata``) and the bootstrap p-value of "mean = 0"."""
     values = torch.as_tensor(values, dtype=torch.float64)
     strata = _strata(values, strata)
-    finite, _ = _finite(values, strata)
-    n = finite.shape[0]
-    mean = float(finite.mean()) if n else math.nan
-    se = float(finite.std()) / math.sqrt(n) if n > 1 else math.nan
+    mean, se, n = mean_and_error(values)
     boot = bootstrap_interval(values, strata)
     return {"mean": mean, "se": se, "ci95": [mean - 1.96 * se, mean + 1.96 * se],
-            "median": float(finite.median()) if n else math.nan, "bootstrap_ci95": [boot["low"], boot["high"]],
-            "runs": n}
+            "median": float(values[torch.isfinite(values)].median()) if n else math.nan,
+            "bootstrap_ci95": [boot["low"], boot["high"]], "p_value": boot["p_value"], "runs": n}
 
 
 def paired_statistics(a: Tensor, b: Tensor, strata=None) -> dict:
-    """Statistics of a - b [n] over paired runs (the same noise): mean, standard error, normal 95% CI, median, the
-    bootstrap 95% interval (pairs resampled within ``strata``) and its p-value; a pair with a NaN (a failed run) is
-    left out and ``pairs`` counts the pairs used. "significant" is left to ``holm`` over a table's comparisons."""
-    difference = (torch.as_tensor(a, dtype=torch.float64) - torch.as_tensor(b, dtype=torch.float64))
-    strata = _strata(difference, strata)
-    boot = bootstrap_interval(difference, strata)
-    finite, _ = _finite(difference, strata)
-    pairs = finite.shape[0]
-    mean = float(finite.mean()) if pairs else math.nan
-    se = float(finite.std()) / math.sqrt(pairs) if pairs > 1 else math.nan
-    return {"mean": mean, "se": se, "ci95": [mean - 1.96 * se, mean + 1.96 * se],
-            "median": float(finite.median()) if pairs else math.nan,
-            "bootstrap_ci95": [boot["low"], boot["high"]], "p_value": boot["p_value"], "pairs": pairs}
+    """``cost_statistics`` of a - b [n] over paired runs (the same noise), pairs resampled within ``strata``; a
+    pair with a NaN (a failed run) is left out and ``pairs`` counts the pairs used. "significant" is left to
+    ``holm`` over a table's comparisons."""
+    difference = torch.as_tensor(a, dtype=torch.float64) - torch.as_tensor(b, dtype=torch.float64)
+    out = cost_statistics(difference, strata)
+    out["pairs"] = out.pop("runs")
+    return out
 
 
 def holm(p_values: list[float], alpha: float = 0.05) -> list[bool]:
@@ -206,12 +213,7 @@ def paired_differences(records: dict[str, dict], cost: str = "stop-adjusted", al
             (x, strata), (y, other) = costs[a], costs[b]
             if records[a]["seeds"] != records[b]["seeds"] or x.shape != y.shape:
                 continue
-            per_seed = []
-            for seed in records[a]["seeds"]:
-                d = (x - y)[strata == seed]
-                d = d[torch.isfinite(d)]
-                per_seed.append({"seed": seed, "mean": float(d.mean()) if d.numel() else math.nan,
-                                 "se": float(d.std()) / math.sqrt(d.numel()) if d.numel() > 1 else math.nan})
+            per_seed = stratum_means(x - y, strata, records[a]["seeds"])
             rows.append({"a": a, "b": b, "cost": cost, **paired_statistics(x, y, strata), "per_seed": per_seed})
     for row, significant in zip(rows, holm([row["p_value"] for row in rows], alpha)):
         row["significant"] = significant

@@ -5,10 +5,9 @@ from __future__ import annotations
 
 import math
 
-import torch
 
 from ..sim.closed_loop import check_cost_kind
-from .stats import cost_statistics, paired_differences, record_costs, seed_spread
+from .stats import cost_statistics, paired_differences, record_costs, seed_spread, stratum_means
 
 COST_NAMES = {"stop-adjusted": "stop-adjusted cost", "executed": "executed cost"}
 STOP_ADJUSTED_DEFINITION = ("**Stop-adjusted cost**: a run that makes a safety stop at step s is charged, besides the "
@@ -54,13 +53,16 @@ def _number(value, spec: str, missing: str = "-") -> str:
     return format(value, spec)
 
 
-def _ci(s: dict) -> str:
-    """"mean [low, high]"; a single run has no interval; no run in the cost (all failed) has no mean."""
-    if s["total_cost_mean"] is None or s.get("runs_in_cost") == 0:
+def _ci(s: dict, prefix: str = "total_cost") -> str:
+    """"mean [low, high]" of the summary's ``prefix`` cost; a single run has no interval; no run in the cost (all
+    failed) has no mean, and "-" where the cost is not known (the stop-adjusted cost of an old record)."""
+    if s.get("runs_in_cost") == 0 or (s[f"{prefix}_mean"] is None and prefix == "total_cost"):
         return "no run in the cost"
-    low, high = s["total_cost_ci95"]
+    if s.get(f"{prefix}_mean") is None:
+        return "-"
+    low, high = s[f"{prefix}_ci95"]
     interval = " (one run: no interval)" if s.get("runs_in_cost", s["runs"]) == 1 else ""
-    return f"{s['total_cost_mean']:.2f}" + (interval if low is None or high is None else f" [{low:.2f}, {high:.2f}]")
+    return f"{s[f'{prefix}_mean']:.2f}" + (interval if low is None or high is None else f" [{low:.2f}, {high:.2f}]")
 
 
 def _escape(text: str) -> str:
@@ -96,28 +98,12 @@ def _interval(values) -> str:
     return "-" if low is None or high is None or math.isnan(low) or math.isnan(high) else f"[{low:.2f}, {high:.2f}]"
 
 
-def _adjusted_ci(s: dict) -> str:
-    """"mean [low, high]" of the stop-adjusted cost (as ``_ci``)."""
-    if s.get("stop_adjusted_cost_mean") is None:
-        return "no run in the cost" if s.get("runs_in_cost") == 0 else "-"
-    low, high = s["stop_adjusted_cost_ci95"]
-    interval = " (one run: no interval)" if s.get("runs_in_cost", s["runs"]) == 1 else ""
-    return f"{s['stop_adjusted_cost_mean']:.2f}" + (interval if low is None or high is None else f" [{low:.2f}, {high:.2f}]")
-
-
 def _per_seed(record: dict, cost: str) -> list[dict]:
-    """Per seed of a method record: the mean, standard error and 95% CI of ``cost``, and its stops."""
+    """Per seed of a method record: the mean and standard error of ``cost``, and its stops."""
     values, strata = record_costs(record, cost)
-    out = []
-    for seed, summary in zip(record.get("seeds") or [], record.get("per_seed") or []):
-        block = values[strata == seed]
-        block = block[torch.isfinite(block)]
-        n = block.numel()
-        mean = float(block.mean()) if n else math.nan
-        se = float(block.std()) / math.sqrt(n) if n > 1 else math.nan
-        out.append({"seed": seed, "mean": mean, "se": se, "stops": summary.get("safety_stops"),
-                    "runs": summary.get("runs")})
-    return out
+    summaries = record.get("per_seed") or []
+    return [{**block, "stops": summary.get("safety_stops"), "runs": summary.get("runs")}
+            for block, summary in zip(stratum_means(values, strata, record.get("seeds") or []), summaries)]
 
 
 def table_markdown(results: dict, cost: str = "stop-adjusted") -> str:
@@ -164,7 +150,7 @@ def table_markdown(results: dict, cost: str = "stop-adjusted") -> str:
                  else "-")  # a ratio over different seeds would compare different noise
         name = partial_label(label, record, seeds) + (" (perfect state information: a floor, not a controller)"
                                                       if record.get("perfect_information") else "")
-        row = (f"| {_escape(name)} | {_ci(s)} | {_adjusted_ci(s)} | {_number(chosen['median'], '.2f')} | "
+        row = (f"| {_escape(name)} | {_ci(s)} | {_ci(s, 'stop_adjusted_cost')} | {_number(chosen['median'], '.2f')} | "
                f"{_interval(chosen['bootstrap_ci95'])} | {_number(chosen['mean'] / max(ex['steps'], 1), '.3f')} | "
                f"{ratio} | {_stops(record)} |")
         if limit_label:

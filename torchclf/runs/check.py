@@ -79,10 +79,10 @@ def compare(stored: dict, fresh: dict, same_platform: bool) -> list[dict]:
             rows.append({"method": label, "verdict": "missing", "why": "not complete in the fresh run"})
             continue
         identical = all(record[key] == again[key] for key in ("total_costs", "stop_adjusted_costs", "stop_steps"))
-        before = cost_statistics(*record_costs(record))
-        after = cost_statistics(*record_costs(again))
+        (stored_costs, strata), (fresh_costs, _) = record_costs(record), record_costs(again)
+        before, after = cost_statistics(stored_costs, strata), cost_statistics(fresh_costs, strata)
         low, high = before["bootstrap_ci95"]
-        shift = paired_statistics(record_costs(again)[0], record_costs(record)[0], record_costs(record)[1])
+        shift = paired_statistics(fresh_costs, stored_costs, strata)
         row = {"method": label, "stored_mean": before["mean"], "fresh_mean": after["mean"],
                "stored_bootstrap_ci95": [low, high], "shift_bootstrap_ci95": shift["bootstrap_ci95"],
                "stored_stops": record["summary"]["safety_stops"],

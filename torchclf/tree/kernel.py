@@ -65,6 +65,12 @@ def branches_per_depth(horizon: int, branches) -> list[int]:
     return branches
 
 
+def spelled_branches(branches) -> int | list[int]:
+    """L per depth as a record spells it: one number where every depth has the same."""
+    per_depth = [int(branches)] if isinstance(branches, numbers.Integral) else [int(b) for b in branches]
+    return per_depth[0] if len(set(per_depth)) <= 1 else per_depth
+
+
 def _nodes_per_depth(horizon: int, branches, controls_per_node: int = 1) -> list[int]:
     """Nodes per root at depths 0..N: the products of C*L over the depths above."""
     nodes = [1]

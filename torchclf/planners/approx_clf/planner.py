@@ -48,7 +48,8 @@ from ...filters.ukf import UKF
 from ...models.system import System
 from ...optimizers.base import Evaluation, OptimizerResult
 from ...optimizers.newton import SecondOrder, hessian_from_stencil, stencil, stencil_size
-from ...tree.kernel import CompiledDepthStep, check_tree_size, expand_tree, tree_control_count, tree_nodes
+from ...tree.kernel import (CompiledDepthStep, check_tree_size, expand_tree, spelled_branches, tree_control_count,
+                            tree_nodes)
 from ...tree.rules import NoMeasurement
 from ..base import Planner, PlanResult, PlanStatus, check_belief_batch
 from ..lqg import require_quadratic_cost
@@ -273,7 +274,7 @@ class ApproxCLF(Planner):
             return self.settings.optimizer.for_variables(self._variables(branches))
         except ValueError as error:
             raise ValueError(f"ApproxCLFSettings.optimizer: {error} (horizon {self.settings.horizon}, "
-                             f"{_spelled(branches)} branches)") from None
+                             f"{spelled_branches(branches)} branches)") from None
 
     def reset(self) -> None:
         self._warm = None
@@ -285,7 +286,7 @@ class ApproxCLF(Planner):
 
     def branches(self) -> int | list[int] | None:
         """L per node, or L per depth where it varies (``FirstDepths``); None for a planner that does not branch."""
-        return _spelled(self._branches) if self.dual else None
+        return spelled_branches(self._branches) if self.dual else None
 
     def tree_nodes(self) -> int:
         return sum(tree_nodes(self.settings.horizon, self._branches))
@@ -478,9 +479,3 @@ class OLF(ApproxCLF):
                  components: int = 1):
         settings = replace(settings or ApproxCLFSettings(), measurement_rule=NoMeasurement(), policy="sequence")
         super().__init__(system, settings, estimator, components)
-
-
-def _spelled(branches) -> int | list[int]:
-    """L per depth as a record spells it: one number where every depth has the same."""
-    branches = list(branches) if not isinstance(branches, int) else [branches]
-    return branches[0] if len(set(branches)) <= 1 else branches

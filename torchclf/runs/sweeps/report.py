@@ -19,7 +19,7 @@ from ..config import ConfigError
 from ..experiment import slug
 from ..provenance import digest, seal, seal_problem, summary_inconsistency
 from ..store import SCHEMA_VERSION, write_json_atomic
-from ...report.stats import RECORD_KEYS, bootstrap_interval, holm, paired_statistics, seed_spread
+from ...report.stats import RECORD_KEYS, bootstrap_interval, holm, mean_and_error, paired_statistics, seed_spread
 from ...report.tables import last_value
 from ...sim.closed_loop import json_ready
 from .spec import task_key
@@ -150,15 +150,9 @@ def _seed_spread(definition: dict, records: dict, cells: list[int], method: str)
     hold the differences between the cells, and predict too wide a spread."""
     if len(cells) != 1:
         return None
-    means, errors = [], []
-    for seed in definition["seeds"]:
-        done = [records[(c, method, seed)] for c in cells if (c, method, seed) in records]
-        values = _totals(done, "stop-adjusted") if done else torch.zeros(0, dtype=torch.float64)
-        values = values[torch.isfinite(values)]
-        n = values.numel()
-        means.append(float(values.mean()) if n else math.nan)
-        errors.append(float(values.std()) / math.sqrt(n) if n > 1 else math.nan)
-    return seed_spread(means, errors)
+    done = [(seed, records[(cells[0], method, seed)]) for seed in definition["seeds"] if (cells[0], method, seed) in records]
+    blocks = [mean_and_error(_totals([record], "stop-adjusted"))[:2] for _, record in done]
+    return seed_spread([mean for mean, _ in blocks], [se for _, se in blocks])
 
 
 def _mark(tables: list[dict]) -> None:
