@@ -6,6 +6,7 @@
                               [--runs N] [--steps N] [--seeds S1 S2 ...]
     torchclf plot RESULTS_DIR      (a run's folder, or a sweep's)
     torchclf table RESULTS_DIR
+    torchclf audit RESULTS_DIR --method NAME [--particles N]
 """
 
 from __future__ import annotations
@@ -211,6 +212,11 @@ def main(argv=None) -> int:
         report.add_argument("--cost", choices=["stop-adjusted", "executed"], default="stop-adjusted",
                             help="the cost of the medians, bootstrap intervals, ratios and paired differences "
                                  "(default: stop-adjusted)")
+    audit = commands.add_parser("audit", help="compare a method's recorded beliefs with a large particle filter on the "
+                                              "same measurements, and replay its safety stops")
+    audit.add_argument("results", type=Path)
+    audit.add_argument("--method", required=True, help="the method's name in the results folder")
+    audit.add_argument("--particles", type=int, default=100_000, help="particles of the reference filter")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
 
@@ -219,6 +225,12 @@ def main(argv=None) -> int:
             run_from_args(args.config, args)
         elif args.command == "sweep":
             sweep_from_args(args)
+        elif args.command == "audit":
+            from .audit import audit_markdown
+
+            if args.particles < 2:
+                raise ConfigError(f"--particles {args.particles}: must be at least 2")
+            print(audit_markdown(args.results, args.method, args.particles), end="")
         elif args.command == "plot":
             for path in write_report(args.results, args.cost):
                 print(path)

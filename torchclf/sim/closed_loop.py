@@ -340,6 +340,13 @@ def _scaled(cov: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
     return (factor @ z.unsqueeze(-1)).squeeze(-1), ok
 
 
+def measured(system: System, x: Tensor, z: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """The measurement y = h(x, k) + v of true states x [R, n] at step k, with v drawn from the standard normals
+    z [R, p] (``standard_normal_draws``), and [R] bool: R(x, k) was positive definite."""
+    noise, ok = _scaled(system.measurement_cov(x, k), z)
+    return system.measure(x, k) + noise, ok
+
+
 def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int, estimator: UKF | None = None,
              progress: Progress | None = None) -> SimulationResult:
     """Simulate ``runs`` closed loops of ``steps`` steps, all as one batch.
@@ -412,8 +419,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
                 predicted_true = system.dynamics(x, u, k)
                 process, process_ok = _scaled(system.process_cov(predicted_true, k), zw[:, k])
                 x_next = predicted_true + process
-                noise, noise_ok = _scaled(system.measurement_cov(x_next, k + 1), zv[:, k])
-                y = system.measure(x_next, k + 1) + noise
+                y, noise_ok = measured(system, x_next, zv[:, k], k + 1)
                 posterior = controller.filtered(y, k + 1)
                 posterior_estimate = ukf.estimate(posterior)
                 estimator_valid[:, k] = (posterior_estimate.valid | ~active).cpu()

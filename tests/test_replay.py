@@ -1,0 +1,170 @@
+"""Replaying a finished simulation: rebuilt measurements, the method's own filter reproducing its records, a particle
+filter as the reference posterior, and the point of no return."""
+
+import math
+
+import pytest
+import torch
+
+import torchclf as tc
+from torchclf.filters.particle import ParticleBelief, ParticleFilter
+from torchclf.planners import LQG
+from torchclf.sim.closed_loop import SimulationResult, simulate
+from torchclf.sim.replay import HalfSpace, escape_lost, rebuild_measurements, recorded_probability, replay
+
+
+def gaussian_sum(system, **settings):
+    return tc.GaussianSumUKF(system, tc.UnscentedSettings.isas(), tc.GaussianSumSettings(**settings))
+
+
+@pytest.mark.parametrize("mixture", [False, True], ids=["ukf", "gaussian-sum"])
+def test_the_methods_own_filter_reproduces_its_records_bit_for_bit(mixture):
+    system = tc.systems.tunnel(crash_limit=5.6)  # a narrow tunnel: runs stop at the start, midway and at the end
+    estimator = gaussian_sum(system) if mixture else tc.UKF(system, tc.UnscentedSettings.isas())
+    result = simulate(system, LQG(system), runs=12, steps=40, seed=5, estimator=estimator)
+    stops = set(result.stop_step.tolist())
+    assert 0 in stops and 40 in stops and len(stops - {-1, 0, 40}) >= 1
+    measurements = rebuild_measurements(system, result)
+    assert measurements.shape == (12, 40, 1)
+    again = replay(gaussian_sum(system) if mixture else tc.UKF(system, tc.UnscentedSettings.isas()), result,
+                   measurements, HalfSpace.coordinate(0, 2))
+    assert torch.equal(torch.isnan(again.means), torch.isnan(result.means))
+    assert torch.equal(torch.nan_to_num(again.means), torch.nan_to_num(result.means))
+    assert torch.equal(torch.nan_to_num(again.covs), torch.nan_to_num(result.covs))
+    recorded = recorded_probability(result, HalfSpace.coordinate(0, 2))
+    assert torch.equal(torch.isnan(recorded), torch.isnan(again.probability[:, :-1]))
+    assert torch.allclose(torch.nan_to_num(recorded), torch.nan_to_num(again.probability[:, :-1]), atol=1e-12, rtol=0)
+    # in chunks of runs: the same rows
+    chunked = replay(gaussian_sum(system) if mixture else tc.UKF(system, tc.UnscentedSettings.isas()), result,
+                     measurements, chunk=5)
+    assert torch.allclose(torch.nan_to_num(chunked.means), torch.nan_to_num(result.means), atol=1e-12, rtol=0)
+    assert chunked.probability is None
+
+
+def test_measurements_are_the_ones_the_filter_was_given():
+    """Rebuilt from the seed, they equal what a recording controller saw (a wrong seed gives others)."""
+    system = tc.systems.tunnel()
+    seen = []
+
+    class Recording(tc.UKF):
+        def update(self, belief, y, k):
+            seen.append(y.clone())
+            return super().update(belief, y, k)
+
+    result = simulate(system, LQG(system), runs=4, steps=6, seed=11, estimator=Recording(system))
+    rebuilt = rebuild_measurements(system, result)
+    assert torch.equal(rebuilt, torch.stack(seen, 1))
+    other = rebuild_measurements(system, type(result)(**{**result.__dict__, "seed": 12}))
+    assert not torch.allclose(other, rebuilt)
+
+
+def test_a_large_particle_filter_agrees_with_the_kalman_filter_on_a_linear_system():
+    """On a linear-Gaussian system the UKF is the exact posterior: the particle filter's P(x_1 > 0) within its
+    Monte Carlo error of it."""
+    system = tc.System(dynamics=lambda x, u, k: torch.stack([x[..., 0] + 0.1 * x[..., 1], x[..., 1] + u[..., 0]], -1),
+                       measure=lambda x, k: x[..., :1], process_noise=[[0.05, 0.0], [0.0, 0.01]],
+                       measurement_noise=0.4, input_lower=[-1.0], input_upper=[1.0],
+                       cost=tc.QuadraticCost([[1.0, 0.0], [0.0, 0.1]], 1.0),
+                       initial_mean=[0.3, 0.0], initial_cov=[[0.5, 0.0], [0.0, 0.2]])
+    result = simulate(system, LQG(system), runs=3, steps=15, seed=2)
+    measurements = rebuild_measurements(system, result)
+    event = HalfSpace.coordinate(0, 2)
+    exact = replay(tc.UKF(system), result, measurements, event).probability
+    particles = replay(ParticleFilter(system, 100_000, seed=3), result, measurements, event).probability
+    assert (particles - exact).abs().max() < 0.02
+    assert (particles - exact).abs().max() > 0  # a different filter, not a copy
+
+
+def test_half_space_probability_under_each_belief():
+    mean = torch.tensor([[0.5, 1.0]], dtype=torch.float64)
+    cov = torch.tensor([[[2.0, 0.3], [0.3, 1.0]]], dtype=torch.float64)
+    event = HalfSpace((1.0, -1.0), 0.2)  # x1 - x2 > 0.2
+    spread = math.sqrt(2.0 + 1.0 - 2 * 0.3)
+    expected = 0.5 * math.erfc(-((0.5 - 1.0 - 0.2) / spread) / math.sqrt(2))
+    gaussian = event.probability(tc.Gaussian(mean, cov))
+    assert gaussian.item() == pytest.approx(expected, abs=1e-12)
+    mixture = tc.GaussianMixture(torch.log(torch.tensor([[0.25, 0.75]], dtype=torch.float64)), torch.stack([mean, -mean], 1),
+                                 torch.stack([cov, cov], 1))
+    mirrored = 0.5 * math.erfc(-((-0.5 + 1.0 - 0.2) / spread) / math.sqrt(2))
+    assert event.probability(mixture).item() == pytest.approx(0.25 * expected + 0.75 * mirrored, abs=1e-12)
+    draws = mean + torch.randn(400_000, 2, generator=torch.Generator().manual_seed(0),
+                               dtype=torch.float64) @ torch.linalg.cholesky(cov[0]).mT
+    cloud = ParticleBelief(draws[None], torch.full((1, 400_000), -math.log(400_000), dtype=torch.float64))
+    assert event.probability(cloud).item() == pytest.approx(expected, abs=4 * math.sqrt(0.25 / 400_000))
+    point = tc.Gaussian(torch.tensor([[0.5, 0.0]], dtype=torch.float64), torch.zeros(1, 2, 2, dtype=torch.float64))  # no spread: the indicator
+    assert event.probability(point).item() == 1.0
+    with pytest.raises(ValueError, match="normal"):
+        HalfSpace((0.0, 0.0))
+    with pytest.raises(ValueError, match="3 entries"):
+        HalfSpace((1.0, 0.0, 0.0)).probability(tc.Gaussian(mean, cov))
+
+
+def test_escape_lost_by_hand_on_the_tunnel():
+    system = tc.systems.tunnel()  # |x| <= 12, |u| <= 0.2, x' = x + sin(phi + u)
+    states = torch.tensor([[0.0, 0.0], [11.0, 1.2], [11.0, -1.2], [-11.5, -1.0], [6.0, 1.0]], dtype=torch.float64)
+    lost = escape_lost(system, states, 0, 10)
+    # at 11 heading 1.2 toward the wall: turning away at 0.2 a step, x grows by sin(1.0) + sin(0.8) + ... > 1 at once
+    assert lost.tolist() == [False, True, False, True, False]
+    # x = 11 heading 1.2 with one step left: x' = 11 + sin(1.2 -+ 0.2) <= 11.99 stays inside
+    assert not escape_lost(system, states[1:2], 9, 10).item()
+    # two steps left: turning away still gives 11 + sin(1.0) + sin(0.8) = 12.56 > 12
+    assert 11 + math.sin(1.0) + math.sin(0.8) > 12 and escape_lost(system, states[1:2], 8, 10).item()
+
+
+def test_bad_input_is_refused_before_any_work():
+    system = tc.systems.tunnel()
+    result = simulate(system, LQG(system), runs=2, steps=3, seed=0)
+    with pytest.raises(ValueError, match="one seed"):
+        rebuild_measurements(system, SimulationResult.concatenate([result, simulate(system, LQG(system), runs=2, steps=3, seed=1)]))
+    with pytest.raises(ValueError, match="measurements of shape"):
+        replay(tc.UKF(system), result, torch.zeros(2, 4, 1))
+    with pytest.raises(ValueError, match="chunk"):
+        replay(tc.UKF(system), result, rebuild_measurements(system, result), chunk=0)
+    unbounded = system.replace(input_lower=[-math.inf], input_upper=[math.inf])
+    with pytest.raises(ValueError, match="finite"):
+        escape_lost(unbounded, torch.zeros(1, 2, dtype=torch.float64), 0, 3)
+
+
+AUDITED = """
+[experiment]
+runs = 12
+steps = 40
+seeds = [5]
+methods = ["LQG-GM"]
+[estimator]
+preset = "isas"
+[system]
+name = "tunnel"
+crash_limit = 5.6
+[planners.LQG-GM]
+type = "LQG"
+[planners.LQG-GM.estimator]
+type = "gaussian-sum"
+"""
+
+
+def test_audit_compares_the_recorded_beliefs_with_a_particle_filter_and_lists_the_stops(tmp_path, capsys):
+    from torchclf.runs import cli
+    from torchclf.runs.audit import audit_seed, stop_rows
+
+    (tmp_path / "small.toml").write_text(AUDITED)
+    assert cli.main(["run", str(tmp_path / "small.toml"), "--out", str(tmp_path / "a")]) == 0
+    capsys.readouterr()
+    before = {p: p.read_bytes() for p in (tmp_path / "a").rglob("*") if p.is_file()}
+    assert cli.main(["audit", str(tmp_path / "a"), "--method", "LQG-GM", "--particles", "4000"]) == 0
+    report = capsys.readouterr().out
+    assert {p: p.read_bytes() for p in (tmp_path / "a").rglob("*") if p.is_file()} == before  # only read
+    assert "| 5 | " in report and "## Safety stops" in report
+    audit = audit_seed(tmp_path / "a" / "methods" / "LQG-GM" / "seed-5.json", 4000)
+    ran = torch.isfinite(audit.errors)
+    assert int(ran.sum()) == int(torch.isfinite(audit.result.inputs[..., 0]).sum())
+    rows = stop_rows(audit)
+    stopped = {run for run in range(12) if audit.result.stop_step[run] > 0}
+    assert stopped and {row["run"] for row in rows} == stopped
+    for row in rows:  # the filter's weight on the true side, from the records
+        p = float(audit.recorded[row["run"], row["k"]])
+        assert row["filter_true_side"] == pytest.approx(p if row["state"][0] > 0 else 1 - p, abs=1e-12)
+        assert f"| 5 | {row['run']} | {row['stop']} | {row['k']} |" in report
+    assert cli.main(["audit", str(tmp_path / "a"), "--method", "LQG"]) == 2
+    assert "LQG-GM" in capsys.readouterr().err  # the methods there
+    assert cli.main(["audit", str(tmp_path / "a"), "--method", "LQG-GM", "--particles", "1"]) == 2
