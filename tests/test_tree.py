@@ -226,6 +226,16 @@ def test_cvar_by_hand_with_weights_per_node_and_zero_weight_branches():
             aggregate(values, weights, bad)
     with pytest.raises(ValueError, match="ApproxCLFSettings.aggregation"):
         tc.planners.ApproxCLFSettings(aggregation="cvar-2")
+    # over one branch per node, any aggregation is the mean: refused rather than silently the mean
+    from torchclf.tree.rules import Expected, FirstDepths, Hypotheses, NoMeasurement
+    for rule in (Expected(), NoMeasurement(), FirstDepths(Expected(), 2, Expected())):
+        for settings in (tc.planners.ApproxCLFSettings, tc.planners.DiscreteCLFSettings):
+            with pytest.raises(ValueError, match="one branch per node, is the mean"):
+                settings(aggregation="cvar-0.2", measurement_rule=rule)
+            with pytest.raises(ValueError, match="one branch per node"):
+                settings(aggregation="worst", measurement_rule=rule)
+            settings(aggregation="mean", measurement_rule=rule)
+    tc.planners.ApproxCLFSettings(aggregation="cvar-0.2", measurement_rule=FirstDepths(Hypotheses(), 2, Expected()))
 
 
 def test_tree_sizes_take_one_branch_count_of_any_integer_type_or_one_per_depth():

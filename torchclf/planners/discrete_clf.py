@@ -11,7 +11,7 @@ import torch
 from ..beliefs.chance import ChanceConstraint
 from ..beliefs.gaussian import Gaussian
 from ..beliefs.mixture import GaussianMixture
-from ..tree.rules import Expected, MeasurementRule, check_aggregation
+from ..tree.rules import Expected, MeasurementRule, check_aggregation, check_aggregation_over
 from ..models.system import System
 from ..tree.kernel import check_tree_size, expand_tree, spelled_branches, tree_nodes
 from ..filters.ukf import UKF
@@ -55,6 +55,8 @@ class DiscreteCLFSettings:
         if self.mixture not in MIXTURE_VIEWS:
             raise ValueError(f"DiscreteCLFSettings.mixture: expected one of {MIXTURE_VIEWS}, got {self.mixture!r}")
         check_aggregation(self.aggregation, "DiscreteCLFSettings.aggregation")
+        if isinstance(self.measurement_rule, MeasurementRule):
+            check_aggregation_over(self.aggregation, self.measurement_rule, "DiscreteCLFSettings.aggregation")
         if not isinstance(self.measurement_rule, MeasurementRule):
             raise ValueError(f"DiscreteCLFSettings.measurement_rule: expected a MeasurementRule, got {self.measurement_rule!r}")
         if self.chance is not None:

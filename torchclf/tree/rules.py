@@ -63,6 +63,17 @@ def check_aggregation(aggregation: str, where: str = "aggregation") -> str:
     return aggregation
 
 
+def check_aggregation_over(aggregation: str, rule: "MeasurementRule", where: str) -> None:
+    """Refuse (ValueError naming ``where``) an aggregation other than "mean" over a rule that gives one branch per
+    node at every depth (``Expected()``, ``NoMeasurement()``, or ``FirstDepths`` of them): there it is the mean,
+    whatever it is called."""
+    rules = [rule.rule, rule.then] if isinstance(rule, FirstDepths) else [rule]
+    if aggregation != "mean" and all(isinstance(r, (Expected, NoMeasurement)) for r in rules):
+        raise ValueError(f"{where}: {aggregation!r} over the branches of {type(rule).__name__}(), one branch per node, "
+                         "is the mean; use a measurement rule with several branches (e.g. \"hypotheses-2\") or "
+                         "\"mean\"")
+
+
 class MeasurementRule:
     """Interface: maps a predicted measurement density to representative points."""
 

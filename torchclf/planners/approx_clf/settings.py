@@ -9,7 +9,7 @@ from ...beliefs.chance import ChanceConstraint
 from ...optimizers.base import check_integer
 from ...optimizers.gradient import GradientDescent
 from ...optimizers.newton import NewtonCG, ProjectedNewton
-from ...tree.rules import Expected, MeasurementRule, check_aggregation
+from ...tree.rules import Expected, MeasurementRule, check_aggregation, check_aggregation_over
 from ..base import MIXTURE_VIEWS
 
 CANDIDATE_KINDS = ("lqg", "warm", "mirrored", "probe+", "probe-")
@@ -78,6 +78,8 @@ class ApproxCLFSettings:
         if self.mixture not in MIXTURE_VIEWS:
             raise ValueError(f"ApproxCLFSettings.mixture: expected one of {MIXTURE_VIEWS}, got {self.mixture!r}")
         check_aggregation(self.aggregation, "ApproxCLFSettings.aggregation")
+        if isinstance(self.measurement_rule, MeasurementRule):
+            check_aggregation_over(self.aggregation, self.measurement_rule, "ApproxCLFSettings.aggregation")
         if self.policy not in ("tree", "sequence"):
             raise ValueError(f"ApproxCLFSettings.policy: expected 'tree' or 'sequence', got {self.policy!r}")
         if self.chance is not None:
