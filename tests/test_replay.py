@@ -156,6 +156,8 @@ def test_audit_compares_the_recorded_beliefs_with_a_particle_filter_and_lists_th
     assert {p: p.read_bytes() for p in (tmp_path / "a").rglob("*") if p.is_file()} == before  # only read
     assert "| 5 | " in report and "## Safety stops" in report
     audit = audit_seed(tmp_path / "a" / "methods" / "LQG-GM" / "seed-5.json", 4000)
+    assert audit.own_filter == 0.0  # the Gaussian-sum filter replayed reproduces the records bit for bit
+    assert "| 0.0e+00 |" in report
     ran = torch.isfinite(audit.errors)
     assert int(ran.sum()) == int(torch.isfinite(audit.result.inputs[..., 0]).sum())
     rows = stop_rows(audit)
@@ -168,3 +170,51 @@ def test_audit_compares_the_recorded_beliefs_with_a_particle_filter_and_lists_th
     assert cli.main(["audit", str(tmp_path / "a"), "--method", "LQG"]) == 2
     assert "LQG-GM" in capsys.readouterr().err  # the methods there
     assert cli.main(["audit", str(tmp_path / "a"), "--method", "LQG-GM", "--particles", "1"]) == 2
+
+
+def test_an_interrupted_record_and_a_nan_covariance_give_no_numbers():
+    system = tc.systems.tunnel()
+    result = simulate(system, LQG(system), runs=2, steps=6, seed=0)
+    cut = SimulationResult(**{**result.__dict__, "complete": False})
+    with pytest.raises(ValueError, match="interrupted"):
+        rebuild_measurements(system, cut)
+    nan = tc.Gaussian(torch.zeros(1, 2, dtype=torch.float64), torch.full((1, 2, 2), math.nan, dtype=torch.float64))
+    assert math.isnan(HalfSpace.coordinate(0, 2).probability(nan).item())
+
+
+def test_chunks_of_a_particle_replay_continue_one_random_stream():
+    """Runs with the same inputs and measurements in different chunks get different particle noise."""
+    system = tc.systems.tunnel()
+    one = simulate(system, LQG(system), runs=1, steps=8, seed=4)
+    fields = {name: getattr(one, name) for name in SimulationResult.FIELDS if getattr(one, name) is not None}
+    repeated = SimulationResult(**{**one.__dict__, **{name: value.repeat(4, *([1] * (value.ndim - 1)))
+                                                      for name, value in fields.items() if name != "planning_time"}})
+    measurements = rebuild_measurements(system, one).repeat(4, 1, 1)
+    means = replay(ParticleFilter(system, 200, seed=0), repeated, measurements, chunk=2).means
+    assert not torch.equal(means[0], means[2]) and not torch.equal(means[0], means[1])
+    again = replay(ParticleFilter(system, 200, seed=0), repeated, measurements, chunk=2).means
+    assert torch.equal(means, again)  # seeded
+
+
+def test_audit_of_a_folder_where_every_run_started_unsafe(tmp_path, capsys):
+    from torchclf.runs import cli
+
+    (tmp_path / "unsafe.toml").write_text(AUDITED.replace("crash_limit = 5.6", "crash_limit = 3.0")
+                                          .replace("runs = 12", "runs = 3").replace("steps = 40", "steps = 4"))
+    assert cli.main(["run", str(tmp_path / "unsafe.toml"), "--out", str(tmp_path / "a")]) == 0
+    capsys.readouterr()
+    assert cli.main(["audit", str(tmp_path / "a"), "--method", "LQG-GM", "--particles", "100"]) == 0
+    report = capsys.readouterr().out
+    assert "| 5 | 0 | - | 0 of 3 | - |" in report and "3 run(s) started outside the safe set" in report
+
+
+def test_audit_refuses_measurements_that_do_not_reproduce_the_records(tmp_path, capsys, monkeypatch):
+    from torchclf.runs import audit, cli
+
+    (tmp_path / "small.toml").write_text(AUDITED.replace("runs = 12", "runs = 3").replace("steps = 40", "steps = 6"))
+    assert cli.main(["run", str(tmp_path / "small.toml"), "--out", str(tmp_path / "a")]) == 0
+    capsys.readouterr()
+    rebuilt = audit.rebuild_measurements
+    monkeypatch.setattr(audit, "rebuild_measurements", lambda system, result: rebuilt(system, result) + 1e-6)
+    assert cli.main(["audit", str(tmp_path / "a"), "--method", "LQG-GM", "--particles", "100"]) == 2
+    assert "misses its recorded estimates" in capsys.readouterr().err

@@ -11,6 +11,8 @@ Nothing in DIR is written.
 from __future__ import annotations
 
 import json
+import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,6 +45,9 @@ class SeedAudit:
     """[R, T+1] the particle filter's P(event)."""
     recorded: torch.Tensor
     """[R, T] the filter's P(event)."""
+    own_filter: float | None
+    """The largest difference of the method's own filter, replayed, from its records; None for a particle filter
+    (whose recorded belief is the mixture fitted to its particles for the planner)."""
 
 
 def seed_files(folder: Path, method: str) -> list[Path]:
@@ -51,7 +56,8 @@ def seed_files(folder: Path, method: str) -> list[Path]:
     root = folder / "methods"
     if not root.is_dir():
         raise ConfigError(f"{folder}: no methods/ folder of simulation files (not a results folder of torchclf run)")
-    files = sorted((root / slug(method)).glob("seed-*.json"), key=lambda p: int(p.stem.split("-")[1]))
+    files = sorted((p for p in (root / slug(method)).glob("seed-*.json") if re.fullmatch(r"seed-\d+\.json", p.name)),
+                   key=lambda p: int(p.stem.split("-")[1]))
     if not files:
         present = sorted(p.name for p in root.iterdir() if p.is_dir())
         raise ConfigError(f"{folder}: no simulation files of method {method!r} (folders there: {', '.join(present)})")
@@ -59,22 +65,54 @@ def seed_files(folder: Path, method: str) -> list[Path]:
 
 
 def audit_seed(path: Path, particles: int, event: HalfSpace | None = None, chunk: int = 10) -> SeedAudit:
-    """Compare one seed file's recorded beliefs with a particle filter of ``particles`` on its measurements."""
+    """Compare one seed file's recorded beliefs with a particle filter of ``particles`` on its measurements, after
+    checking that the method's own filter, replayed on them, reproduces its records (ResultsError if not)."""
     try:
         record = json.loads(Path(path).read_text())
-        check_seal(record, path, ResultsError)
-        result = SimulationResult.from_dict(record["result"])
-    except (OSError, ValueError, KeyError, TypeError) as error:
+    except (OSError, ValueError) as error:
         raise ResultsError(f"{path}: not a readable simulation file ({error})") from None
-    config = config_from_record(record["config"], str(path))
+    check_seal(record, path, ResultsError)
+    try:
+        result = SimulationResult.from_dict(record["result"])
+        seed, label, config_record = int(record["seed"]), record["label"], record["config"]
+    except (KeyError, TypeError, ValueError) as error:
+        raise ResultsError(f"{path}: not a simulation file of torchclf run ({type(error).__name__}: {error})") from None
+    if not result.complete:
+        raise ResultsError(f"{path}: an interrupted simulation; resume the run before auditing it")
+    config = config_from_record(config_record, str(path))
     system = config.make_system()
     if event is None:
         event = HalfSpace.coordinate(system.scenario.plotted_state if system.scenario else 0, system.state_dim)
+    method = next((m for m in methods_of(config) if m.label == label), None)
+    if method is None:
+        raise ResultsError(f"{path}: its method {label!r} is not among its config's methods")
     measurements = rebuild_measurements(system, result)
-    reference = replay(ParticleFilter(system.model, particles, seed=1), result, measurements, event, chunk=chunk)
-    recorded = recorded_probability(result, event)
-    return SeedAudit(int(record["seed"]), (recorded - reference.probability[:, :-1]).abs(), result, system, event,
-                     reference.probability, recorded)
+    own = None
+    if method.filter.type != "particle":  # a particle filter's own random stream is not reproduced (sim.replay)
+        again = replay(method.build_estimator(system.model), result, measurements)
+        own = _largest_difference(again, result)
+        if not own <= 1e-9:
+            raise ResultsError(f"{path}: the method's own filter, replayed on the rebuilt measurements, misses its "
+                               f"recorded estimates by {own:.3g}: the system or the filter has changed since the file "
+                               "was written, so the comparison would be on other measurements")
+    reference_filter = ParticleFilter(system.model, particles, seed=1)
+    reference_filter.check_size(min(chunk, result.runs))
+    reference = replay(reference_filter, result, measurements, event, chunk=chunk).probability.cpu()
+    recorded = recorded_probability(result, event).cpu()
+    return SeedAudit(seed, (recorded - reference[:, :-1]).abs(), result, system, event, reference, recorded, own)
+
+
+def _largest_difference(replayed, result: SimulationResult) -> float:
+    """The largest difference between replayed and recorded estimate means and covariances (inf where one of them
+    has an estimate the other lacks)."""
+    worst = 0.0
+    for mine, theirs in ((replayed.means.cpu(), result.means.cpu()), (replayed.covs.cpu(), result.covs.cpu())):
+        if not torch.equal(torch.isfinite(mine), torch.isfinite(theirs)):
+            return math.inf
+        finite = torch.isfinite(theirs)
+        if bool(finite.any()):
+            worst = max(worst, float((mine[finite] - theirs[finite]).abs().max()))
+    return worst
 
 
 def stop_rows(audit: SeedAudit, before: int = 10) -> list[dict]:
@@ -86,46 +124,64 @@ def stop_rows(audit: SeedAudit, before: int = 10) -> list[dict]:
         stop = int(result.stop_step[run])
         states = result.true_states[run, :stop].to(system.dtype)
         lost = torch.stack([escape_lost(system, states[k:k + 1], k, steps)[0] for k in range(stop)])
+        lost = lost.cpu()
         first = int(torch.nonzero(lost).flatten()[0]) if bool(lost.any()) else None
-        true_side = event.holds(states)
+        true_side = event.holds(states).cpu()
         for k in range(max(0, (first if first is not None else stop) - before), stop):
             side = lambda p: float(p) if bool(true_side[k]) else 1.0 - float(p)  # noqa: E731
             rows.append({"seed": audit.seed, "run": run, "stop": stop, "k": k, "no_return_from": first,
+                         "lost": bool(lost[k]),
                          "state": states[k].tolist(), "reference_true_side": side(audit.reference[run, k]),
                          "filter_true_side": side(audit.recorded[run, k])})
     return rows
+
+
+def _share(errors: torch.Tensor) -> str:
+    return f"{float((errors <= TOLERANCE).double().mean()):.4f}" if errors.numel() else "-"
+
+
+def _largest(errors: torch.Tensor) -> str:
+    return f"{float(errors.max()):.3f}" if errors.numel() else "-"
 
 
 def audit_markdown(folder: Path, method: str, particles: int = 100_000) -> str:
     """The audit of ``method`` in ``folder`` as markdown (see the module docstring)."""
     lines = [f"# Audit of {method} in {folder}", "",
              f"Reference: a bootstrap particle filter of {particles:,} particles on the rebuilt measurements. "
-             f"Error: |P_filter(event) - P_reference(event)| at every step a run ran.", "",
-             f"| seed | steps | within {TOLERANCE} | runs with an error > 0.1 | largest error |", "|---|---|---|---|---|"]
-    stops, pooled = [], []
+             "Error: |P_filter(event) - P_reference(event)| at every step a run ran, the event a'x > b below. "
+             "'Own filter' is the largest difference of the method's filter, replayed on the same measurements, from "
+             "its recorded estimates (a particle filter's own random numbers are not replayed, and its recorded "
+             "belief is the mixture fitted to its particles for the planner).", "",
+             f"| seed | steps | within {TOLERANCE} | runs with an error > 0.1 | largest error | own filter |",
+             "|---|---|---|---|---|---|"]
+    stops, pooled, started_unsafe, event = [], [], 0, None
     for path in seed_files(folder, method):
         audit = audit_seed(path, particles)
+        event = audit.event
         ok = torch.isfinite(audit.errors)
         errors = audit.errors[ok]
         pooled.append(errors)
         worst = audit.errors.nan_to_num(0).amax(1)
-        lines.append(f"| {audit.seed} | {int(ok.sum())} | {float((errors <= TOLERANCE).double().mean()):.4f} | "
-                     f"{int((worst > 0.1).sum())} of {audit.result.runs} | {float(errors.max()):.3f} |")
+        own = "not replayed" if audit.own_filter is None else f"{audit.own_filter:.1e}"
+        lines.append(f"| {audit.seed} | {int(ok.sum())} | {_share(errors)} | {int((worst > 0.1).sum())} of "
+                     f"{audit.result.runs} | {_largest(errors)} | {own} |")
         stops.extend(stop_rows(audit))
+        started_unsafe += int((audit.result.stop_step == 0).sum())
     everything = torch.cat(pooled)
-    lines.append(f"| all | {everything.numel()} | {float((everything <= TOLERANCE).double().mean()):.4f} | | "
-                 f"{float(everything.max()):.3f} |")
-    lines += ["", "## Safety stops", ""]
+    lines.append(f"| all | {everything.numel()} | {_share(everything)} | | {_largest(everything)} | |")
+    lines += ["", f"Event: a = {list(event.normal)}, b = {event.offset:g}.", "", "## Safety stops", ""]
+    if started_unsafe:
+        lines += [f"{started_unsafe} run(s) started outside the safe set (a stop at step 0) and are not listed.", ""]
     if not stops:
-        lines.append("None.")
+        lines.append("None after step 0.")
     else:
-        lines += ["P(true side) is the weight on the side of the tunnel the robot was on. 'No return' marks the steps "
-                  "from which no constant input at the bounds keeps the noise-free true state safe.", "",
+        lines += ["P(true side) is the weight on the side of the event's boundary that the true state was on. 'No "
+                  "return' marks the steps from which no constant input at the bounds keeps the noise-free true "
+                  "state safe.", "",
                   "| seed | run | stop | k | state | reference P(true side) | filter P(true side) | |",
                   "|---|---|---|---|---|---|---|---|"]
         for row in stops:
-            lost = row["no_return_from"] is not None and row["k"] >= row["no_return_from"]
             lines.append(f"| {row['seed']} | {row['run']} | {row['stop']} | {row['k']} | "
                          f"{', '.join(f'{v:.2f}' for v in row['state'])} | {row['reference_true_side']:.3f} | "
-                         f"{row['filter_true_side']:.3f} | {'no return' if lost else ''} |")
+                         f"{row['filter_true_side']:.3f} | {'no return' if row['lost'] else ''} |")
     return "\n".join(lines) + "\n"

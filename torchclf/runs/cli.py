@@ -230,7 +230,10 @@ def main(argv=None) -> int:
 
             if args.particles < 2:
                 raise ConfigError(f"--particles {args.particles}: must be at least 2")
-            print(audit_markdown(args.results, args.method, args.particles), end="")
+            try:
+                print(audit_markdown(args.results, args.method, args.particles), end="")
+            except ValueError as error:  # a record that cannot be replayed, or a particle filter too large
+                raise ConfigError(f"audit: {error}") from None
         elif args.command == "plot":
             for path in write_report(args.results, args.cost):
                 print(path)

@@ -28,7 +28,7 @@ from .closed_loop import SimulationResult, measured, standard_normal_draws
 
 @dataclass(frozen=True)
 class HalfSpace:
-    """The event a'x > b for a state x [n]: e.g. ``HalfSpace.coordinate(0)``, the tunnel's right half, x_1 > 0."""
+    """The event a'x > b for a state x [n]: e.g. ``HalfSpace.coordinate(0, 2)``, the tunnel's right half x > 0."""
 
     normal: tuple[float, ...]
     """a [n]."""
@@ -72,7 +72,8 @@ class HalfSpace:
             spread = (a @ covs @ a).clamp_min(0).sqrt()
             margin = (means * a).sum(-1) - self.offset
             z = margin / spread.clamp_min(torch.finfo(spread.dtype).tiny)
-            return torch.where(spread > 0, 0.5 * torch.erfc(-z / math.sqrt(2)), (margin > 0).to(means.dtype))
+            tail = torch.where(spread > 0, 0.5 * torch.erfc(-z / math.sqrt(2)), (margin > 0).to(means.dtype))
+            return torch.where(torch.isfinite(spread) & torch.isfinite(margin), tail, math.nan)  # no verdict on NaN
 
         return belief.probability(tail)
 
@@ -81,16 +82,19 @@ def _seed_of(result: SimulationResult) -> int:
     if not isinstance(result.seed, int) or isinstance(result.seed, bool):
         raise ValueError(f"replay: a result of one seed is needed, got seed {result.seed!r} (split pooled results "
                          "by seed first)")
+    if not result.complete:
+        raise ValueError("replay: an interrupted simulation (complete = False) holds fewer steps than its noise was "
+                         "drawn for, so its measurements cannot be rebuilt; resume it first")
     return result.seed
 
 
 def ran(result: SimulationResult) -> Tensor:
     """[R, T] bool: the run applied step k's input and its filter took the measurement of step k + 1 (not after a
     safety stop, nor at or after a numerical failure)."""
-    applied = torch.isfinite(result.inputs).all(-1)
+    applied = torch.isfinite(result.inputs).all(-1).cpu()
     if result.failed_step is not None:
-        steps = torch.arange(result.steps)
-        applied = applied & ~((result.failed_step[:, None] >= 0) & (steps[None, :] >= result.failed_step[:, None]))
+        failed = result.failed_step.cpu()[:, None]
+        applied = applied & ~((failed >= 0) & (torch.arange(result.steps)[None, :] >= failed))
     return applied
 
 
@@ -130,8 +134,11 @@ def replay(estimator, result: SimulationResult, measurements: Tensor, event: Hal
            prior: Gaussian | None = None, chunk: int | None = None) -> Replay:
     """Run ``estimator`` (a UKF, Gaussian-sum or particle filter on the planner's model) from ``prior`` (default:
     the model's initial belief) on ``measurements`` [R, T, p] (``rebuild_measurements``) with the recorded inputs,
-    as the simulation did: for a run's own filter it reproduces ``result.means`` and ``result.covs``. ``chunk``:
-    runs per batch (a large particle filter's memory); None: all at once."""
+    as the simulation did: a run's own UKF or Gaussian-sum filter reproduces ``result.means`` and ``result.covs``
+    bit for bit. A particle filter does not, once a run has ended: its resampling draws random numbers for the
+    whole batch, and an ended run is fed zeros here where the simulation fed it its planner's input. ``chunk``:
+    runs per batch (a large particle filter's memory; one random stream runs through the chunks, and the particle
+    noise depends on the chunk size); None: all at once."""
     runs, steps = result.runs, result.steps
     if measurements.shape[:2] != (runs, steps):
         raise ValueError(f"replay: measurements of shape {tuple(measurements.shape)} for a result of {runs} runs x "
@@ -139,8 +146,16 @@ def replay(estimator, result: SimulationResult, measurements: Tensor, event: Hal
     if chunk is not None and not (isinstance(chunk, int) and not isinstance(chunk, bool) and chunk >= 1):
         raise ValueError(f"replay: chunk must be an integer >= 1 or None, got {chunk!r}")
     system: System = estimator.system
+    if measurements.shape[-1] != system.measurement_dim or result.true_states.shape[-1] != system.state_dim:
+        raise ValueError(f"replay: the estimator's system has {system.state_dim} states and {system.measurement_dim} "
+                         f"measurements, the result {result.true_states.shape[-1]} and the measurements "
+                         f"{measurements.shape[-1]}")
     if prior is None:
         prior = Gaussian(system.initial_mean, system.initial_cov)
+    if prior.batch_shape != ():
+        raise ValueError(f"replay: the prior must be one belief [n] for every run, got batch shape "
+                         f"{tuple(prior.batch_shape)}")
+    estimator.reset(_seed_of(result))  # once: the chunks continue one stream of the filter's own random numbers
     size = chunk or runs
     parts = [_replay_rows(estimator, result, measurements, event, prior, slice(i, min(i + size, runs)))
              for i in range(0, runs, size)]
@@ -155,7 +170,6 @@ def _replay_rows(estimator, result, measurements, event, prior: Gaussian, rows: 
     inputs = torch.nan_to_num(result.inputs[rows].to(dtype=dtype, device=device), nan=0.0)
     ys = torch.nan_to_num(measurements[rows].to(dtype=dtype, device=device), nan=0.0)
     count, steps, n = taken.shape[0], result.steps, system.state_dim
-    estimator.reset(_seed_of(result))
     belief = estimator.initial(Gaussian(prior.mean.expand(count, n), prior.cov.expand(count, n, n)))
     means = torch.full((count, steps + 1, n), math.nan, dtype=dtype, device=device)
     covs = torch.full((count, steps + 1, n, n), math.nan, dtype=dtype, device=device)
@@ -184,12 +198,13 @@ def recorded_probability(result: SimulationResult, event: HalfSpace) -> Tensor:
         weights = result.mixture_weights
         log_weights = torch.where(weights > 0, weights.clamp_min(torch.finfo(weights.dtype).tiny).log(), -math.inf)
         means = torch.nan_to_num(result.mixture_means)
-        covs = torch.where(torch.isfinite(result.mixture_covs), result.mixture_covs, torch.eye(means.shape[-1]))
+        eye = torch.eye(means.shape[-1], dtype=means.dtype, device=means.device)
+        covs = torch.where(torch.isfinite(result.mixture_covs), result.mixture_covs, eye)
         probability = event.probability(GaussianMixture(torch.nan_to_num(log_weights, nan=-math.inf), means, covs))
         return torch.where(torch.isfinite(weights).all(-1), probability, math.nan)
     means, covs = result.means[:, :-1], result.covs[:, :-1]
     finite = torch.isfinite(means).all(-1)
-    eye = torch.eye(means.shape[-1], dtype=means.dtype)
+    eye = torch.eye(means.shape[-1], dtype=means.dtype, device=means.device)
     probability = event.probability(Gaussian(torch.nan_to_num(means), torch.where(finite[..., None, None], covs, eye)))
     return torch.where(finite, probability, math.nan)
 
@@ -201,6 +216,7 @@ def escape_lost(system: System, states: Tensor, k: int, steps: int) -> Tensor:
     lower, upper = system.input_lower, system.input_upper
     if not (torch.isfinite(lower).all() and torch.isfinite(upper).all()):
         raise ValueError("escape_lost: the system's input bounds must be finite (the corners are the inputs tried)")
+    states = states.to(dtype=system.dtype, device=system.device)
     corners = torch.tensor(list(itertools.product(*zip(lower.tolist(), upper.tolist()))), dtype=system.dtype,
                            device=system.device)                                             # [C, m]
     x = states.unsqueeze(-2).expand(*states.shape[:-1], corners.shape[0], states.shape[-1])  # [..., C, n]
