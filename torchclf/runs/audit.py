@@ -123,8 +123,7 @@ def stop_rows(audit: SeedAudit, before: int = 10) -> list[dict]:
     for run in torch.nonzero(result.stop_step > 0).flatten().tolist():
         stop = int(result.stop_step[run])
         states = result.true_states[run, :stop].to(system.dtype)
-        lost = torch.stack([escape_lost(system, states[k:k + 1], k, steps)[0] for k in range(stop)])
-        lost = lost.cpu()
+        lost = torch.stack([escape_lost(system, states[k:k + 1], k, steps)[0] for k in range(stop)]).cpu()
         first = int(torch.nonzero(lost).flatten()[0]) if bool(lost.any()) else None
         true_side = event.holds(states).cpu()
         for k in range(max(0, (first if first is not None else stop) - before), stop):

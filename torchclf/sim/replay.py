@@ -195,18 +195,16 @@ def recorded_probability(result: SimulationResult, event: HalfSpace) -> Tensor:
     """[R, T] P(event) under the belief a run's filter held at step k, from the recorded mixture (its moments for a
     Gaussian filter); NaN after a run ended."""
     if result.mixture_weights is not None:
-        weights = result.mixture_weights
-        log_weights = torch.where(weights > 0, weights.clamp_min(torch.finfo(weights.dtype).tiny).log(), -math.inf)
-        means = torch.nan_to_num(result.mixture_means)
-        eye = torch.eye(means.shape[-1], dtype=means.dtype, device=means.device)
-        covs = torch.where(torch.isfinite(result.mixture_covs), result.mixture_covs, eye)
-        probability = event.probability(GaussianMixture(torch.nan_to_num(log_weights, nan=-math.inf), means, covs))
-        return torch.where(torch.isfinite(weights).all(-1), probability, math.nan)
-    means, covs = result.means[:, :-1], result.covs[:, :-1]
-    finite = torch.isfinite(means).all(-1)
+        weights, means, covs = result.mixture_weights, result.mixture_means, result.mixture_covs
+    else:  # a Gaussian filter: its moments, as a one-component mixture
+        means, covs = result.means[:, :-1, None], result.covs[:, :-1, None]
+        weights = torch.where(torch.isfinite(means).all(-1), 1.0, math.nan).to(means.dtype)
+    # an ended run's NaN entries become an unused component, so that the probability is NaN there and only there
+    log_weights = torch.where(weights > 0, weights.clamp_min(torch.finfo(weights.dtype).tiny).log(), -math.inf)
     eye = torch.eye(means.shape[-1], dtype=means.dtype, device=means.device)
-    probability = event.probability(Gaussian(torch.nan_to_num(means), torch.where(finite[..., None, None], covs, eye)))
-    return torch.where(finite, probability, math.nan)
+    mixture = GaussianMixture(torch.nan_to_num(log_weights, nan=-math.inf), torch.nan_to_num(means),
+                              torch.where(torch.isfinite(covs), covs, eye))
+    return torch.where(torch.isfinite(weights).all(-1), event.probability(mixture), math.nan)
 
 
 def escape_lost(system: System, states: Tensor, k: int, steps: int) -> Tensor:
