@@ -344,3 +344,76 @@ def test_a_tree_planner_can_be_told_to_plan_on_the_most_probable_component():
         torch.testing.assert_close(make("dominant").plan(mixture, 0).input, make("whole").plan(heavy, 0).input)
     with pytest.raises(ValueError, match=r"ApproxCLFSettings.mixture: expected one of \('whole', 'dominant'\)"):
         ApproxCLFSettings(mixture="all")
+
+
+def _normal_moment(order):
+    return 0.0 if order % 2 else float(np.prod(np.arange(order - 1, 0, -2))) if order else 1.0
+
+
+@pytest.mark.parametrize("children,variance", [(3, 0.28), (5, 0.1), (7, 0.1), (7, 0.5)])
+def test_a_hermite_split_matches_the_parents_moments_up_to_order_2j_minus_1(children, variance):
+    from math import comb
+
+    from torchclf.beliefs.mixture import THREE_WAY, SplitLibrary
+
+    library = SplitLibrary.hermite(children, variance)
+    # E[x^q] of sum_i w_i N(o_i, variance), against the standard normal's moments
+    def moment(lib, q):
+        return sum(w * sum(comb(q, j) * o**j * lib.variance ** ((q - j) / 2) * _normal_moment(q - j)
+                           for j in range(q + 1)) for o, w in zip(lib.offsets, lib.weights))
+    for q in range(2 * children):
+        assert moment(library, q) == pytest.approx(_normal_moment(q), abs=1e-9), q
+    assert moment(THREE_WAY, 4) == pytest.approx(2.4816)  # the default's tails are lighter than the parent's (3)
+    mixture = random_mixture((2,), 2, 3)
+    children_mixture = split(mixture, torch.ones(2, 2, dtype=torch.bool), library=library)
+    assert children_mixture.components == 2 * children
+    torch.testing.assert_close(children_mixture.moments().mean, mixture.moments().mean, atol=1e-10, rtol=0)
+    torch.testing.assert_close(children_mixture.moments().cov, mixture.moments().cov, atol=1e-10, rtol=0)
+
+
+def test_split_libraries_are_validated_by_name():
+    from torchclf.beliefs.mixture import SplitLibrary
+
+    assert GaussianSumSettings(split_library="hermite-7-0.1").library == SplitLibrary.hermite(7, 0.1)
+    for bad in ("hermite-4-0.1", "hermite-7-1.5", "hermite-7", "gauss-7-0.1", 7):
+        with pytest.raises(ValueError, match="split_library"):
+            GaussianSumSettings(split_library=bad)
+    with pytest.raises(ValueError, match="split_check"):
+        GaussianSumSettings(split_check="both")
+    with pytest.raises(ValueError, match="moments"):
+        SplitLibrary((-1.0, 0.0, 1.0), (0.25, 0.5, 0.25), 0.28)
+
+
+def _exact_probability_right(prior_mean, prior_cov, y, system, u=0.0):
+    """P(x > 0 | y) after one predict and update from N(prior_mean, prior_cov), by quadrature on a grid of the
+    predicted state (the tunnel's dynamics are x + sin(phi + u), phi + u plus Gaussian noise: the prediction of a
+    Gaussian is evaluated by Monte Carlo with 4e6 samples, the likelihood exactly)."""
+    g = torch.Generator().manual_seed(5)
+    x = prior_mean + torch.randn(4_000_000, 2, generator=g, **F64) @ torch.linalg.cholesky(prior_cov).T
+    x = system.dynamics(x, torch.full((x.shape[0], 1), u, **F64), 0)
+    x = x + torch.randn(x.shape[0], 2, generator=g, **F64) @ torch.linalg.cholesky(system.process_noise).T
+    likelihood = torch.exp(-0.5 * (y - system.measure(x, 1)[:, 0]) ** 2 / float(system.measurement_noise))
+    return float((likelihood * (x[:, 0] > 0)).sum() / likelihood.sum())
+
+
+def test_checking_the_nonlinearity_at_the_posterior_splits_where_the_measurement_points_at_the_kink():
+    """Prior N([2, -0.78], diag(0.2, 0.01)) predicts x ~ 1.46 +- 0.79: every sigma point of the ISAS UKF stays right
+    of the kink at 0, so a prior-only check does not split; y = 17.9 says |x| ~ 0.1, where the posterior lies
+    across the kink. A closed-loop case from the audit of Table I (seed 0, run 20, step 8). Measured: exact 0.817;
+    prior check 0.651 (any library); posterior check 0.764 with the three-way split, 0.851 with hermite-7-0.1."""
+    system = tc.systems.tunnel()
+    mean, cov = torch.tensor([2.0, -0.78], **F64), torch.diag(torch.tensor([0.2, 0.01], **F64))
+    y = 17.9
+    exact = _exact_probability_right(mean, cov, y, system)
+    errors = {}
+    for check in ("prior", "posterior"):
+        for library in ("three-way", "hermite-7-0.1"):
+            gsf = GaussianSumUKF(system, tc.UnscentedSettings.isas(),
+                                 GaussianSumSettings(split_threshold=1e-4, split_check=check, split_library=library))
+            prior = gsf.initial(tc.Gaussian(mean[None], cov[None]))
+            belief = gsf.update(gsf.predict(prior, torch.zeros(1, 1, **F64), 0), torch.tensor([[y]], **F64), 1)
+            right = belief.probability(lambda m, c: normal_cdf(m[..., 0] / c[..., 0, 0].sqrt()))
+            errors[check, library] = abs(float(right) - exact)
+    assert min(errors["prior", lib] for lib in ("three-way", "hermite-7-0.1")) > 0.1, (exact, errors)
+    assert errors["posterior", "three-way"] < 0.6 * errors["prior", "three-way"], (exact, errors)
+    assert errors["posterior", "hermite-7-0.1"] < 0.05, (exact, errors)

@@ -196,15 +196,67 @@ def moment_match(weights: Tensor, means: Tensor, covs: Tensor) -> tuple[Tensor, 
     return mean, symmetrize((weights[..., None, None] * (covs + spread)).sum(-3))
 
 
-def split(mixture: GaussianMixture, selected: Tensor, directions: Tensor | None = None) -> GaussianMixture:
-    """Split every selected component [..., K] into three along a direction (mean and covariance preserved
-    exactly); an unselected one keeps itself as the middle child and gets two unused siblings.
+@dataclass(frozen=True)
+class SplitLibrary:
+    """How a split replaces a component N(m, P) along a unit direction a of its whitened space: children at
+    m + offsets_i L a with weights w_i, each with the covariance L (I - (1 - variance) a a') L'.
+
+    The children's mean and covariance equal the parent's when sum w_i offsets_i = 0 and
+    sum w_i offsets_i^2 + variance = 1 (checked at construction).
+    """
+
+    offsets: tuple[float, ...]
+    """Child positions along the axis, in parent standard deviations (odd count, symmetric)."""
+    weights: tuple[float, ...]
+    """Child weights (sum 1)."""
+    variance: float
+    """Each child's variance along the axis, relative to the parent's."""
+
+    def __post_init__(self) -> None:
+        n = len(self.offsets)
+        if n < 3 or n % 2 == 0 or len(self.weights) != n:
+            raise ValueError(f"SplitLibrary: an odd number >= 3 of offsets with one weight each, got "
+                             f"{n} offsets and {len(self.weights)} weights")
+        if not 0 < self.variance < 1 or any(w <= 0 for w in self.weights):
+            raise ValueError(f"SplitLibrary: variance in (0, 1) and positive weights, got {self.variance!r}, "
+                             f"{self.weights!r}")
+        mean = sum(w * o for w, o in zip(self.weights, self.offsets))
+        second = sum(w * o * o for w, o in zip(self.weights, self.offsets)) + self.variance
+        if abs(sum(self.weights) - 1) > 1e-12 or abs(mean) > 1e-12 or abs(second - 1) > 1e-12:
+            raise ValueError(f"SplitLibrary: the children must keep the parent's moments (weights sum "
+                             f"{sum(self.weights)!r}, mean {mean!r}, variance {second!r})")
+
+    @classmethod
+    def hermite(cls, children: int, variance: float) -> "SplitLibrary":
+        """Children at the Gauss-Hermite nodes of N(0, 1 - variance), with its weights: as the parent is
+        N(0, 1 - variance) convolved with N(0, variance), the mixture then matches every moment of the parent
+        up to order 2 * children - 1 (the tails: kurtosis 3 from 3 children on), not only mean and covariance."""
+        import numpy as np
+
+        nodes, weights = np.polynomial.hermite_e.hermegauss(children)
+        weights = weights / weights.sum()
+        offsets = math.sqrt(1.0 - variance) * nodes
+        offsets = (offsets - offsets[::-1]) / 2  # exactly symmetric
+        # the quadrature is exact in exact arithmetic; rescale away its rounding so the moment check holds
+        offsets = offsets * math.sqrt((1.0 - variance) / float((weights * offsets**2).sum()))
+        return cls(tuple(float(o) for o in offsets), tuple(float(w) for w in weights), float(variance))
+
+
+THREE_WAY = SplitLibrary((-SPLIT_OFFSET, 0.0, SPLIT_OFFSET), SPLIT_WEIGHTS, SPLIT_VARIANCE)
+"""The default library: weights 1/4, 1/2, 1/4 at -1.2, 0, +1.2 standard deviations, variance 0.28."""
+
+
+def split(mixture: GaussianMixture, selected: Tensor, directions: Tensor | None = None,
+          library: SplitLibrary = THREE_WAY) -> GaussianMixture:
+    """Split every selected component [..., K] into J = len(library.offsets) children along a direction
+    (mean and covariance preserved exactly); an unselected one keeps itself as the middle child and gets
+    J - 1 unused siblings.
 
     ``directions [..., K, n]`` are directions in state space (any length); None means each component's
     principal axis. A component with covariance P = L L' is split along L a, a the unit vector of
-    L^-1 direction: the children sit at m +- 1.2 L a and share the covariance L (I - 0.72 a a') L'.
+    L^-1 direction (``SplitLibrary``; by default children at m +- 1.2 L a sharing L (I - 0.72 a a') L').
 
-    Returns a mixture with 3K components, ordered (left, middle, right) per parent.
+    Returns a mixture with J K components, ordered by offset per parent.
     """
     covs = symmetrize(mixture.covs)
     factor, _ = cholesky_ex(covs)
@@ -221,16 +273,18 @@ def split(mixture: GaussianMixture, selected: Tensor, directions: Tensor | None 
     unit = whitened / length.clamp_min(torch.finfo(covs.dtype).tiny)
     axis = (factor @ unit.unsqueeze(-1)).squeeze(-1)          # L a [..., K, n]: one standard deviation along it
     chosen = selected.to(mixture.dtype)
-    offsets = torch.tensor([-SPLIT_OFFSET, 0.0, SPLIT_OFFSET], dtype=mixture.dtype, device=mixture.device)
-    means = mixture.means.unsqueeze(-2) + chosen[..., None, None] * offsets[:, None] * axis.unsqueeze(-2)  # [..., K, 3, n]
-    removed = (1.0 - SPLIT_VARIANCE) * (axis.unsqueeze(-1) * axis.unsqueeze(-2))
+    offsets = torch.tensor(library.offsets, dtype=mixture.dtype, device=mixture.device)
+    means = mixture.means.unsqueeze(-2) + chosen[..., None, None] * offsets[:, None] * axis.unsqueeze(-2)  # [..., K, J, n]
+    removed = (1.0 - library.variance) * (axis.unsqueeze(-1) * axis.unsqueeze(-2))
     child_cov = mixture.covs - chosen[..., None, None] * removed
-    covs = child_cov.unsqueeze(-3).expand(*child_cov.shape[:-2], 3, *child_cov.shape[-2:])
-    log_split = torch.tensor([math.log(w) for w in SPLIT_WEIGHTS], dtype=mixture.dtype, device=mixture.device)
-    log_keep = torch.tensor([-math.inf, 0.0, -math.inf], dtype=mixture.dtype, device=mixture.device)
-    log_children = torch.where(selected.unsqueeze(-1), log_split, log_keep)  # [..., K, 3]
+    covs = child_cov.unsqueeze(-3).expand(*child_cov.shape[:-2], len(library.offsets), *child_cov.shape[-2:])
+    log_split = torch.tensor([math.log(w) for w in library.weights], dtype=mixture.dtype, device=mixture.device)
+    middle = len(library.offsets) // 2
+    log_keep = torch.tensor([0.0 if j == middle else -math.inf for j in range(len(library.offsets))],
+                            dtype=mixture.dtype, device=mixture.device)
+    log_children = torch.where(selected.unsqueeze(-1), log_split, log_keep)  # [..., K, J]
     lw = mixture.log_weights.unsqueeze(-1) + log_children
-    flat = lambda t, d: t.flatten(d - 1, d)  # noqa: E731  (K, 3) -> 3K
+    flat = lambda t, d: t.flatten(d - 1, d)  # noqa: E731  (K, J) -> J K
     return GaussianMixture(flat(lw, -1), flat(means, -2), flat(covs, -3), mixture.valid)
 
 

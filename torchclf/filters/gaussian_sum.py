@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from ..beliefs.gaussian import Gaussian, cholesky_ex
-from ..beliefs.mixture import GaussianMixture, reduce, split
+from ..beliefs.mixture import THREE_WAY, GaussianMixture, SplitLibrary, reduce, split
 from ..models.system import System
 from .ukf import UKF, MeasurementPrediction, UnscentedSettings
 
@@ -43,6 +43,14 @@ class GaussianSumSettings:
     """Drop components lighter than this times the heaviest."""
     split_along: str = "principal"
     """"measurement": the state direction most correlated with the measurement; "principal": the largest axis."""
+    split_check: str = "prior"
+    """Where the nonlinearity is measured: "prior", over each predicted component's sigma points; "posterior",
+    also over the same covariance moved to the component's tentative UKF posterior mean, so that a kink the
+    measurement points to (beyond the prior's sigma points) splits the component before the update."""
+    split_library: str = "three-way"
+    """The children of a split (``beliefs.mixture.SplitLibrary``): "three-way", weights 1/4, 1/2, 1/4 at
+    -1.2, 0, +1.2 standard deviations; "hermite-J-V", J children (odd, >= 3) at the Gauss-Hermite nodes
+    with relative variance V in (0, 1), e.g. "hermite-7-0.1"."""
     planning_components: int | None = None
     """What a planner sees: the mixture reduced (Runnalls) to this many components; None: all max_components."""
 
@@ -59,8 +67,29 @@ class GaussianSumSettings:
                 and 1 <= self.planning_components <= self.max_components):
             raise ValueError(f"GaussianSumSettings.planning_components: must be an integer in 1..max_components "
                              f"({self.max_components}) or None, got {self.planning_components!r}")
+        if self.split_check not in ("prior", "posterior"):
+            raise ValueError(f"GaussianSumSettings.split_check: 'prior' or 'posterior', got {self.split_check!r}")
+        self.library  # noqa: B018  (parses split_library, raising a ValueError that names it)
         if not (isinstance(self.prune, (int, float)) and 0 <= self.prune < 1):
             raise ValueError(f"GaussianSumSettings.prune: must be in [0, 1), got {self.prune!r}")
+
+    @property
+    def library(self) -> SplitLibrary:
+        """The ``SplitLibrary`` that ``split_library`` names."""
+        name = self.split_library
+        if name == "three-way":
+            return THREE_WAY
+        parts = name.split("-") if isinstance(name, str) else []
+        try:
+            if len(parts) != 3 or parts[0] != "hermite":
+                raise ValueError
+            children, variance = int(parts[1]), float(parts[2])
+            if children < 3 or children % 2 == 0 or not 0 < variance < 1:
+                raise ValueError
+        except ValueError:
+            raise ValueError(f"GaussianSumSettings.split_library: 'three-way' or 'hermite-J-V' with J odd >= 3 and "
+                             f"V in (0, 1) (e.g. 'hermite-7-0.1'), got {name!r}") from None
+        return SplitLibrary.hermite(children, variance)
 
     @property
     def planner_components(self) -> int:
@@ -161,11 +190,16 @@ class GaussianSumUKF:
         """Split where h is nonlinear, update and reweight every component, reduce to K. y [..., p] -> [...]."""
         s = self.gaussian_sum
         if s.split_threshold is not None:
-            prediction, nonlinearity = self.ukf.measurement_nonlinearity(belief.component_beliefs(), k)
+            components = belief.component_beliefs()
+            prediction, nonlinearity = self.ukf.measurement_nonlinearity(components, k)
+            if s.split_check == "posterior":
+                tentative = self.ukf.correct(components, prediction, y.unsqueeze(-2)).mean
+                _, at_posterior = self.ukf.measurement_nonlinearity(Gaussian(tentative, components.cov), k)
+                nonlinearity = torch.maximum(nonlinearity, at_posterior)
             selected = (nonlinearity > s.split_threshold) & torch.isfinite(belief.log_weights)
             # "measurement": along the state direction most correlated with y, the cross covariance (first column)
             directions = prediction.cross[..., 0] if s.split_along == "measurement" else None
-            belief = split(belief, selected, directions)
+            belief = split(belief, selected, directions, s.library)
         components = belief.component_beliefs()
         prediction = self.ukf.predict_measurement(components, k)
         posterior = self.ukf.correct(components, prediction, y.unsqueeze(-2))
