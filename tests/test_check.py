@@ -105,3 +105,27 @@ def test_an_environment_entry_the_stored_results_lack_is_not_the_same_platform()
     assert not _same_platform({k: v for k, v in here.items() if k != "cpu_model"}, here, "cpu")
     assert not _same_platform({**here, "torch_threads": 2}, here, None)
     assert not _same_platform(dict(here), here, "cuda")
+
+
+def test_a_record_written_before_a_filter_key_existed_reads_back_as_the_older_filter(tmp_path):
+    """Results written before ``split_check`` and ``split_library`` existed lack them; they read back (check, audit)
+    as the values that reproduce that filter, and only a record that lacks the key reads so."""
+    from torchclf.runs import cli
+    from torchclf.runs.config import FILTER_KEYS_ADDED
+
+    (tmp_path / "small.toml").write_text(SMALL.replace('"LQG", "LQG-GM", "Oracle"', '"LQG-GM"'))
+    assert cli.main(["run", str(tmp_path / "small.toml"), "--out", str(tmp_path / "a"), "--runs", "2",
+                     "--steps", "3", "--seeds", "0"]) == 0
+    results = tmp_path / "a" / "results.json"
+    data = json.loads(results.read_text())
+    added = FILTER_KEYS_ADDED["gaussian-sum"]
+    assert {key: data["config"]["planners"]["LQG-GM"]["estimator"]["filter"][key] for key in added} == added
+    old = json.loads(json.dumps(data["config"]))
+    for key in added:
+        del old["planners"]["LQG-GM"]["estimator"]["filter"][key]
+    def filter_of(record):
+        return config_from_record(record, "results.json").to_dict()["planners"]["LQG-GM"]["estimator"]["filter"]
+    assert {key: filter_of(old)[key] for key in added} == added
+    changed = json.loads(json.dumps(data["config"]))
+    changed["planners"]["LQG-GM"]["estimator"]["filter"]["split_check"] = "posterior"
+    assert filter_of(changed)["split_check"] == "posterior"  # a recorded value is never replaced

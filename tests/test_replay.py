@@ -218,3 +218,26 @@ def test_audit_refuses_measurements_that_do_not_reproduce_the_records(tmp_path, 
     monkeypatch.setattr(audit, "rebuild_measurements", lambda system, result: rebuilt(system, result) + 1e-6)
     assert cli.main(["audit", str(tmp_path / "a"), "--method", "LQG-GM", "--particles", "100"]) == 2
     assert "misses its recorded estimates" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_in_closed_loop_the_mixture_stays_within_005_of_a_large_particle_filter_at_99_percent_of_steps():
+    """50 closed-loop runs of LQG on the heaviest component, with the filter that tests the nonlinearity at the
+    posterior too and splits into seven Gauss-Hermite children (settings chosen by replaying Table I's ApproxCLF-GM
+    records of seeds 0-2: 0.9919 of the steps there, 0.9927 on seeds 3-5). P(x > 0) under the recorded mixture
+    against a 100,000-particle filter run on the rebuilt measurements. Measured on this seed: 0.9956 of 2500 steps;
+    the default filter, replayed on the same runs, 0.9288. About 100 s."""
+    system = tc.systems.tunnel()
+    chosen = dict(split_threshold=1e-4, split_check="posterior", split_library="hermite-7-0.1")
+    result = simulate(system, LQG(system), runs=50, steps=50, seed=7, estimator=gaussian_sum(system, **chosen))
+    measurements, event = rebuild_measurements(system, result), HalfSpace.coordinate(0, 2)
+    exact = replay(ParticleFilter(system, 100_000, seed=1), result, measurements, event, chunk=10).probability[:, :-1]
+    steps = torch.isfinite(exact)
+    assert int(steps.sum()) > 1000  # most runs last long enough to cross the centre more than once
+
+    def share_within(probability):
+        return float(((probability - exact).abs()[steps] <= 0.05).double().mean())
+
+    assert share_within(recorded_probability(result, event)) >= 0.99
+    default = replay(gaussian_sum(system), result, measurements, event).probability[:, :-1]
+    assert share_within(default) < 0.99

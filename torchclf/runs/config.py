@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import json
 import math
 import re
 import types
@@ -512,3 +513,21 @@ def load_config(path: str | Path, overrides: dict | None = None) -> Config:
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{path}: not valid TOML ({error})") from None
     return config_from_dict(data, str(path), overrides)
+
+
+FILTER_KEYS_ADDED = {"gaussian-sum": {"split_check": "prior", "split_library": "three-way"}}
+"""Filter settings added after results were first recorded, per filter type, with the value that does what the
+filter did before the key existed: a record without the key is read as that value (and only a record without it)."""
+
+
+def with_added_filter_keys(record: dict) -> dict:
+    """A copy of a resolved config record whose filter tables hold every ``FILTER_KEYS_ADDED`` key."""
+    record = json.loads(json.dumps(record))
+    tables = [record.get("estimator") or {}, *[(p or {}).get("estimator") or {}
+                                               for p in (record.get("planners") or {}).values()]]
+    for table in tables:
+        kind = table.get("filter")
+        if isinstance(kind, dict):
+            for key, value in FILTER_KEYS_ADDED.get(kind.get("type"), {}).items():
+                kind.setdefault(key, value)
+    return record
