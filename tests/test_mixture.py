@@ -364,30 +364,50 @@ def test_a_hermite_split_matches_the_parents_moments_up_to_order_2j_minus_1(chil
     for q in range(2 * children):
         assert moment(library, q) == pytest.approx(_normal_moment(q), abs=1e-9), q
     assert moment(THREE_WAY, 4) == pytest.approx(2.4816)  # the default's tails are lighter than the parent's (3)
-    mixture = random_mixture((2,), 2, 3)
-    children_mixture = split(mixture, torch.ones(2, 2, dtype=torch.bool), library=library)
-    assert children_mixture.components == 2 * children
+    mixture = random_mixture((2,), 3, 3)
+    mixture = GaussianMixture(mixture.log_weights.index_fill(-1, torch.tensor([2]), -math.inf), mixture.means,
+                              mixture.covs)  # the third slot is unused
+    selected = torch.tensor([[True, False, True], [False, True, False]])
+    children_mixture = split(mixture, selected, library=library)
+    assert children_mixture.components == 3 * children
     torch.testing.assert_close(children_mixture.moments().mean, mixture.moments().mean, atol=1e-10, rtol=0)
     torch.testing.assert_close(children_mixture.moments().cov, mixture.moments().cov, atol=1e-10, rtol=0)
+    used = torch.isfinite(children_mixture.log_weights).view(2, 3, children)
+    middle = torch.zeros(children, dtype=torch.bool)
+    middle[children // 2] = True
+    assert torch.equal(used[0, 0], torch.ones(children, dtype=torch.bool)) and torch.equal(used[0, 1], middle)
+    assert not used[:, 2].any() and torch.equal(used[1, 0], middle) and used[1, 1].all()
+    kept = children_mixture.means.view(2, 3, children, 3)[1, 0, children // 2]  # an unselected parent, unchanged
+    assert torch.equal(kept, mixture.means[1, 0])
 
 
 def test_split_libraries_are_validated_by_name():
     from torchclf.beliefs.mixture import SplitLibrary
 
     assert GaussianSumSettings(split_library="hermite-7-0.1").library == SplitLibrary.hermite(7, 0.1)
-    for bad in ("hermite-4-0.1", "hermite-7-1.5", "hermite-7", "gauss-7-0.1", 7):
+    assert GaussianSumSettings(split_library="hermite-99-0.5").library.offsets[0] < 0  # the largest J is finite
+    for bad in ("hermite-4-0.1", "hermite-7-1.5", "hermite-7", "gauss-7-0.1", 7, [7], "hermite-101-0.1",
+                "hermite-7-nan", "hermite-7-0.10", "hermite-07-0.1", "hermite-7-.1"):
         with pytest.raises(ValueError, match="split_library"):
             GaussianSumSettings(split_library=bad)
     with pytest.raises(ValueError, match="split_check"):
         GaussianSumSettings(split_check="both")
     with pytest.raises(ValueError, match="moments"):
         SplitLibrary((-1.0, 0.0, 1.0), (0.25, 0.5, 0.25), 0.28)
+    with pytest.raises(ValueError, match="finite"):
+        SplitLibrary((math.nan, 0.0, math.nan), (0.25, 0.5, 0.25), 0.28)
+    with pytest.raises(ValueError, match="symmetric"):
+        SplitLibrary((1.2, 0.0, -1.2), (0.25, 0.5, 0.25), 0.28)
+    for children, variance in ((7.0, 0.1), (8, 0.1), (7, 1.5), (True, 0.1)):
+        with pytest.raises(ValueError, match="hermite"):
+            SplitLibrary.hermite(children, variance)
+    with pytest.raises(TypeError, match="SplitLibrary"):
+        split(random_mixture((1,), 1, 2), torch.ones(1, 1, dtype=torch.bool), library="hermite-7-0.1")
 
 
 def _exact_probability_right(prior_mean, prior_cov, y, system, u=0.0):
-    """P(x > 0 | y) after one predict and update from N(prior_mean, prior_cov), by quadrature on a grid of the
-    predicted state (the tunnel's dynamics are x + sin(phi + u), phi + u plus Gaussian noise: the prediction of a
-    Gaussian is evaluated by Monte Carlo with 4e6 samples, the likelihood exactly)."""
+    """P(x > 0 | y) after one predict and update from N(prior_mean, prior_cov): 4e6 samples of the prior pushed
+    through the dynamics and the process noise, weighted by the exact likelihood of y (Monte Carlo error ~0.001)."""
     g = torch.Generator().manual_seed(5)
     x = prior_mean + torch.randn(4_000_000, 2, generator=g, **F64) @ torch.linalg.cholesky(prior_cov).T
     x = system.dynamics(x, torch.full((x.shape[0], 1), u, **F64), 0)
@@ -397,9 +417,9 @@ def _exact_probability_right(prior_mean, prior_cov, y, system, u=0.0):
 
 
 def test_checking_the_nonlinearity_at_the_posterior_splits_where_the_measurement_points_at_the_kink():
-    """Prior N([2, -0.78], diag(0.2, 0.01)) predicts x ~ 1.46 +- 0.79: every sigma point of the ISAS UKF stays right
-    of the kink at 0, so a prior-only check does not split; y = 17.9 says |x| ~ 0.1, where the posterior lies
-    across the kink. A closed-loop case from the audit of Table I (seed 0, run 20, step 8). Measured: exact 0.817;
+    """Prior N([2, -0.78], diag(0.2, 0.01)) predicts x ~ 1.30 +- 0.71 (ISAS UKF): every sigma point stays right of
+    the kink at 0, so a prior-only check does not split; y = 17.9 says |x| ~ 0.1, where the posterior lies across
+    the kink. Modelled on a closed-loop case of Table I (seed 0, run 20, step 8: x ~ 1.46 +- 0.79, y = 17.89). Measured: exact 0.817;
     prior check 0.651 (any library); posterior check 0.764 with the three-way split, 0.851 with hermite-7-0.1."""
     system = tc.systems.tunnel()
     mean, cov = torch.tensor([2.0, -0.78], **F64), torch.diag(torch.tensor([0.2, 0.01], **F64))

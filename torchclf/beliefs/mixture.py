@@ -8,10 +8,12 @@ K = 1 case (``GaussianMixture.from_gaussian``).
 
 Two moment-preserving operations keep a mixture small and expressive:
 
-- ``split``: replace a component by three along a direction (a fixed
-  splitting library in the spirit of Huber et al. 2008 and DeMars et al.
-  2013: weights 1/4, 1/2, 1/4 at -1.2, 0, +1.2 standard deviations, the
-  variance along the direction shrunk to 0.28 so that mean and covariance are exact);
+- ``split``: replace a component by J children along a direction (a
+  ``SplitLibrary``; by default three, in the spirit of Huber et al. 2008 and
+  DeMars et al. 2013: weights 1/4, 1/2, 1/4 at -1.2, 0, +1.2 standard
+  deviations, the variance along the direction shrunk to 0.28 so that mean
+  and covariance are exact; ``SplitLibrary.hermite`` places J children at
+  Gauss-Hermite nodes, matching the parent's moments up to order 2J - 1);
 - ``reduce``: prune components below a relative weight, merge pairs greedily by
   Runnalls' (2007) upper bound on the Kullback-Leibler discrepancy of a
   moment-matched merge, and keep at most K.
@@ -213,18 +215,26 @@ class SplitLibrary:
     """Each child's variance along the axis, relative to the parent's."""
 
     def __post_init__(self) -> None:
-        n = len(self.offsets)
-        if n < 3 or n % 2 == 0 or len(self.weights) != n:
+        offsets, weights = tuple(float(o) for o in self.offsets), tuple(float(w) for w in self.weights)
+        object.__setattr__(self, "offsets", offsets)
+        object.__setattr__(self, "weights", weights)
+        n = len(offsets)
+        if n < 3 or n % 2 == 0 or len(weights) != n:
             raise ValueError(f"SplitLibrary: an odd number >= 3 of offsets with one weight each, got "
-                             f"{n} offsets and {len(self.weights)} weights")
-        if not 0 < self.variance < 1 or any(w <= 0 for w in self.weights):
-            raise ValueError(f"SplitLibrary: variance in (0, 1) and positive weights, got {self.variance!r}, "
-                             f"{self.weights!r}")
-        mean = sum(w * o for w, o in zip(self.weights, self.offsets))
-        second = sum(w * o * o for w, o in zip(self.weights, self.offsets)) + self.variance
-        if abs(sum(self.weights) - 1) > 1e-12 or abs(mean) > 1e-12 or abs(second - 1) > 1e-12:
+                             f"{n} offsets and {len(weights)} weights")
+        values = (*offsets, *weights, self.variance)
+        if not all(math.isfinite(v) for v in values) or not 0 < self.variance < 1 or any(w <= 0 for w in weights):
+            raise ValueError(f"SplitLibrary: finite values, a variance in (0, 1) and positive weights, got "
+                             f"{self.variance!r}, {weights!r}, {offsets!r}")
+        if any(b <= a for a, b in zip(offsets, offsets[1:])) or offsets[n // 2] != 0 or any(
+                abs(offsets[i] + offsets[-1 - i]) > 1e-12 or abs(weights[i] - weights[-1 - i]) > 1e-12 for i in range(n)):
+            raise ValueError(f"SplitLibrary: offsets increasing and symmetric about a middle child at 0, with "
+                             f"symmetric weights, got {offsets!r}, {weights!r}")
+        mean = sum(w * o for w, o in zip(weights, offsets))
+        second = sum(w * o * o for w, o in zip(weights, offsets)) + self.variance
+        if not (abs(sum(weights) - 1) <= 1e-12 and abs(mean) <= 1e-12 and abs(second - 1) <= 1e-12):
             raise ValueError(f"SplitLibrary: the children must keep the parent's moments (weights sum "
-                             f"{sum(self.weights)!r}, mean {mean!r}, variance {second!r})")
+                             f"{sum(weights)!r}, mean {mean!r}, variance {second!r})")
 
     @classmethod
     def hermite(cls, children: int, variance: float) -> "SplitLibrary":
@@ -233,6 +243,12 @@ class SplitLibrary:
         up to order 2 * children - 1 (the tails: kurtosis 3 from 3 children on), not only mean and covariance."""
         import numpy as np
 
+        if isinstance(children, bool) or not isinstance(children, int) or not 3 <= children <= MAX_SPLIT_CHILDREN \
+                or children % 2 == 0:
+            raise ValueError(f"SplitLibrary.hermite: children must be an odd integer in 3..{MAX_SPLIT_CHILDREN}, "
+                             f"got {children!r}")
+        if isinstance(variance, bool) or not isinstance(variance, (int, float)) or not 0 < variance < 1:
+            raise ValueError(f"SplitLibrary.hermite: variance must be a number in (0, 1), got {variance!r}")
         nodes, weights = np.polynomial.hermite_e.hermegauss(children)
         weights = weights / weights.sum()
         offsets = math.sqrt(1.0 - variance) * nodes
@@ -241,6 +257,9 @@ class SplitLibrary:
         offsets = offsets * math.sqrt((1.0 - variance) / float((weights * offsets**2).sum()))
         return cls(tuple(float(o) for o in offsets), tuple(float(w) for w in weights), float(variance))
 
+
+MAX_SPLIT_CHILDREN = 99
+"""The most children ``SplitLibrary.hermite`` makes (every child is a UKF update and a candidate for merging)."""
 
 THREE_WAY = SplitLibrary((-SPLIT_OFFSET, 0.0, SPLIT_OFFSET), SPLIT_WEIGHTS, SPLIT_VARIANCE)
 """The default library: weights 1/4, 1/2, 1/4 at -1.2, 0, +1.2 standard deviations, variance 0.28."""
@@ -258,6 +277,8 @@ def split(mixture: GaussianMixture, selected: Tensor, directions: Tensor | None 
 
     Returns a mixture with J K components, ordered by offset per parent.
     """
+    if not isinstance(library, SplitLibrary):
+        raise TypeError(f"split: library must be a SplitLibrary (e.g. SplitLibrary.hermite(7, 0.1)), got {library!r}")
     covs = symmetrize(mixture.covs)
     factor, _ = cholesky_ex(covs)
     if directions is None:

@@ -14,7 +14,9 @@ runs, tree nodes and components.
 
 from __future__ import annotations
 
+import functools
 import math
+import re
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -22,7 +24,7 @@ import torch
 from torch import Tensor
 
 from ..beliefs.gaussian import Gaussian, cholesky_ex
-from ..beliefs.mixture import THREE_WAY, GaussianMixture, SplitLibrary, reduce, split
+from ..beliefs.mixture import MAX_SPLIT_CHILDREN, THREE_WAY, GaussianMixture, SplitLibrary, reduce, split
 from ..models.system import System
 from .ukf import UKF, MeasurementPrediction, UnscentedSettings
 
@@ -76,20 +78,7 @@ class GaussianSumSettings:
     @property
     def library(self) -> SplitLibrary:
         """The ``SplitLibrary`` that ``split_library`` names."""
-        name = self.split_library
-        if name == "three-way":
-            return THREE_WAY
-        parts = name.split("-") if isinstance(name, str) else []
-        try:
-            if len(parts) != 3 or parts[0] != "hermite":
-                raise ValueError
-            children, variance = int(parts[1]), float(parts[2])
-            if children < 3 or children % 2 == 0 or not 0 < variance < 1:
-                raise ValueError
-        except ValueError:
-            raise ValueError(f"GaussianSumSettings.split_library: 'three-way' or 'hermite-J-V' with J odd >= 3 and "
-                             f"V in (0, 1) (e.g. 'hermite-7-0.1'), got {name!r}") from None
-        return SplitLibrary.hermite(children, variance)
+        return _library(self.split_library if isinstance(self.split_library, str) else repr(self.split_library))
 
     @property
     def planner_components(self) -> int:
@@ -99,6 +88,27 @@ class GaussianSumSettings:
     def build(self, system: System, unscented: UnscentedSettings) -> GaussianSumUKF:
         """The filter for ``system``, its components' UKFs with the ``unscented`` transform."""
         return GaussianSumUKF(system, unscented, self)
+
+
+@functools.lru_cache(maxsize=32)
+def _library(name) -> SplitLibrary:
+    """The library a ``split_library`` name spells: "three-way", or "hermite-J-V" in its one spelling
+    (J an odd integer, V in (0, 1) as Python writes the float: "hermite-7-0.1", not "hermite-7-0.10")."""
+    if name == "three-way":
+        return THREE_WAY
+    match = re.fullmatch(r"hermite-([0-9]+)-([0-9.e-]+)", name) if isinstance(name, str) else None
+    try:
+        if match is None:
+            raise ValueError
+        children, variance = int(match[1]), float(match[2])
+        library = SplitLibrary.hermite(children, variance)
+    except ValueError:
+        raise ValueError(f"GaussianSumSettings.split_library: 'three-way' or 'hermite-J-V' with J odd in "
+                         f"3..{MAX_SPLIT_CHILDREN} and V in (0, 1) (e.g. 'hermite-7-0.1'), got {name!r}") from None
+    if name != f"hermite-{children}-{variance!r}":
+        raise ValueError(f"GaussianSumSettings.split_library: write {name!r} as 'hermite-{children}-{variance!r}' "
+                         "(one spelling per library, so that equal filters record equal settings)")
+    return library
 
 
 def log_likelihood(y: Tensor, mean: Tensor, cov: Tensor) -> Tensor:
