@@ -392,6 +392,9 @@ def test_split_libraries_are_validated_by_name():
             GaussianSumSettings(split_library=bad)
     with pytest.raises(ValueError, match="split_check"):
         GaussianSumSettings(split_check="both")
+    for key, value in (("split_check", "posterior"), ("split_library", "hermite-7-0.1"), ("split_along", "measurement")):
+        with pytest.raises(ValueError, match=f"{key} = .* never splits"):
+            GaussianSumSettings(split_threshold=None, **{key: value})
     with pytest.raises(ValueError, match="moments"):
         SplitLibrary((-1.0, 0.0, 1.0), (0.25, 0.5, 0.25), 0.28)
     with pytest.raises(ValueError, match="finite"):

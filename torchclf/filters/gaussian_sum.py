@@ -72,6 +72,13 @@ class GaussianSumSettings:
         if self.split_check not in ("prior", "posterior"):
             raise ValueError(f"GaussianSumSettings.split_check: 'prior' or 'posterior', got {self.split_check!r}")
         self.library  # noqa: B018  (parses split_library, raising a ValueError that names it)
+        if self.split_threshold is None:
+            unused = [f"{name} = {getattr(self, name)!r}" for name, default in
+                      (("split_along", "principal"), ("split_check", "prior"), ("split_library", "three-way"))
+                      if getattr(self, name) != default]
+            if unused:
+                raise ValueError(f"GaussianSumSettings: {', '.join(unused)} with split_threshold = None, which never "
+                                 "splits: set a threshold or leave them out")
         if not (isinstance(self.prune, (int, float)) and 0 <= self.prune < 1):
             raise ValueError(f"GaussianSumSettings.prune: must be in [0, 1), got {self.prune!r}")
 
