@@ -387,11 +387,13 @@ def test_split_libraries_are_validated_by_name():
     assert GaussianSumSettings(split_library="hermite-7-0.1").library == SplitLibrary.hermite(7, 0.1)
     assert GaussianSumSettings(split_library="hermite-99-0.5").library.offsets[0] < 0  # the largest J is finite
     for bad in ("hermite-4-0.1", "hermite-7-1.5", "hermite-7", "gauss-7-0.1", 7, [7], "hermite-101-0.1",
-                "hermite-7-nan", "hermite-7-0.10", "hermite-07-0.1", "hermite-7-.1"):
+                "hermite-7-nan", "hermite-7-0.10", "hermite-07-0.1", "hermite-7-.1", "hermite-7-1e-300", None, True):
         with pytest.raises(ValueError, match="split_library"):
             GaussianSumSettings(split_library=bad)
     with pytest.raises(ValueError, match="split_check"):
         GaussianSumSettings(split_check="both")
+    with pytest.raises(ValueError, match="split_threshold"):
+        GaussianSumSettings(split_threshold=True)
     for key, value in (("split_check", "posterior"), ("split_library", "hermite-7-0.1"), ("split_along", "measurement")):
         with pytest.raises(ValueError, match=f"{key} = .* never splits"):
             GaussianSumSettings(split_threshold=None, **{key: value})
@@ -401,7 +403,10 @@ def test_split_libraries_are_validated_by_name():
         SplitLibrary((math.nan, 0.0, math.nan), (0.25, 0.5, 0.25), 0.28)
     with pytest.raises(ValueError, match="symmetric"):
         SplitLibrary((1.2, 0.0, -1.2), (0.25, 0.5, 0.25), 0.28)
-    for children, variance in ((7.0, 0.1), (8, 0.1), (7, 1.5), (True, 0.1)):
+    assert SplitLibrary.hermite(np.int64(7), np.float64(0.1)) == SplitLibrary.hermite(7, 0.1)
+    with pytest.raises(TypeError, match="SplitLibrary"):
+        SplitLibrary((-1.2, 0.0, 1.2), (0.25, 0.5, 0.25), "0.28")
+    for children, variance in ((7.0, 0.1), (8, 0.1), (7, 1.5), (True, 0.1), (7, 1e-300)):
         with pytest.raises(ValueError, match="hermite"):
             SplitLibrary.hermite(children, variance)
     with pytest.raises(TypeError, match="SplitLibrary"):

@@ -22,6 +22,8 @@ Two moment-preserving operations keep a mixture small and expressive:
 from __future__ import annotations
 
 import math
+import numbers
+import operator
 from dataclasses import dataclass
 
 import torch
@@ -203,8 +205,9 @@ class SplitLibrary:
     """How a split replaces a component N(m, P) along a unit direction a of its whitened space: children at
     m + offsets_i L a with weights w_i, each with the covariance L (I - (1 - variance) a a') L'.
 
-    The children's mean and covariance equal the parent's when sum w_i offsets_i = 0 and
-    sum w_i offsets_i^2 + variance = 1 (checked at construction).
+    Checked at construction: finite values, positive weights, a variance in (0, 1), offsets increasing and
+    symmetric about a middle child at 0 with symmetric weights, and the children's mean and covariance equal
+    to the parent's (sum w_i offsets_i = 0 and sum w_i offsets_i^2 + variance = 1).
     """
 
     offsets: tuple[float, ...]
@@ -215,9 +218,21 @@ class SplitLibrary:
     """Each child's variance along the axis, relative to the parent's."""
 
     def __post_init__(self) -> None:
-        offsets, weights = tuple(float(o) for o in self.offsets), tuple(float(w) for w in self.weights)
+        def real(value) -> bool:
+            return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+        try:
+            offsets, weights = tuple(self.offsets), tuple(self.weights)
+        except TypeError:
+            raise TypeError(f"SplitLibrary: offsets and weights must be sequences of numbers, got "
+                            f"{self.offsets!r}, {self.weights!r}") from None
+        if not all(real(v) for v in (*offsets, *weights, self.variance)):
+            raise TypeError(f"SplitLibrary: offsets, weights and variance must be real numbers, got {offsets!r}, "
+                            f"{weights!r}, {self.variance!r}")
+        offsets, weights = tuple(float(o) for o in offsets), tuple(float(w) for w in weights)
         object.__setattr__(self, "offsets", offsets)
         object.__setattr__(self, "weights", weights)
+        object.__setattr__(self, "variance", float(self.variance))
         n = len(offsets)
         if n < 3 or n % 2 == 0 or len(weights) != n:
             raise ValueError(f"SplitLibrary: an odd number >= 3 of offsets with one weight each, got "
@@ -243,12 +258,18 @@ class SplitLibrary:
         up to order 2 * children - 1 (the tails: kurtosis 3 from 3 children on), not only mean and covariance."""
         import numpy as np
 
-        if isinstance(children, bool) or not isinstance(children, int) or not 3 <= children <= MAX_SPLIT_CHILDREN \
-                or children % 2 == 0:
+        try:
+            count = operator.index(children) if not isinstance(children, bool) else None
+        except TypeError:
+            count = None
+        if count is None or not 3 <= count <= MAX_SPLIT_CHILDREN or count % 2 == 0:
             raise ValueError(f"SplitLibrary.hermite: children must be an odd integer in 3..{MAX_SPLIT_CHILDREN}, "
                              f"got {children!r}")
-        if isinstance(variance, bool) or not isinstance(variance, (int, float)) or not 0 < variance < 1:
-            raise ValueError(f"SplitLibrary.hermite: variance must be a number in (0, 1), got {variance!r}")
+        if isinstance(variance, bool) or not isinstance(variance, numbers.Real) \
+                or not MIN_SPLIT_VARIANCE <= variance < 1:
+            raise ValueError(f"SplitLibrary.hermite: variance must be a number in [{MIN_SPLIT_VARIANCE:g}, 1), "
+                             f"got {variance!r}")
+        children, variance = count, float(variance)
         nodes, weights = np.polynomial.hermite_e.hermegauss(children)
         weights = weights / weights.sum()
         offsets = math.sqrt(1.0 - variance) * nodes
@@ -258,6 +279,8 @@ class SplitLibrary:
         return cls(tuple(float(o) for o in offsets), tuple(float(w) for w in weights), float(variance))
 
 
+MIN_SPLIT_VARIANCE = 1e-6
+"""The smallest relative child variance of ``SplitLibrary.hermite`` (below ~1e-16, 1 - V rounds to 1)."""
 MAX_SPLIT_CHILDREN = 99
 """The most children ``SplitLibrary.hermite`` makes (every child is a UKF update and a candidate for merging)."""
 

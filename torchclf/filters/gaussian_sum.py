@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 
 from ..beliefs.gaussian import Gaussian, cholesky_ex
-from ..beliefs.mixture import MAX_SPLIT_CHILDREN, THREE_WAY, GaussianMixture, SplitLibrary, reduce, split
+from ..beliefs.mixture import MAX_SPLIT_CHILDREN, MIN_SPLIT_VARIANCE, THREE_WAY, GaussianMixture, SplitLibrary, reduce, split
 from ..models.system import System
 from .ukf import UKF, MeasurementPrediction, UnscentedSettings
 
@@ -51,8 +51,9 @@ class GaussianSumSettings:
     measurement points to (beyond the prior's sigma points) splits the component before the update."""
     split_library: str = "three-way"
     """The children of a split (``beliefs.mixture.SplitLibrary``): "three-way", weights 1/4, 1/2, 1/4 at
-    -1.2, 0, +1.2 standard deviations; "hermite-J-V", J children (odd, >= 3) at the Gauss-Hermite nodes
-    with relative variance V in (0, 1), e.g. "hermite-7-0.1"."""
+    -1.2, 0, +1.2 standard deviations; "hermite-J-V", J children (odd, 3..99) at the Gauss-Hermite nodes
+    with relative variance V in [1e-6, 1), V written as Python writes the float ("hermite-7-0.1",
+    "hermite-7-1e-05"; one spelling per library)."""
     planning_components: int | None = None
     """What a planner sees: the mixture reduced (Runnalls) to this many components; None: all max_components."""
 
@@ -60,6 +61,7 @@ class GaussianSumSettings:
         if not isinstance(self.max_components, int) or isinstance(self.max_components, bool) or self.max_components < 1:
             raise ValueError(f"GaussianSumSettings.max_components: must be an integer >= 1, got {self.max_components!r}")
         if self.split_threshold is not None and not (isinstance(self.split_threshold, (int, float))
+                                                     and not isinstance(self.split_threshold, bool)
                                                      and math.isfinite(self.split_threshold) and self.split_threshold > 0):
             raise ValueError(f"GaussianSumSettings.split_threshold: must be a number > 0 or None, got {self.split_threshold!r}")
         if self.split_along not in ("measurement", "principal"):
@@ -71,6 +73,9 @@ class GaussianSumSettings:
                              f"({self.max_components}) or None, got {self.planning_components!r}")
         if self.split_check not in ("prior", "posterior"):
             raise ValueError(f"GaussianSumSettings.split_check: 'prior' or 'posterior', got {self.split_check!r}")
+        if not isinstance(self.split_library, str):
+            raise ValueError(f"GaussianSumSettings.split_library: must be a string such as 'three-way' or "
+                             f"'hermite-7-0.1', got {self.split_library!r} ({type(self.split_library).__name__})")
         self.library  # noqa: B018  (parses split_library, raising a ValueError that names it)
         if self.split_threshold is None:
             unused = [f"{name} = {getattr(self, name)!r}" for name, default in
@@ -85,7 +90,7 @@ class GaussianSumSettings:
     @property
     def library(self) -> SplitLibrary:
         """The ``SplitLibrary`` that ``split_library`` names."""
-        return _library(self.split_library if isinstance(self.split_library, str) else repr(self.split_library))
+        return _library(self.split_library)
 
     @property
     def planner_components(self) -> int:
@@ -103,7 +108,7 @@ def _library(name) -> SplitLibrary:
     (J an odd integer, V in (0, 1) as Python writes the float: "hermite-7-0.1", not "hermite-7-0.10")."""
     if name == "three-way":
         return THREE_WAY
-    match = re.fullmatch(r"hermite-([0-9]+)-([0-9.e-]+)", name) if isinstance(name, str) else None
+    match = re.fullmatch(r"hermite-([0-9]+)-([0-9.e-]+)", name)
     try:
         if match is None:
             raise ValueError
@@ -111,7 +116,8 @@ def _library(name) -> SplitLibrary:
         library = SplitLibrary.hermite(children, variance)
     except ValueError:
         raise ValueError(f"GaussianSumSettings.split_library: 'three-way' or 'hermite-J-V' with J odd in "
-                         f"3..{MAX_SPLIT_CHILDREN} and V in (0, 1) (e.g. 'hermite-7-0.1'), got {name!r}") from None
+                         f"3..{MAX_SPLIT_CHILDREN} and V in [{MIN_SPLIT_VARIANCE:g}, 1) (e.g. 'hermite-7-0.1'), "
+                         f"got {name!r}") from None
     if name != f"hermite-{children}-{variance!r}":
         raise ValueError(f"GaussianSumSettings.split_library: write {name!r} as 'hermite-{children}-{variance!r}' "
                          "(one spelling per library, so that equal filters record equal settings)")
