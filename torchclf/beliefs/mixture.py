@@ -276,7 +276,7 @@ class SplitLibrary:
         offsets = (offsets - offsets[::-1]) / 2  # exactly symmetric
         # the quadrature is exact in exact arithmetic; rescale away its rounding so the moment check holds
         offsets = offsets * math.sqrt((1.0 - variance) / float((weights * offsets**2).sum()))
-        return cls(tuple(float(o) for o in offsets), tuple(float(w) for w in weights), float(variance))
+        return cls(tuple(float(o) for o in offsets), tuple(float(w) for w in weights), variance)
 
 
 MIN_SPLIT_VARIANCE = 1e-6

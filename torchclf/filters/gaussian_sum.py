@@ -105,7 +105,7 @@ class GaussianSumSettings:
 @functools.lru_cache(maxsize=32)
 def _library(name) -> SplitLibrary:
     """The library a ``split_library`` name spells: "three-way", or "hermite-J-V" in its one spelling
-    (J an odd integer, V in (0, 1) as Python writes the float: "hermite-7-0.1", not "hermite-7-0.10")."""
+    (J an odd integer, V in [MIN_SPLIT_VARIANCE, 1) as Python writes the float: "hermite-7-0.1", not "hermite-7-0.10")."""
     if name == "three-way":
         return THREE_WAY
     match = re.fullmatch(r"hermite-([0-9]+)-([0-9.e-]+)", name)
