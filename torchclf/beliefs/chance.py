@@ -33,7 +33,13 @@ node". A node that cannot be reached (path weight 0) constrains nothing.
 On a mixture the constraint is on the mixture's probability, the weighted sum over its components, unless
 ``hypothesis_floor`` is set: then every component whose weight exceeds the floor must keep its own
 P(violation | component i) <= epsilon (the robust, per-hypothesis view), and the penalties of the components add.
-A light hypothesis that heads for a wall is then held back although its weight dilutes it in the sum. The
+A light hypothesis that heads for a wall is then held back although its weight dilutes it in the sum.
+``floor_at`` says which weight meets the floor: ``"node"``, the component's weight at each node, after the
+measurements the tree anticipates (a branch whose measurements speak against a hypothesis releases it there);
+``"root"``, its weight now, so every hypothesis heavier than the floor at the root is held at every node of the
+horizon, in every branch (the robust, multi-stage view: the plan may not count on measurements it has not
+received to release a hypothesis, and so cannot build up a heading toward the wall of a hypothesis that is still
+plausible; it commits once the filter's real weights fall below the floor). The
 held components' penalties add, so a mode that the filter splits into two components counts twice in the
 "penalty" and "log-penalty" methods (the augmented Lagrangian's solution does not depend on it), and a component
 whose weight crosses the floor adds or drops its own penalty there.
@@ -128,7 +134,8 @@ def violation_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: Tens
     return violation_log_probability(belief, A, b, bound).exp()
 
 
-CHANCE_FIELDS = ("epsilon", "method", "weight", "bound", "iterations", "hypothesis_floor")
+CHANCE_FIELDS = ("epsilon", "method", "weight", "bound", "iterations", "hypothesis_floor", "floor_at")
+FLOOR_AT = ("node", "root")
 
 
 @dataclass(frozen=True)
@@ -152,6 +159,9 @@ class ChanceConstraint:
     hypothesis_floor: float | None = None
     """On a mixture: None constrains the mixture's P(violation), the weighted sum over the components; a number in
     [0, 1) constrains P(violation | component) of every component whose weight exceeds it."""
+    floor_at: str = "node"
+    """With ``hypothesis_floor``: "node" compares each component's weight at every tree node with the floor, "root"
+    its weight at the root, for the whole horizon (module docstring)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.epsilon, bool) or not isinstance(self.epsilon, (int, float)) or not 0 < self.epsilon < 1:
@@ -166,6 +176,7 @@ class ChanceConstraint:
         if not isinstance(self.iterations, int) or isinstance(self.iterations, bool) or self.iterations < 0:
             raise ValueError(f"ChanceConstraint.iterations: must be an integer >= 0, got {self.iterations!r}")
         check_floor(self.hypothesis_floor, "ChanceConstraint.hypothesis_floor")
+        check_floor_at(self.floor_at, self.hypothesis_floor, "ChanceConstraint.floor_at")
 
     def resolved(self, owner: str, methods: tuple[str, ...]) -> ChanceConstraint:
         """This constraint with ``method`` set (None: ``methods[0]``), refused if ``owner`` does not offer it."""
@@ -181,21 +192,35 @@ class ChanceConstraint:
         return chosen
 
     def fields_read(self) -> tuple[str, ...]:
-        """The fields the (resolved) method reads."""
-        return {"back-off": ("epsilon", "method"), "prune": ("epsilon", "method", "bound", "hypothesis_floor"),
-                "penalty": ("epsilon", "method", "weight", "bound", "hypothesis_floor"),
-                "log-penalty": ("epsilon", "method", "weight", "hypothesis_floor")}.get(self.method, CHANCE_FIELDS)
+        """The fields the (resolved) method reads (all before it is resolved); ``floor_at`` only with a
+        ``hypothesis_floor``, so a record without one reads as it did before ``floor_at`` existed."""
+        if self.method is None:
+            return CHANCE_FIELDS
+        fields = {"back-off": ("epsilon", "method"), "prune": ("epsilon", "method", "bound", "hypothesis_floor"),
+                  "penalty": ("epsilon", "method", "weight", "bound", "hypothesis_floor"),
+                  "log-penalty": ("epsilon", "method", "weight", "hypothesis_floor"),
+                  "augmented-lagrangian": CHANCE_FIELDS[:-1]}[self.method]
+        return (*fields, "floor_at") if "hypothesis_floor" in fields and self.hypothesis_floor is not None else fields
 
     def penalty(self, constraints: StateConstraints) -> ChancePenalty:
         """The tree planners' penalty for the system's ``constraints`` (the method resolved)."""
         return ChancePenalty(constraints, self.epsilon, self.weight, self.method, self.bound,
-                             hypothesis_floor=self.hypothesis_floor)
+                             hypothesis_floor=self.hypothesis_floor, floor_at=self.floor_at)
 
 
 def check_floor(floor, where: str) -> None:
     """A hypothesis floor is None or a number in [0, 1); ValueError naming ``where`` otherwise."""
     if floor is not None and (isinstance(floor, bool) or not isinstance(floor, (int, float)) or not 0 <= floor < 1):
         raise ValueError(f"{where}: must be None or in [0, 1), got {floor!r}")
+
+
+def check_floor_at(floor_at, floor, where: str) -> None:
+    """``floor_at`` is one of ``FLOOR_AT``, and "root" needs a hypothesis floor; ValueError naming ``where``."""
+    if not isinstance(floor_at, str) or floor_at not in FLOOR_AT:
+        raise ValueError(f"{where}: expected one of {FLOOR_AT}, got {floor_at!r}")
+    if floor_at != "node" and floor is None:
+        raise ValueError(f"{where}: {floor_at!r} says where the hypothesis floor applies, but there is none "
+                         "(hypothesis_floor = None); set hypothesis_floor or leave floor_at out")
 
 
 def component_violation_log_probabilities(belief: GaussianMixture, A: Tensor, b: Tensor, bound: str = "union"
@@ -224,6 +249,11 @@ class ChancePenalty:
     [B, nodes_d, C, K]); None: all 0."""
     hypothesis_floor: float | None = None
     """None: the mixture's probability; else every component heavier than this keeps its own (module docstring)."""
+    floor_at: str = "node"
+    """Which weight meets the floor: each node's ("node") or the root's ("root"; ``held_at`` sets ``root_held``)."""
+    root_held: Tensor | None = None
+    """floor_at = "root": [R, K] bool, the components of each root [R] heavier than the floor; None before
+    ``held_at``."""
 
     def __post_init__(self) -> None:
         if not 0 < self.epsilon < 1:
@@ -235,6 +265,28 @@ class ChancePenalty:
         if self.bound not in BOUNDS:
             raise ValueError(f"bound: expected one of {BOUNDS}, got {self.bound!r}")
         check_floor(self.hypothesis_floor, "hypothesis_floor")
+        check_floor_at(self.floor_at, self.hypothesis_floor, "floor_at")
+
+    def held_at(self, roots) -> ChancePenalty:
+        """This penalty for trees from ``roots`` [R]: with floor_at = "root" and mixture roots, ``root_held`` set
+        to their components heavier than the floor; else itself."""
+        if self.floor_at != "root" or not self.per_hypothesis(roots):
+            return self
+        if roots.log_weights.ndim != 2:
+            raise ValueError(f"held_at: expected roots with batch shape [R], got {tuple(roots.batch_shape)}")
+        log_w, _ = _mixture_log_weights(roots)
+        return replace(self, root_held=(log_w.exp() > self.hypothesis_floor).detach())
+
+    def rows(self, rows: Tensor | None = None, copies: int = 1) -> ChancePenalty:
+        """The penalty of the roots ``rows`` [r] (None: all), each repeated ``copies`` times: their multipliers and
+        held components."""
+        def take(t: Tensor) -> Tensor:
+            return (t if rows is None else t[rows]).repeat_interleave(copies, 0)
+
+        if (rows is None and copies == 1) or (self.multipliers is None and self.root_held is None):
+            return self
+        return replace(self, multipliers=None if self.multipliers is None else tuple(map(take, self.multipliers)),
+                       root_held=None if self.root_held is None else take(self.root_held))
 
     def per_hypothesis(self, belief) -> bool:
         """Whether this penalty constrains ``belief``'s components one by one."""
@@ -244,7 +296,16 @@ class ChancePenalty:
         """The per-component ``g`` [..., K] where a component is heavier than the floor (constrained), ``free``
         where not, and NaN throughout for invalid weights (never a confident 0)."""
         log_w, invalid = _mixture_log_weights(belief)
-        g = torch.where(log_w.exp() > self.hypothesis_floor, g, torch.full_like(g, free))
+        if self.floor_at == "node":
+            held = log_w.exp() > self.hypothesis_floor
+        elif self.root_held is None:
+            raise ValueError('ChancePenalty: floor_at = "root" needs the roots\' weights; call held_at(roots) first')
+        else:  # [R, K] against g [R, nodes..., K]
+            if self.root_held.shape[0] != g.shape[0] or self.root_held.shape[-1] != g.shape[-1]:
+                raise ValueError(f"ChancePenalty: root_held {tuple(self.root_held.shape)} does not match beliefs "
+                                 f"{tuple(g.shape)} (roots x components)")
+            held = self.root_held.reshape(g.shape[0], *[1] * (g.ndim - 2), g.shape[-1])
+        g = torch.where(held, g, torch.full_like(g, free))
         return torch.where(invalid, torch.full_like(g, math.nan), g)
 
     def probability(self, belief, k: int) -> Tensor:

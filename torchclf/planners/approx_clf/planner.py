@@ -129,12 +129,9 @@ class TreeProblem:
         return replace(self, penalty=penalty)
 
     def _penalty(self, rows: Tensor | None = None, copies: int = 1) -> ChancePenalty | None:
-        """The penalty of the rows [r] (all: None), each repeated ``copies`` times, with their multipliers."""
-        penalty = self.penalty
-        if penalty is None or penalty.multipliers is None or (rows is None and copies == 1):
-            return penalty
-        chosen = [m if rows is None else m[rows] for m in penalty.multipliers]
-        return replace(penalty, multipliers=tuple(m.repeat_interleave(copies, 0) for m in chosen))
+        """The penalty of the rows [r] (all: None), each repeated ``copies`` times, with their multipliers and
+        held hypotheses."""
+        return None if self.penalty is None else self.penalty.rows(rows, copies)
 
     def evaluate(self, controls: Tensor, gradient: bool = False, gamma: float = 1.0) -> TreeEvaluation:
         """All rows at ``gamma``."""
@@ -362,7 +359,8 @@ class ApproxCLF(Planner):
         groups = torch.arange(R, device=device) // K
         duplicates = torch.zeros(R, dtype=torch.bool, device=device) if start is None else \
             _duplicates(start, K)
-        return TreeProblem(self, roots, k, terms, self._chance, groups, duplicates, until)
+        penalty = None if self._chance is None else self._chance.held_at(roots)
+        return TreeProblem(self, roots, k, terms, penalty, groups, duplicates, until)
 
     def _augmented_lagrangian(self, problem: TreeProblem, controls: Tensor, optimizer):
         """``chance.iterations`` multiplier updates lambda <- max(0, lambda + rho g) at the node excesses g of the
