@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+import json
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -480,3 +482,111 @@ def test_a_hypothesis_floor_on_a_planner_that_plans_on_a_gaussian_is_refused():
                   ):
         with pytest.raises(ValueError, match="hypothesis_floor constrains the components of a mixture"):
             build()
+
+
+def _anticipated_release_case():
+    """0.8 N(5, 0.1) + 0.2 N(3.6, 0.1) against x >= 2, with y = x: the expected measurement speaks for the heavy
+    component, so along the anticipated path the light one's weight falls under a floor of 0.1 from depth 1."""
+    belief = tc.GaussianMixture(torch.tensor([[0.8, 0.2]], **F64).log(), torch.tensor([[[5.0], [3.6]]], **F64),
+                                torch.tensor([[[[0.1]], [[0.1]]]], **F64))
+    return integrator(lower_limit=2.0), belief
+
+
+def _per_node_hypotheses(planner, belief, result):
+    """The planned path's component weights and P(violation | component), each [N, 2], and its inputs [N]."""
+    from torchclf.beliefs.chance import component_violation_log_probabilities
+    controls = torch.cat([result.input[:, None], planner.warm_start[:, :-1]], 1)  # the plan, unshifted
+    tree = planner._evaluate(planner.ukf, belief, controls, 0, gradient=False).tree
+    A, b = planner.system.state_constraints.at(1)
+    weights = torch.stack([p.log_weights.softmax(-1).flatten() for p in tree.predicted])
+    violation = torch.stack([component_violation_log_probabilities(p, A, b).exp().flatten() for p in tree.predicted])
+    return weights, violation, controls.flatten()
+
+
+def test_the_root_floor_holds_at_every_node_a_hypothesis_that_the_anticipated_measurements_release():
+    system, belief = _anticipated_release_case()
+    epsilon, floor = 0.05, 0.1
+    found = {}
+    for at in ("node", "root"):
+        planner = ApproxCLF(system, ApproxCLFSettings(
+            horizon=3, candidates=1, continuation_steps=0,
+            optimizer=ProjectedNewton(iterations=50, tolerance=1e-12, fallback=None),
+            chance=ChanceConstraint(epsilon, iterations=20, hypothesis_floor=floor, floor_at=at)), components=2)
+        found[at] = _per_node_hypotheses(planner, belief, planner.plan(belief, 0))
+    weights, node_violation, node_inputs = found["node"]
+    assert weights[0, 1] > floor and (weights[1:, 1] < floor).all()  # released from depth 1 on
+    assert node_violation[0, 1] == pytest.approx(epsilon, abs=1e-6)  # held while it is heavy enough
+    assert node_violation[1:, 1].max() > 0.1  # then the plan walks it into the limit
+    root_weights, root_violation, root_inputs = found["root"]
+    assert torch.allclose(root_weights, weights, rtol=1e-9)  # the same anticipated weights: y = x, linear
+    assert (root_violation[:, 1] <= epsilon + 1e-6).all()  # held at every depth
+    assert node_inputs[1] < root_inputs[1] - 0.2  # the released plan steps harder toward the limit
+
+
+def test_a_discrete_tree_search_with_the_root_floor_prunes_the_released_hypothesis_s_violations_too():
+    system, belief = _anticipated_release_case()
+    inputs = tuple((u,) for u in (-1.5, -1.2, -0.9, -0.6, -0.3, 0.0))
+    plans = {}
+    for at in ("node", "root"):
+        planner = DiscreteCLF(system, DiscreteCLFSettings(horizon=3, inputs=inputs, chance=ChanceConstraint(
+            0.05, hypothesis_floor=0.1, floor_at=at)), components=2)
+        plans[at] = planner.plan(belief, 0)
+    for plan in plans.values():  # at depth 0 both hold the light hypothesis (weight 0.2):
+        # one step of u from N(3.6, 0.1) with process noise 0.1: P(x < 2) = Phi((2 - 3.6 - u) / sqrt(0.2))
+        assert norm.cdf((2.0 - 3.6 - float(plan.input)) / math.sqrt(0.2)) <= 0.05
+    # deeper, "node" lets the light hypothesis (weight < 0.1 there) cross the limit for a cheaper tree; "root" prunes
+    # those inputs, so its best tree costs more (without reaching PRUNE_COST: a safe tree exists)
+    assert float(plans["node"].expected_cost) + 1.0 < float(plans["root"].expected_cost) < PRUNE_COST
+
+
+def test_the_root_floor_takes_the_roots_weights_and_follows_the_rows():
+    system = integrator(lower_limit=2.0)
+    # two roots; per root two nodes whose weights differ from the root's
+    node_weights = torch.tensor([[[0.9, 0.1], [0.99, 0.01]], [[0.5, 0.5], [0.97, 0.03]]], **F64)
+    means = torch.tensor([[5.0], [1.9]], **F64).expand(2, 2, 2, 1)
+    nodes = tc.GaussianMixture(node_weights.log(), means, torch.full((2, 2, 2, 1, 1), 0.1, **F64))
+    roots = tc.GaussianMixture(torch.tensor([[0.96, 0.04], [0.6, 0.4]], **F64).log(), means[:, 0],
+                               torch.full((2, 2, 1, 1), 0.1, **F64))
+    light_alone = ChancePenalty(system.state_constraints, 0.05, 10.0, "penalty")(
+        tc.Gaussian(means[0, 0, 1:], torch.full((1, 1, 1), 0.1, **F64)), 0, 1)
+    node = ChancePenalty(system.state_constraints, 0.05, 10.0, "penalty", hypothesis_floor=0.05)
+    root = replace(node, floor_at="root").held_at(roots)
+    assert root.root_held.tolist() == [[True, False], [True, True]]
+    heavy = 0.0  # the heavy component (x ~ 5) keeps the limit: its penalty is 0
+    assert torch.allclose(node(nodes, 0, 1), torch.stack([torch.cat([light_alone, light_alone * 0]),
+                                                          torch.cat([light_alone, light_alone * 0])]) + heavy)
+    assert torch.allclose(root(nodes, 0, 1), torch.stack([light_alone.expand(2) * 0, light_alone.expand(2)]))
+    # rows: the second root twice, then the first
+    taken = root.for_rows(torch.tensor([1, 0]), copies=2)
+    assert taken.root_held.tolist() == [[True, True], [True, True], [True, False], [True, False]]
+    assert root.for_rows() is root
+    with_multipliers = replace(root, multipliers=(torch.tensor([[1.0], [2.0]], **F64),))
+    assert with_multipliers.for_rows(torch.tensor([1, 0]), copies=2).multipliers[0].flatten().tolist() == [2, 2, 1, 1]
+    with pytest.raises(ValueError, match=r"call held_at\(roots\) first"):
+        replace(node, floor_at="root")(nodes, 0, 1)
+    with pytest.raises(ValueError, match="root_held .* does not match"):
+        root(tc.GaussianMixture(nodes.log_weights[:1], nodes.means[:1], nodes.covs[:1]), 0, 1)
+    assert node.held_at(roots) is node  # "node" needs no root
+
+
+def test_floor_at_is_validated_and_recorded_only_with_a_floor():
+    from torchclf.runs.config import settings_record
+    with pytest.raises(ValueError, match=r"ChanceConstraint.floor_at: expected one of \('node', 'root'\)"):
+        ChanceConstraint(0.05, hypothesis_floor=0.05, floor_at="leaf")
+    with pytest.raises(ValueError, match=r"ChanceConstraint.floor_at: 'root' says where the hypothesis floor"):
+        ChanceConstraint(0.05, floor_at="root")
+    with pytest.raises(ValueError, match="floor_at: 'root' says where"):
+        ChancePenalty(integrator().state_constraints, 0.05, 10.0, floor_at="root")
+    assert "floor_at" not in settings_record(ApproxCLFSettings(chance=ChanceConstraint(0.05)))["chance"]
+    assert settings_record(ApproxCLFSettings(chance=ChanceConstraint(0.05, hypothesis_floor=0.1, floor_at="root"))
+                           )["chance"]["floor_at"] == "root"
+    base = {"experiment": {"runs": 1, "steps": 2, "seeds": [0], "methods": ["P"]}, "system": {"name": "tunnel"},
+            "planners": {"P": {"type": "ApproxCLF", "estimator": {"type": "gaussian-sum", "planning_components": 2}}}}
+    for chance, problem in (({"epsilon": 0.05, "floor_at": "node"}, "floor_at: method 'augmented-lagrangian' does "
+                                                                      "not read it"),
+                            ({"epsilon": 0.05, "floor_at": "root"}, "there is none"),
+                            ({"epsilon": 0.05, "hypothesis_floor": 0.05, "floor_at": 1}, "floor_at")):
+        data = json.loads(json.dumps(base))
+        data["planners"]["P"]["chance"] = chance
+        with pytest.raises(ConfigError, match=problem):
+            config_from_dict(data)

@@ -277,7 +277,7 @@ class ChancePenalty:
         log_w, _ = _mixture_log_weights(roots)
         return replace(self, root_held=(log_w.exp() > self.hypothesis_floor).detach())
 
-    def rows(self, rows: Tensor | None = None, copies: int = 1) -> ChancePenalty:
+    def for_rows(self, rows: Tensor | None = None, copies: int = 1) -> ChancePenalty:
         """The penalty of the roots ``rows`` [r] (None: all), each repeated ``copies`` times: their multipliers and
         held components."""
         def take(t: Tensor) -> Tensor:

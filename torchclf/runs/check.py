@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 
 from ..report.stats import cost_statistics, paired_statistics, record_costs
-from .config import Config, ConfigError, config_from_dict, with_added_filter_keys
+from .config import Config, ConfigError, config_from_dict, with_added_keys
 from .experiment import _differing_paths, run_experiment
 from .provenance import system_record
 from .store import environment, load_results, write_json_atomic
@@ -36,8 +36,8 @@ def config_from_record(record: dict, source: str) -> Config:
     out, its filter tables are flattened into their [estimator] tables, a None kappa is "3-n". ConfigError, naming
     the keys, where the rebuilt config would record anything else: the check must rerun exactly what was run.
     A filter key added since the record was written reads as the value that reproduces the older filter
-    (``FILTER_KEYS_ADDED``)."""
-    record = with_added_filter_keys(record)
+    (``FILTER_KEYS_ADDED``, ``CHANCE_KEYS_ADDED``)."""
+    record = with_added_keys(record)
     document = _without_none({key: value for key, value in record.items() if key != "source"})
     own = [p["estimator"] for p in document.get("planners", {}).values() if p.get("estimator") is not None]
     for table in [document.get("estimator") or {}, *own]:

@@ -518,16 +518,25 @@ def load_config(path: str | Path, overrides: dict | None = None) -> Config:
 FILTER_KEYS_ADDED = {"gaussian-sum": {"split_check": "prior", "split_library": "three-way"}}
 """Filter settings added after results were first recorded, per filter type, with the value that does what the
 filter did before the key existed: a record without the key is read as that value (and only a record without it)."""
+CHANCE_KEYS_ADDED = {"floor_at": "node"}
+"""Chance-constraint keys added since, likewise, for a recorded chance table with a ``hypothesis_floor`` (the only
+tables that record them)."""
 
 
-def with_added_filter_keys(record: dict) -> dict:
-    """A copy of a resolved config record whose filter tables hold every ``FILTER_KEYS_ADDED`` key."""
+def with_added_keys(record: dict) -> dict:
+    """A copy of a resolved config record whose filter tables hold every ``FILTER_KEYS_ADDED`` key, and whose chance
+    tables with a hypothesis floor hold every ``CHANCE_KEYS_ADDED`` key."""
     record = json.loads(json.dumps(record))
-    tables = [record.get("estimator") or {}, *[(p or {}).get("estimator") or {}
-                                               for p in (record.get("planners") or {}).values()]]
+    planners = [p or {} for p in (record.get("planners") or {}).values()]
+    tables = [record.get("estimator") or {}, *[p.get("estimator") or {} for p in planners]]
     for table in tables:
         kind = table.get("filter")
         if isinstance(kind, dict):
             for key, value in FILTER_KEYS_ADDED.get(kind.get("type"), {}).items():
                 kind.setdefault(key, value)
+    for planner in planners:
+        chance = planner.get("chance")
+        if isinstance(chance, dict) and chance.get("hypothesis_floor") is not None:
+            for key, value in CHANCE_KEYS_ADDED.items():
+                chance.setdefault(key, value)
     return record

@@ -131,7 +131,7 @@ class TreeProblem:
     def _penalty(self, rows: Tensor | None = None, copies: int = 1) -> ChancePenalty | None:
         """The penalty of the rows [r] (all: None), each repeated ``copies`` times, with their multipliers and
         held hypotheses."""
-        return None if self.penalty is None else self.penalty.rows(rows, copies)
+        return None if self.penalty is None else self.penalty.for_rows(rows, copies)
 
     def evaluate(self, controls: Tensor, gradient: bool = False, gamma: float = 1.0) -> TreeEvaluation:
         """All rows at ``gamma``."""
