@@ -515,12 +515,32 @@ def test_the_root_floor_holds_at_every_node_a_hypothesis_that_the_anticipated_me
         found[at] = _per_node_hypotheses(planner, belief, planner.plan(belief, 0))
     weights, node_violation, node_inputs = found["node"]
     assert weights[0, 1] > floor and (weights[1:, 1] < floor).all()  # released from depth 1 on
+    assert float(weights[1, 1]) == pytest.approx(0.034, abs=0.002)
     assert node_violation[0, 1] == pytest.approx(epsilon, abs=1e-6)  # held while it is heavy enough
-    assert node_violation[1:, 1].max() > 0.1  # then the plan walks it into the limit
+    assert node_violation[1:, 1].max() > 0.25  # then the plan walks it into the limit (0.31 at depth 1)
     root_weights, root_violation, root_inputs = found["root"]
     assert torch.allclose(root_weights, weights, rtol=1e-9)  # the same anticipated weights: y = x, linear
     assert (root_violation[:, 1] <= epsilon + 1e-6).all()  # held at every depth
     assert node_inputs[1] < root_inputs[1] - 0.2  # the released plan steps harder toward the limit
+
+
+def test_the_root_floor_plans_a_batch_of_robots_as_each_alone():
+    """Robots whose roots hold different hypotheses (the light one at 0.2 and at 0.02 against a floor of 0.1), with
+    two candidates each and Newton's stencil copies: every row keeps its own root's held components."""
+    system, first = _anticipated_release_case()
+    second = tc.GaussianMixture(torch.tensor([[0.98, 0.02]], **F64).log(), first.means, first.covs)
+    both = tc.GaussianMixture(torch.cat([first.log_weights, second.log_weights]), first.means.expand(2, -1, -1),
+                              first.covs.expand(2, -1, -1, -1))
+
+    def planner():
+        return ApproxCLF(system, ApproxCLFSettings(
+            horizon=3, candidates=2, continuation_steps=0,
+            optimizer=ProjectedNewton(iterations=20, tolerance=1e-12, fallback=None),
+            chance=ChanceConstraint(0.05, iterations=5, hypothesis_floor=0.1, floor_at="root")), components=2)
+    together = planner().plan(both, 0).input
+    alone = torch.cat([planner().plan(first, 0).input, planner().plan(second, 0).input])
+    assert torch.allclose(together, alone, rtol=0, atol=1e-9)
+    assert float(together[1] - together[0]) < -0.1  # the second robot's light hypothesis is free: it steps harder
 
 
 def test_a_discrete_tree_search_with_the_root_floor_prunes_the_released_hypothesis_s_violations_too():
@@ -552,10 +572,13 @@ def test_the_root_floor_takes_the_roots_weights_and_follows_the_rows():
     node = ChancePenalty(system.state_constraints, 0.05, 10.0, "penalty", hypothesis_floor=0.05)
     root = replace(node, floor_at="root").held_at(roots)
     assert root.root_held.tolist() == [[True, False], [True, True]]
-    heavy = 0.0  # the heavy component (x ~ 5) keeps the limit: its penalty is 0
-    assert torch.allclose(node(nodes, 0, 1), torch.stack([torch.cat([light_alone, light_alone * 0]),
-                                                          torch.cat([light_alone, light_alone * 0])]) + heavy)
-    assert torch.allclose(root(nodes, 0, 1), torch.stack([light_alone.expand(2) * 0, light_alone.expand(2)]))
+    # the heavy component (x ~ 5) keeps the limit, so each node's penalty is the light one's (x ~ 1.9), or 0 where
+    # that is not held. "node": held where its node weight exceeds 0.05 (0.1 and 0.5; not 0.01 or 0.03)
+    held_nodes = torch.tensor([[1.0, 0.0], [1.0, 0.0]], **F64)
+    assert torch.allclose(node(nodes, 0, 1), held_nodes * light_alone)
+    # "root": also wherever its root weight does (0.4 at the second root), and still where its node weight does
+    # (the first root's first node: 0.04 at the root, 0.1 at the node)
+    assert torch.allclose(root(nodes, 0, 1), torch.tensor([[1.0, 0.0], [1.0, 1.0]], **F64) * light_alone)
     # rows: the second root twice, then the first
     taken = root.for_rows(torch.tensor([1, 0]), copies=2)
     assert taken.root_held.tolist() == [[True, True], [True, True], [True, False], [True, False]]
@@ -567,6 +590,8 @@ def test_the_root_floor_takes_the_roots_weights_and_follows_the_rows():
     with pytest.raises(ValueError, match="root_held .* does not match"):
         root(tc.GaussianMixture(nodes.log_weights[:1], nodes.means[:1], nodes.covs[:1]), 0, 1)
     assert node.held_at(roots) is node  # "node" needs no root
+    with pytest.raises(ValueError, match=r"held_at: expected roots with batch shape \[R\], got \(2, 2\)"):
+        root.held_at(nodes)
 
 
 def test_floor_at_is_validated_and_recorded_only_with_a_floor():
@@ -582,8 +607,8 @@ def test_floor_at_is_validated_and_recorded_only_with_a_floor():
                            )["chance"]["floor_at"] == "root"
     base = {"experiment": {"runs": 1, "steps": 2, "seeds": [0], "methods": ["P"]}, "system": {"name": "tunnel"},
             "planners": {"P": {"type": "ApproxCLF", "estimator": {"type": "gaussian-sum", "planning_components": 2}}}}
-    for chance, problem in (({"epsilon": 0.05, "floor_at": "node"}, "floor_at: method 'augmented-lagrangian' does "
-                                                                      "not read it"),
+    for chance, problem in (({"epsilon": 0.05, "floor_at": "node"}, "floor_at: it says where the hypothesis floor "
+                                                                      "applies, and there is none"),
                             ({"epsilon": 0.05, "floor_at": "root"}, "there is none"),
                             ({"epsilon": 0.05, "hypothesis_floor": 0.05, "floor_at": 1}, "floor_at")):
         data = json.loads(json.dumps(base))

@@ -36,10 +36,12 @@ P(violation | component i) <= epsilon (the robust, per-hypothesis view), and the
 A light hypothesis that heads for a wall is then held back although its weight dilutes it in the sum.
 ``floor_at`` says which weight meets the floor: ``"node"``, the component's weight at each node, after the
 measurements the tree anticipates (a branch whose measurements speak against a hypothesis releases it there);
-``"root"``, its weight now, so every hypothesis heavier than the floor at the root is held at every node of the
-horizon, in every branch (the robust, multi-stage view: the plan may not count on measurements it has not
+``"root"``, its weight now as well: a hypothesis heavier than the floor at the root is held at every node of the
+horizon, in every branch, and one heavier than the floor at a node is held there as under "node" (so "root" holds
+everything "node" holds). That is the robust, multi-stage view: the plan may not count on measurements it has not
 received to release a hypothesis, and so cannot build up a heading toward the wall of a hypothesis that is still
-plausible; it commits once the filter's real weights fall below the floor). The
+plausible; it commits once the filter's real weight falls below the floor. With "root" the penalty's beliefs must
+hold the R roots in their first dimension ([R, ...], as the tree's nodes do). The
 held components' penalties add, so a mode that the filter splits into two components counts twice in the
 "penalty" and "log-penalty" methods (the augmented Lagrangian's solution does not depend on it), and a component
 whose weight crosses the floor adds or drops its own penalty there.
@@ -160,8 +162,8 @@ class ChanceConstraint:
     """On a mixture: None constrains the mixture's P(violation), the weighted sum over the components; a number in
     [0, 1) constrains P(violation | component) of every component whose weight exceeds it."""
     floor_at: str = "node"
-    """With ``hypothesis_floor``: "node" compares each component's weight at every tree node with the floor, "root"
-    its weight at the root, for the whole horizon (module docstring)."""
+    """With ``hypothesis_floor``: "node" holds a component at a tree node where its weight there exceeds the floor;
+    "root" also at every node of the horizon where its weight at the root does (module docstring)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.epsilon, bool) or not isinstance(self.epsilon, (int, float)) or not 0 < self.epsilon < 1:
@@ -250,10 +252,11 @@ class ChancePenalty:
     hypothesis_floor: float | None = None
     """None: the mixture's probability; else every component heavier than this keeps its own (module docstring)."""
     floor_at: str = "node"
-    """Which weight meets the floor: each node's ("node") or the root's ("root"; ``held_at`` sets ``root_held``)."""
+    """Which weights meet the floor: each node's ("node"), or the root's as well ("root"; ``held_at`` sets
+    ``root_held``)."""
     root_held: Tensor | None = None
-    """floor_at = "root": [R, K] bool, the components of each root [R] heavier than the floor; None before
-    ``held_at``."""
+    """floor_at = "root": [R, K] bool, the components of each root [R] heavier than the floor (held at every node of
+    the root's tree); None before ``held_at``."""
 
     def __post_init__(self) -> None:
         if not 0 < self.epsilon < 1:
@@ -293,18 +296,18 @@ class ChancePenalty:
         return self.hypothesis_floor is not None and isinstance(belief, GaussianMixture)
 
     def _held(self, g: Tensor, belief: GaussianMixture, free: float) -> Tensor:
-        """The per-component ``g`` [..., K] where a component is heavier than the floor (constrained), ``free``
-        where not, and NaN throughout for invalid weights (never a confident 0)."""
+        """The per-component ``g`` [..., K] where a component is held (heavier than the floor at the node or, with
+        floor_at = "root", at its root: beliefs [R, ...] of the R roots), ``free`` where not, and NaN throughout
+        for invalid weights (never a confident 0)."""
         log_w, invalid = _mixture_log_weights(belief)
-        if self.floor_at == "node":
-            held = log_w.exp() > self.hypothesis_floor
-        elif self.root_held is None:
-            raise ValueError('ChancePenalty: floor_at = "root" needs the roots\' weights; call held_at(roots) first')
-        else:  # [R, K] against g [R, nodes..., K]
+        held = log_w.exp() > self.hypothesis_floor
+        if self.floor_at == "root":
+            if self.root_held is None:
+                raise ValueError('ChancePenalty: floor_at = "root" needs the roots\' weights; call held_at(roots) first')
             if self.root_held.shape[0] != g.shape[0] or self.root_held.shape[-1] != g.shape[-1]:
                 raise ValueError(f"ChancePenalty: root_held {tuple(self.root_held.shape)} does not match beliefs "
                                  f"{tuple(g.shape)} (roots x components)")
-            held = self.root_held.reshape(g.shape[0], *[1] * (g.ndim - 2), g.shape[-1])
+            held = held | self.root_held.reshape(g.shape[0], *[1] * (g.ndim - 2), g.shape[-1])  # [R, 1.., K]
         g = torch.where(held, g, torch.full_like(g, free))
         return torch.where(invalid, torch.full_like(g, math.nan), g)
 

@@ -396,6 +396,9 @@ def _refuse_unused(settings, table: dict, where: str) -> None:
     if chance is None or not isinstance(table.get("chance"), dict):
         return
     unused = [key for key in table["chance"] if key not in chance.fields_read()]
+    if "floor_at" in unused and "hypothesis_floor" in chance.fields_read():
+        raise ConfigError(f"{where[:-1]}.chance] floor_at: it says where the hypothesis floor applies, and there is "
+                          "none; set hypothesis_floor or remove floor_at")
     if unused:
         raise ConfigError(f"{where[:-1]}.chance] {unused[0]}: method {chance.method!r} does not read it (it reads "
                           f"{', '.join(chance.fields_read())}); remove it")

@@ -102,7 +102,8 @@ class TreeProblem:
     terms: dict | None
     """``linearize_along`` output of every row; None if only gamma = 1 is asked."""
     penalty: ChancePenalty | None
-    """The chance-constraint penalty with the multipliers of every row (None: no chance constraint)."""
+    """The chance-constraint penalty with the multipliers and held hypotheses of every row (None: no chance
+    constraint)."""
     groups: Tensor
     """[R] the robot of each row."""
     duplicates: Tensor
