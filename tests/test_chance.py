@@ -292,7 +292,7 @@ def test_chance_settings_are_validated():
     from torchclf.runs.config import settings_record
     assert settings_record(LQGSettings(chance=ChanceConstraint(0.1)))["chance"] == {"epsilon": 0.1, "method": "back-off"}
     assert set(settings_record(ApproxCLFSettings(chance=ChanceConstraint(0.1)))["chance"]) == {
-        "epsilon", "method", "weight", "bound", "iterations", "hypothesis_floor"}
+        "epsilon", "method", "weight", "bound", "iterations", "prediction", "hypothesis_floor"}
     plain = tc.System(dynamics=lambda x, u, k: x + u, measure=lambda x, k: x, process_noise=[[0.1]],
                       measurement_noise=[[0.1]], input_lower=[-1.0], input_upper=[1.0],
                       cost=tc.QuadraticCost([[1.0]], [[0.1]], **F64), initial_mean=torch.tensor([1.0], **F64),
@@ -615,3 +615,73 @@ def test_floor_at_is_validated_and_recorded_only_with_a_floor():
         data["planners"]["P"]["chance"] = chance
         with pytest.raises(ConfigError, match=problem):
             config_from_dict(data)
+
+
+# ------------------------------------------------------------------ open-loop prediction
+def test_the_open_loop_beliefs_of_a_tree_are_the_measurement_free_predictions_along_each_path():
+    from torchclf.filters.ukf import UKF
+    from torchclf.tree.kernel import expand_tree
+    from torchclf.tree.rules import NoMeasurement
+    system, belief = _anticipated_release_case()
+    ukf = UKF(system)
+    penalty = ChancePenalty(system.state_constraints, 0.05, 10.0, "penalty", hypothesis_floor=0.1)
+    # per-node controls of a two-branch tree (Hypotheses): depth 0 one node, depth 1 two, depth 2 four
+    controls = torch.tensor([[[-0.5], [-0.2], [-0.9], [0.1], [-0.3], [-0.7], [-1.1]]], **F64)
+    tree = expand_tree(ukf, tc.Hypotheses(), belief, 3, controls=controls, stage_penalty=penalty,
+                       open_loop_penalty=True)
+    paths = {0: [[0]], 1: [[0, 1], [0, 2]], 2: [[0, 1, 3], [0, 1, 4], [0, 2, 5], [0, 2, 6]]}
+    for depth, nodes in paths.items():
+        for node, path in enumerate(nodes):
+            alone = expand_tree(ukf, NoMeasurement(), belief, depth + 1, controls=controls[:, path])
+            reference = alone.predicted[depth]
+            assert torch.allclose(tree.penalized[depth].means[0, node, 0], reference.means[0, 0, 0], atol=1e-12)
+            assert torch.allclose(tree.penalized[depth].covs[0, node, 0], reference.covs[0, 0, 0], atol=1e-12)
+            assert torch.allclose(tree.penalized[depth].log_weights[0, node, 0], belief.log_weights[0])  # the root's
+            assert torch.allclose(tree.penalties[depth][0, node], penalty(reference, depth, depth + 1)[0, 0])
+    # the open-loop covariance grows by the process noise each step (y = x narrows the tree's own beliefs)
+    assert float(tree.penalized[2].covs[0, 0, 0, 0, 0, 0]) == pytest.approx(0.1 + 3 * 0.1, rel=1e-9)
+    assert float(tree.predicted[2].covs[0, 0, 0, 0, 0, 0]) < 0.2
+    plain = expand_tree(ukf, tc.Hypotheses(), belief, 3, controls=controls, stage_penalty=penalty)
+    assert all(p is q for p, q in zip(plain.penalized, plain.predicted))
+
+
+def test_an_open_loop_chance_constraint_keeps_the_marginal_violation_below_epsilon():
+    """A Gaussian x ~ N(3, 0.5) against x >= 2 with y = x, pulled toward 0: along the anticipated (expected)
+    measurements the tree's belief narrows, so the "tree" constraint lets the state approach the limit, while the
+    open-loop one keeps P(x_d < 2) <= epsilon for x_d ~ N(3 + u_0 + ... + u_{d-1}, 0.5 + d 0.1), the closed form."""
+    system, epsilon = integrator(lower_limit=2.0), 0.05
+    belief = gaussian([[3.0]], [[[0.5]]])
+    worst = {}
+    for prediction in ("tree", "open-loop"):
+        planner = ApproxCLF(system, ApproxCLFSettings(
+            horizon=4, candidates=1, continuation_steps=0,
+            optimizer=ProjectedNewton(iterations=50, tolerance=1e-12, fallback=None),
+            chance=ChanceConstraint(epsilon, iterations=20, prediction=prediction)))
+        result = planner.plan(belief, 0)
+        sequence = torch.cat([result.input[:, None], planner.warm_start[:, :-1]], 1).flatten()
+        mean, var = 3.0 + sequence.cumsum(0), 0.5 + 0.1 * torch.arange(1, 5, **F64)
+        worst[prediction] = float(torch.special.ndtr((2.0 - mean) / var.sqrt()).max())
+    assert worst["open-loop"] <= epsilon + 1e-5 and worst["open-loop"] == pytest.approx(epsilon, abs=1e-3)
+    assert worst["tree"] > 2 * epsilon
+
+
+def test_a_discrete_tree_search_takes_the_open_loop_constraint_too():
+    system, epsilon = integrator(lower_limit=2.0), 0.05
+    belief = gaussian([[3.0]], [[[0.5]]])
+    inputs = tuple((u,) for u in (-1.0, -0.5, -0.25, 0.0))
+    values = {}
+    for prediction in ("tree", "open-loop"):
+        planner = DiscreteCLF(system, DiscreteCLFSettings(horizon=3, inputs=inputs, chance=ChanceConstraint(
+            epsilon, prediction=prediction)))
+        values[prediction] = float(planner.plan(belief, 0).expected_cost)
+    assert values["open-loop"] > values["tree"]  # the wider beliefs prune more inputs
+
+
+def test_prediction_is_validated_and_recorded():
+    from torchclf.runs.config import settings_record
+    with pytest.raises(ValueError, match=r"ChanceConstraint.prediction: expected one of \('tree', 'open-loop'\)"):
+        ChanceConstraint(0.05, prediction="closed-loop")
+    assert settings_record(ApproxCLFSettings(chance=ChanceConstraint(0.05, prediction="open-loop"))
+                           )["chance"]["prediction"] == "open-loop"
+    with pytest.raises(ValueError, match=r"LQGSettings.chance.prediction: method 'back-off' does not read it"):
+        LQGSettings(chance=ChanceConstraint(0.1, prediction="open-loop"))

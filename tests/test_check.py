@@ -131,9 +131,9 @@ def test_a_record_written_before_a_filter_key_existed_reads_back_as_the_older_fi
     assert filter_of(changed)["split_check"] == "posterior"  # a recorded value is never replaced
 
 
-def test_a_record_written_before_floor_at_existed_reads_back_as_the_node_floor():
-    """Per-hypothesis chance tables recorded before ``floor_at`` existed lack it; they read back as "node", the floor
-    they ran with, and a recorded "root" stays "root"."""
+def test_a_record_written_before_floor_at_and_prediction_existed_reads_back_as_before():
+    """Chance tables recorded before ``floor_at`` and ``prediction`` existed lack them; they read back as "node" and
+    "tree", what they ran with, and a recorded "root" stays "root"."""
     from torchclf.runs.config import CHANCE_KEYS_ADDED
     config = load_config(ROOT / "configs" / "tunnel_zero_stops.toml")
     record = json.loads(json.dumps(config.to_dict()))
@@ -141,8 +141,10 @@ def test_a_record_written_before_floor_at_existed_reads_back_as_the_node_floor()
     assert node["chance"]["floor_at"] == "node" and root["chance"]["floor_at"] == "root"
     old = json.loads(json.dumps(record))
     del old["planners"]["per-hypothesis N=15"]["chance"]["floor_at"]
+    del old["planners"]["per-hypothesis N=15"]["chance"]["prediction"]
     again = config_from_record(old, "results.json").to_dict()["planners"]
     assert again["per-hypothesis N=15"]["chance"]["floor_at"] == CHANCE_KEYS_ADDED["floor_at"] == "node"
+    assert again["per-hypothesis N=15"]["chance"]["prediction"] == CHANCE_KEYS_ADDED["prediction"] == "tree"
     assert again["root-held N=15 posterior split"]["chance"]["floor_at"] == "root"  # never replaced
     del old["planners"]["root-held N=15 posterior split"]["chance"]["floor_at"]
     assert config_from_record(old, "results.json").to_dict()["planners"][

@@ -136,8 +136,9 @@ def violation_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: Tens
     return violation_log_probability(belief, A, b, bound).exp()
 
 
-CHANCE_FIELDS = ("epsilon", "method", "weight", "bound", "iterations", "hypothesis_floor", "floor_at")
+CHANCE_FIELDS = ("epsilon", "method", "weight", "bound", "iterations", "hypothesis_floor", "floor_at", "prediction")
 FLOOR_AT = ("node", "root")
+PREDICTIONS = ("tree", "open-loop")
 
 
 @dataclass(frozen=True)
@@ -164,6 +165,10 @@ class ChanceConstraint:
     floor_at: str = "node"
     """With ``hypothesis_floor``: "node" holds a component at a tree node where its weight there exceeds the floor;
     "root" also at every node of the horizon where its weight at the root does (module docstring)."""
+    prediction: str = "tree"
+    """Tree planners: the belief each node's constraint is evaluated on: "tree", the node's predicted belief after
+    the measurements the tree anticipates on its path; "open-loop", the belief predicted along the node's path with
+    no measurement update since the root (module docstring)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.epsilon, bool) or not isinstance(self.epsilon, (int, float)) or not 0 < self.epsilon < 1:
@@ -179,6 +184,7 @@ class ChanceConstraint:
             raise ValueError(f"ChanceConstraint.iterations: must be an integer >= 0, got {self.iterations!r}")
         check_floor(self.hypothesis_floor, "ChanceConstraint.hypothesis_floor")
         check_floor_at(self.floor_at, self.hypothesis_floor, "ChanceConstraint.floor_at")
+        check_prediction(self.prediction, "ChanceConstraint.prediction")
 
     def resolved(self, owner: str, methods: tuple[str, ...]) -> ChanceConstraint:
         """This constraint with ``method`` set (None: ``methods[0]``), refused if ``owner`` does not offer it."""
@@ -198,16 +204,18 @@ class ChanceConstraint:
         ``hypothesis_floor``, so a record without one reads as it did before ``floor_at`` existed."""
         if self.method is None:
             return CHANCE_FIELDS
-        fields = {"back-off": ("epsilon", "method"), "prune": ("epsilon", "method", "bound", "hypothesis_floor"),
-                  "penalty": ("epsilon", "method", "weight", "bound", "hypothesis_floor"),
-                  "log-penalty": ("epsilon", "method", "weight", "hypothesis_floor"),
-                  "augmented-lagrangian": CHANCE_FIELDS[:-1]}[self.method]
+        fields = {"back-off": ("epsilon", "method"),
+                  "prune": ("epsilon", "method", "bound", "prediction", "hypothesis_floor"),
+                  "penalty": ("epsilon", "method", "weight", "bound", "prediction", "hypothesis_floor"),
+                  "log-penalty": ("epsilon", "method", "weight", "prediction", "hypothesis_floor"),
+                  "augmented-lagrangian": ("epsilon", "method", "weight", "bound", "iterations", "prediction",
+                                           "hypothesis_floor")}[self.method]
         return (*fields, "floor_at") if "hypothesis_floor" in fields and self.hypothesis_floor is not None else fields
 
     def penalty(self, constraints: StateConstraints) -> ChancePenalty:
         """The tree planners' penalty for the system's ``constraints`` (the method resolved)."""
         return ChancePenalty(constraints, self.epsilon, self.weight, self.method, self.bound,
-                             hypothesis_floor=self.hypothesis_floor, floor_at=self.floor_at)
+                             hypothesis_floor=self.hypothesis_floor, floor_at=self.floor_at, prediction=self.prediction)
 
 
 def check_floor(floor, where: str) -> None:
@@ -223,6 +231,12 @@ def check_floor_at(floor_at, floor, where: str) -> None:
     if floor_at != "node" and floor is None:
         raise ValueError(f"{where}: {floor_at!r} says where the hypothesis floor applies, but there is none "
                          "(hypothesis_floor = None); set hypothesis_floor or leave floor_at out")
+
+
+def check_prediction(prediction, where: str) -> None:
+    """``prediction`` is one of ``PREDICTIONS``; ValueError naming ``where`` otherwise."""
+    if not isinstance(prediction, str) or prediction not in PREDICTIONS:
+        raise ValueError(f"{where}: expected one of {PREDICTIONS}, got {prediction!r}")
 
 
 def component_violation_log_probabilities(belief: GaussianMixture, A: Tensor, b: Tensor, bound: str = "union"
@@ -254,6 +268,8 @@ class ChancePenalty:
     floor_at: str = "node"
     """Which weights meet the floor: each node's ("node"), or the root's as well ("root"; ``held_at`` sets
     ``root_held``)."""
+    prediction: str = "tree"
+    """"open-loop": the tree evaluates this penalty on the open-loop beliefs (``expand_tree(open_loop_penalty=)``)."""
     root_held: Tensor | None = None
     """floor_at = "root": [R, K] bool, the components of each root [R] heavier than the floor (held at every node of
     the root's tree); None before ``held_at``."""
@@ -269,6 +285,12 @@ class ChancePenalty:
             raise ValueError(f"bound: expected one of {BOUNDS}, got {self.bound!r}")
         check_floor(self.hypothesis_floor, "hypothesis_floor")
         check_floor_at(self.floor_at, self.hypothesis_floor, "floor_at")
+        check_prediction(self.prediction, "prediction")
+
+    @property
+    def open_loop(self) -> bool:
+        """Whether the tree evaluates this penalty on the open-loop beliefs."""
+        return self.prediction == "open-loop"
 
     def held_at(self, roots) -> ChancePenalty:
         """This penalty for trees from ``roots`` [R]: with floor_at = "root" and mixture roots, ``root_held`` set

@@ -130,7 +130,8 @@ class DiscreteCLF(Planner):
         with torch.no_grad():
             tree = expand_tree(self.ukf, s.measurement_rule, belief.detach(), s.horizon, input_set=self.inputs,
                                start_step=k, aggregation=s.aggregation,
-                               stage_penalty=None if self.penalty is None else self.penalty.held_at(belief))
+                               stage_penalty=None if self.penalty is None else self.penalty.held_at(belief),
+                               open_loop_penalty=self.penalty is not None and self.penalty.open_loop)
         values = torch.where(torch.isfinite(tree.root_values), tree.root_values, torch.full_like(tree.root_values, float("inf")))
         best = values.argmin(-1)
         ok = tree.valid & torch.isfinite(values.amin(-1))

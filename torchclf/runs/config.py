@@ -521,9 +521,9 @@ def load_config(path: str | Path, overrides: dict | None = None) -> Config:
 FILTER_KEYS_ADDED = {"gaussian-sum": {"split_check": "prior", "split_library": "three-way"}}
 """Filter settings added after results were first recorded, per filter type, with the value that does what the
 filter did before the key existed: a record without the key is read as that value (and only a record without it)."""
-CHANCE_KEYS_ADDED = {"floor_at": "node"}
-"""Chance-constraint keys added since, likewise, for a recorded chance table with a ``hypothesis_floor`` (the only
-tables that record them)."""
+CHANCE_KEYS_ADDED = {"prediction": "tree", "floor_at": "node"}
+"""Chance-constraint keys added since, likewise: ``prediction`` for a recorded chance table of a tree planner (every
+method but LQG's "back-off"), ``floor_at`` for one with a ``hypothesis_floor`` (the only tables that record them)."""
 
 
 def with_added_keys(record: dict) -> dict:
@@ -539,7 +539,8 @@ def with_added_keys(record: dict) -> dict:
                 kind.setdefault(key, value)
     for planner in planners:
         chance = planner.get("chance")
-        if isinstance(chance, dict) and chance.get("hypothesis_floor") is not None:
-            for key, value in CHANCE_KEYS_ADDED.items():
-                chance.setdefault(key, value)
+        if isinstance(chance, dict) and chance.get("method") != "back-off":
+            chance.setdefault("prediction", CHANCE_KEYS_ADDED["prediction"])
+            if chance.get("hypothesis_floor") is not None:
+                chance.setdefault("floor_at", CHANCE_KEYS_ADDED["floor_at"])
     return record

@@ -116,6 +116,10 @@ class BeliefTree:
     """Depth d < N: the predicted beliefs [B, nodes_d, C] (the state at depth d + 1 before its measurement)."""
     penalties: list | None = None
     """Depth d < N: [B, nodes_d, C] the ``stage_penalty`` part of each stage cost; None without one."""
+    penalized: list | None = None
+    """Depth d < N: the beliefs [B, nodes_d, C] the ``stage_penalty`` was evaluated on: ``predicted``, or with
+    ``open_loop_penalty`` the beliefs predicted along each node's path with no measurement update since the root;
+    None without a penalty."""
 
     @property
     def horizon(self) -> int:
@@ -188,6 +192,16 @@ def _parts(belief) -> tuple[Tensor, ...]:
     if isinstance(belief, GaussianMixture):
         return belief.log_weights, belief.means, belief.covs, belief.valid
     return belief.mean, belief.cov, belief.valid
+
+
+def _children(belief, batch: int, controls: int, branches: int):
+    """Beliefs [B, nodes, C] (or broadcasting to it), each repeated for its L branches: [B, nodes * C * L], in the
+    order of the tree's children."""
+    parts = _parts(belief)
+    nodes = max(t.shape[1] for t in parts)
+    full = [t.expand(batch, nodes, controls, *t.shape[3:]) for t in parts]  # parts: batch dims, then event dims
+    return _belief(tuple(t.unsqueeze(3).expand(*t.shape[:3], branches, *t.shape[3:]).reshape(batch, -1, *t.shape[3:])
+                         for t in full))
 
 
 def _belief(parts: tuple[Tensor, ...]):
@@ -315,6 +329,7 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
                 controls: Tensor | None = None, input_set: Tensor | None = None,
                 start_step: int = 0, aggregation: Aggregation = "mean",
                 stage_penalty: Callable[[object, int, int], Tensor] | None = None,
+                open_loop_penalty: bool = False,
                 step: "CompiledDepthStep | None" = None) -> BeliefTree:
     """Roll out the belief tree of ``horizon`` steps from ``root`` (batch [B]).
 
@@ -332,6 +347,12 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
         stage_penalty: ``penalty(predicted [B, nodes_d, C], d, k + d + 1) -> [B, nodes_d, C]``, added to the
             stage cost of each node and control (e.g. ``chance.ChancePenalty``: a chance constraint on the
             predicted state); it then counts with the node's path probability like every cost.
+        open_loop_penalty: evaluate ``stage_penalty`` on the belief predicted along the node's path (its inputs)
+            with no measurement update since the root, instead of the node's predicted belief. Along a branch of
+            anticipated measurements the tree's belief narrows, and with one branch per node (``Expected()``) the
+            spread that the real measurements will give its mean is lost, so a constraint on it is optimistic; the
+            open-loop belief keeps the whole spread (conservative: feedback would narrow it). Its weights stay
+            the root's. One more (eager) filter prediction per depth.
         step: a ``CompiledDepthStep`` for ``ukf`` and ``rule``: every depth's filter steps run as one compiled
             call on the flattened nodes (the same numbers as eager to rounding); None runs them eagerly.
     """
@@ -363,7 +384,8 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
     belief = root.unsqueeze(-1)  # [B, 1]
     one = torch.ones(1, dtype=root.dtype, device=root.device)
     beliefs, path_weights, branch_weights, stage_costs = [belief], [one], [], []
-    predicted_beliefs, penalties = [], []
+    predicted_beliefs, penalties, penalized = [], [], []
+    open_loop = belief if open_loop_penalty and stage_penalty is not None else None  # [B, nodes]
     for depth, u in enumerate(per_depth):
         k = start_step + depth
         node = belief.unsqueeze(-1)  # [B, nodes, 1]: broadcasts against the C controls
@@ -375,7 +397,13 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
         stage = stage.expand(batch, -1, controls_per_node)  # [B, nodes, C]
         predicted_beliefs.append(predicted)  # [B, nodes, C]
         if stage_penalty is not None:
-            penalties.append(stage_penalty(predicted, depth, k + 1).expand(batch, -1, controls_per_node))
+            if open_loop is not None:  # [B, nodes, C], then its children [B, nodes * C * L]
+                constrained = ukf.predict(open_loop.unsqueeze(-1), u, k)
+                open_loop = _children(constrained, batch, controls_per_node, weights.shape[-1])
+            else:
+                constrained = predicted
+            penalized.append(constrained)
+            penalties.append(stage_penalty(constrained, depth, k + 1).expand(batch, -1, controls_per_node))
             stage = stage + penalties[-1]
         stage_costs.append(stage)
         belief = posterior.reshape(batch, -1)
@@ -400,4 +428,5 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
     return BeliefTree(beliefs=beliefs, path_weights=path_weights, branch_weights=branch_weights,
                       stage_costs=stage_costs, terminal_costs=terminal_costs, node_values=node_values,
                       root_values=choices[:, 0], expected_cost=value[:, 0], valid=reachable.all(-1),
-                      predicted=predicted_beliefs, penalties=penalties if stage_penalty is not None else None)
+                      predicted=predicted_beliefs, penalties=penalties if stage_penalty is not None else None,
+                      penalized=penalized if stage_penalty is not None else None)

@@ -317,7 +317,8 @@ class ApproxCLF(Planner):
                     self._step = CompiledDepthStep.shared(self.ukf, s.measurement_rule.at_depth(0))
                 step = self._step
             tree = expand_tree(ukf, s.measurement_rule, roots, s.horizon, controls=leaf, start_step=k,
-                               aggregation=s.aggregation, stage_penalty=penalty, step=step)
+                               aggregation=s.aggregation, stage_penalty=penalty,
+                               open_loop_penalty=penalty is not None and penalty.open_loop, step=step)
             cost = tree.expected_cost
             ok = tree.valid & torch.isfinite(cost)
             grad = torch.autograd.grad(cost.sum(), leaf)[0] if gradient else None
@@ -377,7 +378,7 @@ class ApproxCLF(Planner):
                                                            converged=torch.zeros_like(result.converged))
             penalty = problem.penalty
             tree = problem.evaluate(controls).tree
-            excess = [penalty.excess(belief, problem.k + d + 1) for d, belief in enumerate(tree.predicted)]
+            excess = [penalty.excess(belief, problem.k + d + 1) for d, belief in enumerate(tree.penalized)]
             problem = replace(problem, penalty=replace(penalty, multipliers=penalty.updated_multipliers(excess)),
                               duplicates=_duplicates(controls, self.settings.candidates))
             result = optimizer.minimize(problem, controls, [1.0])
