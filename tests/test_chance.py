@@ -645,6 +645,66 @@ def test_the_open_loop_beliefs_of_a_tree_are_the_measurement_free_predictions_al
     assert all(p is q for p, q in zip(plain.penalized, plain.predicted))
 
 
+def test_the_open_loop_beliefs_follow_each_node_s_inputs_over_an_input_set_and_varying_branches():
+    """DiscreteCLF's layout: C = 3 inputs per node, with L = 3 sigma-point branches at depth 0 and 1 below
+    (``FirstDepths``): node i of depth d has parent i // (C L_{d-1}) and came by input (i // L_{d-1}) % C."""
+    from torchclf.filters.ukf import UKF
+    from torchclf.tree.kernel import expand_tree, tree_nodes
+    from torchclf.tree.rules import FirstDepths, SigmaPoints
+    system = integrator(lower_limit=2.0)
+    ukf, belief = UKF(system), gaussian([[3.0]], [[[0.5]]])
+    inputs = torch.tensor([[-1.0], [0.25], [0.8]], **F64)
+    rule = FirstDepths(SigmaPoints(), 1, tc.Expected())
+    penalty = ChancePenalty(system.state_constraints, 0.05, 10.0, "penalty")
+    tree = expand_tree(ukf, rule, belief, 3, input_set=inputs, stage_penalty=penalty, open_loop_penalty=True)
+    L = list(rule.depth_branches(1, 1, 3))
+    assert L[0] > 1 and L[1:] == [1, 1]
+    for depth, nodes in enumerate(tree_nodes(3, L, 3)[:-1]):
+        for node in range(nodes):
+            path, index = [], node
+            for above in range(depth - 1, -1, -1):
+                path.append(int(index // L[above]) % 3)
+                index //= 3 * L[above]
+            for c in range(3):
+                reference = belief
+                for step, choice in enumerate([*reversed(path), c]):
+                    reference = ukf.predict(reference, inputs[choice][None], step)
+                got = tree.penalized[depth]
+                assert torch.allclose(got.mean[0, node, c], reference.mean[0], atol=1e-12)
+                assert torch.allclose(got.cov[0, node, c], reference.cov[0], atol=1e-12)
+                assert torch.allclose(tree.penalties[depth][0, node, c], penalty(reference, depth, depth + 1)[0])
+
+
+def test_the_open_loop_belief_is_the_tree_s_own_until_a_measurement_and_its_validity_counts():
+    from torchclf.filters.ukf import UKF
+    from torchclf.tree.kernel import expand_tree
+    from torchclf.tree.rules import FirstDepths, NoMeasurement
+    system = integrator(lower_limit=2.0)
+    belief = gaussian([[3.0]], [[[0.5]]])
+    penalty = ChancePenalty(system.state_constraints, 0.05, 10.0, "penalty", prediction="open-loop")
+    controls = torch.tensor([[[-0.5], [-0.2], [0.1]]], **F64)
+    # OLF's rule never updates: its trees are the same objects, so the same numbers, with or without open loop
+    tree = expand_tree(UKF(system), NoMeasurement(), belief, 3, controls=controls, stage_penalty=penalty)
+    assert all(p is q for p, q in zip(tree.penalized, tree.predicted))
+    # no update at depth 0, updates below: depth 1 is still the tree's own belief, depth 2 the open-loop one
+    later = expand_tree(UKF(system), FirstDepths(NoMeasurement(), 1, tc.Expected()), belief, 3, controls=controls,
+                        stage_penalty=penalty)
+    assert later.penalized[1] is later.predicted[1] and later.penalized[2] is not later.predicted[2]
+
+    class WideIsInvalid(UKF):
+        """Marks a prediction wider than 0.65 invalid: only the open-loop beliefs get there (0.6 + 0.1 d at depth d;
+        the tree's own narrow to about 0.19 after the first measurement)."""
+        def predict(self, node, u, k):
+            out = super().predict(node, u, k)
+            return tc.Gaussian(out.mean, out.cov, out.valid & (out.cov[..., 0, 0] < 0.65))
+
+    assert bool(expand_tree(WideIsInvalid(system), tc.Expected(), belief, 3, controls=controls).valid.all())
+    assert not bool(expand_tree(WideIsInvalid(system), tc.Expected(), belief, 3, controls=controls,
+                                stage_penalty=penalty).valid.any())
+    with pytest.raises(ValueError, match="open_loop_penalty says where stage_penalty is evaluated"):
+        expand_tree(UKF(system), tc.Expected(), belief, 3, controls=controls, open_loop_penalty=True)
+
+
 def test_an_open_loop_chance_constraint_keeps_the_marginal_violation_below_epsilon():
     """A Gaussian x ~ N(3, 0.5) against x >= 2 with y = x, pulled toward 0: along the anticipated (expected)
     measurements the tree's belief narrows, so the "tree" constraint lets the state approach the limit, while the

@@ -149,3 +149,14 @@ def test_a_record_written_before_floor_at_and_prediction_existed_reads_back_as_b
     del old["planners"]["root-held N=15 posterior split"]["chance"]["floor_at"]
     assert config_from_record(old, "results.json").to_dict()["planners"][
         "root-held N=15 posterior split"]["chance"]["floor_at"] == "node"  # a record without the key is the older one
+
+
+def test_a_chance_record_without_a_floor_written_before_prediction_existed_reads_back_as_the_tree():
+    config = load_config(ROOT / "configs" / "tunnel_chance.toml")
+    record = json.loads(json.dumps(config.to_dict()))
+    tree_planner, lqg = record["planners"]["ApproxCLF eps=0.05"], record["planners"]["LQG eps=0.05"]
+    assert tree_planner["chance"]["prediction"] == "tree" and "prediction" not in lqg["chance"]
+    del tree_planner["chance"]["prediction"]
+    again = config_from_record(record, "results.json").to_dict()["planners"]
+    assert again["ApproxCLF eps=0.05"]["chance"]["prediction"] == "tree"
+    assert "prediction" not in again["LQG eps=0.05"]["chance"]  # back-off never records it

@@ -30,6 +30,13 @@ The tree adds the penalty to the node's stage cost, so the planner's objective w
 with the node's path probability: that is the path-weighted sense of "P(violation) <= epsilon at every
 node". A node that cannot be reached (path weight 0) constrains nothing.
 
+``prediction = "open-loop"`` evaluates the penalty on another belief: the one predicted along the node's path
+(its inputs) with no measurement update since the root. The node's own predicted belief has narrowed on the
+measurements the tree anticipates, and with one branch per node (``Expected()``) the spread that the real
+measurements will give its mean is lost, so a constraint on it is optimistic; the open-loop belief keeps the
+whole marginal spread of the state under the path's inputs, and is conservative (feedback would narrow it).
+Its weights stay the root's, so with it ``floor_at`` makes no difference.
+
 On a mixture the constraint is on the mixture's probability, the weighted sum over its components, unless
 ``hypothesis_floor`` is set: then every component whose weight exceeds the floor must keep its own
 P(violation | component i) <= epsilon (the robust, per-hypothesis view), and the penalties of the components add.

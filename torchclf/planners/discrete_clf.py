@@ -121,7 +121,8 @@ class DiscreteCLF(Planner):
 
     def check_size(self, batch: int) -> None:
         check_tree_size(self.settings.horizon, self._depth_branches(), batch, self.system.state_dim, self.system.dtype,
-                        controls_per_node=self.inputs.shape[0], device=self.system.device, components=self.components)
+                        controls_per_node=self.inputs.shape[0], device=self.system.device, components=self.components,
+                        open_loop=self.penalty is not None and self.penalty.open_loop)
 
     def _plan(self, belief: Gaussian | GaussianMixture, k: int, until: float | None = None) -> PlanResult:
         # one tree search of fixed size: a deadline does not change it
@@ -130,8 +131,7 @@ class DiscreteCLF(Planner):
         with torch.no_grad():
             tree = expand_tree(self.ukf, s.measurement_rule, belief.detach(), s.horizon, input_set=self.inputs,
                                start_step=k, aggregation=s.aggregation,
-                               stage_penalty=None if self.penalty is None else self.penalty.held_at(belief),
-                               open_loop_penalty=self.penalty is not None and self.penalty.open_loop)
+                               stage_penalty=None if self.penalty is None else self.penalty.held_at(belief))
         values = torch.where(torch.isfinite(tree.root_values), tree.root_values, torch.full_like(tree.root_values, float("inf")))
         best = values.argmin(-1)
         ok = tree.valid & torch.isfinite(values.amin(-1))

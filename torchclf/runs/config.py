@@ -528,7 +528,8 @@ method but LQG's "back-off"), ``floor_at`` for one with a ``hypothesis_floor`` (
 
 def with_added_keys(record: dict) -> dict:
     """A copy of a resolved config record whose filter tables hold every ``FILTER_KEYS_ADDED`` key, and whose chance
-    tables with a hypothesis floor hold every ``CHANCE_KEYS_ADDED`` key."""
+    tables hold the ``CHANCE_KEYS_ADDED`` keys they record: ``prediction`` in every table but LQG's "back-off",
+    ``floor_at`` in those with a hypothesis floor."""
     record = json.loads(json.dumps(record))
     planners = [p or {} for p in (record.get("planners") or {}).values()]
     tables = [record.get("estimator") or {}, *[p.get("estimator") or {} for p in planners]]

@@ -131,7 +131,8 @@ SMALL_TREE_BYTES = 2**28
 
 
 def check_tree_size(horizon: int, branches: int, roots: int, state_dim: int, dtype: torch.dtype,
-                    controls_per_node: int = 1, budget: int | None = None, device=None, components: int = 1) -> int:
+                    controls_per_node: int = 1, budget: int | None = None, device=None, components: int = 1,
+                    open_loop: bool = False) -> int:
     """Estimate the peak memory of one forward + backward pass over the tree and refuse a tree that
     does not fit, with the numbers. Returns the estimate in bytes.
 
@@ -139,11 +140,14 @@ def check_tree_size(horizon: int, branches: int, roots: int, state_dim: int, dty
     autograd keeps (measured peaks on the tunnel, n = 2, float64: 380-770 bytes per node; the
     estimate, 720, errs on the safe side). ``budget`` defaults to 80% of the memory available now
     on ``device`` (host memory, or the GPU's free memory for CUDA). A mixture node of ``components``
-    components counts that many times.
+    components counts that many times; ``open_loop`` (a chance penalty on the open-loop beliefs, which the tree
+    keeps beside its own) a third more (measured: 728 bytes per node against 551).
     """
     nodes = roots * sum(tree_nodes(horizon, branches, controls_per_node))
     itemsize = torch.empty((), dtype=dtype).element_size()
     estimate = nodes * components * itemsize * 3 * (2 * state_dim + 1) * (state_dim + state_dim**2)
+    if open_loop:
+        estimate = estimate * 4 // 3
     if budget is None and estimate < SMALL_TREE_BYTES:
         return estimate  # no need to ask the OS (this runs on every kernel call)
     if budget is None:
@@ -329,7 +333,7 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
                 controls: Tensor | None = None, input_set: Tensor | None = None,
                 start_step: int = 0, aggregation: Aggregation = "mean",
                 stage_penalty: Callable[[object, int, int], Tensor] | None = None,
-                open_loop_penalty: bool = False,
+                open_loop_penalty: bool | None = None,
                 step: "CompiledDepthStep | None" = None) -> BeliefTree:
     """Roll out the belief tree of ``horizon`` steps from ``root`` (batch [B]).
 
@@ -348,11 +352,14 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
             stage cost of each node and control (e.g. ``chance.ChancePenalty``: a chance constraint on the
             predicted state); it then counts with the node's path probability like every cost.
         open_loop_penalty: evaluate ``stage_penalty`` on the belief predicted along the node's path (its inputs)
-            with no measurement update since the root, instead of the node's predicted belief. Along a branch of
+            with no measurement update since the root, instead of the node's predicted belief (None: the
+            penalty's own ``open_loop``, False if it has none). Along a branch of
             anticipated measurements the tree's belief narrows, and with one branch per node (``Expected()``) the
             spread that the real measurements will give its mean is lost, so a constraint on it is optimistic; the
             open-loop belief keeps the whole spread (conservative: feedback would narrow it). Its weights stay
-            the root's. One more (eager) filter prediction per depth.
+            the root's. Until the first depth whose rule updates the two are the same belief (and the same
+            numbers: OLF's trees are unchanged); below it, one more (eager) prediction of every node. An open-loop
+            belief that loses positive definiteness invalidates its root's tree, as the tree's own beliefs do.
         step: a ``CompiledDepthStep`` for ``ukf`` and ``rule``: every depth's filter steps run as one compiled
             call on the flattened nodes (the same numbers as eager to rounding); None runs them eagerly.
     """
@@ -378,14 +385,20 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
             raise ValueError(f"input_set: expected [M, m={m}], got {tuple(input_set.shape)}")
         per_depth = [input_set[None, None]] * horizon
         controls_per_node = input_set.shape[0]
+    if open_loop_penalty is None:
+        open_loop_penalty = bool(getattr(stage_penalty, "open_loop", False))
+    if open_loop_penalty and stage_penalty is None:
+        raise ValueError("expand_tree: open_loop_penalty says where stage_penalty is evaluated, but there is none")
     check_tree_size(horizon, branches, batch, system.state_dim, root.dtype, controls_per_node, device=root.device,
-                    components=components)
+                    components=components, open_loop=open_loop_penalty)
 
     belief = root.unsqueeze(-1)  # [B, 1]
     one = torch.ones(1, dtype=root.dtype, device=root.device)
     beliefs, path_weights, branch_weights, stage_costs = [belief], [one], [], []
     predicted_beliefs, penalties, penalized = [], [], []
-    open_loop = belief if open_loop_penalty and stage_penalty is not None else None  # [B, nodes]
+    open_loop = belief if open_loop_penalty else None  # [B, nodes]: the open-loop beliefs of this depth's nodes
+    measured = False  # whether a depth above updated on a measurement (only then do the two beliefs differ)
+    open_valid = torch.ones(batch, 1, dtype=torch.bool, device=root.device)
     for depth, u in enumerate(per_depth):
         k = start_step + depth
         node = belief.unsqueeze(-1)  # [B, nodes, 1]: broadcasts against the C controls
@@ -397,15 +410,17 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
         stage = stage.expand(batch, -1, controls_per_node)  # [B, nodes, C]
         predicted_beliefs.append(predicted)  # [B, nodes, C]
         if stage_penalty is not None:
+            constrained = predicted
             if open_loop is not None:  # [B, nodes, C], then its children [B, nodes * C * L]
-                constrained = ukf.predict(open_loop.unsqueeze(-1), u, k)
+                if measured:
+                    constrained = ukf.predict(open_loop.unsqueeze(-1), u, k)
+                    open_valid = open_valid & constrained.valid.reshape(batch, -1).all(-1, keepdim=True)
                 open_loop = _children(constrained, batch, controls_per_node, weights.shape[-1])
-            else:
-                constrained = predicted
             penalized.append(constrained)
             penalties.append(stage_penalty(constrained, depth, k + 1).expand(batch, -1, controls_per_node))
             stage = stage + penalties[-1]
         stage_costs.append(stage)
+        measured = measured or rule_here.updates
         belief = posterior.reshape(batch, -1)
         beliefs.append(belief)
         branch_weights.append(weights)
@@ -427,6 +442,7 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
     reachable = belief.valid.reshape(batch, -1) | (path_weights[-1] == 0)
     return BeliefTree(beliefs=beliefs, path_weights=path_weights, branch_weights=branch_weights,
                       stage_costs=stage_costs, terminal_costs=terminal_costs, node_values=node_values,
-                      root_values=choices[:, 0], expected_cost=value[:, 0], valid=reachable.all(-1),
+                      root_values=choices[:, 0], expected_cost=value[:, 0],
+                      valid=reachable.all(-1) & open_valid.squeeze(-1),
                       predicted=predicted_beliefs, penalties=penalties if stage_penalty is not None else None,
                       penalized=penalized if stage_penalty is not None else None)

@@ -19,7 +19,7 @@ One ``plan`` call, for B root beliefs and K multi-start candidates:
 5. The root control is applied.
 
 With a ``chance`` constraint every evaluation adds the chance-constraint penalty of ``beliefs/chance.py`` at each
-node's predicted belief; the augmented Lagrangian then updates one multiplier per node
+node's predicted belief (or its open-loop belief, ``prediction = "open-loop"``); the augmented Lagrangian then updates one multiplier per node
 ``chance.iterations`` times after step 3, each update followed by a solve at gamma = 1.
 
 A ``GaussianMixture`` belief (settings ``mixture = "whole"``, the default) is planned over as a whole:
@@ -292,7 +292,8 @@ class ApproxCLF(Planner):
     def check_size(self, batch: int) -> None:
         copies = self.optimizer().copies(self._variables(self._branches))  # e.g. Newton's stencil
         check_tree_size(self.settings.horizon, self._branches, batch * self.settings.candidates * copies,
-                        self.system.state_dim, self.system.dtype, device=self.system.device, components=self.components)
+                        self.system.state_dim, self.system.dtype, device=self.system.device, components=self.components,
+                        open_loop=self._chance is not None and self._chance.open_loop)
 
     @property
     def warm_start(self) -> Tensor | None:
@@ -317,8 +318,7 @@ class ApproxCLF(Planner):
                     self._step = CompiledDepthStep.shared(self.ukf, s.measurement_rule.at_depth(0))
                 step = self._step
             tree = expand_tree(ukf, s.measurement_rule, roots, s.horizon, controls=leaf, start_step=k,
-                               aggregation=s.aggregation, stage_penalty=penalty,
-                               open_loop_penalty=penalty is not None and penalty.open_loop, step=step)
+                               aggregation=s.aggregation, stage_penalty=penalty, step=step)
             cost = tree.expected_cost
             ok = tree.valid & torch.isfinite(cost)
             grad = torch.autograd.grad(cost.sum(), leaf)[0] if gradient else None
@@ -388,12 +388,13 @@ class ApproxCLF(Planner):
         return replace(result, iterations=total, history=history, history_gamma=gammas)
 
     def violation_probabilities(self, belief, controls: Tensor, k: int) -> list[Tensor]:
-        """P(violation) of every node's predicted belief [B, nodes_d] (d = 0..N-1) under the tree controls
-        [B, T, m] (or a sequence [B, N, m]) from ``belief`` [B] at step k; needs a chance constraint."""
+        """P(violation) [B, nodes_d] (d = 0..N-1) of every node's belief that the chance constraint is evaluated
+        on (its predicted belief, or with ``prediction = "open-loop"`` its open-loop belief) under the tree
+        controls [B, T, m] (or a sequence [B, N, m]) from ``belief`` [B] at step k; needs a chance constraint."""
         if self._chance is None:
             raise ValueError(f"{type(self).__name__}: violation_probabilities needs a chance constraint")
-        tree = self._evaluate(self.ukf, belief, controls, k, gradient=False).tree
-        return [self._chance.probability(p, k + d + 1).squeeze(-1) for d, p in enumerate(tree.predicted)]
+        tree = self._evaluate(self.ukf, belief, controls, k, gradient=False, penalty=self._chance.held_at(belief)).tree
+        return [self._chance.probability(p, k + d + 1).squeeze(-1) for d, p in enumerate(tree.penalized)]
 
     # -------------------------------------------------------------------- plan
     def _plan(self, belief: Gaussian | GaussianMixture, k: int, until: float | None = None) -> PlanResult:
