@@ -690,6 +690,9 @@ def test_the_open_loop_belief_is_the_tree_s_own_until_a_measurement_and_its_vali
     later = expand_tree(UKF(system), FirstDepths(NoMeasurement(), 1, tc.Expected()), belief, 3, controls=controls,
                         stage_penalty=penalty)
     assert later.penalized[1] is later.predicted[1] and later.penalized[2] is not later.predicted[2]
+    free = expand_tree(UKF(system), NoMeasurement(), belief, 3, controls=controls).predicted[2]
+    assert torch.allclose(later.penalized[2].cov, free.cov, atol=1e-12)  # 0.5 + 3 x 0.1
+    assert float(later.predicted[2].cov.flatten()[0]) < 0.25 < float(later.penalized[2].cov.flatten()[0])
 
     class WideIsInvalid(UKF):
         """Marks a prediction wider than 0.65 invalid: only the open-loop beliefs get there (0.6 + 0.1 d at depth d;
@@ -698,9 +701,11 @@ def test_the_open_loop_belief_is_the_tree_s_own_until_a_measurement_and_its_vali
             out = super().predict(node, u, k)
             return tc.Gaussian(out.mean, out.cov, out.valid & (out.cov[..., 0, 0] < 0.65))
 
-    assert bool(expand_tree(WideIsInvalid(system), tc.Expected(), belief, 3, controls=controls).valid.all())
-    assert not bool(expand_tree(WideIsInvalid(system), tc.Expected(), belief, 3, controls=controls,
-                                stage_penalty=penalty).valid.any())
+    two = gaussian([[3.0], [3.0]], [[[0.5]], [[0.1]]])  # the second root's open-loop beliefs stay under 0.65
+    both = controls.expand(2, -1, -1)
+    assert expand_tree(WideIsInvalid(system), tc.Expected(), two, 3, controls=both).valid.tolist() == [True, True]
+    assert expand_tree(WideIsInvalid(system), tc.Expected(), two, 3, controls=both,
+                       stage_penalty=penalty).valid.tolist() == [False, True]
     with pytest.raises(ValueError, match="open_loop_penalty says where stage_penalty is evaluated"):
         expand_tree(UKF(system), tc.Expected(), belief, 3, controls=controls, open_loop_penalty=True)
 
@@ -720,7 +725,11 @@ def test_an_open_loop_chance_constraint_keeps_the_marginal_violation_below_epsil
         result = planner.plan(belief, 0)
         sequence = torch.cat([result.input[:, None], planner.warm_start[:, :-1]], 1).flatten()
         mean, var = 3.0 + sequence.cumsum(0), 0.5 + 0.1 * torch.arange(1, 5, **F64)
-        worst[prediction] = float(torch.special.ndtr((2.0 - mean) / var.sqrt()).max())
+        marginal = torch.special.ndtr((2.0 - mean) / var.sqrt())
+        worst[prediction] = float(marginal.max())
+        if prediction == "open-loop":  # the planner reports the beliefs it constrained: the same closed form
+            reported = planner.violation_probabilities(belief, sequence[None, :, None], 0)
+            assert torch.allclose(torch.cat([p.flatten() for p in reported]), marginal, rtol=1e-9)
     assert worst["open-loop"] <= epsilon + 1e-5 and worst["open-loop"] == pytest.approx(epsilon, abs=1e-3)
     assert worst["tree"] > 2 * epsilon
 
@@ -735,6 +744,17 @@ def test_a_discrete_tree_search_takes_the_open_loop_constraint_too():
             epsilon, prediction=prediction)))
         values[prediction] = float(planner.plan(belief, 0).expected_cost)
     assert values["open-loop"] > values["tree"]  # the wider beliefs prune more inputs
+
+
+def test_the_open_loop_memory_estimate_counts_only_where_its_beliefs_are_its_own():
+    from torchclf.tree.kernel import check_tree_size, open_loop_widens
+    from torchclf.tree.rules import FirstDepths, NoMeasurement
+    plain = check_tree_size(10, 3, 50, 2, torch.float64)
+    assert check_tree_size(10, 3, 50, 2, torch.float64, open_loop=True) == plain * 4 // 3
+    assert open_loop_widens(tc.Expected(), 3) and open_loop_widens(FirstDepths(tc.Expected(), 1, NoMeasurement()), 3)
+    assert not open_loop_widens(NoMeasurement(), 3)  # OLF: the same beliefs as the tree's
+    assert not open_loop_widens(tc.Expected(), 1)  # one depth: nothing below an update
+    assert not open_loop_widens(FirstDepths(NoMeasurement(), 2, tc.Expected()), 3)  # the update is the last depth
 
 
 def test_prediction_is_validated_and_recorded():

@@ -256,8 +256,9 @@ def component_violation_log_probabilities(belief: GaussianMixture, A: Tensor, b:
 class ChancePenalty:
     """The penalty a tree planner adds at each node for P(violation) > epsilon (module docstring).
 
-    Called by ``expand_tree`` as ``penalty(predicted, depth, k)`` with the predicted beliefs [B, nodes, C] of
-    ``depth`` (the state at time k); returns [B, nodes, C].
+    Called by ``expand_tree`` as ``penalty(beliefs, depth, k)`` with the beliefs [B, nodes, C] of ``depth`` (the
+    state at time k): the nodes' predicted beliefs, or their open-loop beliefs where ``open_loop``; returns
+    [B, nodes, C].
     """
 
     constraints: StateConstraints

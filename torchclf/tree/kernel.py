@@ -111,7 +111,8 @@ class BeliefTree:
     expected_cost: Tensor
     """[B] V_0: the total expected cost of each root."""
     valid: Tensor
-    """[B] bool: False if any belief of that root's tree lost positive definiteness."""
+    """[B] bool: False if any belief of that root's tree (its open-loop beliefs too, with ``open_loop_penalty``) lost
+    positive definiteness, at a node that can be reached."""
     predicted: list = None
     """Depth d < N: the predicted beliefs [B, nodes_d, C] (the state at depth d + 1 before its measurement)."""
     penalties: list | None = None
@@ -196,6 +197,12 @@ def _parts(belief) -> tuple[Tensor, ...]:
     if isinstance(belief, GaussianMixture):
         return belief.log_weights, belief.means, belief.covs, belief.valid
     return belief.mean, belief.cov, belief.valid
+
+
+def open_loop_widens(rule: MeasurementRule, horizon: int) -> bool:
+    """Whether a chance penalty on the open-loop beliefs evaluates beliefs of its own at some depth: only below a
+    depth whose rule updates on a measurement do they differ from the tree's (OLF's never do)."""
+    return any(rule.at_depth(d).updates for d in range(horizon - 1))
 
 
 def _children(belief, batch: int, controls: int, branches: int):
@@ -390,7 +397,7 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
     if open_loop_penalty and stage_penalty is None:
         raise ValueError("expand_tree: open_loop_penalty says where stage_penalty is evaluated, but there is none")
     check_tree_size(horizon, branches, batch, system.state_dim, root.dtype, controls_per_node, device=root.device,
-                    components=components, open_loop=open_loop_penalty)
+                    components=components, open_loop=open_loop_penalty and open_loop_widens(rule, horizon))
 
     belief = root.unsqueeze(-1)  # [B, 1]
     one = torch.ones(1, dtype=root.dtype, device=root.device)
@@ -399,6 +406,7 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
     open_loop = belief if open_loop_penalty else None  # [B, nodes]: the open-loop beliefs of this depth's nodes
     measured = False  # whether a depth above updated on a measurement (only then do the two beliefs differ)
     open_valid = torch.ones(batch, 1, dtype=torch.bool, device=root.device)
+    widens = open_loop_penalty and open_loop_widens(rule, horizon)
     for depth, u in enumerate(per_depth):
         k = start_step + depth
         node = belief.unsqueeze(-1)  # [B, nodes, 1]: broadcasts against the C controls
@@ -414,8 +422,13 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
             if open_loop is not None:  # [B, nodes, C], then its children [B, nodes * C * L]
                 if measured:
                     constrained = ukf.predict(open_loop.unsqueeze(-1), u, k)
-                    open_valid = open_valid & constrained.valid.reshape(batch, -1).all(-1, keepdim=True)
-                open_loop = _children(constrained, batch, controls_per_node, weights.shape[-1])
+                    # as for the tree's own beliefs, a node that cannot be reached (path weight 0) does not count
+                    reach = path_weights[-1]  # [nodes], or [B, nodes] where the branch weights vary per node
+                    unreachable = (reach == 0).reshape(*(reach.shape if reach.ndim == 2 else (1, -1)), 1)
+                    ok = constrained.valid.expand(batch, -1, controls_per_node) | unreachable
+                    open_valid = open_valid & ok.reshape(batch, -1).all(-1, keepdim=True)
+                if widens and depth + 1 < horizon:  # else no depth below evaluates them
+                    open_loop = _children(constrained, batch, controls_per_node, weights.shape[-1])
             penalized.append(constrained)
             penalties.append(stage_penalty(constrained, depth, k + 1).expand(batch, -1, controls_per_node))
             stage = stage + penalties[-1]
