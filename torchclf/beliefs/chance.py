@@ -207,8 +207,8 @@ class ChanceConstraint:
         return chosen
 
     def fields_read(self) -> tuple[str, ...]:
-        """The fields the (resolved) method reads (all before it is resolved); ``floor_at`` only with a
-        ``hypothesis_floor``, so a record without one reads as it did before ``floor_at`` existed."""
+        """The fields the (resolved) method reads (all before it is resolved), and so records; ``floor_at`` only
+        with a ``hypothesis_floor``, the only case where it does anything."""
         if self.method is None:
             return CHANCE_FIELDS
         fields = {"back-off": ("epsilon", "method"),

@@ -396,8 +396,9 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
         open_loop_penalty = bool(getattr(stage_penalty, "open_loop", False))
     if open_loop_penalty and stage_penalty is None:
         raise ValueError("expand_tree: open_loop_penalty says where stage_penalty is evaluated, but there is none")
+    widens = open_loop_penalty and open_loop_widens(rule, horizon)  # open-loop beliefs of their own somewhere
     check_tree_size(horizon, branches, batch, system.state_dim, root.dtype, controls_per_node, device=root.device,
-                    components=components, open_loop=open_loop_penalty and open_loop_widens(rule, horizon))
+                    components=components, open_loop=widens)
 
     belief = root.unsqueeze(-1)  # [B, 1]
     one = torch.ones(1, dtype=root.dtype, device=root.device)
@@ -406,7 +407,6 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
     open_loop = belief if open_loop_penalty else None  # [B, nodes]: the open-loop beliefs of this depth's nodes
     measured = False  # whether a depth above updated on a measurement (only then do the two beliefs differ)
     open_valid = torch.ones(batch, 1, dtype=torch.bool, device=root.device)
-    widens = open_loop_penalty and open_loop_widens(rule, horizon)
     for depth, u in enumerate(per_depth):
         k = start_step + depth
         node = belief.unsqueeze(-1)  # [B, nodes, 1]: broadcasts against the C controls

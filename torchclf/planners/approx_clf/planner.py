@@ -49,8 +49,7 @@ from ...models.system import System
 from ...optimizers.base import Evaluation, OptimizerResult
 from ...optimizers.newton import SecondOrder, hessian_from_stencil, stencil, stencil_size
 from ...tree.kernel import (CompiledDepthStep, check_tree_size, expand_tree, open_loop_widens, spelled_branches,
-                            tree_control_count,
-                            tree_nodes)
+                            tree_control_count, tree_nodes)
 from ...tree.rules import NoMeasurement
 from ..base import Planner, PlanResult, PlanStatus, check_belief_batch
 from ..lqg import require_quadratic_cost
