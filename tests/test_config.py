@@ -4,6 +4,7 @@
 import pytest
 
 import torchclf as tc
+from torchclf import Expected, FirstDepths, SigmaPoints
 from torchclf.runs.config import ConfigError, config_from_dict, load_config, parse_rule, rule_name
 from torchclf.planners import ApproxCLFSettings
 
@@ -64,8 +65,13 @@ def test_bad_config_names_file_and_key(tmp_path, text, message):
 def test_missing_file_and_rule_names_round_trip(tmp_path):
     with pytest.raises(ConfigError, match="no such config file"):
         load_config(tmp_path / "missing.toml")
-    for text in ("expected", "sigma-points", "gauss-hermite-4", "none"):
+    for text in ("expected", "sigma-points", "gauss-hermite-4", "none", "hypotheses-2", "sigma-points-1"):
         assert rule_name(parse_rule(text)) == text
+    assert parse_rule("sigma-points-1") == FirstDepths(SigmaPoints(), 1, Expected())
+    with pytest.raises(ValueError, match="spells only"):
+        rule_name(FirstDepths(SigmaPoints(kappa=1.0), 1, Expected()))
+    with pytest.raises(ValueError, match="unknown measurement rule 'sigma-points-x'"):
+        parse_rule("sigma-points-x")
 
 
 def test_config_record_is_json_ready():

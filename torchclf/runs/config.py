@@ -96,9 +96,9 @@ class ConfigError(ValueError):
 
 
 def parse_rule(text: str) -> MeasurementRule:
-    """"expected" | "hypotheses" | "hypotheses-D" | "sigma-points" | "gauss-hermite-Q" | "none" -> a MeasurementRule
-    ("hypotheses-D": ``FirstDepths(Hypotheses(), D)``, the hypotheses at the first D depths, then the expected
-    measurement)."""
+    """"expected" | "hypotheses" | "hypotheses-D" | "sigma-points" | "sigma-points-D" | "gauss-hermite-Q" | "none"
+    -> a MeasurementRule ("hypotheses-D": ``FirstDepths(Hypotheses(), D)``, the hypotheses at the first D depths,
+    then the expected measurement; "sigma-points-D" likewise with ``SigmaPoints()``)."""
     if isinstance(text, MeasurementRule):
         return text
     fixed = {"expected": Expected(), "hypotheses": Hypotheses(), "sigma-points": SigmaPoints(), "none": NoMeasurement()}
@@ -107,11 +107,11 @@ def parse_rule(text: str) -> MeasurementRule:
     match = re.fullmatch(r"gauss-hermite-(\d+)", str(text))
     if match:
         return GaussHermite(int(match.group(1)))
-    match = re.fullmatch(r"hypotheses-(\d+)", str(text))
+    match = re.fullmatch(r"(hypotheses|sigma-points)-(\d+)", str(text))
     if match:
-        return FirstDepths(Hypotheses(), int(match.group(1)), Expected())
+        return FirstDepths(fixed[match.group(1)], int(match.group(2)), Expected())
     raise ValueError(f"unknown measurement rule {text!r}; use 'expected', 'hypotheses', 'hypotheses-D', 'sigma-points', "
-                     "'gauss-hermite-Q' or 'none'")
+                     "'sigma-points-D', 'gauss-hermite-Q' or 'none'")
 
 
 def rule_name(rule: MeasurementRule) -> str:
@@ -119,10 +119,10 @@ def rule_name(rule: MeasurementRule) -> str:
     if isinstance(rule, GaussHermite):
         return f"gauss-hermite-{rule.points_per_dim}"
     if isinstance(rule, FirstDepths):
-        if rule.rule != Hypotheses() or rule.then != Expected():
-            raise ValueError(f"{rule!r}: a scenario file spells only FirstDepths(Hypotheses(), D, Expected()), as "
-                             "\"hypotheses-D\"")
-        return f"hypotheses-{rule.depths}"
+        if rule.rule not in (Hypotheses(), SigmaPoints()) or rule.then != Expected():
+            raise ValueError(f"{rule!r}: a scenario file spells only FirstDepths(Hypotheses() or SigmaPoints(), D, "
+                             "Expected()), as \"hypotheses-D\" or \"sigma-points-D\"")
+        return f"{rule_name(rule.rule)}-{rule.depths}"
     return {Expected: "expected", Hypotheses: "hypotheses", SigmaPoints: "sigma-points", NoMeasurement: "none"}[type(rule)]
 
 
