@@ -185,6 +185,54 @@ def test_simulations_record_realized_violations_beside_the_stops():
     assert pooled.violations.shape == (40, 7)
 
 
+def test_the_planned_violation_takes_the_largest_over_reachable_nodes_per_component():
+    """A hand-built tree of one root: depth 0 has two nodes, the second unreachable (path weight 0); depth 1 one node.
+    Component 2 is an unused slot (weight 0) at depth 0 and used at depth 1."""
+    from types import SimpleNamespace
+    penalty = ChancePenalty(integrator(lower_limit=2.0).state_constraints, 0.05, 1.0)
+    def mixture(weights, means):  # [1, nodes, 1] beliefs of 2 components, variance 1
+        w, m = torch.tensor(weights, **F64), torch.tensor(means, **F64)
+        return tc.GaussianMixture(w.log()[None, :, None], m[None, :, None, :, None],
+                                  torch.ones(*m.shape, 1, 1, **F64)[None, :, None])
+    depth0 = mixture([[1.0, 0.0], [0.5, 0.5]], [[2.5, 0.0], [-5.0, -5.0]])  # the unreachable node violates surely
+    depth1 = mixture([[0.7, 0.3]], [[3.0, 1.0]])
+    tree = SimpleNamespace(penalized=[depth0, depth1], path_weights=[torch.tensor([1.0, 0.0], **F64),
+                                                                     torch.tensor([1.0], **F64)])
+    expected = torch.tensor([[max(norm.cdf(2.0 - 2.5), norm.cdf(2.0 - 3.0)), norm.cdf(2.0 - 1.0)]], **F64)
+    assert torch.allclose(penalty.planned_violation(tree, 0), expected, rtol=1e-12)
+    tree.penalized = [depth0]
+    tree.path_weights = tree.path_weights[:1]
+    only = penalty.planned_violation(tree, 0)
+    assert only[0, 0] == pytest.approx(norm.cdf(-0.5), rel=1e-12) and torch.isnan(only[0, 1])  # unused everywhere
+    gaussian_tree = SimpleNamespace(penalized=[tc.Gaussian(torch.tensor([[[2.5]]], **F64), torch.ones(1, 1, 1, 1, **F64))],
+                                    path_weights=[torch.ones(1, **F64)])
+    assert penalty.planned_violation(gaussian_tree, 0).shape == (1, 1)
+
+
+def test_simulations_record_what_each_plan_predicted_it_risks():
+    system = integrator(lower_limit=2.0, x0=3.0)
+    settings = ApproxCLFSettings(horizon=3, candidates=1, continuation_steps=0,
+                                 optimizer=ProjectedNewton(iterations=20, fallback=None),
+                                 chance=ChanceConstraint(0.05, iterations=3))
+    result = simulate(system, ApproxCLF(system, settings), 4, 5, seed=0)
+    planned = result.planned_violations
+    ran = (result.statuses >= 0)[..., None]  # NaN exactly after a stop
+    assert planned.shape == (4, 5, 1) and torch.equal(torch.isfinite(planned), ran) and not ran.all()
+    assert (planned[ran] <= 0.1).all()
+    planner = ApproxCLF(system, settings)  # the first step's plans, again, from the initial belief
+    first = planner.plan(tc.Gaussian(system.initial_mean.expand(4, 1), system.initial_cov.expand(4, 1, 1)), 0)
+    assert torch.allclose(planned[ran[:, 0, 0], 0], first.violation[ran[:, 0, 0]], rtol=1e-12)
+    again = SimulationResult.from_dict(result.to_dict())
+    assert torch.equal(again.planned_violations.nan_to_num(-1), planned.nan_to_num(-1))
+    assert SimulationResult.concatenate([result, again]).planned_violations.shape == (8, 5, 1)
+    unconstrained = simulate(system, ApproxCLF(system, replace(settings, chance=None)), 2, 5, seed=0)
+    assert unconstrained.planned_violations is None and unconstrained.to_dict()["planned_violations"] is None
+    assert SimulationResult.concatenate([result, unconstrained]).planned_violations is None
+    broken = tc.Gaussian(torch.tensor([[3.0], [float("nan")]], **F64), torch.tensor([[[0.5]], [[0.5]]], **F64))
+    guarded = planner.plan(broken, 0)  # planned on a stand-in: nothing is reported for it
+    assert torch.isfinite(guarded.violation[0]).all() and torch.isnan(guarded.violation[1]).all()
+
+
 # ------------------------------------------------------------------ the kernel's stage penalty
 def test_the_tree_adds_the_penalty_with_each_nodes_path_probability():
     system = tc.systems.tunnel()
@@ -512,7 +560,10 @@ def test_the_root_floor_holds_at_every_node_a_hypothesis_that_the_anticipated_me
             horizon=3, candidates=1, continuation_steps=0,
             optimizer=ProjectedNewton(iterations=50, tolerance=1e-12, fallback=None),
             chance=ChanceConstraint(epsilon, iterations=20, hypothesis_floor=floor, floor_at=at)), components=2)
-        found[at] = _per_node_hypotheses(planner, belief, planner.plan(belief, 0))
+        result = planner.plan(belief, 0)
+        found[at] = _per_node_hypotheses(planner, belief, result)
+        # the plan reports, per hypothesis, the largest P(violation | component) of its horizon, held or not
+        assert torch.allclose(result.violation, found[at][1].amax(0)[None], rtol=1e-9)
     weights, node_violation, node_inputs = found["node"]
     assert weights[0, 1] > floor and (weights[1:, 1] < floor).all()  # released from depth 1 on
     assert float(weights[1, 1]) == pytest.approx(0.034, abs=0.002)
@@ -730,6 +781,16 @@ def test_an_open_loop_chance_constraint_keeps_the_marginal_violation_below_epsil
         if prediction == "open-loop":  # the planner reports the beliefs it constrained: the same closed form
             reported = planner.violation_probabilities(belief, sequence[None, :, None], 0)
             assert torch.allclose(torch.cat([p.flatten() for p in reported]), marginal, rtol=1e-9)
+            assert float(result.violation) == pytest.approx(worst[prediction], rel=1e-9)  # what the plan risks
+        else:  # the Kalman filter on the expected measurements: the mean stays, the variance narrows
+            predicted, variances = 0.5, []
+            for _ in range(4):
+                predicted += 0.1
+                variances.append(predicted)
+                predicted = predicted * 0.1 / (predicted + 0.1)
+            tree = torch.special.ndtr((2.0 - mean) / torch.tensor(variances, **F64).sqrt())
+            assert float(result.violation) == pytest.approx(float(tree.max()), rel=1e-9)
+            assert float(tree.max()) == pytest.approx(epsilon, abs=1e-5)  # its own constraint holds, active
     assert worst["open-loop"] <= epsilon + 1e-5 and worst["open-loop"] == pytest.approx(epsilon, abs=1e-3)
     assert worst["tree"] > 2 * epsilon
 

@@ -2,6 +2,7 @@
 filter as the reference posterior, and the point of no return."""
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -9,6 +10,7 @@ import torch
 import torchclf as tc
 from torchclf.filters.particle import ParticleBelief, ParticleFilter
 from torchclf.planners import LQG
+from torchclf.runs.store import ResultsError
 from torchclf.sim.closed_loop import SimulationResult, simulate
 from torchclf.sim.replay import HalfSpace, escape_lost, rebuild_measurements, recorded_probability, replay
 
@@ -167,6 +169,23 @@ def test_audit_compares_the_recorded_beliefs_with_a_particle_filter_and_lists_th
         p = float(audit.recorded[row["run"], row["k"]])
         assert row["filter_true_side"] == pytest.approx(p if row["state"][0] > 0 else 1 - p, abs=1e-12)
         assert f"| 5 | {row['run']} | {row['stop']} | {row['k']} |" in report
+    assert all(row["planned_true_side"] is None for row in rows) and "planned risk, true side" in report
+    # a planner that records its predicted risk: the largest over the planned-on components on the true side
+    def handed(run, k):
+        return audit.planning_belief(tc.GaussianMixture(audit.result.mixture_weights[run, k].log()[None],
+                                                        audit.result.mixture_means[run, k][None],
+                                                        audit.result.mixture_covs[run, k][None]))
+    planned = torch.rand(*audit.result.inputs.shape[:2], handed(0, 0).components,
+                         generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    recording = replace(audit, result=replace(audit.result, planned_violations=planned))
+    for row in stop_rows(recording):
+        run, k = row["run"], row["k"]
+        belief = handed(run, k)
+        side = (belief.means[0, :, 0] > 0) == (row["state"][0] > 0)
+        expected = float(planned[run, k][side].max()) if bool(side.any()) else math.nan
+        assert row["planned_true_side"] == pytest.approx(expected, nan_ok=True)
+    with pytest.raises(ResultsError, match="components' risks"):
+        stop_rows(replace(audit, result=replace(audit.result, planned_violations=planned[..., :1].repeat(1, 1, handed(0, 0).components + 1))))
     assert cli.main(["audit", str(tmp_path / "a"), "--method", "LQG"]) == 2
     assert "LQG-GM" in capsys.readouterr().err  # the methods there
     assert cli.main(["audit", str(tmp_path / "a"), "--method", "LQG-GM", "--particles", "1"]) == 2

@@ -143,8 +143,9 @@ def test_simulation_records_round_trip_through_json_bit_for_bit():
         back = SimulationResult.from_dict(json.loads(json.dumps(result.to_dict())))
         for name in SimulationResult.FIELDS:
             a, b = getattr(result, name), getattr(back, name)
-            if a is None:
-                assert b is None and estimator is None and name.startswith("mixture_"), name
+            if a is None:  # LQG has no chance constraint, so no planned violations (round trip: test_chance.py)
+                assert b is None and ((estimator is None and name.startswith("mixture_"))
+                                      or name == "planned_violations"), name
                 continue
             assert a.dtype == b.dtype and torch.equal(a.nan_to_num(-7.0), b.nan_to_num(-7.0)), name
 

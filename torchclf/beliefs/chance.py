@@ -346,6 +346,32 @@ class ChancePenalty:
         A, b = self.constraints.at(k)
         return violation_probability(belief, A, b, self.bound)
 
+    def component_probabilities(self, belief, k: int) -> Tensor:
+        """P(violation | component i) [..., K] of beliefs [...] at time k, combined over the half-spaces by ``bound``;
+        a Gaussian is one component ([..., 1]). NaN for a component of weight 0 (an unused slot)."""
+        A, b = self.constraints.at(k)
+        if not isinstance(belief, GaussianMixture):
+            return violation_probability(belief, A, b, self.bound).unsqueeze(-1)
+        probability = component_violation_log_probabilities(belief, A, b, self.bound).exp()
+        log_w, _ = _mixture_log_weights(belief)
+        return torch.where(log_w == -math.inf, torch.full_like(probability, math.nan), probability)
+
+    def planned_violation(self, tree, k: int) -> Tensor:
+        """[B, K] the largest P(violation | component i) that a plan's tree (a ``BeliefTree`` from roots [B] at
+        step k, with this penalty) predicts over its horizon: over every depth and every node that can be reached
+        (path weight > 0), on the beliefs the penalty was evaluated on (``tree.penalized``: the nodes' predicted
+        beliefs, or their open-loop beliefs). Every component counts, held or not, so that a hypothesis released
+        by the floor shows what the plan lets it risk; K = 1 for Gaussian roots. NaN where a component is unused at
+        every reachable node."""
+        largest = None
+        for d, (belief, weights) in enumerate(zip(tree.penalized, tree.path_weights)):
+            probability = self.component_probabilities(belief, k + d + 1)  # [B, nodes_d, C, K]
+            reach = (weights > 0).expand(probability.shape[:2])[..., None, None]
+            probability = torch.where(reach & ~probability.isnan(), probability, torch.full_like(probability, -1.0))
+            depth = probability.flatten(1, 2).amax(1)
+            largest = depth if largest is None else torch.maximum(largest, depth)
+        return torch.where(largest < 0, torch.full_like(largest, math.nan), largest)
+
     def excess(self, belief, k: int) -> Tensor:
         """g = P(violation) - epsilon [...]; per hypothesis [..., K], P(violation | component) - epsilon, and
         -epsilon for a component at or below the floor (it constrains nothing)."""

@@ -59,6 +59,10 @@ class PlanResult:
     did not iterate (it had converged, or its evaluation failed)."""
     history_gamma: Tensor | None = None
     """[I] the continuation parameter gamma of each history column (ApproxCLF)."""
+    violation: Tensor | None = None
+    """[B, K] the largest P(violation | component i) of the state constraints that the chosen plan predicts over its
+    horizon, per component of the belief (K = 1 for a Gaussian; ``ChancePenalty.planned_violation``): ApproxCLF and
+    OLF with a chance constraint; None for the other planners. NaN where planning failed."""
 
     def info(self, index: int) -> PlanInfo:
         history = [] if self.history is None else [v for v in self.history[index].tolist() if v == v]
@@ -153,7 +157,9 @@ class Planner:
             status=torch.where(ok, result.status, torch.full_like(result.status, failed)),
             iterations=result.iterations,
             expected_cost=torch.where(ok, result.expected_cost, torch.full_like(result.expected_cost, float("nan"))),
-            history=result.history, history_gamma=result.history_gamma)
+            history=result.history, history_gamma=result.history_gamma,
+            violation=None if result.violation is None else
+            torch.where(ok[:, None], result.violation, torch.full_like(result.violation, float("nan"))))
 
     def _plan(self, belief: Gaussian, k: int, until: float | None = None) -> PlanResult:
         """The planner proper, on a batch [B] of usable beliefs; ``until``: the deadline as a ``time.perf_counter()``

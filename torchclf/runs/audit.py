@@ -4,7 +4,9 @@ For every seed file of the method in a results folder it rebuilds the measuremen
 (``sim.replay``), runs a large particle filter on them with the recorded inputs as the reference posterior, and
 compares P(event) under the filter's recorded belief with it at every step: the tunnel's event is x > 0, the
 side of the tunnel. For every safety stop it lists the steps before the point of no return (from which no
-constant input at the bounds keeps the noise-free true state safe) with the weight each put on the true side.
+constant input at the bounds keeps the noise-free true state safe) with the weight each put on the true side, and,
+where the planner recorded it (a chance-constrained ApproxCLF), what its plan predicted it risked there: the largest
+P(violation | component) over the horizon among the components of the belief it planned on that lie on the true side.
 Nothing in DIR is written.
 """
 
@@ -18,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from ..beliefs.mixture import GaussianMixture
 from ..filters.particle import ParticleFilter
 from ..sim.closed_loop import SimulationResult
 from ..sim.replay import HalfSpace, escape_lost, rebuild_measurements, recorded_probability, replay
@@ -48,6 +51,9 @@ class SeedAudit:
     own_filter: float | None
     """The largest difference of the method's own filter, replayed, from its records; None for a particle filter
     (whose recorded belief is the mixture fitted to its particles for the planner)."""
+    planning_belief: object = None
+    """The method's estimator's ``planning_belief``: the belief its planner was handed, from the recorded one (None:
+    the recorded one, as for a particle filter)."""
 
 
 def seed_files(folder: Path, method: str) -> list[Path]:
@@ -88,8 +94,9 @@ def audit_seed(path: Path, particles: int, event: HalfSpace | None = None, chunk
         raise ResultsError(f"{path}: its method {label!r} is not among its config's methods")
     measurements = rebuild_measurements(system, result)
     own = None
+    estimator = method.build_estimator(system.model)
     if method.filter.type != "particle":  # a particle filter's own random stream is not reproduced (sim.replay)
-        again = replay(method.build_estimator(system.model), result, measurements)
+        again = replay(estimator, result, measurements)
         own = _largest_difference(again, result)
         if not own <= 1e-9:
             raise ResultsError(f"{path}: the method's own filter, replayed on the rebuilt measurements, misses its "
@@ -99,7 +106,10 @@ def audit_seed(path: Path, particles: int, event: HalfSpace | None = None, chunk
     reference_filter.check_size(min(chunk, result.runs))
     reference = replay(reference_filter, result, measurements, event, chunk=chunk).probability.cpu()
     recorded = recorded_probability(result, event).cpu()
-    return SeedAudit(seed, (recorded - reference[:, :-1]).abs(), result, system, event, reference, recorded, own)
+    # a particle filter's recorded mixture is already the one fitted for its planner
+    planning_belief = None if method.filter.type == "particle" else estimator.planning_belief
+    return SeedAudit(seed, (recorded - reference[:, :-1]).abs(), result, system, event, reference, recorded, own,
+                     planning_belief)
 
 
 def _largest_difference(replayed, result: SimulationResult) -> float:
@@ -117,7 +127,8 @@ def _largest_difference(replayed, result: SimulationResult) -> float:
 
 def stop_rows(audit: SeedAudit, before: int = 10) -> list[dict]:
     """For every stopped run: the ``before`` steps up to its point of no return (and the steps after it), with
-    P(true side) under the reference and under the filter."""
+    P(true side) under the reference and under the filter, and the plan's predicted risk on the true side
+    (``planned_true_side``; None where the planner did not record it)."""
     result, system, event, rows = audit.result, audit.system, audit.event, []
     steps = result.steps
     for run in torch.nonzero(result.stop_step > 0).flatten().tolist():
@@ -131,8 +142,30 @@ def stop_rows(audit: SeedAudit, before: int = 10) -> list[dict]:
             rows.append({"seed": audit.seed, "run": run, "stop": stop, "k": k, "no_return_from": first,
                          "lost": bool(lost[k]),
                          "state": states[k].tolist(), "reference_true_side": side(audit.reference[run, k]),
-                         "filter_true_side": side(audit.recorded[run, k])})
+                         "filter_true_side": side(audit.recorded[run, k]),
+                         "planned_true_side": _planned_true_side(audit, run, k, bool(true_side[k]))})
     return rows
+
+
+def _planned_true_side(audit: SeedAudit, run: int, k: int, side: bool) -> float | None:
+    """The largest planned P(violation | component) at step k of a run among the planned-on belief's components on
+    the true state's side of the event (NaN if none lies there); a plan on one Gaussian reports its own. None where
+    not recorded."""
+    result = audit.result
+    if result.planned_violations is None:
+        return None
+    planned = result.planned_violations[run, k].double()
+    if planned.numel() == 1 or result.mixture_weights is None:
+        return float(planned.nan_to_num(-1).max()) if bool(torch.isfinite(planned).any()) else math.nan
+    recorded = GaussianMixture(result.mixture_weights[run, k].log()[None], result.mixture_means[run, k][None],
+                               result.mixture_covs[run, k][None])
+    belief = audit.planning_belief(recorded) if audit.planning_belief is not None else recorded
+    on_side = audit.event.holds(belief.means[0]).cpu() == side
+    if on_side.shape != planned.shape:
+        raise ResultsError(f"seed {audit.seed}, run {run}, step {k}: the plan recorded {planned.numel()} components' "
+                           f"risks, but the belief it was handed has {on_side.numel()}")
+    values = planned[on_side.to(planned.device) & torch.isfinite(planned)]
+    return float(values.max()) if values.numel() else math.nan
 
 
 def _share(errors: torch.Tensor) -> str:
@@ -176,11 +209,15 @@ def audit_markdown(folder: Path, method: str, particles: int = 100_000) -> str:
     else:
         lines += ["P(true side) is the weight on the side of the event's boundary that the true state was on. 'No "
                   "return' marks the steps from which no constant input at the bounds keeps the noise-free true "
-                  "state safe.", "",
-                  "| seed | run | stop | k | state | reference P(true side) | filter P(true side) | |",
-                  "|---|---|---|---|---|---|---|---|"]
+                  "state safe. 'Planned risk, true side' is the largest P(violation | component) that the plan of that "
+                  "step predicted over its horizon for the components on the true side of the belief it planned on "
+                  "('-' where the planner did not record it: only a chance-constrained ApproxCLF does).", "",
+                  "| seed | run | stop | k | state | reference P(true side) | filter P(true side) | planned risk, true "
+                  "side | |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for row in stops:
+            planned = "-" if row["planned_true_side"] is None else f"{row['planned_true_side']:.3f}"
             lines.append(f"| {row['seed']} | {row['run']} | {row['stop']} | {row['k']} | "
                          f"{', '.join(f'{v:.2f}' for v in row['state'])} | {row['reference_true_side']:.3f} | "
-                         f"{row['filter_true_side']:.3f} | {'no return' if row['lost'] else ''} |")
+                         f"{row['filter_true_side']:.3f} | {planned} | {'no return' if row['lost'] else ''} |")
     return "\n".join(lines) + "\n"

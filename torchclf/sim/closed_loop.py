@@ -81,9 +81,14 @@ class SimulationResult:
     limit. NaN for the steps a run executed and for runs that did not stop (``stop_charges_of``). None for
     records written before the stop-adjusted cost existed."""
 
+    planned_violations: Tensor | None = None
+    """[runs, steps, K] what the plan of step k predicted it risks: the largest P(violation | component i) over its
+    horizon, per component of the belief the planner saw (``PlanResult.violation``; K = 1 for a Gaussian); NaN after
+    a stop. None for a planner that does not report it (one without a chance constraint) and for older records."""
+
     FIELDS = ("true_states", "means", "covs", "inputs", "stage_costs", "expected_costs", "statuses",
               "planning_time", "stop_step", "estimator_valid", "failure", "failed_step",
-              "mixture_weights", "mixture_means", "mixture_covs", "violations", "stop_charges")
+              "mixture_weights", "mixture_means", "mixture_covs", "violations", "stop_charges", "planned_violations")
 
     @property
     def failed(self) -> Tensor:
@@ -134,7 +139,7 @@ class SimulationResult:
             estimator_valid=optional("estimator_valid"), failure=optional("failure"), failed_step=optional("failed_step"),
             mixture_weights=optional("mixture_weights"), mixture_means=optional("mixture_means"),
             mixture_covs=optional("mixture_covs"), violations=optional("violations"),
-            stop_charges=optional("stop_charges"))
+            stop_charges=optional("stop_charges"), planned_violations=optional("planned_violations"))
 
     @property
     def runs(self) -> int:
@@ -383,6 +388,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
     planning_time = torch.full((steps,), nan, dtype=torch.float64)
     stop_step = torch.full((runs,), -1, dtype=torch.int64)
     mixtures: dict[str, Tensor] = {}  # the mixture records, allocated at the first step that has one
+    planned: dict[str, Tensor] = {}  # the plans' predicted violations, allocated at the first plan that reports them
 
     x = system.initial_mean + _scaled(system.initial_cov, z0)[0]
     controller.reset(Gaussian(system.initial_mean.expand(runs, n), system.initial_cov.expand(runs, n, n)), seed)
@@ -415,6 +421,8 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
                 stage_costs[:, k] = torch.where(active, system.cost.stage(x, u, k), nan)
                 expected_costs[:, k] = torch.where(active, result.expected_cost.detach(), nan)
                 statuses[:, k] = torch.where(active.cpu(), result.status.cpu(), -1)
+                if result.violation is not None:
+                    _record_step(planned, "violations", result.violation.detach(), k, steps, active)
 
                 predicted_true = system.dynamics(x, u, k)
                 process, process_ok = _scaled(system.process_cov(predicted_true, k), zw[:, k])
@@ -460,7 +468,8 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
         stop_step=stop_step, complete=complete, estimator_valid=estimator_valid[:, :done], failure=failure,
         failed_step=failed_step, **{f"mixture_{name}": value[:, :done] for name, value in mixtures.items()},
         violations=None if violations is None else violations[:, :done + 1],
-        stop_charges=stop_charges_of(system, true_states[:, :done + 1], stop_step, done))
+        stop_charges=stop_charges_of(system, true_states[:, :done + 1], stop_step, done),
+        planned_violations=planned["violations"][:, :done] if "violations" in planned else None)
 
 
 def _record_violations(records: Tensor | None, system: System, x: Tensor, k: int, alive: Tensor) -> None:
@@ -477,10 +486,14 @@ def _record_mixture(records: dict[str, Tensor], belief, k: int, steps: int, acti
     if not isinstance(belief, GaussianMixture):
         return
     with torch.no_grad():
-        values = {"weights": belief.weights, "means": belief.means, "covs": belief.covs}
-        for name, value in values.items():
-            if name not in records:
-                records[name] = torch.full((value.shape[0], steps, *value.shape[1:]), float("nan"), dtype=value.dtype,
-                                           device=value.device)
-            mask = active.reshape(-1, *([1] * (value.ndim - 1)))
-            records[name][:, k] = torch.where(mask, value, float("nan"))
+        for name, value in {"weights": belief.weights, "means": belief.means, "covs": belief.covs}.items():
+            _record_step(records, name, value, k, steps, active)
+
+
+def _record_step(records: dict[str, Tensor], name: str, value: Tensor, k: int, steps: int, active: Tensor) -> None:
+    """records[name][:, k] = value [runs, ...] (NaN for stopped runs), allocated [runs, steps, ...] at its first step."""
+    if name not in records:
+        records[name] = torch.full((value.shape[0], steps, *value.shape[1:]), float("nan"), dtype=value.dtype,
+                                   device=value.device)
+    mask = active.reshape(-1, *([1] * (value.ndim - 1)))
+    records[name][:, k] = torch.where(mask, value, float("nan"))

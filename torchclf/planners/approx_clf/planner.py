@@ -440,11 +440,13 @@ class ApproxCLF(Planner):
         elif result.expired and schedule[-1] == 1.0:  # stopped early, maybe below gamma = 1: the exact model
             cost, _, ok, _ = problem.evaluate(result.controls)    # ranks the candidates and guards the start
             result = replace(result, cost=cost, ok=ok)
-        return self._choose(result, start, start_cost, start_ok, sequences, schedule, branches, batch)
+        return self._choose(result, start, start_cost, start_ok, sequences, schedule, branches, belief, k)
 
     def _choose(self, result: OptimizerResult, start: Tensor, start_cost: Tensor, start_ok: Tensor,
-                sequences: Tensor, schedule: list[float], branches, batch: int) -> PlanResult:
-        """The safeguard against a worse optimum than the start, then the cheapest valid candidate per robot."""
+                sequences: Tensor, schedule: list[float], branches, belief, k: int) -> PlanResult:
+        """The safeguard against a worse optimum than the start, then the cheapest valid candidate per robot
+        (beliefs [B] at step k); with a chance constraint, what the chosen plan predicts it risks."""
+        batch = belief.batch_shape[0]
         s, K = self.settings, self.settings.candidates
         controls, final_cost, final_ok = result.controls, result.cost, result.ok
         if schedule[-1] == 1.0:  # with gamma < 1 the optimized model is a different one
@@ -468,8 +470,13 @@ class ApproxCLF(Planner):
         status = torch.where(failed, int(PlanStatus.NUMERICAL_FAILURE), status)
         history = torch.stack(result.history, dim=1)[pick] if result.history else None
         gammas = torch.tensor(result.history_gamma, dtype=torch.float64) if result.history else None
+        violation = None
+        if self._chance is not None:  # one more tree, of the chosen plans only
+            tree = self._evaluate(self.ukf, belief, chosen, k, gradient=False, penalty=self._chance.held_at(belief)).tree
+            violation = self._chance.planned_violation(tree, k)
+            violation = torch.where(failed[:, None], torch.full_like(violation, float("nan")), violation)
         return PlanResult(input=self.system.clip_input(u), status=status, iterations=result.iterations[pick],
-                          expected_cost=final_cost[pick], history=history, history_gamma=gammas)
+                          expected_cost=final_cost[pick], history=history, history_gamma=gammas, violation=violation)
 
 
 class OLF(ApproxCLF):
