@@ -679,7 +679,7 @@ def test_the_open_loop_beliefs_of_a_tree_are_the_measurement_free_predictions_al
     # per-node controls of a two-branch tree (Hypotheses): depth 0 one node, depth 1 two, depth 2 four
     controls = torch.tensor([[[-0.5], [-0.2], [-0.9], [0.1], [-0.3], [-0.7], [-1.1]]], **F64)
     tree = expand_tree(ukf, tc.Hypotheses(), belief, 3, controls=controls, stage_penalty=penalty,
-                       open_loop_penalty=True)
+                       penalty_prediction="open-loop")
     paths = {0: [[0]], 1: [[0, 1], [0, 2]], 2: [[0, 1, 3], [0, 1, 4], [0, 2, 5], [0, 2, 6]]}
     for depth, nodes in paths.items():
         for node, path in enumerate(nodes):
@@ -707,7 +707,7 @@ def test_the_open_loop_beliefs_follow_each_node_s_inputs_over_an_input_set_and_v
     inputs = torch.tensor([[-1.0], [0.25], [0.8]], **F64)
     rule = FirstDepths(SigmaPoints(), 1, tc.Expected())
     penalty = ChancePenalty(system.state_constraints, 0.05, 10.0, "penalty")
-    tree = expand_tree(ukf, rule, belief, 3, input_set=inputs, stage_penalty=penalty, open_loop_penalty=True)
+    tree = expand_tree(ukf, rule, belief, 3, input_set=inputs, stage_penalty=penalty, penalty_prediction="open-loop")
     L = list(rule.depth_branches(1, 1, 3))
     assert L[0] > 1 and L[1:] == [1, 1]
     for depth, nodes in enumerate(tree_nodes(3, L, 3)[:-1]):
@@ -757,8 +757,11 @@ def test_the_open_loop_belief_is_the_tree_s_own_until_a_measurement_and_its_vali
     assert expand_tree(WideIsInvalid(system), tc.Expected(), two, 3, controls=both).valid.tolist() == [True, True]
     assert expand_tree(WideIsInvalid(system), tc.Expected(), two, 3, controls=both,
                        stage_penalty=penalty).valid.tolist() == [False, True]
-    with pytest.raises(ValueError, match="open_loop_penalty says where stage_penalty is evaluated"):
-        expand_tree(UKF(system), tc.Expected(), belief, 3, controls=controls, open_loop_penalty=True)
+    with pytest.raises(ValueError, match="penalty_prediction says where stage_penalty is evaluated"):
+        expand_tree(UKF(system), tc.Expected(), belief, 3, controls=controls, penalty_prediction="hypothesis")
+    with pytest.raises(ValueError, match="penalty_prediction must be one of"):
+        expand_tree(UKF(system), tc.Expected(), belief, 3, controls=controls, stage_penalty=penalty,
+                    penalty_prediction="open loop")
 
 
 def test_an_open_loop_chance_constraint_keeps_the_marginal_violation_below_epsilon():
@@ -808,21 +811,93 @@ def test_a_discrete_tree_search_takes_the_open_loop_constraint_too():
 
 
 def test_the_open_loop_memory_estimate_counts_only_where_its_beliefs_are_its_own():
-    from torchclf.tree.kernel import check_tree_size, open_loop_widens
+    from torchclf.tree.kernel import check_tree_size, penalty_beliefs, penalty_beliefs_differ
     from torchclf.tree.rules import FirstDepths, NoMeasurement
     plain = check_tree_size(10, 3, 50, 2, torch.float64)
-    assert check_tree_size(10, 3, 50, 2, torch.float64, open_loop=True) == plain * 4 // 3
-    assert open_loop_widens(tc.Expected(), 3) and open_loop_widens(FirstDepths(tc.Expected(), 1, NoMeasurement()), 3)
-    assert not open_loop_widens(NoMeasurement(), 3)  # OLF: the same beliefs as the tree's
-    assert not open_loop_widens(tc.Expected(), 1)  # one depth: nothing below an update
-    assert not open_loop_widens(FirstDepths(NoMeasurement(), 2, tc.Expected()), 3)  # the update is the last depth
+    assert check_tree_size(10, 3, 50, 2, torch.float64, penalty_beliefs="open-loop") == plain * 4 // 3
+    assert check_tree_size(10, 3, 50, 2, torch.float64, penalty_beliefs="hypothesis") == plain * 5 // 3
+    with pytest.raises(ValueError, match="penalty_beliefs must be one of"):
+        check_tree_size(10, 3, 50, 2, torch.float64, penalty_beliefs=True)
+    assert penalty_beliefs_differ(tc.Expected(), 3)
+    assert penalty_beliefs_differ(FirstDepths(tc.Expected(), 1, NoMeasurement()), 3)
+    assert not penalty_beliefs_differ(NoMeasurement(), 3)  # OLF: the same beliefs as the tree's
+    assert not penalty_beliefs_differ(tc.Expected(), 1)  # one depth: nothing below an update
+    assert not penalty_beliefs_differ(FirstDepths(NoMeasurement(), 2, tc.Expected()), 3)  # the update is the last depth
+    assert penalty_beliefs("hypothesis", tc.Expected(), 3) == "hypothesis"
+    assert penalty_beliefs("hypothesis", NoMeasurement(), 3) == penalty_beliefs("tree", tc.Expected(), 3) == "tree"
 
 
 def test_prediction_is_validated_and_recorded():
     from torchclf.runs.config import settings_record
-    with pytest.raises(ValueError, match=r"ChanceConstraint.prediction: expected one of \('tree', 'open-loop'\)"):
+    with pytest.raises(ValueError, match=r"ChanceConstraint.prediction: expected one of \('tree', 'open-loop', 'hypothesis'\)"):
         ChanceConstraint(0.05, prediction="closed-loop")
     assert settings_record(ApproxCLFSettings(chance=ChanceConstraint(0.05, prediction="open-loop"))
                            )["chance"]["prediction"] == "open-loop"
     with pytest.raises(ValueError, match=r"LQGSettings.chance.prediction: method 'back-off' does not read it"):
         LQGSettings(chance=ChanceConstraint(0.1, prediction="open-loop"))
+
+
+# ------------------------------------------------------------------ the constraint on each hypothesis's own course
+def _own_course(mean: float, var: float, inputs: torch.Tensor):
+    """The integrator's component N(mean, var) along inputs [d], predicted and then updated at its own expected
+    measurement (y = x: the mean stays, the variance narrows): the predicted means and variances [d] (closed form)."""
+    means, variances = mean + inputs.cumsum(0), []
+    for _ in range(inputs.numel()):
+        var += 0.1
+        variances.append(var)
+        var = var * 0.1 / (var + 0.1)
+    return means, torch.tensor(variances, **F64)
+
+
+def test_the_hypothesis_beliefs_of_a_tree_are_each_component_s_own_course_along_each_path():
+    """Per-node controls of a two-branch tree (Hypotheses): at every node each component is where its own filter
+    would put it along the node's path, measured as it expects (the closed form), with the root's weights, while
+    the tree's own beliefs move the light component toward the heavy one's measurement."""
+    from torchclf.filters.ukf import UKF
+    from torchclf.tree.kernel import expand_tree
+    system, belief = _anticipated_release_case()
+    penalty = ChancePenalty(system.state_constraints, 0.05, 10.0, "penalty", hypothesis_floor=0.1)
+    controls = torch.tensor([[[-0.5], [-0.2], [-0.9], [0.1], [-0.3], [-0.7], [-1.1]]], **F64)
+    tree = expand_tree(UKF(system), tc.Hypotheses(), belief, 3, controls=controls, stage_penalty=penalty,
+                       penalty_prediction="hypothesis")
+    paths = {0: [[0]], 1: [[0, 1], [0, 2]], 2: [[0, 1, 3], [0, 1, 4], [0, 2, 5], [0, 2, 6]]}
+    for depth, nodes in paths.items():
+        for node, path in enumerate(nodes):
+            for component, (mean, var) in enumerate([(5.0, 0.1), (3.6, 0.1)]):
+                means, variances = _own_course(mean, var, controls[0, path, 0])
+                assert float(tree.penalized[depth].means[0, node, 0, component, 0]) == pytest.approx(float(means[-1]),
+                                                                                                     abs=1e-12)
+                assert float(tree.penalized[depth].covs[0, node, 0, component, 0, 0]) == pytest.approx(
+                    float(variances[-1]), abs=1e-12)
+            assert torch.allclose(tree.penalized[depth].log_weights[0, node, 0], belief.log_weights[0])  # the root's
+    # the tree's own belief of the light component in the heavy one's branch: pulled up toward its measurement
+    assert float(tree.predicted[1].means[0, 0, 0, 1, 0]) > float(tree.penalized[1].means[0, 0, 0, 1, 0]) + 0.3
+    gaussian_root = gaussian([[3.0]], [[[0.5]]])
+    sequence = torch.full((1, 3, 1), -0.2, **F64)
+    own = expand_tree(UKF(system), tc.Expected(), gaussian_root, 3, controls=sequence, stage_penalty=penalty,
+                      penalty_prediction="hypothesis")
+    for mine, tree_own in zip(own.penalized, own.predicted):  # a Gaussian's own course is the tree's (to rounding)
+        assert torch.allclose(mine.mean, tree_own.mean, atol=1e-12) and torch.allclose(mine.cov, tree_own.cov, atol=1e-12)
+
+
+def test_a_constraint_on_each_hypothesis_s_own_course_holds_it_where_the_tree_s_beliefs_let_it_violate():
+    """0.8 N(5, 0.1) + 0.2 N(3.6, 0.1) against x >= 2 with y = x, both held (floor 0.1 at the root), pulled toward 0:
+    the tree updates the light component on the mixture's expected measurement (4.72 at the root), which lifts it
+    away from the limit, so the "tree" plan lets the light hypothesis's own course violate; "hypothesis" keeps
+    P(x_d < 2 | light) <= epsilon along that course (the closed form), and the plan reports it."""
+    system, belief = _anticipated_release_case()
+    epsilon, worst = 0.05, {}
+    for prediction in ("tree", "hypothesis"):
+        planner = ApproxCLF(system, ApproxCLFSettings(
+            horizon=3, candidates=1, continuation_steps=0,
+            optimizer=ProjectedNewton(iterations=50, tolerance=1e-12, fallback=None),
+            chance=ChanceConstraint(epsilon, iterations=20, hypothesis_floor=0.1, floor_at="root",
+                                    prediction=prediction)), components=2)
+        result = planner.plan(belief, 0)
+        sequence = torch.cat([result.input[:, None], planner.warm_start[:, :-1]], 1).flatten()
+        means, variances = _own_course(3.6, 0.1, sequence)
+        worst[prediction] = float(torch.special.ndtr((2.0 - means) / variances.sqrt()).max())
+        if prediction == "hypothesis":
+            assert float(result.violation[0, 1]) == pytest.approx(worst[prediction], rel=1e-9)
+    assert worst["hypothesis"] == pytest.approx(epsilon, abs=1e-4)
+    assert worst["tree"] > 3 * epsilon

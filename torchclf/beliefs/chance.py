@@ -37,6 +37,17 @@ measurements will give its mean is lost, so a constraint on it is optimistic; th
 whole marginal spread of the state under the path's inputs, and is conservative (feedback would narrow it).
 Its weights stay the root's, so with it ``floor_at`` makes no difference.
 
+``prediction = "hypothesis"`` evaluates it on the belief predicted along the path with every mixture component
+updated, at each depth that updates, on its own expected measurement h(m_i) instead of the branch's: the belief
+that component's own filter would hold if it were the truth and measured as it expects. On a mixture the tree
+updates every component with the branch's measurement, and ``Expected()``'s is the weighted mean of the
+components' expected measurements, so a light component is moved toward where the heavy one would be measured,
+depth after depth, and its P(violation | component) is the heavy component's course, not its own. (On the tunnel,
+with a hypothesis of weight 0.45 heading for its wall, the tree predicted it at P(violation) 0.0000 and its own
+course at 0.81.) It keeps the covariance narrowing of the anticipated measurements, unlike the open loop, and the
+root's weights, so with it too ``floor_at`` makes no difference. On a Gaussian with ``Expected()`` it is the tree's
+own belief, to rounding.
+
 On a mixture the constraint is on the mixture's probability, the weighted sum over its components, unless
 ``hypothesis_floor`` is set: then every component whose weight exceeds the floor must keep its own
 P(violation | component i) <= epsilon (the robust, per-hypothesis view), and the penalties of the components add.
@@ -145,7 +156,7 @@ def violation_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: Tens
 
 CHANCE_FIELDS = ("epsilon", "method", "weight", "bound", "iterations", "hypothesis_floor", "floor_at", "prediction")
 FLOOR_AT = ("node", "root")
-PREDICTIONS = ("tree", "open-loop")
+PREDICTIONS = ("tree", "open-loop", "hypothesis")
 
 
 @dataclass(frozen=True)
@@ -175,7 +186,8 @@ class ChanceConstraint:
     prediction: str = "tree"
     """Tree planners: the belief each node's constraint is evaluated on: "tree", the node's predicted belief after
     the measurements the tree anticipates on its path; "open-loop", the belief predicted along the node's path with
-    no measurement update since the root (module docstring)."""
+    no measurement update since the root; "hypothesis", the belief predicted along the path with each component
+    updated on its own expected measurement, as if it were the truth (module docstring)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.epsilon, bool) or not isinstance(self.epsilon, (int, float)) or not 0 < self.epsilon < 1:
@@ -257,7 +269,7 @@ class ChancePenalty:
     """The penalty a tree planner adds at each node for P(violation) > epsilon (module docstring).
 
     Called by ``expand_tree`` as ``penalty(beliefs, depth, k)`` with the beliefs [B, nodes, C] of ``depth`` (the
-    state at time k): the nodes' predicted beliefs, or their open-loop beliefs where ``open_loop``; returns
+    state at time k): the nodes' predicted beliefs, or the beliefs that ``prediction`` names; returns
     [B, nodes, C].
     """
 
@@ -277,7 +289,8 @@ class ChancePenalty:
     """Which weights meet the floor: each node's ("node"), or the root's as well ("root"; ``held_at`` sets
     ``root_held``)."""
     prediction: str = "tree"
-    """"open-loop": the tree evaluates this penalty on the open-loop beliefs (``expand_tree(open_loop_penalty=)``)."""
+    """The beliefs the tree evaluates this penalty on (``expand_tree(penalty_prediction=)``): "tree", "open-loop" or
+    "hypothesis"."""
     root_held: Tensor | None = None
     """floor_at = "root": [R, K] bool, the components of each root [R] heavier than the floor (held at every node of
     the root's tree); None before ``held_at``."""
@@ -294,11 +307,6 @@ class ChancePenalty:
         check_floor(self.hypothesis_floor, "hypothesis_floor")
         check_floor_at(self.floor_at, self.hypothesis_floor, "floor_at")
         check_prediction(self.prediction, "prediction")
-
-    @property
-    def open_loop(self) -> bool:
-        """Whether the tree evaluates this penalty on the open-loop beliefs."""
-        return self.prediction == "open-loop"
 
     def held_at(self, roots) -> ChancePenalty:
         """This penalty for trees from ``roots`` [R]: with floor_at = "root" and mixture roots, ``root_held`` set
@@ -360,7 +368,7 @@ class ChancePenalty:
         """[B, K] the largest P(violation | component i) that a plan's tree (a ``BeliefTree`` from roots [B] at
         step k, with this penalty) predicts over its horizon: over every depth and every node that can be reached
         (path weight > 0), on the beliefs the penalty was evaluated on (``tree.penalized``: the nodes' predicted
-        beliefs, or their open-loop beliefs). Every component counts, held or not, so that a hypothesis released
+        beliefs, or the beliefs ``prediction`` names). Every component counts, held or not, so that a hypothesis released
         by the floor shows what the plan lets it risk; K = 1 for Gaussian roots. NaN where a component is unused at
         every reachable node."""
         largest = None

@@ -199,6 +199,13 @@ class GaussianSumUKF:
                  & torch.isfinite(log_weights).any(-1))
         return GaussianMixture(log_weights, posterior.mean, posterior.cov, valid)
 
+    def correct_expected(self, belief: GaussianMixture, k: int) -> GaussianMixture:
+        """Every component updated at the measurement it expects of itself, h(m_i) (``UKF.correct_expected``), as
+        its own filter would be if it were the truth; the weights stay. [...] -> [...]."""
+        components = self.ukf.correct_expected(belief.component_beliefs(), k)  # [..., K]
+        return GaussianMixture(belief.log_weights, components.mean, components.cov,
+                               belief.valid & _used_valid(belief, components.valid))
+
     def expected_stage_cost(self, belief: GaussianMixture, u: Tensor, k: int) -> Tensor:
         """E{g_k(x, u)} [...] under the mixture: the weighted sum of the components' expected costs
         (each exact for a quadratic cost, else by sigma points). u [..., m] broadcasts."""

@@ -328,6 +328,12 @@ class UKF:
         mean = belief.mean + matmul(gain, (y - prediction.mean).unsqueeze(-1)).squeeze(-1)
         return Gaussian(mean, cov, prediction.valid)
 
+    def correct_expected(self, belief: Gaussian, k: int) -> Gaussian:
+        """Each belief [...] updated at the measurement it expects of itself at time k, h(mean) (the paper's
+        expected measurement): the covariance narrows as the filter's would, the mean moves only by h's curvature
+        (h(mean) against the sigma points' mean) -> [...]."""
+        return self.correct(belief, self.predict_measurement(belief, k), self.system.measure(belief.mean, k))
+
     def correct_branches(self, belief: Gaussian, prediction: MeasurementPrediction, ys: Tensor) -> Gaussian:
         """One update per representative measurement. ys: [..., L, p] -> posteriors [..., L].
 

@@ -13,7 +13,7 @@ from ..beliefs.gaussian import Gaussian
 from ..beliefs.mixture import GaussianMixture
 from ..tree.rules import Expected, MeasurementRule, check_aggregation, check_aggregation_over
 from ..models.system import System
-from ..tree.kernel import check_tree_size, expand_tree, open_loop_widens, spelled_branches, tree_nodes
+from ..tree.kernel import check_tree_size, expand_tree, penalty_beliefs, spelled_branches, tree_nodes
 from ..filters.ukf import UKF
 from .base import MIXTURE_VIEWS, Planner, PlanResult, PlanStatus, check_belief_batch
 
@@ -122,8 +122,8 @@ class DiscreteCLF(Planner):
     def check_size(self, batch: int) -> None:
         check_tree_size(self.settings.horizon, self._depth_branches(), batch, self.system.state_dim, self.system.dtype,
                         controls_per_node=self.inputs.shape[0], device=self.system.device, components=self.components,
-                        open_loop=self.penalty is not None and self.penalty.open_loop
-                        and open_loop_widens(self.settings.measurement_rule, self.settings.horizon))
+                        penalty_beliefs=penalty_beliefs(getattr(self.penalty, "prediction", "tree"),
+                                                        self.settings.measurement_rule, self.settings.horizon))
 
     def _plan(self, belief: Gaussian | GaussianMixture, k: int, until: float | None = None) -> PlanResult:
         # one tree search of fixed size: a deadline does not change it

@@ -111,7 +111,7 @@ class BeliefTree:
     expected_cost: Tensor
     """[B] V_0: the total expected cost of each root."""
     valid: Tensor
-    """[B] bool: False if any belief of that root's tree (its open-loop beliefs too, with ``open_loop_penalty``) lost
+    """[B] bool: False if any belief of that root's tree (the penalty's own beliefs too, with ``penalty_prediction``) lost
     positive definiteness, at a node that can be reached."""
     predicted: list = None
     """Depth d < N: the predicted beliefs [B, nodes_d, C] (the state at depth d + 1 before its measurement)."""
@@ -119,21 +119,24 @@ class BeliefTree:
     """Depth d < N: [B, nodes_d, C] the ``stage_penalty`` part of each stage cost; None without one."""
     penalized: list | None = None
     """Depth d < N: the beliefs [B, nodes_d, C] the ``stage_penalty`` was evaluated on: ``predicted``, or with
-    ``open_loop_penalty`` the beliefs predicted along each node's path with no measurement update since the root;
-    None without a penalty."""
+    ``penalty_prediction`` "open-loop" or "hypothesis" the beliefs predicted along each node's path without the
+    tree's measurement updates since the root (``expand_tree``); None without a penalty."""
 
     @property
     def horizon(self) -> int:
         return len(self.stage_costs)
 
 
+PENALTY_BELIEF_MEMORY = {"tree": (1, 1), "open-loop": (4, 3), "hypothesis": (5, 3)}
+"""The tree's memory with a chance penalty on beliefs of their own, against the plain tree's: "open-loop" a third
+more (measured: 728 bytes per node against 551), "hypothesis" two thirds (its own update too)."""
 SMALL_TREE_BYTES = 2**28
 """Trees estimated below this size are built without checking the available memory."""
 
 
 def check_tree_size(horizon: int, branches: int, roots: int, state_dim: int, dtype: torch.dtype,
                     controls_per_node: int = 1, budget: int | None = None, device=None, components: int = 1,
-                    open_loop: bool = False) -> int:
+                    penalty_beliefs: str = "tree") -> int:
     """Estimate the peak memory of one forward + backward pass over the tree and refuse a tree that
     does not fit, with the numbers. Returns the estimate in bytes.
 
@@ -141,14 +144,17 @@ def check_tree_size(horizon: int, branches: int, roots: int, state_dim: int, dty
     autograd keeps (measured peaks on the tunnel, n = 2, float64: 380-770 bytes per node; the
     estimate, 720, errs on the safe side). ``budget`` defaults to 80% of the memory available now
     on ``device`` (host memory, or the GPU's free memory for CUDA). A mixture node of ``components``
-    components counts that many times; ``open_loop`` (a chance penalty on the open-loop beliefs, which the tree
-    keeps beside its own) a third more (measured: 728 bytes per node against 551).
+    components counts that many times. A chance penalty on beliefs that the tree keeps beside its own
+    (``penalty_beliefs``, where ``penalty_beliefs_differ``) scales it by ``PENALTY_BELIEF_MEMORY``.
     """
     nodes = roots * sum(tree_nodes(horizon, branches, controls_per_node))
     itemsize = torch.empty((), dtype=dtype).element_size()
     estimate = nodes * components * itemsize * 3 * (2 * state_dim + 1) * (state_dim + state_dim**2)
-    if open_loop:
-        estimate = estimate * 4 // 3
+    if penalty_beliefs not in PENALTY_BELIEF_MEMORY:
+        raise ValueError(f"check_tree_size: penalty_beliefs must be one of {tuple(PENALTY_BELIEF_MEMORY)}, got "
+                         f"{penalty_beliefs!r}")
+    numerator, denominator = PENALTY_BELIEF_MEMORY[penalty_beliefs]
+    estimate = estimate * numerator // denominator
     if budget is None and estimate < SMALL_TREE_BYTES:
         return estimate  # no need to ask the OS (this runs on every kernel call)
     if budget is None:
@@ -199,10 +205,21 @@ def _parts(belief) -> tuple[Tensor, ...]:
     return belief.mean, belief.cov, belief.valid
 
 
-def open_loop_widens(rule: MeasurementRule, horizon: int) -> bool:
-    """Whether a chance penalty on the open-loop beliefs evaluates beliefs of its own at some depth: only below a
-    depth whose rule updates on a measurement do they differ from the tree's (OLF's never do)."""
+PENALTY_PREDICTIONS = ("tree", "open-loop", "hypothesis")
+"""The beliefs a tree's stage penalty can be evaluated on (``expand_tree(penalty_prediction=)``)."""
+
+
+def penalty_beliefs_differ(rule: MeasurementRule, horizon: int) -> bool:
+    """Whether a chance penalty on the open-loop or per-hypothesis beliefs evaluates beliefs of its own at some
+    depth: only below a depth whose rule updates on a measurement do they differ from the tree's (OLF's never do)."""
     return any(rule.at_depth(d).updates for d in range(horizon - 1))
+
+
+def penalty_beliefs(prediction: str, rule: MeasurementRule, horizon: int) -> str:
+    """What a tree of ``rule`` and ``horizon`` keeps beside its own beliefs for a penalty of ``prediction``
+    (``check_tree_size``'s ``penalty_beliefs``): ``prediction`` where its beliefs differ from the tree's, else
+    "tree"."""
+    return prediction if prediction != "tree" and penalty_beliefs_differ(rule, horizon) else "tree"
 
 
 def _children(belief, batch: int, controls: int, branches: int):
@@ -340,7 +357,7 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
                 controls: Tensor | None = None, input_set: Tensor | None = None,
                 start_step: int = 0, aggregation: Aggregation = "mean",
                 stage_penalty: Callable[[object, int, int], Tensor] | None = None,
-                open_loop_penalty: bool | None = None,
+                penalty_prediction: str | None = None,
                 step: "CompiledDepthStep | None" = None) -> BeliefTree:
     """Roll out the belief tree of ``horizon`` steps from ``root`` (batch [B]).
 
@@ -358,15 +375,21 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
         stage_penalty: ``penalty(predicted [B, nodes_d, C], d, k + d + 1) -> [B, nodes_d, C]``, added to the
             stage cost of each node and control (e.g. ``chance.ChancePenalty``: a chance constraint on the
             predicted state); it then counts with the node's path probability like every cost.
-        open_loop_penalty: evaluate ``stage_penalty`` on the belief predicted along the node's path (its inputs)
-            with no measurement update since the root, instead of the node's predicted belief (None: the
-            penalty's own ``open_loop``, False if it has none). Along a branch of
-            anticipated measurements the tree's belief narrows, and with one branch per node (``Expected()``) the
-            spread that the real measurements will give its mean is lost, so a constraint on it is optimistic; the
-            open-loop belief keeps the whole spread (conservative: feedback would narrow it). Its weights stay
-            the root's. Until the first depth whose rule updates the two are the same belief (and the same
-            numbers: OLF's trees are unchanged); below it, one more (eager) prediction of every node. An open-loop
-            belief that loses positive definiteness invalidates its root's tree, as the tree's own beliefs do.
+        penalty_prediction: which belief ``stage_penalty`` is evaluated on at each node (None: the penalty's own
+            ``prediction``, "tree" if it has none): "tree", the node's predicted belief; "open-loop", the belief
+            predicted along the node's path (its inputs) with no measurement update since the root; "hypothesis",
+            the belief predicted along the path with every component updated, at each depth whose rule updates, at
+            its own expected measurement h(m_i) (``correct_expected``), as its own filter would be if it were the
+            truth. Along a branch of anticipated measurements the tree's belief narrows, and with one branch per
+            node (``Expected()``) the spread that the real measurements will give its mean is lost; on a mixture
+            every component is also updated with the branch's measurement, which for ``Expected()`` is the
+            weighted mean of the components' (so a light component is moved toward where the heavy one would be
+            measured, depth after depth). The open-loop belief keeps the whole spread (conservative: feedback would
+            narrow it); the hypothesis belief keeps each component on its own course. Both keep the root's
+            weights. Until the first depth whose rule updates they are the tree's own beliefs (the same numbers:
+            OLF's trees are unchanged); below it, one more (eager) prediction of every node, and for "hypothesis"
+            one more update. A belief of theirs that loses positive definiteness invalidates its root's tree, as
+            the tree's own beliefs do.
         step: a ``CompiledDepthStep`` for ``ukf`` and ``rule``: every depth's filter steps run as one compiled
             call on the flattened nodes (the same numbers as eager to rounding); None runs them eagerly.
     """
@@ -392,21 +415,26 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
             raise ValueError(f"input_set: expected [M, m={m}], got {tuple(input_set.shape)}")
         per_depth = [input_set[None, None]] * horizon
         controls_per_node = input_set.shape[0]
-    if open_loop_penalty is None:
-        open_loop_penalty = bool(getattr(stage_penalty, "open_loop", False))
-    if open_loop_penalty and stage_penalty is None:
-        raise ValueError("expand_tree: open_loop_penalty says where stage_penalty is evaluated, but there is none")
-    widens = open_loop_penalty and open_loop_widens(rule, horizon)  # open-loop beliefs of their own somewhere
+    if penalty_prediction is None:
+        penalty_prediction = getattr(stage_penalty, "prediction", "tree")
+    if penalty_prediction not in PENALTY_PREDICTIONS:
+        raise ValueError(f"expand_tree: penalty_prediction must be one of {PENALTY_PREDICTIONS}, got "
+                         f"{penalty_prediction!r}")
+    if penalty_prediction != "tree" and stage_penalty is None:
+        raise ValueError("expand_tree: penalty_prediction says where stage_penalty is evaluated, but there is none")
+    kept = penalty_beliefs(penalty_prediction, rule, horizon)
+    own = kept != "tree"  # the penalty's beliefs are their own at some depth
     check_tree_size(horizon, branches, batch, system.state_dim, root.dtype, controls_per_node, device=root.device,
-                    components=components, open_loop=widens)
+                    components=components, penalty_beliefs=kept)
 
     belief = root.unsqueeze(-1)  # [B, 1]
     one = torch.ones(1, dtype=root.dtype, device=root.device)
     beliefs, path_weights, branch_weights, stage_costs = [belief], [one], [], []
     predicted_beliefs, penalties, penalized = [], [], []
-    open_loop = belief if open_loop_penalty else None  # [B, nodes]: the open-loop beliefs of this depth's nodes
-    measured = False  # whether a depth above updated on a measurement (only then do the two beliefs differ)
-    open_valid = torch.ones(batch, 1, dtype=torch.bool, device=root.device)
+    # [B, nodes]: the beliefs of this depth's nodes that the penalty predicts from (open-loop or per hypothesis)
+    along = belief if penalty_prediction != "tree" else None
+    measured = False  # whether a depth above updated on a measurement (only then do they differ from the tree's)
+    along_valid = torch.ones(batch, 1, dtype=torch.bool, device=root.device)
     for depth, u in enumerate(per_depth):
         k = start_step + depth
         node = belief.unsqueeze(-1)  # [B, nodes, 1]: broadcasts against the C controls
@@ -419,16 +447,19 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
         predicted_beliefs.append(predicted)  # [B, nodes, C]
         if stage_penalty is not None:
             constrained = predicted
-            if open_loop is not None:  # [B, nodes, C], then its children [B, nodes * C * L]
+            if along is not None:  # [B, nodes, C], then its children [B, nodes * C * L]
                 if measured:
-                    constrained = ukf.predict(open_loop.unsqueeze(-1), u, k)
+                    constrained = ukf.predict(along.unsqueeze(-1), u, k)
                     # as for the tree's own beliefs, a node that cannot be reached (path weight 0) does not count
                     reach = path_weights[-1]  # [nodes], or [B, nodes] where the branch weights vary per node
                     unreachable = (reach == 0).reshape(*(reach.shape if reach.ndim == 2 else (1, -1)), 1)
                     ok = constrained.valid.expand(batch, -1, controls_per_node) | unreachable
-                    open_valid = open_valid & ok.reshape(batch, -1).all(-1, keepdim=True)
-                if widens and depth + 1 < horizon:  # else no depth below evaluates them
-                    open_loop = _children(constrained, batch, controls_per_node, weights.shape[-1])
+                    along_valid = along_valid & ok.reshape(batch, -1).all(-1, keepdim=True)
+                if own and depth + 1 < horizon:  # else no depth below evaluates them
+                    child = constrained
+                    if penalty_prediction == "hypothesis" and rule_here.updates:
+                        child = ukf.correct_expected(constrained, k + 1)
+                    along = _children(child, batch, controls_per_node, weights.shape[-1])
             penalized.append(constrained)
             penalties.append(stage_penalty(constrained, depth, k + 1).expand(batch, -1, controls_per_node))
             stage = stage + penalties[-1]
@@ -456,6 +487,6 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
     return BeliefTree(beliefs=beliefs, path_weights=path_weights, branch_weights=branch_weights,
                       stage_costs=stage_costs, terminal_costs=terminal_costs, node_values=node_values,
                       root_values=choices[:, 0], expected_cost=value[:, 0],
-                      valid=reachable.all(-1) & open_valid.squeeze(-1),
+                      valid=reachable.all(-1) & along_valid.squeeze(-1),
                       predicted=predicted_beliefs, penalties=penalties if stage_penalty is not None else None,
                       penalized=penalized if stage_penalty is not None else None)

@@ -48,7 +48,7 @@ from ...filters.ukf import UKF
 from ...models.system import System
 from ...optimizers.base import Evaluation, OptimizerResult
 from ...optimizers.newton import SecondOrder, hessian_from_stencil, stencil, stencil_size
-from ...tree.kernel import (CompiledDepthStep, check_tree_size, expand_tree, open_loop_widens, spelled_branches,
+from ...tree.kernel import (CompiledDepthStep, check_tree_size, expand_tree, penalty_beliefs, spelled_branches,
                             tree_control_count, tree_nodes)
 from ...tree.rules import NoMeasurement
 from ..base import Planner, PlanResult, PlanStatus, check_belief_batch
@@ -293,8 +293,8 @@ class ApproxCLF(Planner):
         copies = self.optimizer().copies(self._variables(self._branches))  # e.g. Newton's stencil
         check_tree_size(self.settings.horizon, self._branches, batch * self.settings.candidates * copies,
                         self.system.state_dim, self.system.dtype, device=self.system.device, components=self.components,
-                        open_loop=self._chance is not None and self._chance.open_loop
-                        and open_loop_widens(self.settings.measurement_rule, self.settings.horizon))
+                        penalty_beliefs=penalty_beliefs(getattr(self._chance, "prediction", "tree"),
+                                                        self.settings.measurement_rule, self.settings.horizon))
 
     @property
     def warm_start(self) -> Tensor | None:
