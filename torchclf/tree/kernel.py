@@ -129,7 +129,9 @@ class BeliefTree:
 
 PENALTY_BELIEF_MEMORY = {"tree": (1, 1), "open-loop": (4, 3), "hypothesis": (5, 3)}
 """The tree's memory with a chance penalty on beliefs of their own, against the plain tree's: "open-loop" a third
-more (measured: 728 bytes per node against 551), "hypothesis" two thirds (its own update too)."""
+more, "hypothesis" (its own update too) two thirds. Measured on the tunnel, N = 10, as the bytes autograd saves for
+the backward pass per node: 1.24 and 1.29 times the plain tree's (open-loop) and 1.60 and 1.68 (hypothesis) with two
+components and one; an earlier peak measurement of open-loop gave 728 bytes per node against 551."""
 SMALL_TREE_BYTES = 2**28
 """Trees estimated below this size are built without checking the available memory."""
 
