@@ -189,7 +189,10 @@ def test_the_planned_violation_takes_the_largest_over_reachable_nodes_per_compon
     """A hand-built tree of one root: depth 0 has two nodes, the second unreachable (path weight 0); depth 1 one node.
     Component 2 is an unused slot (weight 0) at depth 0 and used at depth 1."""
     from types import SimpleNamespace
-    penalty = ChancePenalty(integrator(lower_limit=2.0).state_constraints, 0.05, 1.0)
+    from torchclf.models.system import StateConstraints
+    # x >= 2 at time 1 (depth 0 from step 0), x >= 2.5 at time 2: the limit of each depth's own time
+    varying = StateConstraints.build(lambda k: ([[-1.0]], [-2.0 - 0.5 * (k >= 2)]), 1, torch.float64)
+    penalty = ChancePenalty(varying, 0.05, 1.0)
     def mixture(weights, means):  # [1, nodes, 1] beliefs of 2 components, variance 1
         w, m = torch.tensor(weights, **F64), torch.tensor(means, **F64)
         return tc.GaussianMixture(w.log()[None, :, None], m[None, :, None, :, None],
@@ -198,8 +201,11 @@ def test_the_planned_violation_takes_the_largest_over_reachable_nodes_per_compon
     depth1 = mixture([[0.7, 0.3]], [[3.0, 1.0]])
     tree = SimpleNamespace(penalized=[depth0, depth1], path_weights=[torch.tensor([1.0, 0.0], **F64),
                                                                      torch.tensor([1.0], **F64)])
-    expected = torch.tensor([[max(norm.cdf(2.0 - 2.5), norm.cdf(2.0 - 3.0)), norm.cdf(2.0 - 1.0)]], **F64)
+    expected = torch.tensor([[max(norm.cdf(2.0 - 2.5), norm.cdf(2.5 - 3.0)), norm.cdf(2.5 - 1.0)]], **F64)
     assert torch.allclose(penalty.planned_violation(tree, 0), expected, rtol=1e-12)
+    with pytest.raises(ValueError, match="one control per node"):
+        two_controls = tc.GaussianMixture(*(torch.cat([t, t], 2) for t in (depth1.log_weights, depth1.means, depth1.covs)))
+        penalty.planned_violation(SimpleNamespace(penalized=[two_controls], path_weights=[torch.ones(1, **F64)]), 0)
     tree.penalized = [depth0]
     tree.path_weights = tree.path_weights[:1]
     only = penalty.planned_violation(tree, 0)
@@ -878,6 +884,41 @@ def test_the_hypothesis_beliefs_of_a_tree_are_each_component_s_own_course_along_
                       penalty_prediction="hypothesis")
     for mine, tree_own in zip(own.penalized, own.predicted):  # a Gaussian's own course is the tree's (to rounding)
         assert torch.allclose(mine.mean, tree_own.mean, atol=1e-12) and torch.allclose(mine.cov, tree_own.cov, atol=1e-12)
+
+
+def test_the_hypothesis_beliefs_on_a_nonlinear_time_varying_sensor_skip_the_depths_that_do_not_update():
+    """The tunnel with a sensor gain that grows with k, a mirror pair plus a third component, per-node controls
+    of FirstDepths(Hypotheses(), 1, NoMeasurement()) from step 2: each component's beliefs match its own filter,
+    predicted and updated at h(its mean, k) (not the sigma points' mean) at the depth that updates, and only
+    predicted at the others."""
+    from torchclf.filters.ukf import UKF
+    from torchclf.tree.kernel import expand_tree
+    from torchclf.tree.rules import FirstDepths, NoMeasurement
+    base = tc.systems.tunnel()
+    system = base.replace(measure=lambda x, k: (17.0 - x[..., :1].abs()) * (1.0 + 0.2 * k))
+    ukf = UKF(system, tc.UnscentedSettings.isas())
+    means = torch.tensor([[[1.5, 0.3], [-1.5, -0.3], [0.4, 0.1]]], **F64)
+    belief = tc.GaussianMixture(torch.tensor([[0.5, 0.3, 0.2]], **F64).log(), means,
+                                torch.tensor([[1.0, 0.2], [0.2, 0.1]], **F64).expand(1, 3, 2, 2).clone())
+    rule = FirstDepths(tc.Hypotheses(), 1, NoMeasurement())
+    controls = torch.tensor([[[0.1], [-0.2], [0.15], [0.05], [-0.1], [0.2], [0.0]]], **F64)  # 1 + 3 + 3 nodes
+    penalty = ChancePenalty(system.state_constraints, 0.05, 10.0, "penalty", hypothesis_floor=0.1)
+    tree = expand_tree(ukf, rule, belief, 3, controls=controls, stage_penalty=penalty, start_step=2,
+                       penalty_prediction="hypothesis")
+    paths = {0: [[0]], 1: [[0, 1], [0, 2], [0, 3]], 2: [[0, 1, 4], [0, 2, 5], [0, 3, 6]]}
+    for depth, nodes in paths.items():
+        for node, path in enumerate(nodes):
+            for component in range(3):
+                own = tc.Gaussian(means[0, component], belief.covs[0, component])
+                for d, index in enumerate(path):
+                    predicted = ukf.predict(own, controls[0, index], 2 + d)
+                    own = predicted
+                    if rule.at_depth(d).updates:
+                        y = (17.0 - predicted.mean[:1].abs()) * (1.0 + 0.2 * (2 + d + 1))
+                        own = ukf.correct(predicted, ukf.predict_measurement(predicted, 2 + d + 1), y)
+                mine = tree.penalized[depth]
+                assert torch.allclose(mine.means[0, node, 0, component], predicted.mean, atol=1e-12)
+                assert torch.allclose(mine.covs[0, node, 0, component], predicted.cov, atol=1e-12)
 
 
 def test_a_constraint_on_each_hypothesis_s_own_course_holds_it_where_the_tree_s_beliefs_let_it_violate():

@@ -170,22 +170,29 @@ def test_audit_compares_the_recorded_beliefs_with_a_particle_filter_and_lists_th
         assert row["filter_true_side"] == pytest.approx(p if row["state"][0] > 0 else 1 - p, abs=1e-12)
         assert f"| 5 | {row['run']} | {row['stop']} | {row['k']} |" in report
     assert all(row["planned_true_side"] is None for row in rows) and "planned risk, true side" in report
-    # a planner that records its predicted risk: the largest over the planned-on components on the true side
+    # a planner that records its predicted risk: the largest over the planned-on components on the true side, of
+    # the belief it was handed (here reduced to two components) or, planning on the heaviest alone, that one's
+    reduced = replace(audit, planning_belief=tc.GaussianSumUKF(
+        audit.system.model, gaussian_sum=tc.GaussianSumSettings(planning_components=2)).planning_belief)
     def handed(run, k):
-        return audit.planning_belief(tc.GaussianMixture(audit.result.mixture_weights[run, k].log()[None],
-                                                        audit.result.mixture_means[run, k][None],
-                                                        audit.result.mixture_covs[run, k][None]))
-    planned = torch.rand(*audit.result.inputs.shape[:2], handed(0, 0).components,
-                         generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-    recording = replace(audit, result=replace(audit.result, planned_violations=planned))
-    for row in stop_rows(recording):
-        run, k = row["run"], row["k"]
-        belief = handed(run, k)
-        side = (belief.means[0, :, 0] > 0) == (row["state"][0] > 0)
-        expected = float(planned[run, k][side].max()) if bool(side.any()) else math.nan
-        assert row["planned_true_side"] == pytest.approx(expected, nan_ok=True)
+        recorded = tc.GaussianMixture(audit.result.mixture_weights[run, k].log()[None],
+                                      audit.result.mixture_means[run, k][None], audit.result.mixture_covs[run, k][None])
+        return reduced.planning_belief(recorded)
+    generator = torch.Generator().manual_seed(0)
+    for components in (2, 1):
+        planned = torch.rand(*audit.result.inputs.shape[:2], components, generator=generator, dtype=torch.float64)
+        outcomes = set()
+        for row in stop_rows(replace(reduced, result=replace(audit.result, planned_violations=planned))):
+            run, k = row["run"], row["k"]
+            belief = handed(run, k)
+            means = belief.means[0, :, 0] if components == 2 else belief.dominant().mean[0, :1]
+            side = (means > 0) == (row["state"][0] > 0)
+            expected = float(planned[run, k][side].max()) if bool(side.any()) else math.nan
+            assert row["planned_true_side"] == pytest.approx(expected, nan_ok=True)
+            outcomes.add(tuple(side.tolist()))
+        assert len(outcomes) > 1  # the components on the true side differ between steps
     with pytest.raises(ResultsError, match="components' risks"):
-        stop_rows(replace(audit, result=replace(audit.result, planned_violations=planned[..., :1].repeat(1, 1, handed(0, 0).components + 1))))
+        stop_rows(replace(reduced, result=replace(audit.result, planned_violations=planned.repeat(1, 1, 3))))
     assert cli.main(["audit", str(tmp_path / "a"), "--method", "LQG"]) == 2
     assert "LQG-GM" in capsys.readouterr().err  # the methods there
     assert cli.main(["audit", str(tmp_path / "a"), "--method", "LQG-GM", "--particles", "1"]) == 2

@@ -366,14 +366,17 @@ class ChancePenalty:
 
     def planned_violation(self, tree, k: int) -> Tensor:
         """[B, K] the largest P(violation | component i) that a plan's tree (a ``BeliefTree`` from roots [B] at
-        step k, with this penalty) predicts over its horizon: over every depth and every node that can be reached
+        step k, with this penalty and one control per node) predicts over its horizon: over every depth and every node that can be reached
         (path weight > 0), on the beliefs the penalty was evaluated on (``tree.penalized``: the nodes' predicted
         beliefs, or the beliefs ``prediction`` names). Every component counts, held or not, so that a hypothesis released
         by the floor shows what the plan lets it risk; K = 1 for Gaussian roots. NaN where a component is unused at
         every reachable node."""
         largest = None
         for d, (belief, weights) in enumerate(zip(tree.penalized, tree.path_weights)):
-            probability = self.component_probabilities(belief, k + d + 1)  # [B, nodes_d, C, K]
+            if belief.batch_shape[-1] != 1:
+                raise ValueError(f"planned_violation: a tree of one control per node, got {belief.batch_shape[-1]} "
+                                 "(an input set's alternatives are not a plan)")
+            probability = self.component_probabilities(belief, k + d + 1)  # [B, nodes_d, 1, K]
             reach = (weights > 0).expand(probability.shape[:2])[..., None, None]
             probability = torch.where(reach & ~probability.isnan(), probability, torch.full_like(probability, -1.0))
             depth = probability.flatten(1, 2).amax(1)

@@ -62,7 +62,8 @@ class PlanResult:
     violation: Tensor | None = None
     """[B, K] the largest P(violation | component i) of the state constraints that the chosen plan predicts over its
     horizon, per component of the belief (K = 1 for a Gaussian; ``ChancePenalty.planned_violation``): ApproxCLF and
-    OLF with a chance constraint; None for the other planners. NaN where planning failed."""
+    OLF with a chance constraint; None for the other planners. NaN for a component of weight 0 (an unused slot) and
+    where planning or the chosen plan's tree failed."""
 
     def info(self, index: int) -> PlanInfo:
         history = [] if self.history is None else [v for v in self.history[index].tolist() if v == v]

@@ -149,22 +149,24 @@ def stop_rows(audit: SeedAudit, before: int = 10) -> list[dict]:
 
 def _planned_true_side(audit: SeedAudit, run: int, k: int, side: bool) -> float | None:
     """The largest planned P(violation | component) at step k of a run among the planned-on belief's components on
-    the true state's side of the event (NaN if none lies there); a plan on one Gaussian reports its own. None where
-    not recorded."""
+    the true state's side of the event (NaN if none lies there). A plan on one Gaussian (a Gaussian estimator's) reports
+    its own; one on the heaviest component of a mixture (``mixture = "dominant"``) counts where that component lies.
+    None where not recorded."""
     result = audit.result
     if result.planned_violations is None:
         return None
     planned = result.planned_violations[run, k].double()
-    if planned.numel() == 1 or result.mixture_weights is None:
+    if result.mixture_weights is None:
         return float(planned.nan_to_num(-1).max()) if bool(torch.isfinite(planned).any()) else math.nan
     recorded = GaussianMixture(result.mixture_weights[run, k].log()[None], result.mixture_means[run, k][None],
                                result.mixture_covs[run, k][None])
     belief = audit.planning_belief(recorded) if audit.planning_belief is not None else recorded
-    on_side = audit.event.holds(belief.means[0]).cpu() == side
-    if on_side.shape != planned.shape:
+    means = belief.means[0] if planned.numel() == belief.components else belief.dominant().mean
+    on_side = audit.event.holds(means).cpu() == side
+    if on_side.numel() != planned.numel():
         raise ResultsError(f"seed {audit.seed}, run {run}, step {k}: the plan recorded {planned.numel()} components' "
                            f"risks, but the belief it was handed has {on_side.numel()}")
-    values = planned[on_side.to(planned.device) & torch.isfinite(planned)]
+    values = planned[on_side.reshape(planned.shape).to(planned.device) & torch.isfinite(planned)]
     return float(values.max()) if values.numel() else math.nan
 
 

@@ -19,8 +19,10 @@ One ``plan`` call, for B root beliefs and K multi-start candidates:
 5. The root control is applied.
 
 With a ``chance`` constraint every evaluation adds the chance-constraint penalty of ``beliefs/chance.py`` at each
-node's predicted belief (or its open-loop belief, ``prediction = "open-loop"``); the augmented Lagrangian then updates one multiplier per node
-``chance.iterations`` times after step 3, each update followed by a solve at gamma = 1.
+node's predicted belief (or the belief its ``prediction`` names: "open-loop", "hypothesis"); the augmented
+Lagrangian then updates one multiplier per node ``chance.iterations`` times after step 3, each update followed by a
+solve at gamma = 1. The chosen plan's tree is evaluated once more to report what it predicts it risks
+(``PlanResult.violation``).
 
 A ``GaussianMixture`` belief (settings ``mixture = "whole"``, the default) is planned over as a whole:
 every tree node is a K-component mixture and the measurement rule branches on it (``Hypotheses()``:
@@ -390,7 +392,7 @@ class ApproxCLF(Planner):
 
     def violation_probabilities(self, belief, controls: Tensor, k: int) -> list[Tensor]:
         """P(violation) [B, nodes_d] (d = 0..N-1) of every node's belief that the chance constraint is evaluated
-        on (its predicted belief, or with ``prediction = "open-loop"`` its open-loop belief) under the tree
+        on (its predicted belief, or the belief its ``prediction`` names) under the tree
         controls [B, T, m] (or a sequence [B, N, m]) from ``belief`` [B] at step k; needs a chance constraint."""
         if self._chance is None:
             raise ValueError(f"{type(self).__name__}: violation_probabilities needs a chance constraint")
@@ -471,10 +473,11 @@ class ApproxCLF(Planner):
         history = torch.stack(result.history, dim=1)[pick] if result.history else None
         gammas = torch.tensor(result.history_gamma, dtype=torch.float64) if result.history else None
         violation = None
-        if self._chance is not None:  # one more tree, of the chosen plans only
-            tree = self._evaluate(self.ukf, belief, chosen, k, gradient=False, penalty=self._chance.held_at(belief)).tree
-            violation = self._chance.planned_violation(tree, k)
-            violation = torch.where(failed[:, None], torch.full_like(violation, float("nan")), violation)
+        if self._chance is not None:  # one more tree, of the chosen plans only, on the exact model
+            evaluation = self._evaluate(self.ukf, belief, chosen, k, gradient=False, penalty=self._chance.held_at(belief))
+            violation = self._chance.planned_violation(evaluation.tree, k)
+            unknown = failed | ~evaluation.ok
+            violation = torch.where(unknown[:, None], torch.full_like(violation, float("nan")), violation)
         return PlanResult(input=self.system.clip_input(u), status=status, iterations=result.iterations[pick],
                           expected_cost=final_cost[pick], history=history, history_gamma=gammas, violation=violation)
 
