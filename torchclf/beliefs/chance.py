@@ -157,6 +157,8 @@ def violation_probability(belief: Gaussian | GaussianMixture, A: Tensor, b: Tens
 CHANCE_FIELDS = ("epsilon", "method", "weight", "bound", "iterations", "hypothesis_floor", "floor_at", "prediction")
 FLOOR_AT = ("node", "root")
 PREDICTIONS = ("tree", "open-loop", "hypothesis")
+"""The beliefs a tree planner can evaluate its chance constraint on (``ChanceConstraint.prediction``; the tree
+kernel's ``expand_tree(penalty_prediction=)``)."""
 
 
 @dataclass(frozen=True)

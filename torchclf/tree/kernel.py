@@ -46,6 +46,7 @@ from torch import Tensor
 from typing import Callable
 
 from .._validate import available_memory
+from ..beliefs.chance import PREDICTIONS
 from ..beliefs.gaussian import Gaussian
 from ..filters.gaussian_sum import GaussianSumUKF
 from .rules import Aggregation, MeasurementRule, aggregate
@@ -205,10 +206,6 @@ def _parts(belief) -> tuple[Tensor, ...]:
     if isinstance(belief, GaussianMixture):
         return belief.log_weights, belief.means, belief.covs, belief.valid
     return belief.mean, belief.cov, belief.valid
-
-
-PENALTY_PREDICTIONS = ("tree", "open-loop", "hypothesis")
-"""The beliefs a tree's stage penalty can be evaluated on (``expand_tree(penalty_prediction=)``)."""
 
 
 def penalty_beliefs_differ(rule: MeasurementRule, horizon: int) -> bool:
@@ -419,8 +416,8 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
         controls_per_node = input_set.shape[0]
     if penalty_prediction is None:
         penalty_prediction = getattr(stage_penalty, "prediction", "tree")
-    if penalty_prediction not in PENALTY_PREDICTIONS:
-        raise ValueError(f"expand_tree: penalty_prediction must be one of {PENALTY_PREDICTIONS}, got "
+    if penalty_prediction not in PREDICTIONS:
+        raise ValueError(f"expand_tree: penalty_prediction must be one of {PREDICTIONS}, got "
                          f"{penalty_prediction!r}")
     if penalty_prediction != "tree" and stage_penalty is None:
         raise ValueError("expand_tree: penalty_prediction says where stage_penalty is evaluated, but there is none")
