@@ -368,11 +368,11 @@ class ChancePenalty:
 
     def planned_violation(self, tree, k: int) -> Tensor:
         """[B, K] the largest P(violation | component i) that a plan's tree (a ``BeliefTree`` from roots [B] at
-        step k, with this penalty and one control per node) predicts over its horizon: over every depth and every node that can be reached
-        (path weight > 0), on the beliefs the penalty was evaluated on (``tree.penalized``: the nodes' predicted
-        beliefs, or the beliefs ``prediction`` names). Every component counts, held or not, so that a hypothesis released
-        by the floor shows what the plan lets it risk; K = 1 for Gaussian roots. NaN where a component is unused at
-        every reachable node."""
+        step k, with this penalty and one control per node) predicts over its horizon: over every depth and every
+        node that can be reached (path weight > 0), on the beliefs the penalty was evaluated on (``tree.penalized``:
+        the nodes' predicted beliefs, or the beliefs ``prediction`` names). Every component counts, held or not, so
+        that a hypothesis released by the floor shows what the plan lets it risk; K = 1 for Gaussian roots. NaN
+        where a component is unused at every reachable node."""
         largest = None
         for d, (belief, weights) in enumerate(zip(tree.penalized, tree.path_weights)):
             if belief.batch_shape[-1] != 1:
