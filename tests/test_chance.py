@@ -770,6 +770,35 @@ def test_the_open_loop_belief_is_the_tree_s_own_until_a_measurement_and_its_vali
                     penalty_prediction="open loop")
 
 
+def test_an_open_loop_belief_that_breaks_at_a_node_that_cannot_be_reached_leaves_its_tree_valid():
+    """A mixture with an unused second slot branches (Hypotheses) onto a node of path weight 0. A filter that breaks
+    wide predictions under a sentinel input breaks only the open-loop beliefs (the tree's own stay narrow): at the
+    unreachable node the tree stays valid, at the reachable one it does not."""
+    from torchclf.filters.ukf import UKF
+    from torchclf.tree.kernel import expand_tree
+
+    class SentinelBreaksWide(UKF):
+        def predict(self, node, u, k):
+            out = super().predict(node, u, k)
+            broken = (out.cov[..., 0, 0] > 0.65) & (u[..., 0] > 5.0)
+            return tc.Gaussian(out.mean, out.cov, out.valid & ~broken)
+
+    system = integrator(lower_limit=2.0)
+    root = tc.GaussianMixture(torch.tensor([[1.0, 0.0]], **F64).log(), torch.tensor([[[3.0], [3.0]]], **F64),
+                              torch.tensor([[[[0.5]], [[0.5]]]], **F64))
+    penalty = ChancePenalty(system.state_constraints, 0.05, 10.0, "penalty", prediction="open-loop")
+    def valid(sentinel_at: int | None) -> bool:
+        controls = torch.zeros(1, 7, 1, **F64)  # per node: depth 0 one, depth 1 two (the second unreachable), depth 2 four
+        if sentinel_at is not None:
+            controls[0, sentinel_at, 0] = 9.0
+        tree = expand_tree(SentinelBreaksWide(system), tc.Hypotheses(), root, 3, controls=controls,
+                           stage_penalty=penalty)
+        assert tree.path_weights[1].flatten().tolist() == [1.0, 0.0]
+        return bool(tree.valid)
+    assert valid(None) and valid(2)  # the sentinel on the unreachable node of depth 1
+    assert not valid(1)  # on the reachable one
+
+
 def test_an_open_loop_chance_constraint_keeps_the_marginal_violation_below_epsilon():
     """A Gaussian x ~ N(3, 0.5) against x >= 2 with y = x, pulled toward 0: along the anticipated (expected)
     measurements the tree's belief narrows, so the "tree" constraint lets the state approach the limit, while the
