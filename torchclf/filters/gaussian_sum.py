@@ -14,10 +14,10 @@ runs, tree nodes and components.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import re
-from dataclasses import dataclass
 from typing import ClassVar
 
 import torch
@@ -29,9 +29,15 @@ from ..models.system import System
 from .ukf import UKF, MeasurementPrediction, UnscentedSettings
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class GaussianSumSettings:
-    """Settings of the Gaussian-sum UKF (filter type "gaussian-sum")."""
+    """Settings of the Gaussian-sum UKF (filter type "gaussian-sum").
+
+    The splitting defaults (threshold 1e-4, the posterior check, seven Gauss-Hermite children) are the filter that
+    stays within 0.05 of a 100,000-particle filter's P(x > 0) at 99% of the tunnel's closed-loop steps, where
+    the earlier defaults (0.01, "prior", "three-way") managed 90%: chosen on replays of seeds 0-2 and held on
+    seeds 3-5 (docs/results/chance.md, "A mixture filter that holds in closed loop").
+    """
 
     type: ClassVar[str] = "gaussian-sum"
     mixture: ClassVar[bool] = True
@@ -39,17 +45,17 @@ class GaussianSumSettings:
 
     max_components: int = 6
     """K, the components kept after every update."""
-    split_threshold: float | None = 0.01
+    split_threshold: float | None = 1e-4
     """Split a component when the nonlinearity measure exceeds this (None: never split)."""
     prune: float = 1e-4
     """Drop components lighter than this times the heaviest."""
     split_along: str = "principal"
     """"measurement": the state direction most correlated with the measurement; "principal": the largest axis."""
-    split_check: str = "prior"
+    split_check: str = "posterior"
     """Where the nonlinearity is measured: "prior", over each predicted component's sigma points; "posterior",
     also over the same covariance moved to the component's tentative UKF posterior mean, so that a kink the
     measurement points to (beyond the prior's sigma points) splits the component before the update."""
-    split_library: str = "three-way"
+    split_library: str = "hermite-7-0.1"
     """The children of a split (``beliefs.mixture.SplitLibrary``): "three-way", weights 1/4, 1/2, 1/4 at
     -1.2, 0, +1.2 standard deviations; "hermite-J-V", J children (odd, 3..99) at the Gauss-Hermite nodes
     with relative variance V in [1e-6, 1), V written as Python writes the float ("hermite-7-0.1",
@@ -78,9 +84,9 @@ class GaussianSumSettings:
                              f"'hermite-7-0.1', got {self.split_library!r} ({type(self.split_library).__name__})")
         self.library  # noqa: B018  (parses split_library, raising a ValueError that names it)
         if self.split_threshold is None:
-            unused = [f"{name} = {getattr(self, name)!r}" for name, default in
-                      (("split_along", "principal"), ("split_check", "prior"), ("split_library", "three-way"))
-                      if getattr(self, name) != default]
+            defaults = {field.name: field.default for field in dataclasses.fields(self)}
+            unused = [f"{name} = {getattr(self, name)!r}" for name in ("split_along", "split_check", "split_library")
+                      if getattr(self, name) != defaults[name]]
             if unused:
                 raise ValueError(f"GaussianSumSettings: {', '.join(unused)} with split_threshold = None, which never "
                                  "splits: set a threshold or leave them out")
