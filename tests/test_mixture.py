@@ -394,7 +394,7 @@ def test_split_libraries_are_validated_by_name():
         GaussianSumSettings(split_check="both")
     with pytest.raises(ValueError, match="split_threshold"):
         GaussianSumSettings(split_threshold=True)
-    for key, value in (("split_check", "posterior"), ("split_library", "hermite-7-0.1"), ("split_along", "measurement")):
+    for key, value in (("split_check", "prior"), ("split_library", "three-way"), ("split_along", "measurement")):
         with pytest.raises(ValueError, match=f"{key} = .* never splits"):
             GaussianSumSettings(split_threshold=None, **{key: value})
     with pytest.raises(ValueError, match="moments"):

@@ -23,7 +23,8 @@ def gaussian_sum(system, **settings):
 def test_the_methods_own_filter_reproduces_its_records_bit_for_bit(mixture):
     system = tc.systems.tunnel(crash_limit=5.6)  # a narrow tunnel: runs stop at the start, midway and at the end
     estimator = gaussian_sum(system) if mixture else tc.UKF(system, tc.UnscentedSettings.isas())
-    result = simulate(system, LQG(system), runs=12, steps=40, seed=5, estimator=estimator)
+    seed = 7 if mixture else 5  # seeds whose runs stop at the start, midway and at the last step
+    result = simulate(system, LQG(system), runs=12, steps=40, seed=seed, estimator=estimator)
     stops = set(result.stop_step.tolist())
     assert 0 in stops and 40 in stops and len(stops - {-1, 0, 40}) >= 1
     measurements = rebuild_measurements(system, result)
@@ -248,14 +249,14 @@ def test_audit_refuses_measurements_that_do_not_reproduce_the_records(tmp_path, 
 
 @pytest.mark.slow
 def test_in_closed_loop_the_mixture_stays_within_005_of_a_large_particle_filter_at_99_percent_of_steps():
-    """50 closed-loop runs of LQG on the heaviest component, with the filter that tests the nonlinearity at the
-    posterior too and splits into seven Gauss-Hermite children (settings chosen by replaying Table I's ApproxCLF-GM
-    records of seeds 0-2: 0.9919 of the steps there, 0.9927 on seeds 3-5). P(x > 0) under the recorded mixture
-    against a 100,000-particle filter run on the rebuilt measurements. Measured on this seed: 0.9956 of 2500 steps;
-    the default filter, replayed on the same runs, 0.9288. About 100 s."""
+    """50 closed-loop runs of LQG on the heaviest component, with the default filter, which tests the nonlinearity
+    at the posterior too and splits into seven Gauss-Hermite children (settings chosen by replaying Table I's
+    ApproxCLF-GM records of seeds 0-2: 0.9919 of the steps there, 0.9927 on seeds 3-5). P(x > 0) under the recorded
+    mixture against a 100,000-particle filter run on the rebuilt measurements. Measured on this seed: 0.9956 of 2500
+    steps; the earlier defaults (split threshold 0.01, the prior check, three-way children), replayed on the same
+    runs, 0.9288. About 100 s."""
     system = tc.systems.tunnel()
-    chosen = dict(split_threshold=1e-4, split_check="posterior", split_library="hermite-7-0.1")
-    result = simulate(system, LQG(system), runs=50, steps=50, seed=7, estimator=gaussian_sum(system, **chosen))
+    result = simulate(system, LQG(system), runs=50, steps=50, seed=7, estimator=gaussian_sum(system))
     measurements, event = rebuild_measurements(system, result), HalfSpace.coordinate(0, 2)
     exact = replay(ParticleFilter(system, 100_000, seed=1), result, measurements, event, chunk=10).probability[:, :-1]
     steps = torch.isfinite(exact)
@@ -265,5 +266,5 @@ def test_in_closed_loop_the_mixture_stays_within_005_of_a_large_particle_filter_
         return float(((probability - exact).abs()[steps] <= 0.05).double().mean())
 
     assert share_within(recorded_probability(result, event)) >= 0.99
-    default = replay(gaussian_sum(system), result, measurements, event).probability[:, :-1]
-    assert share_within(default) < 0.99
+    earlier = gaussian_sum(system, split_threshold=0.01, split_check="prior", split_library="three-way")
+    assert share_within(replay(earlier, result, measurements, event).probability[:, :-1]) < 0.99
