@@ -18,7 +18,7 @@ EXPECTED = {
                          "# Table I", "| ApproxCLF |", "Paired differences"],
     "urdf_robot.py": ["tunnel-urdf: URDF measurement - closed form", "footprint safe (straight, turned) = [True, False]",
                       "LQG on the URDF walker", "sensor 2 cm forward", "ApproxCLF on the URDF model"],
-    "mixture_belief.py": ["after one update: 3 components", "P(x > 0) =", "over      the whole mixture",
+    "mixture_belief.py": ["after one update: 5 components", "P(x > 0) =", "over      the whole mixture",
                           "over its heaviest component", "ApproxCLF-GM on the tunnel"],
     "online_loop.py": ["step  1: u =", "step 10: u =", " ms ", "skipped measurements: 2"],
     "sweep.py": ["2 cells x 2 methods x 2 seeds = 8 tasks", "task files: 8", "8 done, 0 failed",

@@ -59,6 +59,51 @@ def test_reduce_merges_the_pair_of_least_runnalls_cost_by_brute_force():
     assert reduced.weights[0, merged[0]].item() == pytest.approx(w[i] + w[j], abs=1e-12)
 
 
+def greedy_reduction_by_hand(w, m, P, components):
+    """Runnalls' greedy reduction in numpy: merge the pair of least cost among the used components until at
+    most ``components`` are left; the (weight, mean, cov) that remain, heaviest first."""
+    parts = [(w[k], m[k], P[k]) for k in range(len(w)) if w[k] > 0]
+    while len(parts) > components:
+        ws, ms, Ps = (np.array([part[q] for part in parts]) for q in range(3))
+        costs = {(i, j): runnalls_cost_by_hand(ws, ms, Ps, i, j) for i in range(len(parts)) for j in range(i + 1, len(parts))}
+        (i, j), (_, mean, cov) = min(costs.items(), key=lambda item: item[1][0])
+        parts = [part for k, part in enumerate(parts) if k not in (i, j)] + [(ws[i] + ws[j], mean, cov)]
+    return sorted(parts, key=lambda part: -part[0])
+
+
+def test_reduce_merges_greedily_by_brute_force_whatever_the_other_mixtures_of_its_batch_need():
+    """Mixtures that need many merges, few or none, in one batch: each ends as the greedy reduction by hand,
+    and its bits do not depend on what the others need (``reduce`` computes only on the mixtures that still
+    need a merge, and only on the slots they use)."""
+    batch, slots, keep = 24, 9, 3
+    mixture = random_mixture((batch,), slots, 2, seed=11)
+    used = torch.rand(batch, slots, generator=torch.Generator().manual_seed(12)) < torch.linspace(0.1, 1.0, batch)[:, None]
+    mixture = GaussianMixture(torch.where(used, mixture.log_weights, -math.inf), mixture.means, mixture.covs)
+    reduced = reduce(mixture, keep, prune=0.0)
+    for r in range(batch):
+        w, m, P = (t[r].numpy() for t in (mixture.weights, mixture.means, mixture.covs))
+        expected = greedy_reduction_by_hand(w, m, P, keep)
+        order = reduced.log_weights[r].argsort(descending=True)[:len(expected)]
+        assert torch.isinf(reduced.log_weights[r][len(expected):]).all()
+        for k, (weight, mean, cov) in zip(order.tolist(), expected):
+            assert reduced.weights[r, k].item() == pytest.approx(weight, abs=1e-12)
+            assert np.allclose(reduced.means[r, k].numpy(), mean, atol=1e-10)
+            assert np.allclose(reduced.covs[r, k].numpy(), cov, atol=1e-10)
+    # more of them, beside others that need no merge (one used slot each) or many (all slots used, equal weights)
+    batch, slots = 96, 16
+    mixture = random_mixture((batch,), slots, 2, seed=13)
+    used = torch.rand(batch, slots, generator=torch.Generator().manual_seed(14)) < torch.linspace(0.1, 1.0, batch)[:, None]
+    mixture = GaussianMixture(torch.where(used, mixture.log_weights, -math.inf), mixture.means, mixture.covs)
+    reduced = reduce(mixture, keep, prune=0.0)
+    half = torch.arange(batch) % 2 == 0
+    for other_used in (torch.arange(slots) == 0, torch.ones(slots, dtype=torch.bool)):
+        others = torch.where(other_used, torch.zeros(()), -math.inf).expand(batch, slots)
+        beside = GaussianMixture(torch.where(half[:, None], mixture.log_weights, others), mixture.means, mixture.covs)
+        again = reduce(beside, keep, prune=0.0)
+        for field in ("log_weights", "means", "covs"):
+            assert torch.equal(getattr(again, field)[half], getattr(reduced, field)[half])
+
+
 def test_reduce_is_exact_for_weights_that_underflow_and_prunes_when_asked():
     mixture = GaussianMixture(torch.tensor([[0.0, -800.0, -801.0, -5.0]], **F64), torch.tensor([[[0.0], [1.0], [2.0], [3.0]]], **F64),
                               torch.ones(1, 4, 1, 1, **F64))

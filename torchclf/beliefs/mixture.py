@@ -344,6 +344,80 @@ def _log_det(covs: Tensor) -> Tensor:
     return 2.0 * factor.diagonal(dim1=-2, dim2=-1).clamp_min(torch.finfo(covs.dtype).tiny).log().sum(-1)
 
 
+def _merge_down(lw: Tensor, means: Tensor, covs: Tensor, components: int) -> tuple[Tensor, Tensor, Tensor]:
+    """``reduce``'s step 2 on log-weights [..., M], means [..., M, n], covs [..., M, n, n]: each round merges one
+    pair in every mixture that still uses more than ``components`` slots, and computes on those mixtures alone
+    (the discrepancy of every pair is most of the work, and most mixtures need few rounds or none)."""
+    batch, total, n = lw.shape[:-1], lw.shape[-1], means.shape[-1]
+    lw = lw.reshape(-1, total)
+    means = means.expand(*batch, total, n).reshape(-1, total, n)
+    covs = covs.expand(*batch, total, n, n).reshape(-1, total, n, n)
+    rows = (torch.isfinite(lw).sum(-1) > components).nonzero().squeeze(-1)
+    for _ in range(total - components):  # a round retires one slot per mixture (bounded even where costs are NaN)
+        if not rows.numel():
+            break
+        merged_lw, merged_means, merged_covs = _merge_one_pair(lw[rows], means[rows], covs[rows], rows, lw.shape[0])
+        lw = lw.index_copy(0, rows, merged_lw)
+        means = means.index_copy(0, rows, merged_means)
+        covs = covs.index_copy(0, rows, merged_covs)
+        rows = rows[torch.isfinite(merged_lw).sum(-1) > components]
+    return lw.reshape(*batch, total), means.reshape(*batch, total, n), covs.reshape(*batch, total, n, n)
+
+
+def _at_their_places(function, rows: Tensor, size: int, *values: Tensor) -> Tensor:
+    """``function(*values)`` for values [R] of the rows ``rows`` [R] of ``size`` mixtures, evaluated with each
+    value at its row's place in a [size] vector. torch's vectorized sigmoid and logaddexp round differently in
+    a vector's tail than in its body, so a mixture's merge must not depend on which others are merged with it:
+    this gives the bits of evaluating all ``size`` rows at once."""
+    placed = [torch.zeros(size, dtype=value.dtype, device=value.device).index_copy(0, rows, value) for value in values]
+    return function(*placed)[rows]
+
+
+def _merge_one_pair(lw: Tensor, means: Tensor, covs: Tensor, rows: Tensor, size: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Merge the pair of least Runnalls discrepancy in each of R mixtures (log-weights [R, M], means [R, M, n],
+    covs [R, M, n, n]), rows ``rows`` [R] of ``size`` mixtures: the pair's moments go to its first slot, the
+    second slot's weight to zero."""
+    total = lw.shape[-1]
+    alive = torch.isfinite(lw)
+    w = torch.softmax(lw, -1)
+    # the discrepancies only among the A slots in use (A the most any of the R mixtures uses), kept in slot order
+    # so that the first least pair is the same; a mixture that uses fewer is padded with unused slots
+    used = int(alive.sum(-1).max())
+    live = torch.argsort((~alive).to(torch.int8), dim=-1, stable=True)[:, :used]   # [R, A]
+    w_live, alive_live = w.gather(-1, live), alive.gather(-1, live)
+    means_live = means.gather(-2, live[..., None].expand(*live.shape, means.shape[-1]))
+    covs_live = covs.gather(-3, live[..., None, None].expand(*live.shape, *covs.shape[-2:]))
+    wi, wj = w_live.unsqueeze(-1), w_live.unsqueeze(-2)                    # [R, A, 1], [R, 1, A]
+    pair = (wi + wj).clamp_min(torch.finfo(w.dtype).tiny)
+    mi, mj = means_live.unsqueeze(-2), means_live.unsqueeze(-3)            # [R, A, 1, n], [R, 1, A, n]
+    # the moment-matched covariance of every pair (for its log-determinant)
+    merged_mean = (wi[..., None] * mi + wj[..., None] * mj) / pair[..., None]
+    di, dj = mi - merged_mean, mj - merged_mean
+    outer = lambda d: d.unsqueeze(-1) * d.unsqueeze(-2)  # noqa: E731
+    merged_cov = (wi[..., None, None] * (covs_live.unsqueeze(-3) + outer(di))
+                  + wj[..., None, None] * (covs_live.unsqueeze(-4) + outer(dj))) / pair[..., None, None]
+    log_det = _log_det(covs_live)
+    cost = 0.5 * (pair * _log_det(symmetrize(merged_cov)) - wi * log_det.unsqueeze(-1) - wj * log_det.unsqueeze(-2))
+    usable = alive_live.unsqueeze(-1) & alive_live.unsqueeze(-2) & ~torch.eye(used, dtype=torch.bool, device=lw.device)
+    cost = torch.where(usable, cost, torch.full_like(cost, math.inf))
+    best = cost.flatten(-2).argmin(-1)                                     # [R]
+    i, j = live.gather(-1, (best // used)[:, None])[:, 0], live.gather(-1, (best % used)[:, None])[:, 0]
+    lw_i, lw_j = _component(lw, i, 0), _component(lw, j, 0)
+    # w_i / (w_i + w_j) from log-weights: no underflow for tiny weights
+    share_i = _at_their_places(torch.sigmoid, rows, size, lw_i - lw_j)
+    new_mean, new_cov = moment_match(
+        torch.stack([share_i, 1.0 - share_i], -1),
+        torch.stack([_component(means, i, 1), _component(means, j, 1)], -2),
+        torch.stack([_component(covs, i, 2), _component(covs, j, 2)], -3))
+    slot = torch.arange(total, device=lw.device)
+    at_i, at_j = slot == i.unsqueeze(-1), slot == j.unsqueeze(-1)
+    log_pair = _at_their_places(torch.logaddexp, rows, size, lw_i, lw_j)
+    lw = torch.where(at_j, torch.full_like(lw, -math.inf), torch.where(at_i, log_pair.unsqueeze(-1), lw))
+    means = torch.where(at_i.unsqueeze(-1), new_mean.unsqueeze(-2), means)
+    covs = torch.where(at_i[..., None, None], new_cov.unsqueeze(-3), covs)
+    return lw, means, covs
+
+
 def reduce(mixture: GaussianMixture, components: int, prune: float = 1e-4) -> GaussianMixture:
     """At most ``components`` components, preserving the mixture's mean and covariance:
 
@@ -351,7 +425,8 @@ def reduce(mixture: GaussianMixture, components: int, prune: float = 1e-4) -> Ga
        renormalized onto the others by the softmax; this is the only step that changes the moments);
     2. while more than ``components`` are in use, merge the pair with the smallest Runnalls
        discrepancy B(i, j) = [(w_i + w_j) log det P_ij - w_i log det P_i - w_j log det P_j] / 2,
-       P_ij the moment-matched covariance of the pair (one merge per step, batched over everything);
+       P_ij the moment-matched covariance of the pair (one merge per round, for every mixture that still
+       has too many; the others are not computed on);
     3. keep the ``components`` heaviest slots, in descending weight.
 
     With ``prune=0`` the moments are preserved exactly.
@@ -360,41 +435,8 @@ def reduce(mixture: GaussianMixture, components: int, prune: float = 1e-4) -> Ga
     if prune > 0:
         lw = torch.where(lw >= lw.amax(-1, keepdim=True) + math.log(prune), lw, torch.full_like(lw, -math.inf))
     means, covs = mixture.means, mixture.covs
-    total = lw.shape[-1]
-    for _ in range(max(total - components, 0)):
-        alive = torch.isfinite(lw)
-        excess = alive.sum(-1) > components  # [...] elements that still need a merge
-        if not bool(excess.any()):
-            break
-        w = torch.softmax(lw, -1)
-        wi, wj = w.unsqueeze(-1), w.unsqueeze(-2)                              # [..., M, 1], [..., 1, M]
-        pair = (wi + wj).clamp_min(torch.finfo(w.dtype).tiny)
-        mi, mj = means.unsqueeze(-2), means.unsqueeze(-3)                      # [..., M, 1, n], [..., 1, M, n]
-        # the moment-matched covariance of every pair (for its log-determinant)
-        merged_mean = (wi[..., None] * mi + wj[..., None] * mj) / pair[..., None]
-        di, dj = mi - merged_mean, mj - merged_mean
-        outer = lambda d: d.unsqueeze(-1) * d.unsqueeze(-2)  # noqa: E731
-        merged_cov = (wi[..., None, None] * (covs.unsqueeze(-3) + outer(di))
-                      + wj[..., None, None] * (covs.unsqueeze(-4) + outer(dj))) / pair[..., None, None]
-        log_det = _log_det(covs)
-        cost = 0.5 * (pair * _log_det(symmetrize(merged_cov)) - wi * log_det.unsqueeze(-1) - wj * log_det.unsqueeze(-2))
-        usable = alive.unsqueeze(-1) & alive.unsqueeze(-2) & ~torch.eye(total, dtype=torch.bool, device=lw.device)
-        cost = torch.where(usable, cost, torch.full_like(cost, math.inf))
-        best = cost.flatten(-2).argmin(-1)                                     # [...]
-        i, j = best // total, best % total
-        lw_i, lw_j = _component(lw, i, 0), _component(lw, j, 0)
-        share_i = torch.sigmoid(lw_i - lw_j)  # w_i / (w_i + w_j) from log-weights: no underflow for tiny weights
-        new_mean, new_cov = moment_match(
-            torch.stack([share_i, 1.0 - share_i], -1),
-            torch.stack([_component(means, i, 1), _component(means, j, 1)], -2),
-            torch.stack([_component(covs, i, 2), _component(covs, j, 2)], -3))
-        slot = torch.arange(total, device=lw.device)
-        at_i = (slot == i.unsqueeze(-1)) & excess.unsqueeze(-1)
-        at_j = (slot == j.unsqueeze(-1)) & excess.unsqueeze(-1)
-        log_pair = torch.logaddexp(lw_i, lw_j)
-        lw = torch.where(at_j, torch.full_like(lw, -math.inf), torch.where(at_i, log_pair.unsqueeze(-1), lw))
-        means = torch.where(at_i.unsqueeze(-1), new_mean.unsqueeze(-2), means)
-        covs = torch.where(at_i[..., None, None], new_cov.unsqueeze(-3), covs)
+    if lw.shape[-1] > components:
+        lw, means, covs = _merge_down(lw, means, covs, components)
     order = lw.argsort(-1, descending=True)[..., :components]
     keep_lw = lw.gather(-1, order)
     keep_means = means.gather(-2, order[..., None].expand(*order.shape, means.shape[-1]))
