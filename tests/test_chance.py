@@ -845,12 +845,49 @@ def test_a_discrete_tree_search_takes_the_open_loop_constraint_too():
     assert values["open-loop"] > values["tree"]  # the wider beliefs prune more inputs
 
 
+@pytest.mark.parametrize("components", [1, 2])
+def test_the_tree_size_estimate_covers_what_autograd_saves_with_every_kind_of_penalty(components):
+    """The estimate against the bytes autograd keeps for the backward pass (unique storages of the saved tensors),
+    per tree node, on the tunnel with N = 10: without a penalty, with one on the tree's own beliefs, per hypothesis,
+    on the open-loop beliefs and on each hypothesis's own course. Without the penalty's factor the two-component
+    tree with a penalty saves about 1,650 bytes a node against an estimate of 1,440."""
+    from torchclf.tree.kernel import check_tree_size, expand_tree, penalty_beliefs
+    system, roots, horizon = tc.systems.tunnel(), 100, 10
+    ukf = tc.UKF(system, tc.UnscentedSettings.isas())
+    means = torch.tensor([4.0, 0.0], **F64).expand(roots, 2)
+    cov = (0.3 * torch.eye(2, **F64)).expand(roots, 2, 2)
+    root = tc.Gaussian(means.clone(), cov.clone()) if components == 1 else tc.GaussianMixture(
+        torch.tensor([0.6, 0.4], **F64).log().expand(roots, 2).clone(), torch.stack([means, -means], 1),
+        cov.unsqueeze(1).expand(roots, 2, 2, 2).clone())
+    floor = None if components == 1 else 0.05
+    cases = [(None, None)] + [(ChancePenalty(system.state_constraints, 0.01, 1e3, "augmented-lagrangian",
+                                             hypothesis_floor=floor, prediction=prediction), prediction)
+                              for prediction in ("tree", "open-loop", "hypothesis")]
+    for penalty, prediction in cases:
+        controls = (0.05 * torch.randn(roots, horizon, 1, generator=torch.Generator().manual_seed(0), **F64)).requires_grad_(True)
+        seen, saved = set(), [0]
+
+        def pack(tensor):
+            storage = tensor.untyped_storage()
+            if storage.data_ptr() not in seen:
+                seen.add(storage.data_ptr())
+                saved[0] += storage.nbytes()
+            return tensor
+
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
+            expand_tree(ukf, tc.Expected(), root, horizon, controls=controls, stage_penalty=penalty)
+        kept = None if penalty is None else penalty_beliefs(prediction, tc.Expected(), horizon)
+        estimate = check_tree_size(horizon, 1, roots, 2, torch.float64, components=components, penalty_beliefs=kept)
+        assert saved[0] <= estimate <= 1.5 * saved[0], (prediction, saved[0] / (roots * (horizon + 1)))
+
+
 def test_the_open_loop_memory_estimate_counts_only_where_its_beliefs_are_its_own():
     from torchclf.tree.kernel import check_tree_size, penalty_beliefs, penalty_beliefs_differ
     from torchclf.tree.rules import FirstDepths, NoMeasurement
     plain = check_tree_size(10, 3, 50, 2, torch.float64)
-    assert check_tree_size(10, 3, 50, 2, torch.float64, penalty_beliefs="open-loop") == plain * 4 // 3
-    assert check_tree_size(10, 3, 50, 2, torch.float64, penalty_beliefs="hypothesis") == plain * 5 // 3
+    assert check_tree_size(10, 3, 50, 2, torch.float64, penalty_beliefs="tree") == plain * 5 // 4
+    assert check_tree_size(10, 3, 50, 2, torch.float64, penalty_beliefs="open-loop") == plain * 5 // 3
+    assert check_tree_size(10, 3, 50, 2, torch.float64, penalty_beliefs="hypothesis") == plain * 21 // 10
     with pytest.raises(ValueError, match="penalty_beliefs must be one of"):
         check_tree_size(10, 3, 50, 2, torch.float64, penalty_beliefs=True)
     assert penalty_beliefs_differ(tc.Expected(), 3)

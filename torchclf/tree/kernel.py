@@ -128,18 +128,19 @@ class BeliefTree:
         return len(self.stage_costs)
 
 
-PENALTY_BELIEF_MEMORY = {"tree": (1, 1), "open-loop": (4, 3), "hypothesis": (5, 3)}
-"""The tree's memory with a chance penalty on beliefs of their own, against the plain tree's: "open-loop" a third
-more, "hypothesis" (its own update too) two thirds. Measured on the tunnel, N = 10, as the bytes autograd saves for
-the backward pass per node: 1.24 and 1.29 times the plain tree's (open-loop) and 1.60 and 1.68 (hypothesis) with two
-components and one; an earlier peak measurement of open-loop gave 728 bytes per node against 551."""
+PENALTY_BELIEF_MEMORY = {None: (1, 1), "tree": (5, 4), "open-loop": (5, 3), "hypothesis": (21, 10)}
+"""The tree's memory with a chance penalty, against the plain tree's (None: no penalty), by the beliefs it is evaluated
+on: the tree's own ("tree"), beliefs of its own beside them ("open-loop"), and those with their own update too
+("hypothesis"). Measured on the tunnel, N = 10, as the bytes autograd saves for the backward pass per node: a penalty
+on the tree's own beliefs 1.22-1.24 times the plain tree's (one component and two), "open-loop" 1.24-1.29 times that,
+"hypothesis" 1.60-1.68 times that."""
 SMALL_TREE_BYTES = 2**28
 """Trees estimated below this size are built without checking the available memory."""
 
 
 def check_tree_size(horizon: int, branches: int, roots: int, state_dim: int, dtype: torch.dtype,
                     controls_per_node: int = 1, budget: int | None = None, device=None, components: int = 1,
-                    penalty_beliefs: str = "tree") -> int:
+                    penalty_beliefs: str | None = None) -> int:
     """Estimate the peak memory of one forward + backward pass over the tree and refuse a tree that
     does not fit, with the numbers. Returns the estimate in bytes.
 
@@ -147,8 +148,9 @@ def check_tree_size(horizon: int, branches: int, roots: int, state_dim: int, dty
     autograd keeps (measured peaks on the tunnel, n = 2, float64: 380-770 bytes per node; the
     estimate, 720, errs on the safe side). ``budget`` defaults to 80% of the memory available now
     on ``device`` (host memory, or the GPU's free memory for CUDA). A mixture node of ``components``
-    components counts that many times. A chance penalty on beliefs that the tree keeps beside its own
-    (``penalty_beliefs``, where ``penalty_beliefs_differ``) scales it by ``PENALTY_BELIEF_MEMORY``.
+    components counts that many times. A chance penalty scales it by ``PENALTY_BELIEF_MEMORY``:
+    ``penalty_beliefs`` names the beliefs it is evaluated on (``penalty_beliefs(prediction, rule, horizon)``), None
+    where the tree has no penalty.
     """
     nodes = roots * sum(tree_nodes(horizon, branches, controls_per_node))
     itemsize = torch.empty((), dtype=dtype).element_size()
@@ -424,7 +426,7 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
     kept = penalty_beliefs(penalty_prediction, rule, horizon)
     own = kept != "tree"  # the penalty's beliefs are their own at some depth
     check_tree_size(horizon, branches, batch, system.state_dim, root.dtype, controls_per_node, device=root.device,
-                    components=components, penalty_beliefs=kept)
+                    components=components, penalty_beliefs=None if stage_penalty is None else kept)
 
     belief = root.unsqueeze(-1)  # [B, 1]
     one = torch.ones(1, dtype=root.dtype, device=root.device)
