@@ -104,6 +104,20 @@ def test_reduce_merges_greedily_by_brute_force_whatever_the_other_mixtures_of_it
             assert torch.equal(getattr(again, field)[half], getattr(reduced, field)[half])
 
 
+def test_reduce_merges_pairs_whose_discrepancy_overflows_instead_of_dropping_a_weight():
+    """Means so far apart that every pair's discrepancy is +inf: each merge still joins two used components (the
+    weight is kept), and a count below 1 is refused."""
+    means = torch.tensor([0.0, 1e200, -1e200, 2e200, -2e200, 3e200, -3e200, 4e200], **F64)[:, None]
+    for first in (-math.inf, 0.0):  # slot 0 unused, and used
+        log_weights = torch.tensor([first, 0, 0, 0, 0, 0, 0, 0], **F64)
+        reduced = reduce(GaussianMixture(log_weights, means, torch.ones(8, 1, 1, **F64)), 6, prune=0.0)
+        assert torch.isfinite(reduced.log_weights).sum() == 6
+        assert torch.logsumexp(reduced.log_weights, -1).item() == pytest.approx(torch.logsumexp(log_weights, -1).item())
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="components must be an integer"):
+            reduce(random_mixture((2,), 4, 2), bad)
+
+
 def test_reduce_is_exact_for_weights_that_underflow_and_prunes_when_asked():
     mixture = GaussianMixture(torch.tensor([[0.0, -800.0, -801.0, -5.0]], **F64), torch.tensor([[[0.0], [1.0], [2.0], [3.0]]], **F64),
                               torch.ones(1, 4, 1, 1, **F64))

@@ -399,7 +399,9 @@ def _merge_one_pair(lw: Tensor, means: Tensor, covs: Tensor, rows: Tensor, size:
     log_det = _log_det(covs_live)
     cost = 0.5 * (pair * _log_det(symmetrize(merged_cov)) - wi * log_det.unsqueeze(-1) - wj * log_det.unsqueeze(-2))
     usable = alive_live.unsqueeze(-1) & alive_live.unsqueeze(-2) & ~torch.eye(used, dtype=torch.bool, device=lw.device)
-    cost = torch.where(usable, cost, torch.full_like(cost, math.inf))
+    # a usable pair whose discrepancy overflows still comes before every unusable one, so that a merge never
+    # pairs a slot with itself (which would drop its weight)
+    cost = torch.where(usable, cost.clamp_max(torch.finfo(cost.dtype).max), torch.full_like(cost, math.inf))
     best = cost.flatten(-2).argmin(-1)                                     # [R]
     i, j = live.gather(-1, (best // used)[:, None])[:, 0], live.gather(-1, (best % used)[:, None])[:, 0]
     lw_i, lw_j = _component(lw, i, 0), _component(lw, j, 0)
@@ -431,6 +433,8 @@ def reduce(mixture: GaussianMixture, components: int, prune: float = 1e-4) -> Ga
 
     With ``prune=0`` the moments are preserved exactly.
     """
+    if isinstance(components, bool) or not isinstance(components, int) or components < 1:
+        raise ValueError(f"reduce: components must be an integer >= 1, got {components!r}")
     lw = mixture.log_weights
     if prune > 0:
         lw = torch.where(lw >= lw.amax(-1, keepdim=True) + math.log(prune), lw, torch.full_like(lw, -math.inf))
