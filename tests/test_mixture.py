@@ -316,8 +316,9 @@ def normal_cdf(z):
 @pytest.mark.parametrize("seed", [10, 11, 12])
 def test_the_mixture_follows_the_particle_posterior_at_the_tunnel_centre_and_the_ukf_does_not(seed):
     """P(x > 0 | y_1..k) against a 1e5-particle filter, the true state started near the centre, 30 steps,
-    inputs 0 then +-0.1. Measured over held-out trajectories (the defaults were chosen on seeds 0-5):
-    the mixture stays within 0.010-0.065 of the particle filter; this asserts 0.1. The UKF is off by up to 0.99."""
+    inputs 0 then +-0.1. Measured on seeds 10-15 with these inputs: the default mixture stays within 0.019-0.044 of
+    the particle filter (the earlier defaults, split threshold 0.01, prior check, three-way: 0.010-0.045); this
+    asserts 0.1. The UKF is off by up to 0.99."""
     system = tc.systems.tunnel(initial_mean=(0.3, 0.0))
     settings = tc.UnscentedSettings.isas()
     g = torch.Generator().manual_seed(seed)
