@@ -122,8 +122,8 @@ class DiscreteCLF(Planner):
     def check_size(self, batch: int) -> None:
         check_tree_size(self.settings.horizon, self._depth_branches(), batch, self.system.state_dim, self.system.dtype,
                         controls_per_node=self.inputs.shape[0], device=self.system.device, components=self.components,
-                        penalty_beliefs=None if self.penalty is None else penalty_beliefs(
-                            self.penalty.prediction, self.settings.measurement_rule, self.settings.horizon))
+                        penalty_beliefs=penalty_beliefs(getattr(self.penalty, "prediction", None),
+                                                        self.settings.measurement_rule, self.settings.horizon))
 
     def _plan(self, belief: Gaussian | GaussianMixture, k: int, until: float | None = None) -> PlanResult:
         # one tree search of fixed size: a deadline does not change it

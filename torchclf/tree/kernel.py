@@ -216,10 +216,12 @@ def penalty_beliefs_differ(rule: MeasurementRule, horizon: int) -> bool:
     return any(rule.at_depth(d).updates for d in range(horizon - 1))
 
 
-def penalty_beliefs(prediction: str, rule: MeasurementRule, horizon: int) -> str:
-    """What a tree of ``rule`` and ``horizon`` keeps beside its own beliefs for a penalty of ``prediction``
-    (``check_tree_size``'s ``penalty_beliefs``): ``prediction`` where its beliefs differ from the tree's, else
-    "tree"."""
+def penalty_beliefs(prediction: str | None, rule: MeasurementRule, horizon: int) -> str | None:
+    """What a tree of ``rule`` and ``horizon`` evaluates a penalty of ``prediction`` on (``check_tree_size``'s
+    ``penalty_beliefs``): ``prediction`` where its beliefs differ from the tree's, else "tree"; None (no penalty)
+    for None."""
+    if prediction is None:
+        return None
     return prediction if prediction != "tree" and penalty_beliefs_differ(rule, horizon) else "tree"
 
 
@@ -423,10 +425,10 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
                          f"{penalty_prediction!r}")
     if penalty_prediction != "tree" and stage_penalty is None:
         raise ValueError("expand_tree: penalty_prediction says where stage_penalty is evaluated, but there is none")
-    kept = penalty_beliefs(penalty_prediction, rule, horizon)
-    own = kept != "tree"  # the penalty's beliefs are their own at some depth
+    kept = penalty_beliefs(None if stage_penalty is None else penalty_prediction, rule, horizon)
+    own = kept not in (None, "tree")  # the penalty's beliefs are their own at some depth
     check_tree_size(horizon, branches, batch, system.state_dim, root.dtype, controls_per_node, device=root.device,
-                    components=components, penalty_beliefs=None if stage_penalty is None else kept)
+                    components=components, penalty_beliefs=kept)
 
     belief = root.unsqueeze(-1)  # [B, 1]
     one = torch.ones(1, dtype=root.dtype, device=root.device)

@@ -295,8 +295,8 @@ class ApproxCLF(Planner):
         copies = self.optimizer().copies(self._variables(self._branches))  # e.g. Newton's stencil
         check_tree_size(self.settings.horizon, self._branches, batch * self.settings.candidates * copies,
                         self.system.state_dim, self.system.dtype, device=self.system.device, components=self.components,
-                        penalty_beliefs=None if self._chance is None else penalty_beliefs(
-                            self._chance.prediction, self.settings.measurement_rule, self.settings.horizon))
+                        penalty_beliefs=penalty_beliefs(getattr(self._chance, "prediction", None),
+                                                        self.settings.measurement_rule, self.settings.horizon))
 
     @property
     def warm_start(self) -> Tensor | None:
