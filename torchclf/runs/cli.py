@@ -1,7 +1,7 @@
 """The ``torchclf`` command line: run a scenario, redraw its figures, print its table.
 
     torchclf run CONFIG.toml [--runs N] [--steps N] [--seed S | --seeds S1 S2 ...] [--methods A B]
-                             [--out DIR] [--resume DIR]
+                             [--out DIR] [--resume DIR] [--workers N]
     torchclf sweep SWEEP.toml [--backend serial|ray] [--address ADDR] [--workers N] [--out DIR] [--resume DIR]
                               [--runs N] [--steps N] [--seeds S1 S2 ...]
     torchclf plot RESULTS_DIR      (a run's folder, or a sweep's)
@@ -19,6 +19,7 @@ from datetime import datetime
 from pathlib import Path
 
 from .config import ConfigError, load_config
+from .pool import WorkerLost
 from .store import ResultsError
 
 log = logging.getLogger("torchclf")
@@ -40,12 +41,16 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                              "with footprint-based safety stops)")
     parser.add_argument("--out", type=Path, help="output folder (default results/<timestamp>)")
     parser.add_argument("--resume", type=Path, metavar="DIR", help="continue an interrupted run in DIR")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="worker processes for the (method, seed) simulations, one torch thread each (default: "
+                             "$TORCHCLF_WORKERS, else the machine's cores; 1 runs them in this process); the records "
+                             "are the same either way")
 
 
 def check_options(args) -> None:
     """Refuse options that contradict each other, or that the command would drop without a word."""
     backend, address = getattr(args, "backend", None), getattr(args, "address", None)
-    if getattr(args, "workers", None) is not None and backend != "ray" and not address:
+    if getattr(args, "command", None) == "sweep" and args.workers is not None and backend != "ray" and not address:
         raise ConfigError(f"--workers {args.workers}: applies to --backend ray (the serial backend runs one task "
                           "at a time)")
     if address and backend == "serial":
@@ -158,11 +163,22 @@ def run_from_args(config_path: Path, args) -> Path:
     config = load_config(config_path, overrides_of(args))
     out = args.resume or args.out or default_out()
     started = time.perf_counter()
-    run_experiment(config, out, resume=args.resume is not None)
+    run_experiment(config, out, resume=args.resume is not None, workers=workers_of(args))
     written = write_report(out)
     print((out / "table.md").read_text())
     print(f"wall time {time.perf_counter() - started:.0f} s; wrote " + ", ".join(str(p) for p in [out / "results.json", *written]))
     return out
+
+
+def workers_of(args) -> int:
+    """--workers, checked; the machine's cores where it is not given."""
+    from .pool import check_workers, default_workers
+
+    workers = getattr(args, "workers", None)
+    try:
+        return default_workers() if workers is None else check_workers(workers)
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
 
 
 def sweep_from_args(args) -> Path:
@@ -251,7 +267,7 @@ def exit_code(program: str, command) -> int:
     except (ConfigError, ResultsError) as error:
         print(f"{program}: {error}", file=sys.stderr)
         return 2
-    except SweepFailed as error:
+    except (SweepFailed, WorkerLost) as error:
         print(f"{program}: {error}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as interrupt:

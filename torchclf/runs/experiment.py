@@ -249,9 +249,15 @@ def _prepare_output(out: Path, resume: bool) -> None:
 
 
 def run_experiment(config: Config, out: Path, *, resume: bool = False,
-                   progress: Callable[[str], Callable] | None = ProgressLine) -> dict:
+                   progress: Callable[[str], Callable] | None = ProgressLine, workers: int = 1) -> dict:
     """Simulate every method of the config on every seed (common random numbers) and write the results.
-    Returns results.json's content."""
+    Returns results.json's content.
+
+    ``workers`` > 1 runs the (method, seed) simulations in that many worker processes (``pool.py``), one torch
+    thread each; the records are the same bit for bit as in-process, and each is written as it returns."""
+    from .pool import WORKER_THREADS, check_workers
+
+    workers = check_workers(workers)
     out = Path(out)
     methods = methods_of(config)
     system = config.make_system()
@@ -326,40 +332,64 @@ def run_experiment(config: Config, out: Path, *, resume: bool = False,
             records[method.label] = method_record(method, planners[method.label], [r for r, _ in done],
                                                   sum(t for _, t in done), system)
     save()
+    done = {key: value for key, value in finished.items() if value[0] is not None}  # (label, seed) -> (result, s)
     for method in methods:
         if method.label in records:
             log.info("resume: %s already complete on every seed", method.label)
             continue
-        planner, results, wall = planners[method.label], [], 0.0
         for seed in seeds:
-            path = _seed_path(out, method, seed)
-            expected = provenance(config, method, seed, resolved_system)
-            result, elapsed = finished.get((method.label, seed), (None, 0.0))
-            if result is not None:
+            if (method.label, seed) in done:
                 log.info("resume: %s seed %d already complete", method.label, seed)
-                wall += elapsed
-            else:
-                label = method.label if len(seeds) == 1 else f"{method.label} s{seed}"
-                started = time.perf_counter()
-                result = run_method(config, method, seed, system=system, planner=planner,
-                                    progress=progress(label) if progress else None)
-                elapsed = time.perf_counter() - started
-                write_json_atomic(path, seal({"schema": SCHEMA_VERSION, "provenance": expected, "label": method.label,
-                                              "seed": seed, "complete": result.complete,
-                                              "wall_time_s": elapsed, "config": header["config"],
-                                              "environment": header["environment"], "result": result.to_dict()}),
-                                  indent=None)
-                wall += elapsed
-            if result.complete:
-                results.append(result)
-            else:  # keep the seeds finished before the interruption
-                if results:
-                    records[method.label] = {**method_record(method, planner, results, wall, system), "complete": False}
-                save()
-                raise KeyboardInterrupt(f"interrupted during {method.label} seed {seed}; partial results saved in {out}")
-        records[method.label] = method_record(method, planner, results, wall, system)
-        save()
+    by_label = {method.label: method for method in methods}
+
+    def finish(label: str, seed: int, result: SimulationResult, elapsed: float) -> None:
+        """Write one simulation's file; once a method has every seed, its record and results.json."""
+        method = by_label[label]
+        write_json_atomic(_seed_path(out, method, seed),
+                          seal({"schema": SCHEMA_VERSION, "provenance": provenance(config, method, seed, resolved_system),
+                                "label": label, "seed": seed, "complete": result.complete, "wall_time_s": elapsed,
+                                "config": header["config"], "environment": header["environment"],
+                                "result": result.to_dict()}), indent=None)
+        done[label, seed] = result, elapsed
+        if not result.complete:  # keep the seeds finished before the interruption
+            kept = [done[label, s] for s in seeds if (label, s) in done and done[label, s][0].complete]
+            if kept:
+                records[label] = {**method_record(method, planners[label], [r for r, _ in kept],
+                                                  sum(t for _, t in kept), system), "complete": False}
+            save()
+            raise KeyboardInterrupt(f"interrupted during {label} seed {seed}; partial results saved in {out}")
+        if all((label, s) in done for s in seeds):
+            ours = [done[label, s] for s in seeds]
+            records[label] = method_record(method, planners[label], [r for r, _ in ours], sum(t for _, t in ours),
+                                           system)
+            save()
+
+    todo = [(method.label, seed) for method in methods if method.label not in records for seed in seeds
+            if (method.label, seed) not in done]
+    if workers > 1 and len(todo) > 1:
+        from .pool import WorkerLost, run_in_workers
+
+        def cost(task):  # the largest trees first, a mixture filter before a single one: the longest tasks start first
+            method = by_label[task[0]]
+            return -(planners[method.label].tree_nodes() or 0) * (2 if method.filter.mixture else 1)
+
+        header["environment"]["torch_threads"] = WORKER_THREADS  # the simulations' own, which --check reproduces
+        try:
+            run_in_workers(config, sorted(todo, key=cost), workers, finish,
+                           None if progress is None else lambda label, seed: progress(_task_label(label, seed, seeds)))
+        except WorkerLost as error:
+            raise WorkerLost(f"{error}; rerun with --resume {out} to finish the job") from None
+    else:
+        for label, seed in todo:
+            started = time.perf_counter()
+            result = run_method(config, by_label[label], seed, system=system, planner=planners[label],
+                                progress=progress(_task_label(label, seed, seeds)) if progress else None)
+            finish(label, seed, result, time.perf_counter() - started)
     return save()
+
+
+def _task_label(label: str, seed: int, seeds) -> str:
+    return label if len(seeds) == 1 else f"{label} s{seed}"
 
 
 def paired(records: dict[str, dict]) -> list[dict]:
