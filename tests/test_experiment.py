@@ -39,6 +39,7 @@ def benchmark(*args, env=None):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env)
 
 
+@pytest.mark.xdist_group("processes")  # starts Ray, worker pools or kills processes: one at a time
 @pytest.mark.slow
 def test_kill_midway_then_resume_gives_the_uninterrupted_results(tmp_path):
     config = tmp_path / "small.toml"

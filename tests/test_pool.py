@@ -46,6 +46,7 @@ def records(folder: Path) -> dict:
             for path in sorted(folder.rglob("*.json"))}
 
 
+@pytest.mark.xdist_group("processes")  # starts Ray, worker pools or kills processes: one at a time
 @pytest.mark.slow
 def test_workers_give_the_records_of_a_serial_run_bit_for_bit(tmp_path):
     config = config_from_dict(tomllib.loads(THREE), "three.toml")
@@ -95,6 +96,7 @@ def _workers_of(pid: int) -> list[int]:
     return [int(c) for c in children if b"resource_tracker" not in Path(f"/proc/{c}/cmdline").read_bytes()]
 
 
+@pytest.mark.xdist_group("processes")  # starts Ray, worker pools or kills processes: one at a time
 @pytest.mark.slow
 def test_a_killed_worker_keeps_the_finished_files_and_resume_finishes_the_job(tmp_path):
     config_path = tmp_path / "run.toml"

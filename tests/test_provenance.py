@@ -366,6 +366,7 @@ def closed_port() -> int:
     (None, r"nothing answers at 127.0.0.1:\d+"),
     ("auto", r"--address auto: cannot connect to a Ray cluster \(ConnectionError"),
 ])
+@pytest.mark.xdist_group("processes")  # starts Ray, worker pools or kills processes: one at a time
 def test_a_ray_address_without_a_cluster_is_refused_before_anything_is_written(tmp_path, capsys, address, message):
     pytest.importorskip("ray")
     import re

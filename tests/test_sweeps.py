@@ -87,6 +87,7 @@ def test_a_task_record_equals_the_scenario_run_of_the_same_config(serial_sweep, 
     assert record["total_costs"] == direct["total_costs"] and record["stop_steps"] == direct["stop_steps"]
 
 
+@pytest.mark.xdist_group("processes")  # starts Ray, worker pools or kills processes: one at a time
 @pytest.mark.slow
 def test_serial_and_ray_give_identical_result_files(serial_sweep, tmp_path):
     path, serial = serial_sweep
@@ -98,6 +99,7 @@ def test_serial_and_ray_give_identical_result_files(serial_sweep, tmp_path):
     assert len(timing["tasks"]) == 8
 
 
+@pytest.mark.xdist_group("processes")  # starts Ray, worker pools or kills processes: one at a time
 @pytest.mark.slow
 def test_a_killed_sweep_resumes_to_the_same_files(serial_sweep, tmp_path):
     path, serial = serial_sweep
