@@ -118,12 +118,16 @@ def measure(planner, groups) -> dict:
         statuses.append(result.status)
     single = []
     k, belief = groups[0]
+    step = getattr(planner, "compiled_step", None)
+    calls = step.calls if step is not None else 0
     for row in range(min(SINGLE, belief.batch_shape[0])):
         planner.reset()
         one = belief[torch.tensor([row])]
         tick = time.perf_counter()
         planner.plan(one, k)
         single.append(time.perf_counter() - tick)
+    step = getattr(planner, "compiled_step", None)  # compiled calls per one-robot plan (None: runs eagerly)
+    calls_per_plan = None if step is None else (step.calls - calls) / len(single)
     batched = []
     pooled = _cat([belief for _, belief in groups])
     batch = pooled[torch.arange(min(BATCH, pooled.batch_shape[0]))]
@@ -133,7 +137,8 @@ def measure(planner, groups) -> dict:
         planner.plan(batch, k)
         batched.append(time.perf_counter() - tick)
     return {"objectives": torch.cat(objectives), "statuses": torch.cat(statuses),
-            "single_ms": 1e3 * statistics.median(single), "batch_ms": 1e3 * statistics.median(batched)}
+            "single_ms": 1e3 * statistics.median(single), "batch_ms": 1e3 * statistics.median(batched),
+            "compiled_calls_per_plan": calls_per_plan}
 
 
 def quality(objectives: torch.Tensor, reference: torch.Tensor) -> dict:
@@ -180,7 +185,8 @@ def planner_job(config_path: Path, out: Path, method_names=None, compiled: bool 
                 continue
             measured = measure(planner, groups)
             row = {"method": method.label, "optimizer": name, "beliefs": int(measured["objectives"].numel()),
-                   "single_robot_ms": measured["single_ms"], f"batch_{BATCH}_ms": measured["batch_ms"]}
+                   "single_robot_ms": measured["single_ms"], f"batch_{BATCH}_ms": measured["batch_ms"],
+                   "compiled_calls_per_plan": measured["compiled_calls_per_plan"]}
             if reference is None:
                 reference = measured
             else:
@@ -207,6 +213,8 @@ def planner_job(config_path: Path, out: Path, method_names=None, compiled: bool 
 def _line(row: dict) -> str:
     text = f"{row['method']:18s} {row['optimizer']:36s} one robot {row['single_robot_ms']:8.1f} ms   " \
            f"B={BATCH} {row[f'batch_{BATCH}_ms']:8.1f} ms"
+    if row.get("compiled_calls_per_plan") is not None:
+        text += f"   {row['compiled_calls_per_plan']:.0f} compiled calls per plan"
     if "mean_change" in row:
         text += (f"   objective vs reference: mean {row['mean_change']:+.2e}, worst {row['worst_change']:+.2e}, "
                  f"not higher on {100 * row['share_not_higher']:.1f}%")
@@ -239,5 +247,10 @@ def markdown(result: dict) -> str:
         quality_cells += " | -" if long_share is None else f" | {100 * long_share:.1f}%"
         lines.append(f"| {r['method']} | {r['optimizer']} | {r['single_robot_ms']:.1f} | {r[f'batch_{BATCH}_ms']:.1f} "
                      f"| {ratio} | {quality_cells} |")
+    calls = [f"{r['optimizer']}: {r['compiled_calls_per_plan']:.0f}" for r in result["rows"]
+             if r.get("compiled_calls_per_plan") is not None]
+    if calls:
+        lines += ["", "Compiled depth-step calls per one-robot plan (forward; each with its backward): "
+                  + "; ".join(calls) + "."]
     lines += ["", f"Wall time {result['wall_time_s']:.0f} s. Machine: {result['environment'].get('machine', '')}."]
     return "\n".join(lines) + "\n"

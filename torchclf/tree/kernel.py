@@ -274,6 +274,8 @@ class CompiledDepthStep:
         self.ukf, self.rule = ukf, rule
         self.compile_seconds = 0.0
         self.compiled_cases: list[str] = []
+        self.calls = 0
+        """Compiled forward calls so far (one per depth of every evaluation; their backward passes come on top)."""
         bank = GaussianSumUKF.bank(ukf)
 
         def flat_step(parts: tuple[Tensor, ...], u: Tensor, k: int):
@@ -347,6 +349,7 @@ class CompiledDepthStep:
         case = f"{'mixture' if len(flat) == 4 else 'gaussian'} {flat_u.dtype} {flat_u.device}"
         if case not in self.compiled_cases:
             self._compile(case, flat, flat_u, k)
+        self.calls += 1
         stage, predicted, posterior, weights = self._step(flat, flat_u, k)
         shape = (batch, nodes, C)
         predicted = _belief(tuple(t[:rows].reshape(*shape, *t.shape[1:]) for t in predicted))
