@@ -63,6 +63,9 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     if args.check:
         return check_job(args)
+    if args.workers is not None and (args.kernel or args.planners):
+        parser.error("--workers: --kernel and --planners time plans in this process; --workers is for a scenario's "
+                     "simulations")
     if args.kernel:
         from torchclf.bench.kernel import kernel_job
 
@@ -104,6 +107,9 @@ def check_job(args) -> int:
     def job():
         if others:
             raise ConfigError(f"--check reruns exactly what {args.check} records: {', '.join(others)} would change it")
+        if args.workers is not None:
+            raise ConfigError(f"--workers {args.workers}: --check reruns in this process, on the torch threads "
+                              f"{args.check} records")
         out = args.out or default_out("check-")
         outcome["report"] = check_results(args.check, out)
         print((out / "check.md").read_text())

@@ -6,7 +6,7 @@ import torch
 
 torch.set_num_threads(1)
 # the suite runs its files in parallel (pytest-xdist): a run spawns worker processes only where a test asks for them
-os.environ.setdefault("TORCHCLF_WORKERS", "1")
+os.environ["TORCHCLF_WORKERS"] = "1"
 
 
 @pytest.fixture

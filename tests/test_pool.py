@@ -51,13 +51,19 @@ def records(folder: Path) -> dict:
 def test_workers_give_the_records_of_a_serial_run_bit_for_bit(tmp_path):
     config = config_from_dict(tomllib.loads(THREE), "three.toml")
     serial = run_experiment(config, tmp_path / "serial", progress=None)
-    lines = []
-    pooled = run_experiment(config, tmp_path / "pooled", workers=2,
-                            progress=lambda label: (lambda done, steps, stops: lines.append((label, done))))
+    bars, lines = [], []
+
+    def progress(label):  # one progress line per task, updated as its worker reports
+        bars.append(label)
+        return lambda done, steps, stops: lines.append((label, done))
+
+    pooled = run_experiment(config, tmp_path / "pooled", workers=2, progress=progress)
     assert records(tmp_path / "serial") == records(tmp_path / "pooled")
     assert len(records(tmp_path / "pooled")) == 1 + 3 * 2  # results.json and every (method, seed)
     assert list(pooled["methods"]) == list(serial["methods"]) == ["ApproxCLF", "DiscreteCLF", "LQG"]
-    assert {label for label, _ in lines} == {f"{m} s{s}" for m in ("ApproxCLF", "DiscreteCLF", "LQG") for s in (0, 1)}
+    tasks = {f"{m} s{s}" for m in ("ApproxCLF", "DiscreteCLF", "LQG") for s in (0, 1)}
+    assert sorted(bars) == sorted(tasks) and {label for label, _ in lines} == tasks
+    assert all((label, 5) in lines for label in tasks)  # every task's bar reached its last step
     assert pooled["environment"]["torch_threads"] == 1
 
 
@@ -75,6 +81,7 @@ def test_a_bad_worker_count_is_refused_before_anything_is_written(tmp_path, caps
         default_workers()
     monkeypatch.setenv("TORCHCLF_WORKERS", "3")
     assert default_workers() == 3
+    assert default_workers("cuda") == 1  # one process plans on an accelerator
     monkeypatch.delenv("TORCHCLF_WORKERS")
     assert default_workers() == len(os.sched_getaffinity(0))
 
@@ -82,11 +89,11 @@ def test_a_bad_worker_count_is_refused_before_anything_is_written(tmp_path, caps
 SLOW_AND_QUICK = """
 [experiment]
 runs = 2
-steps = 60
+steps = 30
 seeds = [0]
 methods = ["OLF", "LQG"]
 [planners.OLF]
-horizon = 10
+horizon = 6
 """
 
 
@@ -96,35 +103,55 @@ def _workers_of(pid: int) -> list[int]:
     return [int(c) for c in children if b"resource_tracker" not in Path(f"/proc/{c}/cmdline").read_bytes()]
 
 
-@pytest.mark.xdist_group("processes")  # starts Ray, worker pools or kills processes: one at a time
-@pytest.mark.slow
-def test_a_killed_worker_keeps_the_finished_files_and_resume_finishes_the_job(tmp_path):
+def _driver_with_a_finished_and_a_running_task(tmp_path):
+    """``torchclf run --workers 2`` in a subprocess, returned once LQG's file is written while OLF still runs."""
     config_path = tmp_path / "run.toml"
     config_path.write_text(SLOW_AND_QUICK)
     out = tmp_path / "out"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    command = [sys.executable, "-m", "torchclf.runs.cli", "run", str(config_path), "--out", str(out)]
-    driver = subprocess.Popen(command + ["--workers", "2"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              text=True)
+    command = [sys.executable, "-m", "torchclf.runs.cli", "run", str(config_path), "--workers", "2"]
+    driver = subprocess.Popen(command + ["--out", str(out)], env={**os.environ, "OMP_NUM_THREADS": "1"},
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     quick = out / "methods" / "LQG" / "seed-0.json"
     deadline = time.monotonic() + 120
     while not quick.exists() and driver.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
     assert quick.exists() and driver.poll() is None, "LQG should finish while OLF is still simulating"
+    return driver, config_path, out, quick
+
+
+def _resume_gives_the_serial_records(config_path, out, quick, before, tmp_path):
+    assert main(["run", str(config_path), "--resume", str(out), "--workers", "1"]) == 0
+    assert quick.read_bytes() == before  # resume used it, it did not rewrite it
+    assert main(["run", str(config_path), "--out", str(tmp_path / "serial"), "--workers", "1"]) == 0
+    assert records(out) == records(tmp_path / "serial")
+
+
+@pytest.mark.xdist_group("processes")  # starts Ray, worker pools or kills processes: one at a time
+@pytest.mark.slow
+def test_a_killed_worker_keeps_the_finished_files_and_resume_finishes_the_job(tmp_path):
+    driver, config_path, out, quick = _driver_with_a_finished_and_a_running_task(tmp_path)
     before = quick.read_bytes()
     for worker in _workers_of(driver.pid):
         os.kill(worker, signal.SIGKILL)
     _, err = driver.communicate(timeout=60)
     assert driver.returncode == 1
-    assert "a worker process died" in err and "OLF seed 0" in err and "--resume" in err
+    assert "a worker process died" in err and "not finished: OLF seed 0;" in err and "--resume" in err
     assert quick.read_bytes() == before and seal_problem(json.loads(before)) is None
     assert json.loads(before)["complete"] is True
     assert not (out / "methods" / "OLF" / "seed-0.json").exists()
     assert list(json.loads((out / "results.json").read_text())["methods"]) == ["LQG"]
+    _resume_gives_the_serial_records(config_path, out, quick, before, tmp_path)
 
-    finished = subprocess.run(command[:-2] + ["--resume", str(out), "--workers", "2"], env=env, capture_output=True,
-                              text=True, timeout=300)
-    assert finished.returncode == 0, finished.stderr
-    assert quick.read_bytes() == before  # resume used it, it did not rewrite it
-    assert main(["run", str(config_path), "--out", str(tmp_path / "serial"), "--workers", "1"]) == 0
-    assert records(out) == records(tmp_path / "serial")
+
+@pytest.mark.xdist_group("processes")  # starts Ray, worker pools or kills processes: one at a time
+@pytest.mark.slow
+def test_an_interrupted_pooled_run_writes_what_its_workers_had_and_resume_finishes_it(tmp_path):
+    driver, config_path, out, quick = _driver_with_a_finished_and_a_running_task(tmp_path)
+    before = quick.read_bytes()
+    driver.send_signal(signal.SIGINT)  # to the driver alone: it interrupts its workers
+    _, err = driver.communicate(timeout=60)
+    assert driver.returncode == 130 and "interrupted during OLF seed 0" in err, err
+    cut = json.loads((out / "methods" / "OLF" / "seed-0.json").read_text())
+    assert cut["complete"] is False and seal_problem(cut) is None  # what the worker had, as in-process
+    assert quick.read_bytes() == before
+    _resume_gives_the_serial_records(config_path, out, quick, before, tmp_path)

@@ -163,20 +163,20 @@ def run_from_args(config_path: Path, args) -> Path:
     config = load_config(config_path, overrides_of(args))
     out = args.resume or args.out or default_out()
     started = time.perf_counter()
-    run_experiment(config, out, resume=args.resume is not None, workers=workers_of(args))
+    run_experiment(config, out, resume=args.resume is not None, workers=workers_of(args, config.experiment.device))
     written = write_report(out)
     print((out / "table.md").read_text())
     print(f"wall time {time.perf_counter() - started:.0f} s; wrote " + ", ".join(str(p) for p in [out / "results.json", *written]))
     return out
 
 
-def workers_of(args) -> int:
-    """--workers, checked; the machine's cores where it is not given."""
+def workers_of(args, device: str = "cpu") -> int:
+    """--workers, checked; where it is not given, ``pool.default_workers`` for the run's device."""
     from .pool import check_workers, default_workers
 
     workers = getattr(args, "workers", None)
     try:
-        return default_workers() if workers is None else check_workers(workers)
+        return default_workers(device) if workers is None else check_workers(workers)
     except ValueError as error:
         raise ConfigError(str(error)) from None
 

@@ -258,6 +258,9 @@ def run_experiment(config: Config, out: Path, *, resume: bool = False,
     from .pool import WORKER_THREADS, check_workers
 
     workers = check_workers(workers)
+    if workers > 1 and config.experiment.device != "cpu":
+        raise ConfigError(f"--workers {workers}: worker processes share out CPU cores; a run on "
+                          f"{config.experiment.device} plans on one device in one process (--workers 1)")
     out = Path(out)
     methods = methods_of(config)
     system = config.make_system()
@@ -341,9 +344,12 @@ def run_experiment(config: Config, out: Path, *, resume: bool = False,
             if (method.label, seed) in done:
                 log.info("resume: %s seed %d already complete", method.label, seed)
     by_label = {method.label: method for method in methods}
+    cut: set[str] = set()  # methods with an incomplete (interrupted) simulation: their record is partial
 
-    def finish(label: str, seed: int, result: SimulationResult, elapsed: float) -> None:
-        """Write one simulation's file; once a method has every seed, its record and results.json."""
+    def finish(label: str, seed: int, result: SimulationResult, elapsed: float) -> bool:
+        """Write one simulation's file; once a method has every seed, its record and results.json; where a
+        simulation was interrupted, a partial record of the seeds its method finished. Returns whether it is
+        complete."""
         method = by_label[label]
         write_json_atomic(_seed_path(out, method, seed),
                           seal({"schema": SCHEMA_VERSION, "provenance": provenance(config, method, seed, resolved_system),
@@ -351,22 +357,22 @@ def run_experiment(config: Config, out: Path, *, resume: bool = False,
                                 "config": header["config"], "environment": header["environment"],
                                 "result": result.to_dict()}), indent=None)
         done[label, seed] = result, elapsed
-        if not result.complete:  # keep the seeds finished before the interruption
-            kept = [done[label, s] for s in seeds if (label, s) in done and done[label, s][0].complete]
+        kept = [done[label, s] for s in seeds if (label, s) in done and done[label, s][0].complete]
+        if len(kept) == len(seeds):
+            records[label] = method_record(method, planners[label], [r for r, _ in kept], sum(t for _, t in kept),
+                                           system)
+            save()
+        elif not result.complete or label in cut:  # keep the seeds finished before the interruption
+            cut.add(label)
             if kept:
                 records[label] = {**method_record(method, planners[label], [r for r, _ in kept],
                                                   sum(t for _, t in kept), system), "complete": False}
             save()
-            raise KeyboardInterrupt(f"interrupted during {label} seed {seed}; partial results saved in {out}")
-        if all((label, s) in done for s in seeds):
-            ours = [done[label, s] for s in seeds]
-            records[label] = method_record(method, planners[label], [r for r, _ in ours], sum(t for _, t in ours),
-                                           system)
-            save()
+        return result.complete
 
     todo = [(method.label, seed) for method in methods if method.label not in records for seed in seeds
             if (method.label, seed) not in done]
-    if workers > 1 and len(todo) > 1:
+    if workers > 1 and todo:  # even one task runs in a worker: every simulation of the run on one thread
         from .pool import WorkerLost, run_in_workers
 
         def cost(task):  # the largest trees first, a mixture filter before a single one: the longest tasks start first
@@ -379,12 +385,15 @@ def run_experiment(config: Config, out: Path, *, resume: bool = False,
                            None if progress is None else lambda label, seed: progress(_task_label(label, seed, seeds)))
         except WorkerLost as error:
             raise WorkerLost(f"{error}; rerun with --resume {out} to finish the job") from None
+        except KeyboardInterrupt as interrupt:
+            raise KeyboardInterrupt(f"{interrupt}; partial results saved in {out}") from None
     else:
         for label, seed in todo:
             started = time.perf_counter()
             result = run_method(config, by_label[label], seed, system=system, planner=planners[label],
                                 progress=progress(_task_label(label, seed, seeds)) if progress else None)
-            finish(label, seed, result, time.perf_counter() - started)
+            if not finish(label, seed, result, time.perf_counter() - started):
+                raise KeyboardInterrupt(f"interrupted during {label} seed {seed}; partial results saved in {out}")
     return save()
 
 
