@@ -22,7 +22,9 @@ from torchclf import ProjectedNewton
 
 RTOL = 1e-12
 
-pytestmark = pytest.mark.slow  # each belief kind compiles for about a minute on a cold cache
+# each belief kind compiles for a minute or more on a cold cache; one xdist worker runs them all, so that they share
+# the compiled steps (a process compiles each once) instead of compiling them again on every worker
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("compiled")]
 
 
 @pytest.fixture(scope="module")

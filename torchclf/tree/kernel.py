@@ -244,6 +244,13 @@ COMPILE_RECOMPILE_LIMIT = 64
 shares ``depth_step``'s code; past it dynamo would silently run eagerly)."""
 
 
+COMPILE_OPTIONS = {"cpp.simdlen": 0}
+"""Inductor's settings for the depth step: scalar C++ loops, no SIMD vectors. The step's tensors are a few numbers
+per node, so vector code buys nothing and costs compile time: on the 2-core CPU (tunnel, N = 10, one run each) the
+cold compile took 87 s against 120 s with vectors, and a plan 174.5 ms against 195.4 ms (one robot), 554 ms against
+639 ms (50 robots)."""
+
+
 def _mark_batch_dynamic(t: Tensor) -> Tensor:
     """Mark the batch dimension of a compiled step's input dynamic and its event dimensions static (under
     ``dynamic=True`` they would be symbolic too, and the kernels slower)."""
@@ -287,7 +294,8 @@ class CompiledDepthStep:
         self._eager = flat_step
         # dynamic=True makes the time step k symbolic from the first compile (an int is otherwise specialised, and
         # the first other k recompiles); _mark_batch_dynamic keeps the event dimensions static
-        self._step = torch.compile(flat_step, fullgraph=True, dynamic=True, mode=mode)
+        self._step = torch.compile(flat_step, fullgraph=True, dynamic=True, mode=mode,
+                                   options=None if mode is not None else COMPILE_OPTIONS)
 
     @classmethod
     def shared(cls, ukf: UKF, rule: MeasurementRule) -> "CompiledDepthStep":
