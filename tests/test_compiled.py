@@ -105,13 +105,14 @@ def test_compiled_planner_equals_eager_on_a_linear_gaussian_system(linear):
                          linear.initial_cov.expand(3, 2, 2))
     settings = ApproxCLFSettings(horizon=2, measurement_rule=GH3, optimizer=ProjectedNewton(fallback=None))
     compiled_planner = ApproxCLF(linear, replace(settings, compile=True))
+    calls = CompiledDepthStep.shared(compiled_planner.ukf, GH3).calls  # the step is shared with the tests above
     evaluations = []  # the exact model's tree evaluations: each makes one compiled call per depth, no more
     evaluate = compiled_planner._evaluate
     compiled_planner._evaluate = lambda ukf, *args, **kwargs: (
         evaluations.append(ukf is compiled_planner.ukf), evaluate(ukf, *args, **kwargs))[1]
     compiled, eager = compiled_planner.plan(belief, 0), ApproxCLF(linear, settings).plan(belief, 0)
     assert compiled_planner.compiled_step is not None and compiled_planner.compiles
-    assert compiled_planner.compiled_step.calls == settings.horizon * sum(evaluations) > 0
+    assert compiled_planner.compiled_step.calls - calls == settings.horizon * sum(evaluations) > 0
     assert_relatively_close(compiled.expected_cost, eager.expected_cost, 1e-10)
     torch.testing.assert_close(compiled.input, eager.input, rtol=0, atol=1e-8)
 
