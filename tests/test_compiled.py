@@ -1,8 +1,10 @@
-"""The compiled belief-tree depth step (``tree.CompiledDepthStep``) against the eager kernel.
+"""The compiled belief-tree depth step (``tree.CompiledDepthStep``) and whole chain (``tree.CompiledChain``) against
+the eager kernel.
 
 Each filter, rule and belief kind compiles once (about a minute on a cold cache), so the tests share two
 compiled steps: a linear-Gaussian system with Gauss-Hermite 3 branches (trees, a planner and a closed loop) and
-the tunnel's mixture tree with Hypotheses branching. ``fullgraph=True`` makes
+the tunnel's mixture tree with Hypotheses branching; and one compiled chain, the tunnel's with Expected() over
+three steps (trees and a planner). ``fullgraph=True`` makes
 any graph break (a host synchronisation such as ``bool(tensor)`` in the kernel) an error here.
 """
 
@@ -15,7 +17,7 @@ import torch._dynamo
 import torchclf as tc
 from torchclf.planners import ApproxCLF, ApproxCLFSettings
 from torchclf.sim.closed_loop import simulate
-from torchclf.tree.kernel import CompiledDepthStep
+from torchclf.tree.kernel import CompiledChain, CompiledDepthStep
 
 from helpers import linear_system
 from torchclf import ProjectedNewton
@@ -181,3 +183,89 @@ def test_simulate_announces_its_plan_calls():
     system = linear_system()
     simulate(system, Announced(system), runs=2, steps=7, seed=0)
     assert calls == [7]
+
+
+CHAIN_HORIZON = 3
+
+
+def test_compiled_chain_equals_eager_for_any_batch_and_start_step_without_recompiling(tunnel):
+    """One graph for the whole chain (value, validity and path weights, and the backward pass of the value) serves
+    every number of rows and start step after its first call; evaluations without a gradient run it too."""
+    ukf, rule = tc.UKF(tunnel, tc.UnscentedSettings.isas()), tc.Expected()
+    chain = CompiledChain.shared(ukf, rule, CHAIN_HORIZON)
+    assert CompiledChain.shared(tc.UKF(tunnel, tc.UnscentedSettings.isas()), rule, CHAIN_HORIZON) is chain
+    assert CompiledChain.applies(rule, CHAIN_HORIZON, 1, 1) and CompiledChain.applies(tc.NoMeasurement(), 4, 2, 1)
+    assert not CompiledChain.applies(tc.SigmaPoints(), 2, 1, 1) and not CompiledChain.applies(tc.Hypotheses(), 2, 2, 1)
+    calls = chain.calls
+    for batch, start in ((4, 0), (1, 5), (7, 2)):
+        generator = torch.Generator().manual_seed(batch)
+        means = tunnel.initial_mean + torch.randn(batch, 2, dtype=torch.float64, generator=generator)
+        root = tc.Gaussian(means, tunnel.initial_cov.expand(batch, 2, 2))
+        controls = random_controls(batch, CHAIN_HORIZON, batch)
+        with torch._dynamo.config.patch(error_on_recompile=batch != 4):
+            leaf = controls.detach().requires_grad_(True)
+            summary = chain(root, leaf, start)
+            grad, = torch.autograd.grad(summary.expected_cost.sum(), leaf)
+            with torch.no_grad():
+                forward = chain(root, controls, start)
+        leaf = controls.detach().requires_grad_(True)
+        tree = tc.expand_tree(ukf, rule, root, CHAIN_HORIZON, controls=leaf, start_step=start)
+        eager_grad, = torch.autograd.grad(tree.expected_cost.sum(), leaf)
+        assert_relatively_close(summary.expected_cost.detach(), tree.expected_cost.detach())
+        assert_relatively_close(grad, eager_grad)
+        assert torch.equal(forward.expected_cost, summary.expected_cost.detach()) and not forward.expected_cost.requires_grad
+        assert torch.equal(summary.valid, tree.valid)
+        assert len(summary.path_weights) == CHAIN_HORIZON + 1
+        for ours, theirs in zip(summary.path_weights, tree.path_weights):
+            assert torch.equal(ours, theirs.expand(batch, 1))
+    assert chain.calls - calls == 3 * 2 * CHAIN_HORIZON // chain.block  # a call per block, evaluation and batch
+    assert chain.compiled_cases == ["gaussian torch.float64 cpu"] and chain.compile_seconds > 0
+    with pytest.raises(ValueError, match="controls"):
+        chain(root, controls[:, :2], 0)
+
+
+def test_a_compiled_chain_planner_makes_one_compiled_call_per_block_and_plans_as_eager(tunnel):
+    """The "320 calls per plan" regression: a plan's exact-model evaluations each make one compiled call per block
+    of depths, no more."""
+    ukf = tc.UKF(tunnel, tc.UnscentedSettings.isas())
+    means = torch.tensor([[3.0, 0.1], [-2.0, 0.0], [0.5, -0.1]], dtype=torch.float64)
+    belief = tc.Gaussian(means, tunnel.initial_cov.expand(3, 2, 2))
+    settings = ApproxCLFSettings(horizon=CHAIN_HORIZON)
+    compiled_planner = ApproxCLF(tunnel, replace(settings, compile=True), estimator=ukf)
+    chain = CompiledChain.shared(ukf, tc.Expected(), CHAIN_HORIZON)  # shared with the test above
+    calls = chain.calls
+    evaluations = []
+    evaluate = compiled_planner._evaluate
+    compiled_planner._evaluate = lambda ukf, *args, **kwargs: (
+        evaluations.append(ukf is compiled_planner.ukf), evaluate(ukf, *args, **kwargs))[1]
+    compiled, eager = compiled_planner.plan(belief, 0), ApproxCLF(tunnel, settings, estimator=ukf).plan(belief, 0)
+    assert compiled_planner.compiled_step is None  # every tree of this planner is a chain
+    assert compiled_planner._chain is chain and compiled_planner.compiled_calls == chain.calls
+    assert chain.calls - calls == CHAIN_HORIZON // chain.block * sum(evaluations) > 0
+    assert_relatively_close(compiled.expected_cost, eager.expected_cost, 1e-10)
+    torch.testing.assert_close(compiled.input, eager.input, rtol=0, atol=1e-8)
+
+
+def test_torchclf_compile_compiles_each_methods_trees_and_says_what_it_compiled(tmp_path, capsys):
+    import re
+
+    from torchclf.runs import cli
+
+    config = tmp_path / "small.toml"
+    config.write_text(f"""
+[experiment]
+runs = 2
+steps = 6
+methods = ["LQG", "ApproxCLF"]
+[estimator]
+preset = "isas"
+[planners.ApproxCLF]
+horizon = {CHAIN_HORIZON}
+""")
+    assert cli.main(["compile", str(config)]) == 0
+    out = capsys.readouterr().out
+    assert "LQG: runs eagerly (nothing to compile)" in out
+    assert re.search(rf"ApproxCLF: chain block of 1 depths \(horizon {CHAIN_HORIZON}, Expected\): gaussian "
+                     r"torch.float64 cpu in [\d.]+ s \(\d+ graphs loaded from the cache, \d+ compiled; ", out), out
+    assert re.search(r"^cache: .*inductor$", out, re.M), out
+    assert cli.main(["compile", str(tmp_path / "missing.toml")]) == 2

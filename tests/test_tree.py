@@ -244,3 +244,73 @@ def test_tree_sizes_take_one_branch_count_of_any_integer_type_or_one_per_depth()
     assert tc.tree_nodes(3, (3, 1, 2)) == [1, 3, 3, 6]
     with pytest.raises(ValueError, match="one L per depth"):
         tc.tree_control_count(3, (2, 2))
+
+
+@pytest.mark.parametrize("rule, components, aggregation", [(tc.Expected(), 1, "mean"), (tc.NoMeasurement(), 1, "worst"),
+                                                           (tc.Expected(), 2, "cvar-0.5")])
+def test_a_chain_rolls_out_flat_with_the_numbers_and_layout_of_the_general_tree(rule, components, aggregation,
+                                                                                monkeypatch):
+    """A tree of one branch per node (``kernel._expand_chain``) keeps its nodes one flat batch; its tree, cost and
+    gradient are bit for bit those of the general layout (``_is_chain`` patched off)."""
+    from torchclf.tree import kernel
+
+    system, horizon, batch = tc.systems.tunnel(), 4, 3
+    ukf = tc.UKF(system, tc.UnscentedSettings.isas())
+    generator = torch.Generator().manual_seed(7)
+    means = system.initial_mean + torch.randn(batch, 2, dtype=torch.float64, generator=generator)
+    if components == 1:
+        root = tc.Gaussian(means, system.initial_cov.expand(batch, 2, 2))
+    else:
+        root = tc.GaussianMixture(torch.tensor([0.7, 0.3], dtype=torch.float64).log().expand(batch, 2),
+                                  torch.stack([means, -means], 1), system.initial_cov.expand(batch, 2, 2, 2))
+    controls = 0.1 * torch.randn(batch, horizon, 1, dtype=torch.float64, generator=generator)
+
+    def rolled(chain):
+        monkeypatch.setattr(kernel, "_is_chain", kernel._is_chain if chain else (lambda *args: False))
+        leaf = controls.detach().requires_grad_(True)
+        tree = tc.expand_tree(ukf, rule, root, horizon, controls=leaf, aggregation=aggregation)
+        return tree, torch.autograd.grad(tree.expected_cost.sum(), leaf)[0]
+
+    assert kernel._is_chain(controls, None, horizon, 1) and not kernel._is_chain(controls, None, horizon, 3)
+    (chain, chain_grad), (general, general_grad) = rolled(True), rolled(False)
+    assert torch.equal(chain.expected_cost, general.expected_cost) and torch.equal(chain_grad, general_grad)
+    assert torch.equal(chain.valid, general.valid) and torch.equal(chain.root_values, general.root_values)
+    for name in ("path_weights", "stage_costs", "node_values"):
+        for ours, theirs in zip(getattr(chain, name), getattr(general, name), strict=True):
+            assert ours.shape == theirs.shape and torch.equal(ours, theirs), name
+    for name in ("beliefs", "predicted"):
+        for ours, theirs in zip(getattr(chain, name), getattr(general, name), strict=True):
+            assert ours.batch_shape == theirs.batch_shape, name
+            for a, b in zip(kernel._parts(ours), kernel._parts(theirs)):
+                assert torch.equal(a, b), name
+    for ours, theirs in zip(chain.branch_weights, general.branch_weights, strict=True):
+        assert torch.equal(ours.expand_as(theirs), theirs)
+
+
+def test_chain_blocks_divide_the_horizon():
+    from torchclf.tree.kernel import CompiledChain, chain_block
+
+    assert [chain_block(n) for n in (1, 2, 3, 4, 10, 7)] == [1, 2, 1, 2, 2, 1]
+    assert chain_block(10, 5) == 5 and chain_block(8, 5) == 4 and chain_block(9, 5) == 3
+    system = tc.systems.tunnel()
+    with pytest.raises(ValueError, match="block must divide the horizon 10"):
+        CompiledChain(tc.UKF(system), tc.Expected(), 10, block=3)
+
+
+def test_compiled_trees_keep_inductor_artifacts_in_torchclfs_cache_folder_unless_the_user_chose_one(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    probe = ("import os, torchclf as tc\n"
+             "from torchclf.tree.kernel import CompiledChain\n"
+             "CompiledChain(tc.UKF(tc.systems.tunnel()), tc.Expected(), 2)\n"
+             "print(os.environ['TORCHINDUCTOR_CACHE_DIR'])\n")
+    env = {k: v for k, v in os.environ.items() if k != "TORCHINDUCTOR_CACHE_DIR"}
+    ours = subprocess.run([sys.executable, "-c", probe], env={**env, "TORCHCLF_CACHE": str(tmp_path / "cache")},
+                          capture_output=True, text=True, check=True)
+    assert ours.stdout.strip() == str(tmp_path / "cache" / "inductor") and (tmp_path / "cache" / "inductor").is_dir()
+    theirs = subprocess.run([sys.executable, "-c", probe], env={**env, "TORCHCLF_CACHE": str(tmp_path / "cache"),
+                                                                 "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "mine")},
+                            capture_output=True, text=True, check=True)
+    assert theirs.stdout.strip() == str(tmp_path / "mine")

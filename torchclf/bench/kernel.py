@@ -184,82 +184,94 @@ def compiled_roots(system: tc.System, batch: int, components: int):
 
 
 def compiled_timing(batches=(1, 50)) -> list[dict]:
-    """Eager against compiled (``CompiledDepthStep``) on the tunnel with the ISAS UKF, one run: the tree's forward,
-    forward + backward and a whole ApproxCLF plan (its default optimizer), median times, and each compile."""
+    """Eager against compiled on the tunnel with the ISAS UKF, one run: the tree's forward, forward + backward and a
+    whole ApproxCLF plan (its default optimizer), median times, each compile, and the compiled calls per plan. The
+    compiled tree is what the planner runs: a chain in blocks (``CompiledChain``), any other tree a depth step at a
+    time (``CompiledDepthStep``)."""
     from torchclf.runs.config import parse_rule
     from torchclf.planners import ApproxCLF, ApproxCLFSettings
-    from torchclf.tree.kernel import CompiledDepthStep
+    from torchclf.tree.kernel import CompiledChain, CompiledDepthStep
 
     system = tc.systems.tunnel()
     ukf = tc.UKF(system, tc.UnscentedSettings.isas())
     rows = []
     for label, horizon, rule_name, components in COMPILED_CASES:
         rule = parse_rule(rule_name)
-        step = CompiledDepthStep.shared(ukf, rule)
+        chain = CompiledChain.applies(rule, horizon, components, system.measurement_dim)
+        part = CompiledChain.shared(ukf, rule, horizon) if chain else CompiledDepthStep.shared(ukf, rule)
         for batch in batches:
             root = compiled_roots(system, batch, components)
             branches = rule.branches(system.measurement_dim, components)
             controls = (0.1 * torch.randn(batch, tc.tree_control_count(horizon, branches), 1, dtype=system.dtype,
                                           generator=torch.Generator().manual_seed(2))).requires_grad_(True)
-            row = {"case": label, "batch": batch, "horizon": horizon, "rule": rule_name, "components": components}
-            for mode, compiled in (("eager", None), ("compiled", step)):
-                before = step.compile_seconds
+            row = {"case": label, "batch": batch, "horizon": horizon, "rule": rule_name, "components": components,
+                   "compiled": f"chain, {part.block} depths a call" if chain else "depth step"}
+
+            def cost(compiled):
+                if compiled is None or not chain:
+                    return tc.expand_tree(ukf, rule, root, horizon, controls=controls, step=compiled).expected_cost  # noqa: B023
+                return compiled(root, controls, 0).expected_cost  # noqa: B023
+
+            def forward_backward(compiled):
+                controls.grad = None  # noqa: B023
+                cost(compiled).sum().backward()
+
+            for mode, compiled in (("eager", None), ("compiled", part)):
+                before = part.compile_seconds
                 tick = time.perf_counter()
                 with torch.no_grad():
-                    tc.expand_tree(ukf, rule, root, horizon, controls=controls, step=compiled)
+                    cost(compiled)
                 first_forward = time.perf_counter() - tick
                 tick = time.perf_counter()
-                forward_backward_once(ukf, rule, root, controls, horizon, compiled)
+                forward_backward(compiled)
                 first_backward = time.perf_counter() - tick
                 if compiled is not None:
-                    row["compile_s"] = step.compile_seconds - before + first_backward
+                    row["compile_s"] = part.compile_seconds - before + first_backward
                     row["first_forward_s"], row["first_backward_s"] = first_forward, first_backward
 
                 def forward():
                     with torch.no_grad():
-                        tc.expand_tree(ukf, rule, root, horizon, controls=controls, step=compiled)  # noqa: B023
+                        cost(compiled)  # noqa: B023
                 row[f"{mode}_forward_ms"] = 1e3 * time_call(forward)
-                row[f"{mode}_fwd_bwd_ms"] = 1e3 * time_call(
-                    lambda: forward_backward_once(ukf, rule, root, controls, horizon, compiled))  # noqa: B023
+                row[f"{mode}_fwd_bwd_ms"] = 1e3 * time_call(lambda: forward_backward(compiled))  # noqa: B023
                 planner = ApproxCLF(system, ApproxCLFSettings(horizon=horizon, measurement_rule=rule,
                                                               compile=compiled is not None), estimator=ukf,
                                     components=components)
                 planner.plan(root, 0)  # warm-up (and, compiled, any shape not seen yet)
-                times = []
+                times, calls = [], planner.compiled_calls
                 for _ in range(PLAN_CALLS):
                     planner.reset()
                     tick = time.perf_counter()
                     planner.plan(root, 0)
                     times.append(time.perf_counter() - tick)
                 row[f"{mode}_plan_ms"] = 1e3 * statistics.median(times)
+                if compiled is not None:
+                    row["compiled_calls_per_plan"] = (planner.compiled_calls - calls) / PLAN_CALLS
                 row["optimizer"] = optimizer_label(planner.optimizer())
             rows.append(row)
             log.info("%s B=%d: fwd+bwd eager %.2f ms, compiled %.2f ms; plan eager %.1f ms, compiled %.1f ms "
-                     "(compile %.1f s)", label, batch, row["eager_fwd_bwd_ms"], row["compiled_fwd_bwd_ms"],
-                     row["eager_plan_ms"], row["compiled_plan_ms"], row.get("compile_s", 0.0))
+                     "(compile %.1f s, %.0f compiled calls a plan)", label, batch, row["eager_fwd_bwd_ms"],
+                     row["compiled_fwd_bwd_ms"], row["eager_plan_ms"], row["compiled_plan_ms"],
+                     row.get("compile_s", 0.0), row["compiled_calls_per_plan"])
     return rows
 
 
-def forward_backward_once(ukf, rule, root, controls, horizon, step):
-    controls.grad = None
-    tc.expand_tree(ukf, rule, root, horizon, controls=controls, step=step).expected_cost.sum().backward()
-
-
 def compiled_table(rows: list[dict]) -> str:
-    lines = ["| case | robots | optimizer | forward eager / compiled (ms) | fwd + bwd eager / compiled (ms) | "
-             "whole plan eager / compiled (ms) | plan ratio | compile (s) |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| case | robots | optimizer | compiled as | forward eager / compiled (ms) | fwd + bwd eager / compiled (ms) | "
+             "whole plan eager / compiled (ms) | plan ratio | compiled calls a plan | compile (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['case']} | {r['batch']} | {r['optimizer']} | {r['eager_forward_ms']:.2f} / "
+        lines.append(f"| {r['case']} | {r['batch']} | {r['optimizer']} | {r['compiled']} | {r['eager_forward_ms']:.2f} / "
                      f"{r['compiled_forward_ms']:.2f} | {r['eager_fwd_bwd_ms']:.2f} / {r['compiled_fwd_bwd_ms']:.2f} | "
                      f"{r['eager_plan_ms']:.1f} / {r['compiled_plan_ms']:.1f} | "
-                     f"{r['eager_plan_ms'] / r['compiled_plan_ms']:.2f}x | "
+                     f"{r['eager_plan_ms'] / r['compiled_plan_ms']:.2f}x | {r['compiled_calls_per_plan']:.0f} | "
                      f"{r['compile_s']:.1f}{'' if r['compile_s'] > 0.5 else ' (compiled before)'} |")
     lines.append("")
-    lines.append("Compiled: every depth of the tree is one call of the compiled depth step (``tree.CompiledDepthStep``, "
-                 "inductor, dynamic batch), autograd through it; the Newton loop, line search and LQG start stay eager. "
-                 "The first call of a belief kind compiles its forward (with and without gradient) and backward; "
-                 "later rows reuse the graphs. Medians of repeated calls, one torch thread.")
+    lines.append("Compiled: a chain (one branch per node) runs in blocks of depths, one compiled call each "
+                 "(``tree.CompiledChain``); any other tree one compiled depth step per depth (``tree.CompiledDepthStep``); "
+                 "inductor, dynamic batch, autograd through them; the Newton loop, line search and LQG start stay eager. "
+                 "The first call of a belief kind compiles its graphs and their backward; later rows reuse them. "
+                 "Medians of repeated calls, one torch thread.")
     return "\n".join(lines) + "\n"
 
 

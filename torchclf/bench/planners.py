@@ -118,15 +118,15 @@ def measure(planner, groups) -> dict:
         statuses.append(result.status)
     single = []
     k, belief = groups[0]
-    step = getattr(planner, "compiled_step", None)  # built by the plans above where the planner compiles
-    calls = step.calls if step is not None else 0
+    compiles = getattr(planner, "compiles", False)
+    calls = planner.compiled_calls if compiles else 0
     for row in range(min(SINGLE, belief.batch_shape[0])):
         planner.reset()
         one = belief[torch.tensor([row])]
         tick = time.perf_counter()
         planner.plan(one, k)
         single.append(time.perf_counter() - tick)
-    calls_per_plan = None if step is None else (step.calls - calls) / len(single)  # None: runs eagerly
+    calls_per_plan = (planner.compiled_calls - calls) / len(single) if compiles else None  # None: runs eagerly
     batched = []
     pooled = _cat([belief for _, belief in groups])
     batch = pooled[torch.arange(min(BATCH, pooled.batch_shape[0]))]

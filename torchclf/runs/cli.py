@@ -7,6 +7,7 @@
     torchclf plot RESULTS_DIR      (a run's folder, or a sweep's)
     torchclf table RESULTS_DIR
     torchclf audit RESULTS_DIR --method NAME [--particles N]
+    torchclf compile CONFIG.toml [--methods A B]   (compile its belief trees once; later runs load them from disk)
 """
 
 from __future__ import annotations
@@ -233,6 +234,10 @@ def main(argv=None) -> int:
     audit.add_argument("results", type=Path)
     audit.add_argument("--method", required=True, help="the method's name in the results folder")
     audit.add_argument("--particles", type=int, default=100_000, help="particles of the reference filter")
+    precompiled = commands.add_parser("compile", help="compile a scenario's belief trees into torchclf's cache folder, "
+                                                      "and print what was compiled and how long it took")
+    precompiled.add_argument("config", type=Path)
+    precompiled.add_argument("--methods", nargs="+", help="methods to compile (default: the config's)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
 
@@ -250,6 +255,11 @@ def main(argv=None) -> int:
                 print(audit_markdown(args.results, args.method, args.particles), end="")
             except ValueError as error:  # a record that cannot be replayed, or a particle filter too large
                 raise ConfigError(f"audit: {error}") from None
+        elif args.command == "compile":
+            from .precompile import precompile, report
+
+            config = load_config(args.config, {"methods": tuple(args.methods)} if args.methods else None)
+            print(report(precompile(config)), end="")
         elif args.command == "plot":
             for path in write_report(args.results, args.cost):
                 print(path)

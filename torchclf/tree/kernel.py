@@ -35,9 +35,12 @@ from __future__ import annotations
 
 import logging
 import numbers
+import os
 import time
 import weakref
 from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
 
 import torch
 import torch._dynamo
@@ -251,6 +254,39 @@ cold compile took 87 s against 120 s with vectors, and a plan 174.5 ms against 1
 639 ms (50 robots)."""
 
 
+CACHE_VARIABLE = "TORCHCLF_CACHE"
+"""The environment variable that names torchclf's cache folder (default ``~/.cache/torchclf``)."""
+
+
+def use_cache_folder() -> Path | None:
+    """Keep inductor's compiled artifacts in ``$TORCHCLF_CACHE/inductor`` (default ``~/.cache/torchclf/inductor``),
+    where they outlive the temporary folder inductor uses by default, so a machine compiles each graph once (a new
+    process then loads it: ``torchclf compile CONFIG`` fills it). A ``TORCHINDUCTOR_CACHE_DIR`` the user set is left
+    alone (None is returned). Called before torchclf's first compile; the folder is created."""
+    if _CACHE_SET:
+        return _CACHE_SET[0]
+    current = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+    if current is not None and os.path.abspath(current) != _inductor_default():
+        return None
+    folder = Path(os.environ.get(CACHE_VARIABLE) or Path.home() / ".cache" / "torchclf").expanduser() / "inductor"
+    folder.mkdir(parents=True, exist_ok=True)
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(folder)
+    _CACHE_SET.append(folder)
+    return folder
+
+
+_CACHE_SET: list[Path] = []  # the folder this process chose (none yet, or the user's own)
+
+
+def _inductor_default() -> str | None:
+    """Inductor's own default cache folder (which importing torch._dynamo already writes into the environment)."""
+    try:
+        from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+    except ImportError:  # an older torch: any folder set counts as the user's
+        return None
+    return os.path.abspath(default_cache_dir())
+
+
 def _mark_batch_dynamic(t: Tensor) -> Tensor:
     """Mark the batch dimension of a compiled step's input dynamic and its event dimensions static (under
     ``dynamic=True`` they would be symbolic too, and the kernels slower)."""
@@ -291,6 +327,7 @@ class CompiledDepthStep:
             return stage, _parts(predicted), _parts(posterior), weights
 
         torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, COMPILE_RECOMPILE_LIMIT)
+        use_cache_folder()
         self._eager = flat_step
         # dynamic=True makes the time step k symbolic from the first compile (an int is otherwise specialised, and
         # the first other k recompiles); _mark_batch_dynamic keeps the event dimensions static
@@ -340,6 +377,26 @@ class CompiledDepthStep:
         log.info("compiled the belief-tree depth step (%s, %s; forward with and without gradient, backward) in %.1f s",
                  case, type(self.rule).__name__, seconds)
 
+    def flat(self, parts: tuple[Tensor, ...], u: Tensor, k: int):
+        """``depth_step`` of flat nodes: the belief's tensors with batch [M] and u [M, m] -> stage [M], the predicted
+        belief's tensors [M], the posteriors' [M, L] and the weights ([L] or [M, L])."""
+        rows = u.shape[0]
+        if rows == 1:  # a batch of one would be specialised (a second compile): pad it to two rows
+            parts, u = tuple(t.expand(2, *t.shape[1:]) for t in parts), u.expand(2, -1)
+        # contiguous inputs: the graph is guarded on strides, and expanded (stride-0) views would each recompile
+        parts, u = tuple(t.contiguous() for t in parts), u.contiguous()
+        for t in (*parts, u):
+            _mark_batch_dynamic(t)
+        case = f"{'mixture' if len(parts) == 4 else 'gaussian'} {u.dtype} {u.device}"
+        if case not in self.compiled_cases:
+            self._compile(case, parts, u, k)
+        self.calls += 1
+        stage, predicted, posterior, weights = self._step(parts, u, k)
+        if rows == 1:
+            stage, weights = stage[:1], (weights[:1] if weights.ndim > 1 else weights)
+            predicted, posterior = tuple(t[:1] for t in predicted), tuple(t[:1] for t in posterior)
+        return stage, predicted, posterior, weights
+
     def __call__(self, node, u: Tensor, controls_per_node: int, k: int):
         """``depth_step`` of nodes [B, nodes, 1] under u [B, nodes or 1, C, m]: stage [B, nodes, C], predicted
         [B, nodes, C], posterior [B, nodes, C, L], weights [L] or [B, nodes, C, L]."""
@@ -347,24 +404,162 @@ class CompiledDepthStep:
         C = controls_per_node
         flat = tuple(t.expand(batch, nodes, C, *t.shape[3:]).reshape(-1, *t.shape[3:]) for t in _parts(node))
         flat_u = u.expand(batch, nodes, C, u.shape[-1]).reshape(-1, u.shape[-1])
-        rows = flat_u.shape[0]
-        if rows == 1:  # a batch of one would be specialised (a second compile): pad it to two rows
-            flat, flat_u = tuple(t.expand(2, *t.shape[1:]) for t in flat), flat_u.expand(2, -1)
-        # contiguous inputs: the graph is guarded on strides, and expanded (stride-0) views would each recompile
-        flat, flat_u = tuple(t.contiguous() for t in flat), flat_u.contiguous()
-        for t in (*flat, flat_u):
-            _mark_batch_dynamic(t)
-        case = f"{'mixture' if len(flat) == 4 else 'gaussian'} {flat_u.dtype} {flat_u.device}"
-        if case not in self.compiled_cases:
-            self._compile(case, flat, flat_u, k)
-        self.calls += 1
-        stage, predicted, posterior, weights = self._step(flat, flat_u, k)
+        stage, predicted, posterior, weights = self.flat(flat, flat_u, k)
         shape = (batch, nodes, C)
-        predicted = _belief(tuple(t[:rows].reshape(*shape, *t.shape[1:]) for t in predicted))
-        posterior = _belief(tuple(t[:rows].reshape(*shape, *t.shape[1:]) for t in posterior))
+        predicted = _belief(tuple(t.reshape(*shape, *t.shape[1:]) for t in predicted))
+        posterior = _belief(tuple(t.reshape(*shape, *t.shape[1:]) for t in posterior))
         if weights.ndim > 1:
-            weights = weights[:rows].reshape(*shape, weights.shape[-1])
-        return stage[:rows].reshape(shape), predicted, posterior, weights
+            weights = weights.reshape(*shape, weights.shape[-1])
+        return stage.reshape(shape), predicted, posterior, weights
+
+
+class ChainSummary(NamedTuple):
+    """What ``CompiledChain`` returns of a chain's ``BeliefTree`` (the same fields)."""
+
+    expected_cost: Tensor
+    """[R] V_0 of each root."""
+    valid: Tensor
+    """[R] bool: every belief of the chain stayed positive definite."""
+    path_weights: list[Tensor]
+    """Depth d = 0..N: [R, 1] the path probability of the chain's node (1 unless a rule weighs its one branch)."""
+
+
+CHAIN_BLOCK = 2
+"""The most depths of a chain in one compiled call (``CompiledChain``): the depths per call are the largest divisor of
+the horizon up to this. Compile time grows with the depths in a graph, the call overhead per evaluation with the
+calls; measured on the 2-core CPU (tunnel, N = 10, 55 rows, value + gradient): see ``docs/results/planners.md``."""
+
+
+def chain_block(horizon: int, most: int = CHAIN_BLOCK) -> int:
+    """Depths per compiled call of a chain of ``horizon`` steps: the largest divisor of the horizon up to ``most``."""
+    return max(d for d in range(1, min(most, horizon) + 1) if horizon % d == 0)
+
+
+class CompiledChain:
+    """The expected cost, validity and path weights of chains (``expand_tree`` with one branch and one control per
+    node at every depth and no penalty: ``Expected()`` or ``NoMeasurement()`` trees) in a few compiled calls: a block
+    of ``block`` depths is one graph compiled by ``torch.compile`` (inductor, ``fullgraph=True``), called N / block
+    times per evaluation (and as often in its backward pass); the value recursion over the depths' stage costs is
+    eager. Against ``CompiledDepthStep`` (one compiled call per depth, with the tree layout's eager reshapes between
+    them) the call overhead and the eager code per evaluation shrink by about the block size.
+
+    One graph serves every number of rows, start step and block (the batch dimension and k are symbolic); it is built
+    for one filter, rule and block size, with a rule that is the same at every depth. Every call runs it with a
+    gradient (evaluations without one too, and the first block with the roots' tensors marked as the later blocks'
+    are), so it compiles once, with its backward.
+    """
+
+    def __init__(self, ukf: UKF, rule: MeasurementRule, horizon: int, aggregation: Aggregation = "mean",
+                 block: int | None = None, mode: str | None = None):
+        self.block = chain_block(horizon) if block is None else block
+        if not (isinstance(self.block, int) and 1 <= self.block <= horizon and horizon % self.block == 0):
+            raise ValueError(f"CompiledChain: block must divide the horizon {horizon}, got {block!r}")
+        self.ukf, self.rule, self.horizon, self.aggregation = ukf, rule, horizon, aggregation
+        self.compile_seconds = 0.0
+        self.compiled_cases: list[str] = []
+        self.calls = 0
+        """Compiled calls so far (N / block per evaluation; the backward passes come on top)."""
+        self._needs_grad: dict[str, tuple[bool, ...]] = {}
+        bank = GaussianSumUKF.bank(ukf)
+        depths = self.block
+
+        def run_block(parts: tuple[Tensor, ...], controls: Tensor, k: int):
+            """``depths`` depths of the chain: roots' tensors [R], controls [R, depths, m] -> stage costs [R, depths],
+            branch weights [R, depths] and the last posteriors' tensors [R]."""
+            belief, rows = _belief(parts), controls.shape[0]
+            stages, weights = [], []
+            for depth in range(depths):
+                stage, _, posterior, weight = depth_step(bank if len(parts) == 4 else ukf, rule, belief,
+                                                         controls[:, depth], k + depth)
+                belief = posterior.reshape(rows)
+                stages.append(stage)
+                weights.append(weight.reshape(-1).expand(rows))
+            return torch.stack(stages, -1), torch.stack(weights, -1), _parts(belief)
+
+        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, COMPILE_RECOMPILE_LIMIT)
+        use_cache_folder()
+        self._eager = run_block
+        self._block = torch.compile(run_block, fullgraph=True, dynamic=True, mode=mode,
+                                    options=None if mode is not None else COMPILE_OPTIONS)
+
+    @classmethod
+    def shared(cls, ukf: UKF, rule: MeasurementRule, horizon: int, aggregation: Aggregation = "mean") -> "CompiledChain":
+        """The compiled chain of this filter's system, settings, rule, horizon and aggregation, built once and shared
+        by every planner on the same system object (as ``CompiledDepthStep.shared``; chains of horizons with the
+        same block share its graph through dynamo's code cache)."""
+        per_system = _SHARED_STEPS.setdefault(ukf.system, {})
+        key = (cls, type(ukf), ukf.settings, rule, horizon, aggregation)
+        if key not in per_system:
+            per_system[key] = cls(ukf, rule, horizon, aggregation)
+        return per_system[key]
+
+    @staticmethod
+    def applies(rule: MeasurementRule, horizon: int, components: int, measurement_dim: int) -> bool:
+        """Whether the trees of ``rule`` over ``horizon`` from roots of ``components`` components are chains of one
+        rule at every depth (what a ``CompiledChain`` evaluates)."""
+        return all(rule.at_depth(d) == rule.at_depth(0) for d in range(horizon)) and \
+            _is_chain(True, None, horizon, rule.depth_branches(measurement_dim, components, horizon))
+
+    def __call__(self, root, controls: Tensor, k: int) -> "ChainSummary":
+        """The ``ChainSummary`` of the chains from ``root`` (Gaussians or mixtures, batch [R]) under ``controls``
+        [R, N, m] at step k; its cost is differentiable in ``controls`` in grad mode where they need a gradient."""
+        if len(root.batch_shape) != 1 or controls.ndim != 3 or controls.shape[:2] != (root.batch_shape[0],
+                                                                                       self.horizon):
+            raise ValueError(f"CompiledChain: expected roots [R] and controls [R, N={self.horizon}, m], got roots "
+                             f"{tuple(root.batch_shape)} and controls {tuple(controls.shape)}")
+        if isinstance(root, GaussianMixture):
+            root = root.with_unused_filled()
+        ukf = GaussianSumUKF.bank(self.ukf) if isinstance(root, GaussianMixture) else self.ukf
+        parts, rows = _parts(root), controls.shape[0]
+        if rows == 1:  # a batch of one would be specialised (a second compile): pad it to two rows
+            parts, controls = tuple(t.expand(2, *t.shape[1:]) for t in parts), controls.expand(2, -1, -1)
+        gradient = torch.is_grad_enabled() and controls.requires_grad
+        case = f"{'mixture' if len(parts) == 4 else 'gaussian'} {controls.dtype} {controls.device}"
+        if case not in self.compiled_cases:
+            self._compile(case, parts, controls, k)
+        # every block runs the one graph with a gradient: the roots' tensors need one where a later block's do
+        parts = tuple(t.detach().contiguous().requires_grad_(grad) for t, grad in zip(parts, self._needs_grad[case]))
+        if not gradient:
+            controls = controls.detach().requires_grad_(True)
+        stages, weights = [], []
+        with torch.enable_grad():
+            for start in range(0, self.horizon, self.block):
+                block = controls[:, start:start + self.block].contiguous()
+                self.calls += 1
+                stage, weight, parts = self._block(tuple(_mark_batch_dynamic(t) for t in parts),
+                                                   _mark_batch_dynamic(block), k + start)
+                stages.append(stage)
+                weights.append(weight)
+            stage, weight = torch.cat(stages, -1)[:rows], torch.cat(weights, -1)[:rows]  # [R, N]
+            leaf = _belief(tuple(t[:rows] for t in parts))
+            value = ukf.expected_terminal_cost(leaf)
+            for depth in reversed(range(self.horizon)):
+                value = stage[:, depth] + aggregate(value[:, None], weight[:, depth, None], self.aggregation)
+        if not gradient:
+            value = value.detach()
+        paths = torch.cat([torch.ones_like(weight[:, :1]), weight], -1).detach().cumprod(-1)  # [R, N + 1]
+        valid = leaf.valid | (paths[:, -1] == 0)  # a leaf that cannot be reached does not invalidate its root
+        return ChainSummary(value, valid, list(paths.split(1, dim=-1)))
+
+    def _compile(self, case: str, parts: tuple[Tensor, ...], controls: Tensor, k: int) -> None:
+        """Compile the block's graph and its backward now, and time it: one eager call first fills the constant caches
+        the graph reads and tells which of the beliefs' tensors need a gradient after a block."""
+        tick = time.perf_counter()
+        block = controls[:, :self.block].detach()
+        with torch.enable_grad():
+            _, _, after = self._eager(tuple(t.detach() for t in parts), block.requires_grad_(True), k)
+            self._needs_grad[case] = tuple(t.requires_grad for t in after)
+            inputs = tuple(_mark_batch_dynamic(t.detach().clone().requires_grad_(grad))
+                           for t, grad in zip(parts, self._needs_grad[case]))
+            leaf = _mark_batch_dynamic(block.detach().clone().requires_grad_(True))
+            stage, _, out = self._block(inputs, leaf, k)
+            total = stage.sum() + sum(t.sum() for t in out if t.requires_grad)
+            torch.autograd.grad(total, [t for t in (*inputs, leaf) if t.requires_grad])
+        seconds = time.perf_counter() - tick
+        self.compiled_cases.append(case)
+        self.compile_seconds += seconds
+        log.info("compiled the belief-tree chain block (%s, %s, %d depths, with its backward) in %.1f s", case,
+                 type(self.rule).__name__, self.block, seconds)
 
 
 def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixture, horizon: int, *,
@@ -441,6 +636,9 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
     check_tree_size(horizon, branches, batch, system.state_dim, root.dtype, controls_per_node, device=root.device,
                     components=components, penalty_beliefs=kept)
 
+    if _is_chain(controls, stage_penalty, horizon, branches):
+        return _expand_chain(ukf, rule, root, controls, start_step, aggregation, step)
+
     belief = root.unsqueeze(-1)  # [B, 1]
     one = torch.ones(1, dtype=root.dtype, device=root.device)
     beliefs, path_weights, branch_weights, stage_costs = [belief], [one], [], []
@@ -486,6 +684,52 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
         paths = paths.expand(*paths.shape[:-2], controls_per_node, paths.shape[-1])
         path_weights.append(paths.reshape(*paths.shape[:-3], -1))
 
+    return _tree(ukf, beliefs, path_weights, branch_weights, stage_costs, predicted_beliefs, controls_per_node,
+                 aggregation, along_valid.squeeze(-1), penalties if stage_penalty is not None else None,
+                 penalized if stage_penalty is not None else None)
+
+
+def _is_chain(controls: Tensor | None, stage_penalty, horizon: int, branches) -> bool:
+    """Whether a tree is a chain that ``_expand_chain`` rolls out: given controls (not an input set), no penalty, and
+    one branch (L = 1) at every depth."""
+    return controls is not None and stage_penalty is None and all(L == 1 for L in branches_per_depth(horizon, branches))
+
+
+def _expand_chain(ukf: UKF, rule: MeasurementRule, root, controls: Tensor, start_step: int, aggregation: Aggregation,
+                  step: "CompiledDepthStep | None") -> BeliefTree:
+    """``expand_tree`` of a chain: one control and one branch (L = 1) at every depth, no penalty. The nodes stay one
+    flat batch [B] from depth to depth, without the tree layout's reshapes around each depth step (and its backward);
+    the tree it returns has the general layout (views), with the same numbers."""
+    batch = root.batch_shape[0]
+    one = torch.ones(1, dtype=root.dtype, device=root.device)
+    belief = root
+    beliefs, path_weights, branch_weights, stage_costs, predicted_beliefs = [root.unsqueeze(-1)], [one], [], [], []
+    for depth, u in enumerate(controls.unbind(1)):  # u [B, m]
+        k = start_step + depth
+        rule_here = rule.at_depth(depth)
+        if step is None or rule_here != step.rule:
+            stage, predicted, posterior, weights = depth_step(ukf, rule_here, belief, u, k)
+        else:
+            stage, predicted, posterior, weights = step.flat(_parts(belief), u, k)
+            predicted, posterior = _belief(predicted), _belief(posterior)
+        belief = posterior.reshape(batch)
+        beliefs.append(belief.unsqueeze(-1))
+        stage_costs.append(stage.view(batch, 1, 1))
+        predicted_beliefs.append(predicted.reshape(batch, 1, 1))
+        weights = weights if weights.ndim == 1 else weights.reshape(batch, 1, 1, -1)
+        branch_weights.append(weights)
+        paths = path_weights[-1][..., None, None] * weights
+        path_weights.append(paths.reshape(*paths.shape[:-3], -1))
+    return _tree(ukf, beliefs, path_weights, branch_weights, stage_costs, predicted_beliefs, 1, aggregation)
+
+
+def _tree(ukf, beliefs: list, path_weights: list, branch_weights: list, stage_costs: list, predicted: list,
+          controls_per_node: int, aggregation: Aggregation, along_valid: Tensor | None = None,
+          penalties: list | None = None, penalized: list | None = None) -> BeliefTree:
+    """The values V_d backwards from the leaves and the ``BeliefTree`` of a rolled-out tree (``along_valid`` [B]: the
+    penalty's own beliefs stayed positive definite)."""
+    belief = beliefs[-1]
+    batch = belief.batch_shape[0]
     value = ukf.expected_terminal_cost(belief)  # [B, nodes_N]
     terminal_costs, node_values = value, [value]
     for stage, weights in zip(reversed(stage_costs), reversed(branch_weights)):
@@ -498,9 +742,8 @@ def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixtur
         path_weights = [w.expand(batch, -1) for w in path_weights]
     # a leaf that cannot be reached (path weight 0: an impossible hypothesis) does not invalidate its root
     reachable = belief.valid.reshape(batch, -1) | (path_weights[-1] == 0)
+    valid = reachable.all(-1) if along_valid is None else reachable.all(-1) & along_valid
     return BeliefTree(beliefs=beliefs, path_weights=path_weights, branch_weights=branch_weights,
                       stage_costs=stage_costs, terminal_costs=terminal_costs, node_values=node_values,
-                      root_values=choices[:, 0], expected_cost=value[:, 0],
-                      valid=reachable.all(-1) & along_valid.squeeze(-1),
-                      predicted=predicted_beliefs, penalties=penalties if stage_penalty is not None else None,
-                      penalized=penalized if stage_penalty is not None else None)
+                      root_values=choices[:, 0], expected_cost=value[:, 0], valid=valid,
+                      predicted=predicted, penalties=penalties, penalized=penalized)

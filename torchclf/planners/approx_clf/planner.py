@@ -50,7 +50,7 @@ from ...filters.ukf import UKF
 from ...models.system import System
 from ...optimizers.base import Evaluation, OptimizerResult
 from ...optimizers.newton import SecondOrder, hessian_from_stencil, stencil, stencil_size
-from ...tree.kernel import (CompiledDepthStep, check_tree_size, expand_tree, penalty_beliefs, spelled_branches,
+from ...tree.kernel import (CompiledChain, CompiledDepthStep, check_tree_size, expand_tree, penalty_beliefs, spelled_branches,
                             tree_control_count, tree_nodes)
 from ...tree.rules import NoMeasurement
 from ..base import Planner, PlanResult, PlanStatus, check_belief_batch
@@ -72,7 +72,8 @@ class TreeEvaluation(NamedTuple):
     ok: Tensor
     """[R] bool: cost (and gradient) finite and the tree valid."""
     tree: object
-    """The ``BeliefTree``."""
+    """The ``BeliefTree`` (a ``ChainSummary`` of it where the tree is a compiled chain, which only a tree without a
+    chance penalty is)."""
 
 
 def _take(value, rows: Tensor):
@@ -241,6 +242,7 @@ class ApproxCLF(Planner):
         self._chance = None if chance is None else chance.penalty(system.state_constraints)
         self._compiling = self.settings.compile is True
         self._step: CompiledDepthStep | None = None
+        self._chain: CompiledChain | None = None
 
     def prepare(self, calls: int) -> None:
         """With ``compile = "auto"``: compile the tree's depth steps if ``calls`` plans are coming (at least
@@ -315,13 +317,17 @@ class ApproxCLF(Planner):
         s = self.settings
         with torch.enable_grad() if gradient else torch.no_grad():
             leaf = controls.detach().requires_grad_(gradient)
-            step = None
+            step = chain = None
             if self._compiling and ukf is self.ukf:  # the blended models of gamma < 1 are new per plan: eager
-                if self._step is None:
+                chain = self._compiled_chain(roots, penalty)
+                if chain is None and self._step is None:
                     self._step = CompiledDepthStep.shared(self.ukf, s.measurement_rule.at_depth(0))
                 step = self._step
-            tree = expand_tree(ukf, s.measurement_rule, roots, s.horizon, controls=leaf, start_step=k,
-                               aggregation=s.aggregation, stage_penalty=penalty, step=step)
+            if chain is not None:  # the whole tree in one compiled call
+                tree = chain(roots, leaf, k)
+            else:
+                tree = expand_tree(ukf, s.measurement_rule, roots, s.horizon, controls=leaf, start_step=k,
+                                   aggregation=s.aggregation, stage_penalty=penalty, step=step)
             cost = tree.expected_cost
             ok = tree.valid & torch.isfinite(cost)
             grad = torch.autograd.grad(cost.sum(), leaf)[0] if gradient else None
@@ -329,6 +335,25 @@ class ApproxCLF(Planner):
             ok = ok & torch.isfinite(grad).flatten(1).all(-1)
             grad = torch.where(ok[:, None, None], grad, torch.zeros_like(grad))
         return TreeEvaluation(cost.detach(), grad, ok, tree)
+
+    def _compiled_chain(self, roots, penalty) -> CompiledChain | None:
+        """The compiled chain that evaluates the exact model's trees from ``roots`` whole, where they are chains (one
+        branch per node at every depth, no penalty); else None (the depth steps are compiled one by one)."""
+        s = self.settings
+        components = roots.components if isinstance(roots, GaussianMixture) else 1
+        if penalty is not None or not CompiledChain.applies(s.measurement_rule, s.horizon, components,
+                                                           self.system.measurement_dim):
+            return None
+        if self._chain is None:
+            self._chain = CompiledChain.shared(self.ukf, s.measurement_rule, s.horizon, s.aggregation)
+        return self._chain
+
+    @property
+    def compiled_calls(self) -> int:
+        """Compiled calls of this planner's exact-model evaluations so far: one per chain evaluation
+        (``CompiledChain``), one per depth of every other tree (``CompiledDepthStep``; both shared with the
+        planners on the same system, whose calls count too)."""
+        return sum(part.calls for part in (self._chain, self._step) if part is not None)
 
     def _control_weights(self, tree) -> Tensor:
         """[R, T, 1] path probability of the node each control belongs to ([N, 1] ones for a shared sequence).

@@ -53,8 +53,9 @@ class ApproxCLFSettings:
     """``GradientDescent()`` (the paper's), ``ProjectedNewton()`` (a Hessian per candidate where it fits its
     ``max_variables``, else its ``fallback``, Newton-CG) or ``NewtonCG()``."""
     compile: bool | str = "auto"
-    """Run the belief tree's depth steps compiled by ``torch.compile`` (``tree.CompiledDepthStep``) wherever the
-    exact model is evaluated (gamma = 1): true, false, or "auto": compile once the planner is told (``prepare``,
+    """Run the belief tree compiled by ``torch.compile`` wherever the exact model is evaluated (gamma = 1): a chain
+    (one branch per node, no chance constraint) in blocks of depths (``tree.CompiledChain``), any other tree one
+    depth step at a time (``tree.CompiledDepthStep``): true, false, or "auto": compile once the planner is told (``prepare``,
     as ``simulate`` does) that it will plan at least ``AUTO_COMPILE_CALLS`` times, enough to pay the compile back."""
     chance: ChanceConstraint | None = None
     """A chance constraint at every tree node, in the path-weighted sense of ``beliefs/chance.py`` (the plan's
