@@ -3,8 +3,8 @@ the eager kernel.
 
 Each filter, rule and belief kind compiles once (about a minute on a cold cache), so the tests share two
 compiled steps: a linear-Gaussian system with Gauss-Hermite 3 branches (trees, a planner and a closed loop) and
-the tunnel's mixture tree with Hypotheses branching; and one compiled chain, the tunnel's with Expected() over
-three steps (trees and a planner). ``fullgraph=True`` makes
+the tunnel's mixture tree with Hypotheses branching; and one compiled chain block of two depths, the tunnel's with
+Expected() (trees over four steps, planners, and ``torchclf compile``). ``fullgraph=True`` makes
 any graph break (a host synchronisation such as ``bool(tensor)`` in the kernel) an error here.
 """
 
@@ -185,7 +185,7 @@ def test_simulate_announces_its_plan_calls():
     assert calls == [7]
 
 
-CHAIN_HORIZON = 3
+CHAIN_HORIZON = 4  # blocks of 2 depths (the default block): two compiled calls per evaluation
 
 
 def test_compiled_chain_equals_eager_for_any_batch_and_start_step_without_recompiling(tunnel):
@@ -240,10 +240,14 @@ def test_a_compiled_chain_planner_makes_one_compiled_call_per_block_and_plans_as
         evaluations.append(ukf is compiled_planner.ukf), evaluate(ukf, *args, **kwargs))[1]
     compiled, eager = compiled_planner.plan(belief, 0), ApproxCLF(tunnel, settings, estimator=ukf).plan(belief, 0)
     assert compiled_planner.compiled_step is None  # every tree of this planner is a chain
-    assert compiled_planner._chain is chain and compiled_planner.compiled_calls == chain.calls
+    assert compiled_planner.compiled_parts == (chain,) and compiled_planner.compiled_calls == chain.calls
     assert chain.calls - calls == CHAIN_HORIZON // chain.block * sum(evaluations) > 0
     assert_relatively_close(compiled.expected_cost, eager.expected_cost, 1e-10)
     torch.testing.assert_close(compiled.input, eager.input, rtol=0, atol=1e-8)
+    # a FirstDepths rule whose every depth is Expected() is the same chain, on the same compiled block
+    first = replace(settings, measurement_rule=tc.FirstDepths(tc.Hypotheses(), 0, tc.Expected()))
+    compiled = ApproxCLF(tunnel, replace(first, compile=True), estimator=ukf).plan(belief, 0)
+    assert_relatively_close(compiled.expected_cost, eager.expected_cost, 1e-10)
 
 
 def test_torchclf_compile_compiles_each_methods_trees_and_says_what_it_compiled(tmp_path, capsys):
@@ -265,7 +269,15 @@ horizon = {CHAIN_HORIZON}
     assert cli.main(["compile", str(config)]) == 0
     out = capsys.readouterr().out
     assert "LQG: runs eagerly (nothing to compile)" in out
-    assert re.search(rf"ApproxCLF: chain block of 1 depths \(horizon {CHAIN_HORIZON}, Expected\): gaussian "
+    assert re.search(rf"ApproxCLF: chain block of 2 depths \(horizon {CHAIN_HORIZON}, Expected\): gaussian "
                      r"torch.float64 cpu in [\d.]+ s \(\d+ graphs loaded from the cache, \d+ compiled; ", out), out
-    assert re.search(r"^cache: .*inductor$", out, re.M), out
+    from torchclf.tree.kernel import use_cache_folder
+
+    if use_cache_folder() is not None:  # not where the user chose inductor's folder
+        assert re.search(r"^cache: .*inductor$", out, re.M), out
     assert cli.main(["compile", str(tmp_path / "missing.toml")]) == 2
+    bad = tmp_path / "bad.toml"  # a planner that cannot be built: the config's error, as torchclf run says it
+    bad.write_text(config.read_text() + "chance = {epsilon = 0.05, hypothesis_floor = 0.1}\n")
+    capsys.readouterr()
+    assert cli.main(["compile", str(bad)]) == 2
+    assert "[planners.ApproxCLF]" in capsys.readouterr().err

@@ -314,3 +314,10 @@ def test_compiled_trees_keep_inductor_artifacts_in_torchclfs_cache_folder_unless
                                                                  "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "mine")},
                             capture_output=True, text=True, check=True)
     assert theirs.stdout.strip() == str(tmp_path / "mine")
+    relative = subprocess.run([sys.executable, "-c", probe], env={**env, "TORCHCLF_CACHE": "cache"}, cwd=tmp_path,
+                              capture_output=True, text=True, check=True)
+    assert relative.stdout.strip() == str(tmp_path / "cache" / "inductor")
+    (tmp_path / "a-file").write_text("")  # a folder that cannot be made: inductor's own, with a warning
+    fallback = subprocess.run([sys.executable, "-c", probe], env={**env, "TORCHCLF_CACHE": str(tmp_path / "a-file")},
+                              capture_output=True, text=True, check=True)
+    assert "torchinductor" in fallback.stdout and "cannot create the compile cache folder" in fallback.stderr

@@ -16,7 +16,7 @@ from torch._dynamo.utils import counters
 
 from ..sim.closed_loop import simulate
 from ..tree.kernel import use_cache_folder
-from .config import Config
+from .config import Config, ConfigError
 from .experiment import methods_of
 
 STEPS = 3
@@ -36,18 +36,34 @@ def precompile(config: Config) -> list[dict]:
             rows.append({"method": method.label, "compiles": False, "parts": [], "seconds": 0.0})
             continue
         method = dataclasses.replace(method, settings=dataclasses.replace(method.settings, compile=True))
-        planner = method.build(model)
         hits, misses = counters["inductor"]["fxgraph_cache_hit"], counters["inductor"]["fxgraph_cache_miss"]
         tick = time.perf_counter()
-        simulate(system, planner, 1, min(STEPS, config.experiment.steps), config.experiment.seed_list[0],
-                 estimator=method.build_estimator(model))
-        parts = [{"part": type(part).__name__, "what": _what(part), "cases": list(part.compiled_cases),
-                  "compile_s": part.compile_seconds} for part in (planner._chain, planner._step) if part is not None]
+        try:  # as ``torchclf run`` does, a method that cannot be built or run is the config's error
+            planner = method.build(model)
+            before = _compiled_so_far(model)
+            simulate(system, planner, 1, min(STEPS, config.experiment.steps), config.experiment.seed_list[0],
+                     estimator=method.build_estimator(model))
+        except (ValueError, ImportError) as error:
+            raise ConfigError(f"{config.source}: [planners.{method.label}] {error}") from None
+        parts = []
+        for part in planner.compiled_parts:  # parts shared with an earlier method count what they compiled now
+            seconds, cases = before.get(id(getattr(part, "graph", part)), (0.0, []))
+            parts.append({"part": type(part).__name__, "what": _what(part),
+                          "cases": [case for case in part.compiled_cases if case not in cases],
+                          "compiled_before": list(cases), "compile_s": part.compile_seconds - seconds})
         rows.append({"method": method.label, "compiles": True, "parts": parts, "seconds": time.perf_counter() - tick,
                      "cache_hits": counters["inductor"]["fxgraph_cache_hit"] - hits,
                      "cache_misses": counters["inductor"]["fxgraph_cache_miss"] - misses,
                      "cache": None if folder is None else str(folder)})
     return rows
+
+
+def _compiled_so_far(model) -> dict:
+    """{id: (compile seconds, cases)} of every compiled graph shared on ``model`` so far (a chain's: its block's)."""
+    from ..tree.kernel import _SHARED_STEPS
+
+    return {id(part): (part.compile_seconds, list(part.compiled_cases))
+            for part in _SHARED_STEPS.get(model, {}).values() if not hasattr(part, "graph")}
 
 
 def _what(part) -> str:
@@ -63,7 +79,9 @@ def report(rows: list[dict]) -> str:
         if not row["compiles"]:
             lines.append(f"{row['method']}: runs eagerly (nothing to compile)")
             continue
-        parts = "; ".join(f"{part['what']}: {', '.join(part['cases']) or 'no case met'} in {part['compile_s']:.1f} s"
+        parts = "; ".join(f"{part['what']}: " + (f"{', '.join(part['cases'])} in {part['compile_s']:.1f} s"
+                                                 if part["cases"] else
+                                                 f"{', '.join(part['compiled_before'])} compiled before")
                           for part in row["parts"]) or "no exact-model tree met"
         lines.append(f"{row['method']}: {parts} ({row['cache_hits']} graphs loaded from the cache, "
                      f"{row['cache_misses']} compiled; {row['seconds']:.1f} s in all)")

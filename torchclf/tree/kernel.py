@@ -52,7 +52,7 @@ from .._validate import available_memory
 from ..beliefs.chance import PREDICTIONS
 from ..beliefs.gaussian import Gaussian
 from ..filters.gaussian_sum import GaussianSumUKF
-from .rules import Aggregation, MeasurementRule, aggregate
+from .rules import Aggregation, MeasurementRule, aggregate, check_aggregation
 from ..beliefs.mixture import GaussianMixture
 from ..filters.ukf import UKF
 
@@ -262,20 +262,27 @@ def use_cache_folder() -> Path | None:
     """Keep inductor's compiled artifacts in ``$TORCHCLF_CACHE/inductor`` (default ``~/.cache/torchclf/inductor``),
     where they outlive the temporary folder inductor uses by default, so a machine compiles each graph once (a new
     process then loads it: ``torchclf compile CONFIG`` fills it). A ``TORCHINDUCTOR_CACHE_DIR`` the user set is left
-    alone (None is returned). Called before torchclf's first compile; the folder is created."""
+    alone, and a folder that cannot be created leaves inductor's own (a warning): None is returned then. Called before
+    torchclf's first compile; the choice holds for the process (it is written into its environment, which child
+    processes inherit)."""
     if _CACHE_SET:
         return _CACHE_SET[0]
     current = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
     if current is not None and os.path.abspath(current) != _inductor_default():
         return None
-    folder = Path(os.environ.get(CACHE_VARIABLE) or Path.home() / ".cache" / "torchclf").expanduser() / "inductor"
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = Path(os.environ.get(CACHE_VARIABLE) or Path.home() / ".cache" / "torchclf").expanduser().absolute()
+    folder = folder / "inductor"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except (OSError, RuntimeError) as error:  # RuntimeError: no home folder to expand
+        log.warning("torchclf: cannot create the compile cache folder %s (%s); inductor's own is used", folder, error)
+        return None
     os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(folder)
     _CACHE_SET.append(folder)
     return folder
 
 
-_CACHE_SET: list[Path] = []  # the folder this process chose (none yet, or the user's own)
+_CACHE_SET: list[Path] = []  # the folder this process chose (empty: none chosen yet, or none of torchclf's)
 
 
 def _inductor_default() -> str | None:
@@ -435,40 +442,29 @@ def chain_block(horizon: int, most: int = CHAIN_BLOCK) -> int:
     return max(d for d in range(1, min(most, horizon) + 1) if horizon % d == 0)
 
 
-class CompiledChain:
-    """The expected cost, validity and path weights of chains (``expand_tree`` with one branch and one control per
-    node at every depth and no penalty: ``Expected()`` or ``NoMeasurement()`` trees) in a few compiled calls: a block
-    of ``block`` depths is one graph compiled by ``torch.compile`` (inductor, ``fullgraph=True``), called N / block
-    times per evaluation (and as often in its backward pass); the value recursion over the depths' stage costs is
-    eager. Against ``CompiledDepthStep`` (one compiled call per depth, with the tree layout's eager reshapes between
-    them) the call overhead and the eager code per evaluation shrink by about the block size.
+class ChainBlock:
+    """``block`` depths of a chain as one graph compiled by ``torch.compile`` (inductor, ``fullgraph=True``), for one
+    filter and one single-branch rule: the roots' tensors [R] and controls [R, block, m] at step k -> the depths' stage
+    costs [R, block], branch weights [R, block] and the last posteriors' tensors [R]. One graph serves every number of
+    rows and start step (the batch dimension and k are symbolic), and every horizon the block divides. Every call runs
+    it with a gradient (evaluations without one too, the first block with the roots' tensors marked as the later
+    blocks' are), so a belief kind compiles one graph, with its backward."""
 
-    One graph serves every number of rows, start step and block (the batch dimension and k are symbolic); it is built
-    for one filter, rule and block size, with a rule that is the same at every depth. Every call runs it with a
-    gradient (evaluations without one too, and the first block with the roots' tensors marked as the later blocks'
-    are), so it compiles once, with its backward.
-    """
-
-    def __init__(self, ukf: UKF, rule: MeasurementRule, horizon: int, aggregation: Aggregation = "mean",
-                 block: int | None = None, mode: str | None = None):
-        self.block = chain_block(horizon) if block is None else block
-        if not (isinstance(self.block, int) and 1 <= self.block <= horizon and horizon % self.block == 0):
-            raise ValueError(f"CompiledChain: block must divide the horizon {horizon}, got {block!r}")
-        self.ukf, self.rule, self.horizon, self.aggregation = ukf, rule, horizon, aggregation
+    def __init__(self, ukf: UKF, rule: MeasurementRule, block: int, mode: str | None = None):
+        if rule.at_depth(0) != rule or rule.branches(ukf.system.measurement_dim, 1) != 1:
+            raise ValueError(f"ChainBlock: needs a rule of one branch, the same at every depth; got {rule!r}")
+        self.ukf, self.rule, self.block = ukf, rule, block
         self.compile_seconds = 0.0
         self.compiled_cases: list[str] = []
         self.calls = 0
-        """Compiled calls so far (N / block per evaluation; the backward passes come on top)."""
+        """Compiled calls so far, of every chain that uses this block (the backward passes come on top)."""
         self._needs_grad: dict[str, tuple[bool, ...]] = {}
         bank = GaussianSumUKF.bank(ukf)
-        depths = self.block
 
         def run_block(parts: tuple[Tensor, ...], controls: Tensor, k: int):
-            """``depths`` depths of the chain: roots' tensors [R], controls [R, depths, m] -> stage costs [R, depths],
-            branch weights [R, depths] and the last posteriors' tensors [R]."""
             belief, rows = _belief(parts), controls.shape[0]
             stages, weights = [], []
-            for depth in range(depths):
+            for depth in range(block):
                 stage, _, posterior, weight = depth_step(bank if len(parts) == 4 else ukf, rule, belief,
                                                          controls[:, depth], k + depth)
                 belief = posterior.reshape(rows)
@@ -479,16 +475,100 @@ class CompiledChain:
         torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, COMPILE_RECOMPILE_LIMIT)
         use_cache_folder()
         self._eager = run_block
-        self._block = torch.compile(run_block, fullgraph=True, dynamic=True, mode=mode,
-                                    options=None if mode is not None else COMPILE_OPTIONS)
+        self._compiled = torch.compile(run_block, fullgraph=True, dynamic=True, mode=mode,
+                                       options=None if mode is not None else COMPILE_OPTIONS)
+
+    @classmethod
+    def shared(cls, ukf: UKF, rule: MeasurementRule, block: int) -> "ChainBlock":
+        """The block of this filter's system, settings and rule, built once and shared by every chain and planner on
+        the same system object (as ``CompiledDepthStep.shared``)."""
+        per_system = _SHARED_STEPS.setdefault(ukf.system, {})
+        key = (cls, type(ukf), ukf.settings, rule, block)
+        if key not in per_system:
+            per_system[key] = cls(ukf, rule, block)
+        return per_system[key]
+
+    def case(self, parts: tuple[Tensor, ...]) -> str:
+        return f"{'mixture' if len(parts) == 4 else 'gaussian'} {parts[-2].dtype} {parts[-2].device}"
+
+    def prepare(self, parts: tuple[Tensor, ...], controls: Tensor, k: int) -> tuple[bool, ...]:
+        """Compile the belief kind of ``parts`` where it is new; returns which of the beliefs' tensors carry a gradient
+        into a block (as a block's outputs do): the roots' tensors are to be marked so."""
+        case = self.case(parts)
+        if case not in self.compiled_cases:
+            self._compile(case, parts, controls, k)
+        return self._needs_grad[case]
+
+    def __call__(self, parts: tuple[Tensor, ...], controls: Tensor, k: int):
+        """One block, of a belief kind ``prepare`` compiled. parts: the beliefs' tensors [R] (R >= 2), marked as
+        ``prepare`` says; controls [R, block, m]; call in grad mode."""
+        self.calls += 1
+        return self._compiled(tuple(_mark_batch_dynamic(t) for t in parts), _mark_batch_dynamic(controls), k)
+
+    def _compile(self, case: str, parts: tuple[Tensor, ...], controls: Tensor, k: int) -> None:
+        """Compile the graph and its backward now, and time it: one eager call first fills the constant caches the
+        graph reads and tells which of the beliefs' tensors need a gradient after a block."""
+        tick = time.perf_counter()
+        with torch.enable_grad():
+            _, _, after = self._eager(tuple(t.detach() for t in parts), controls.detach().requires_grad_(True), k)
+            self._needs_grad[case] = tuple(t.requires_grad for t in after)
+            inputs = tuple(_mark_batch_dynamic(t.detach().clone().requires_grad_(grad))
+                           for t, grad in zip(parts, self._needs_grad[case]))
+            leaf = _mark_batch_dynamic(controls.detach().clone().requires_grad_(True))
+            stage, _, out = self._compiled(inputs, leaf, k)
+            total = stage.sum() + sum(t.sum() for t in out if t.requires_grad)
+            torch.autograd.grad(total, [t for t in (*inputs, leaf) if t.requires_grad])
+        seconds = time.perf_counter() - tick
+        self.compiled_cases.append(case)
+        self.compile_seconds += seconds
+        log.info("compiled the belief-tree chain block (%s, %s, %d depths, with its backward) in %.1f s", case,
+                 type(self.rule).__name__, self.block, seconds)
+
+
+class CompiledChain:
+    """The expected cost, validity and path weights of chains (``expand_tree`` with one branch and one control per
+    node at every depth and no penalty: ``Expected()`` or ``NoMeasurement()`` trees) in a few compiled calls: N / block
+    calls of a ``ChainBlock`` (and as many in the backward pass), the value recursion over the depths' stage costs
+    eager. Against ``CompiledDepthStep`` (one compiled call per depth, with the tree layout's eager reshapes between
+    them) the call overhead and the eager code per evaluation shrink by about the block size."""
+
+    def __init__(self, ukf: UKF, rule: MeasurementRule, horizon: int, aggregation: Aggregation = "mean",
+                 block: int | None = None):
+        block = chain_block(horizon) if block is None else block
+        if not (isinstance(block, int) and 1 <= block <= horizon and horizon % block == 0):
+            raise ValueError(f"CompiledChain: block must divide the horizon {horizon}, got {block!r}")
+        components = 1
+        if not CompiledChain.applies(rule, horizon, components, ukf.system.measurement_dim):
+            raise ValueError(f"CompiledChain: {rule!r} over {horizon} steps is not a chain of one rule")
+        check_aggregation(aggregation)
+        self.ukf, self.rule, self.horizon, self.aggregation = ukf, rule.at_depth(0), horizon, aggregation
+        self.graph = ChainBlock.shared(ukf, self.rule, block)
+
+    @property
+    def block(self) -> int:
+        return self.graph.block
+
+    @property
+    def compile_seconds(self) -> float:
+        """Seconds its block's compiles took (shared with the other chains of that block)."""
+        return self.graph.compile_seconds
+
+    @property
+    def compiled_cases(self) -> list[str]:
+        return self.graph.compiled_cases
+
+    @property
+    def calls(self) -> int:
+        """Compiled calls of its block so far (N / block per evaluation; shared with the other chains of that block;
+        the backward passes come on top)."""
+        return self.graph.calls
 
     @classmethod
     def shared(cls, ukf: UKF, rule: MeasurementRule, horizon: int, aggregation: Aggregation = "mean") -> "CompiledChain":
-        """The compiled chain of this filter's system, settings, rule, horizon and aggregation, built once and shared
-        by every planner on the same system object (as ``CompiledDepthStep.shared``; chains of horizons with the
-        same block share its graph through dynamo's code cache)."""
+        """The compiled chain of this filter's system, settings, rule, horizon and aggregation, built once per
+        system object; its block graph is shared with every horizon the block divides."""
         per_system = _SHARED_STEPS.setdefault(ukf.system, {})
-        key = (cls, type(ukf), ukf.settings, rule, horizon, aggregation)
+        key = (cls, type(ukf), ukf.settings, rule.at_depth(0), horizon, aggregation)
         if key not in per_system:
             per_system[key] = cls(ukf, rule, horizon, aggregation)
         return per_system[key]
@@ -502,32 +582,36 @@ class CompiledChain:
 
     def __call__(self, root, controls: Tensor, k: int) -> "ChainSummary":
         """The ``ChainSummary`` of the chains from ``root`` (Gaussians or mixtures, batch [R]) under ``controls``
-        [R, N, m] at step k; its cost is differentiable in ``controls`` in grad mode where they need a gradient."""
-        if len(root.batch_shape) != 1 or controls.ndim != 3 or controls.shape[:2] != (root.batch_shape[0],
-                                                                                       self.horizon):
-            raise ValueError(f"CompiledChain: expected roots [R] and controls [R, N={self.horizon}, m], got roots "
-                             f"{tuple(root.batch_shape)} and controls {tuple(controls.shape)}")
+        [R, N, m] at step k; its cost is differentiable in ``controls`` in grad mode where they need a gradient (not
+        in the root)."""
+        system = self.ukf.system
+        if len(root.batch_shape) != 1 or controls.ndim != 3 or \
+                controls.shape != (root.batch_shape[0], self.horizon, system.input_dim):
+            raise ValueError(f"CompiledChain: expected roots [R] and controls [R, N={self.horizon}, "
+                             f"m={system.input_dim}], got roots {tuple(root.batch_shape)} and controls "
+                             f"{tuple(controls.shape)}")
+        components = root.components if isinstance(root, GaussianMixture) else 1
+        if not CompiledChain.applies(self.rule, self.horizon, components, system.measurement_dim):
+            raise ValueError(f"CompiledChain: a {components}-component root branches under {self.rule!r}")
+        check_tree_size(self.horizon, 1, root.batch_shape[0], system.state_dim, root.dtype, device=root.device,
+                        components=components)
         if isinstance(root, GaussianMixture):
             root = root.with_unused_filled()
         ukf = GaussianSumUKF.bank(self.ukf) if isinstance(root, GaussianMixture) else self.ukf
         parts, rows = _parts(root), controls.shape[0]
         if rows == 1:  # a batch of one would be specialised (a second compile): pad it to two rows
             parts, controls = tuple(t.expand(2, *t.shape[1:]) for t in parts), controls.expand(2, -1, -1)
+        parts = tuple(t.detach().contiguous() for t in parts)
         gradient = torch.is_grad_enabled() and controls.requires_grad
-        case = f"{'mixture' if len(parts) == 4 else 'gaussian'} {controls.dtype} {controls.device}"
-        if case not in self.compiled_cases:
-            self._compile(case, parts, controls, k)
-        # every block runs the one graph with a gradient: the roots' tensors need one where a later block's do
-        parts = tuple(t.detach().contiguous().requires_grad_(grad) for t, grad in zip(parts, self._needs_grad[case]))
         if not gradient:
-            controls = controls.detach().requires_grad_(True)
+            controls = controls.detach().requires_grad_(True)  # the graph is the one with a gradient
         stages, weights = [], []
         with torch.enable_grad():
             for start in range(0, self.horizon, self.block):
                 block = controls[:, start:start + self.block].contiguous()
-                self.calls += 1
-                stage, weight, parts = self._block(tuple(_mark_batch_dynamic(t) for t in parts),
-                                                   _mark_batch_dynamic(block), k + start)
+                if start == 0:  # the roots' tensors as a later block receives them (one graph for every block)
+                    parts = tuple(t.requires_grad_(grad) for t, grad in zip(parts, self.graph.prepare(parts, block, k)))
+                stage, weight, parts = self.graph(parts, block, k + start)
                 stages.append(stage)
                 weights.append(weight)
             stage, weight = torch.cat(stages, -1)[:rows], torch.cat(weights, -1)[:rows]  # [R, N]
@@ -540,26 +624,6 @@ class CompiledChain:
         paths = torch.cat([torch.ones_like(weight[:, :1]), weight], -1).detach().cumprod(-1)  # [R, N + 1]
         valid = leaf.valid | (paths[:, -1] == 0)  # a leaf that cannot be reached does not invalidate its root
         return ChainSummary(value, valid, list(paths.split(1, dim=-1)))
-
-    def _compile(self, case: str, parts: tuple[Tensor, ...], controls: Tensor, k: int) -> None:
-        """Compile the block's graph and its backward now, and time it: one eager call first fills the constant caches
-        the graph reads and tells which of the beliefs' tensors need a gradient after a block."""
-        tick = time.perf_counter()
-        block = controls[:, :self.block].detach()
-        with torch.enable_grad():
-            _, _, after = self._eager(tuple(t.detach() for t in parts), block.requires_grad_(True), k)
-            self._needs_grad[case] = tuple(t.requires_grad for t in after)
-            inputs = tuple(_mark_batch_dynamic(t.detach().clone().requires_grad_(grad))
-                           for t, grad in zip(parts, self._needs_grad[case]))
-            leaf = _mark_batch_dynamic(block.detach().clone().requires_grad_(True))
-            stage, _, out = self._block(inputs, leaf, k)
-            total = stage.sum() + sum(t.sum() for t in out if t.requires_grad)
-            torch.autograd.grad(total, [t for t in (*inputs, leaf) if t.requires_grad])
-        seconds = time.perf_counter() - tick
-        self.compiled_cases.append(case)
-        self.compile_seconds += seconds
-        log.info("compiled the belief-tree chain block (%s, %s, %d depths, with its backward) in %.1f s", case,
-                 type(self.rule).__name__, self.block, seconds)
 
 
 def expand_tree(ukf: UKF, rule: MeasurementRule, root: Gaussian | GaussianMixture, horizon: int, *,

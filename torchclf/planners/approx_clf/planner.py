@@ -323,7 +323,7 @@ class ApproxCLF(Planner):
                 if chain is None and self._step is None:
                     self._step = CompiledDepthStep.shared(self.ukf, s.measurement_rule.at_depth(0))
                 step = self._step
-            if chain is not None:  # the whole tree in one compiled call
+            if chain is not None:  # the tree in a compiled call per block of depths
                 tree = chain(roots, leaf, k)
             else:
                 tree = expand_tree(ukf, s.measurement_rule, roots, s.horizon, controls=leaf, start_step=k,
@@ -349,11 +349,17 @@ class ApproxCLF(Planner):
         return self._chain
 
     @property
+    def compiled_parts(self) -> tuple:
+        """What this planner has compiled so far: its ``CompiledChain`` and ``CompiledDepthStep``, where built."""
+        return tuple(part for part in (self._chain, self._step) if part is not None)
+
+    @property
     def compiled_calls(self) -> int:
-        """Compiled calls of this planner's exact-model evaluations so far: one per chain evaluation
-        (``CompiledChain``), one per depth of every other tree (``CompiledDepthStep``; both shared with the
-        planners on the same system, whose calls count too)."""
-        return sum(part.calls for part in (self._chain, self._step) if part is not None)
+        """Compiled calls of this planner's exact-model evaluations so far: N / block per chain evaluation
+        (``CompiledChain``), one per depth of every other tree (``CompiledDepthStep``). Both are shared with the
+        planners on the same system (and a chain's block with the chains of other horizons), whose calls count
+        too: take differences."""
+        return sum(part.calls for part in self.compiled_parts)
 
     def _control_weights(self, tree) -> Tensor:
         """[R, T, 1] path probability of the node each control belongs to ([N, 1] ones for a shared sequence).

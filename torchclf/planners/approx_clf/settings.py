@@ -18,7 +18,10 @@ AUTO_COMPILE_CALLS = 1500
 """compile = "auto" compiles from this many announced plan calls. On the 2-core CPU a cold compile of the depth step's
 graphs took 60-80 s. Over three runs of ``scripts/benchmark.py --kernel``, compiling saved 0.05-0.1 s per one-robot
 plan at N = 10 on one UKF (pays back after 600-1600 plans), 0.14-0.19 s on the K = 2 mixture on a busy machine but
-nothing on an idle one, and 1.0-1.3x on 50 robots: elsewhere it may never pay back."""
+nothing on an idle one, and 1.0-1.3x on 50 robots: elsewhere it may never pay back. With the compiled chain
+(``tree.CompiledChain``, one run, ``docs/results/planners.md``) a cold compile took 68-82 s and saved 0.14 s per
+one-robot plan at N = 10 (about 500 plans to pay back), 0.14 s on the K = 2 mixture and 0.3-0.65 s on 50 robots;
+from the disk cache a compile costs about 8 s."""
 CHANCE_METHODS = ("augmented-lagrangian", "penalty", "log-penalty")
 """The chance-constraint methods ApproxCLF offers, its default first."""
 OPTIMIZER_TYPES = (GradientDescent, ProjectedNewton, NewtonCG)
