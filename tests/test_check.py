@@ -166,3 +166,17 @@ def test_a_chance_record_without_a_floor_written_before_prediction_existed_reads
     again = config_from_record(record, "results.json").to_dict()["planners"]
     assert again["ApproxCLF eps=0.05"]["chance"]["prediction"] == "tree"
     assert "prediction" not in again["LQG eps=0.05"]["chance"]  # back-off never records it
+
+
+def test_check_of_a_file_or_a_missing_folder_is_a_usage_error_not_a_failed_check(tmp_path, capsys):
+    """Exit 2 (usage) with one line, never 1 (numbers not reproduced) or a traceback; nothing is written."""
+    results = tmp_path / "results.json"
+    results.write_text("{}")
+    for wrong, says in ((results, "a file; give the results folder"), (tmp_path / "missing", "no such folder")):
+        assert benchmark.main(["--check", str(wrong), "--out", str(tmp_path / "out")]) == 2
+        err = capsys.readouterr().err
+        assert says in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
+    from torchclf.runs.store import ResultsError, load_results
+    with pytest.raises(ResultsError, match="not a results file"):
+        load_results(results / "results.json")

@@ -196,3 +196,138 @@ def test_a_bad_measurement_in_a_mixture_or_particle_filter_is_skipped_too(filter
     u = controller.step(torch.tensor([[12.0], [math.nan], [12.5]], **F64))
     assert torch.isfinite(u).all() and controller.skipped.tolist() == [0, 1, 0]
     assert torch.isfinite(controller.estimate.mean).all()
+
+
+class Scripted(tc.LQG):
+    """LQG, except once at each step in ``nan_at`` (a NaN input for the robots in ``rows``) and ``raise_at``
+    (raises); a step planned again plans as LQG."""
+
+    def __init__(self, system, nan_at=(), raise_at=(), rows=(0,)):
+        super().__init__(system)
+        self.nan_at, self.raise_at, self.rows = set(nan_at), set(raise_at), list(rows)
+
+    def plan(self, belief, k, deadline=None):
+        if k in self.raise_at:
+            self.raise_at.discard(k)
+            raise RuntimeError(f"planner broke at step {k}")
+        result = super().plan(belief, k, deadline)
+        if k in self.nan_at:
+            self.nan_at.discard(k)
+            u = result.input.clone()
+            u[self.rows] = float("nan")
+            result = tc.PlanResult(input=u, status=result.status, iterations=result.iterations,
+                                   expected_cost=result.expected_cost)
+        return result
+
+
+def particle_controller(planner, strict=False):
+    system = planner.system
+    controller = tc.Controller(system, planner, tc.ParticleFilter(system, 300, seed=1), strict=strict)
+    controller.reset(seed=5)
+    return controller
+
+
+REFUSALS = {
+    "a step that is not the next": lambda c: c.step(torch.tensor([12.0]), k=c.k + 2),
+    "a negative deadline": lambda c: c.step(torch.tensor([12.0]), deadline=-1.0),
+    "a measurement of the wrong shape": lambda c: c.step(torch.tensor([12.0, 1.0])),
+    "a complex measurement": lambda c: c.step(torch.tensor([12.0 + 1.0j])),
+    "a NaN measurement in strict mode": lambda c: c.step(torch.tensor([float("nan")])),
+    "an outlier in strict mode": lambda c: c.step(torch.tensor([1e6])),
+    "a planner that raises": lambda c: c.step(torch.tensor([12.0])),
+    "a non-finite plan in strict mode": lambda c: c.step(torch.tensor([12.0])),
+}
+
+
+@pytest.mark.parametrize("refusal", list(REFUSALS))
+def test_a_refused_step_changes_nothing_not_even_the_particle_filters_random_numbers(refusal):
+    """Each kind of refused call, on a particle-filter controller in strict mode: the next 5 inputs and beliefs
+    equal, bit for bit, those of a controller that never saw the call."""
+    system = tc.systems.tunnel()
+    measurements = [torch.tensor([value]) for value in (12.1, 11.7, 12.6, 13.0, 12.2, 11.9, 12.4)]
+
+    def controller(refused_step=None):
+        nan_at = {2} if refusal == "a non-finite plan in strict mode" and refused_step is not None else set()
+        raise_at = {2} if refusal == "a planner that raises" and refused_step is not None else set()
+        c = particle_controller(Scripted(system, nan_at=nan_at, raise_at=raise_at), strict=True)
+        c.step()
+        c.step(measurements[0])
+        return c
+
+    clean, probed = controller(), controller(refused_step=2)
+    before = (probed.k, probed.skipped.clone(), probed.belief.particles.clone(), probed.last_step)
+    with pytest.raises((ValueError, RuntimeError)):
+        REFUSALS[refusal](probed)
+    assert (probed.k, probed.last_step) == (before[0], before[3]) and torch.equal(probed.skipped, before[1])
+    assert torch.equal(probed.belief.particles, before[2])
+    for y in measurements[1:6]:
+        assert torch.equal(clean.step(y), probed.step(y))
+        assert torch.equal(clean.belief.particles, probed.belief.particles)
+        assert torch.equal(clean.belief.log_weights, probed.belief.log_weights)
+
+
+def test_a_refused_reset_keeps_the_mode_and_the_belief():
+    system = tc.systems.tunnel()
+    controller = tc.Controller(system, tc.LQG(system))
+    controller.reset()  # one robot: y [p] -> u [m]
+    controller.step()
+    belief, k = controller.belief, controller.k
+    wrong = [tc.Gaussian(torch.zeros(3, 3, **F64), torch.eye(3, **F64).expand(3, 3, 3)),  # 3 robots of 3 states
+             tc.Gaussian(system.initial_mean.float()[None].expand(2, 2), system.initial_cov.float().expand(2, 2, 2))]
+    for bad in wrong:
+        with pytest.raises(ValueError, match="states|float32"):
+            controller.reset(bad)
+        assert controller.belief is belief and controller.k == k
+        assert controller.step(torch.tensor([12.0])).shape == (1,)  # still one robot
+        belief, k = controller.belief, controller.k
+
+
+def test_a_belief_of_another_dtype_is_refused_at_the_door_naming_both():
+    system = tc.systems.tunnel()
+    single = tc.Gaussian(system.initial_mean.float()[None], system.initial_cov.float()[None])
+    with pytest.raises(ValueError, match="torch.float32 and the system torch.float64"):
+        tc.Controller(system, tc.LQG(system)).reset(single)
+    for planner in (tc.LQG(system), tc.ApproxCLF(system, tc.ApproxCLFSettings(horizon=2)), tc.DiscreteCLF(system)):
+        with pytest.raises(ValueError, match="torch.float32 and the system torch.float64"):
+            planner.plan(single, 0)
+
+
+def test_a_non_finite_plan_never_reaches_the_robot():
+    """The robots whose plan is NaN get the last input applied to them, counted in last_step.fallback; the belief is
+    then predicted with that input: the same beliefs as a planner that returned it. strict=True raises, naming the
+    step and the robots."""
+    system = tc.systems.tunnel()
+    batch = 3
+    root = tc.Gaussian(system.initial_mean.expand(batch, 2), system.initial_cov.expand(batch, 2, 2))
+    measurements = [torch.full((batch, 1), value, **F64) for value in (12.1, 11.7, 12.6, 13.0)]
+
+    class Repeating(tc.LQG):  # returns, at step 2, the input of step 1 for robot 1
+        def plan(self, belief, k, deadline=None):
+            result = super().plan(belief, k, deadline)
+            if k == 1:
+                self.previous = result.input.clone()
+            if k == 2:
+                u = result.input.clone()
+                u[1] = self.previous[1]
+                result = tc.PlanResult(input=u, status=result.status, iterations=result.iterations,
+                                       expected_cost=result.expected_cost)
+            return result
+
+    guarded = tc.Controller(system, Scripted(system, nan_at={2}, rows=[1]))
+    reference = tc.Controller(system, Repeating(system))
+    for c in (guarded, reference):
+        c.reset(root)
+        c.step()
+    for index, y in enumerate(measurements):
+        u, v = guarded.step(y), reference.step(y)
+        assert torch.isfinite(u).all() and torch.equal(u, v)
+        assert guarded.last_step.fallback.tolist() == ([False, True, False] if guarded.k == 2 else [False] * batch)
+        assert torch.equal(guarded.belief.mean, reference.belief.mean)
+    strict = tc.Controller(system, Scripted(system, nan_at={0}, rows=[0, 2]), strict=True)
+    strict.reset(root)
+    with pytest.raises(ValueError, match=r"step 0 has a non-finite input for robot\(s\) \[0, 2\]"):
+        strict.step()
+    assert strict.k == -1 and strict.last_step is None
+    first = tc.Controller(system, Scripted(system, nan_at={0}, rows=[0]))
+    first.reset(root)
+    assert torch.equal(first.step()[0], system.clip_input(torch.zeros(1, **F64)))  # before any input: zero, clipped

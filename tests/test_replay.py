@@ -268,3 +268,29 @@ def test_in_closed_loop_the_mixture_stays_within_005_of_a_large_particle_filter_
     assert share_within(recorded_probability(result, event)) >= 0.99
     earlier = gaussian_sum(system, split_threshold=0.01, split_check="prior", split_library="three-way")
     assert share_within(replay(earlier, result, measurements, event).probability[:, :-1]) < 0.99
+
+
+def test_audit_pools_only_the_folders_own_simulation_files_and_lists_the_others(tmp_path, capsys):
+    """A seed file of another config (or an edited one) copied into a results folder is listed apart, with its
+    path and why, never pooled; a folder of only foreign files is refused."""
+    import shutil
+
+    from torchclf.runs import cli
+
+    small = AUDITED.replace("runs = 12", "runs = 2").replace("steps = 40", "steps = 4")
+    (tmp_path / "a.toml").write_text(small)
+    (tmp_path / "b.toml").write_text(small.replace("steps = 4", "steps = 5"))
+    assert cli.main(["run", str(tmp_path / "a.toml"), "--out", str(tmp_path / "a")]) == 0
+    assert cli.main(["run", str(tmp_path / "b.toml"), "--out", str(tmp_path / "b"), "--seeds", "7"]) == 0
+    own = sorted((tmp_path / "a" / "methods" / "LQG-GM").glob("seed-*.json"))
+    foreign = tmp_path / "a" / "methods" / "LQG-GM" / "seed-7.json"
+    shutil.copy(tmp_path / "b" / "methods" / "LQG-GM" / "seed-7.json", foreign)
+    capsys.readouterr()
+    assert cli.main(["audit", str(tmp_path / "a"), "--method", "LQG-GM", "--particles", "100"]) == 0
+    report = capsys.readouterr().out
+    assert f"Not audited (not produced by this folder's results.json): {foreign} (another config)" in report
+    assert "| 7 |" not in report and len(own) == 1 and f"| {own[0].stem.split('-')[1]} |" in report
+    for path in own:
+        path.unlink()
+    assert cli.main(["audit", str(tmp_path / "a"), "--method", "LQG-GM", "--particles", "100"]) == 2
+    assert "none of the simulation files of LQG-GM" in capsys.readouterr().err

@@ -197,3 +197,31 @@ def test_paired_differences_of_records_are_holm_marked_and_use_the_chosen_cost()
     assert all(row["cost"] == "executed" for row in executed.values())
     statistics = cost_statistics(torch.tensor(records["C"]["stop_adjusted_costs"]), torch.tensor([0] * 10 + [1] * 10))
     assert statistics["median"] == pytest.approx(10.0) and statistics["mean"] == pytest.approx(11.0)
+
+
+@pytest.mark.parametrize("alpha", [float("nan"), 0.0, 1.0, 5, -0.1, "0.05", True, None])
+def test_holm_refuses_an_alpha_outside_zero_one_instead_of_rejecting_everything(alpha):
+    from torchclf.report.stats import holm, paired_differences
+
+    with pytest.raises(ValueError, match="alpha must be a number between 0 and 1"):
+        holm([0.01, 0.5], alpha)
+    with pytest.raises(ValueError, match="alpha must be a number between 0 and 1"):
+        paired_differences({}, alpha=alpha)
+
+
+def test_statistics_refuse_p_values_levels_and_resample_counts_out_of_range():
+    from torchclf.report.stats import bootstrap_interval, bootstrap_means, holm, seed_spread
+
+    assert holm([0.001, 0.04, float("nan")], 0.05) == [True, False, False]
+    for bad in ([1.5], [-0.1], ["0.01"]):
+        with pytest.raises(ValueError, match="p-values must lie in"):
+            holm(bad)
+    values = torch.tensor([1.0, 2.0, 3.0])
+    for level in (0.0, 1.0, 95, float("nan")):
+        with pytest.raises(ValueError, match="level must be a number between 0 and 1"):
+            bootstrap_interval(values, level=level)
+        with pytest.raises(ValueError, match="level must be a number between 0 and 1"):
+            seed_spread([1.0, 2.0], [0.1, 0.1], level=level)
+    for reps in (0, -5, 2.5, True):
+        with pytest.raises(ValueError, match="reps must be an integer >= 1"):
+            bootstrap_means(values, reps=reps)

@@ -131,6 +131,9 @@ class Planner:
             raise ValueError(f"plan: deadline must be a number of seconds >= 0 or None, got {deadline!r}")
         until = None if deadline is None else time.perf_counter() + deadline
         batch = check_belief_batch(belief, self.system.state_dim)
+        if belief.dtype != self.system.dtype:
+            raise ValueError(f"plan: the belief is {belief.dtype} and the system {self.system.dtype}; convert the "
+                             "belief (belief.to(dtype=...)) or build the system in the belief's dtype")
         belief = belief.detach()
         mixture = isinstance(belief, GaussianMixture)
         if mixture and self.mixture_view == "refuse":

@@ -9,6 +9,7 @@ is written again from the same records.
 from __future__ import annotations
 
 import math
+import numbers
 
 import torch
 from torch import Tensor
@@ -23,6 +24,21 @@ BOOTSTRAP_SEED = 0
 SPREAD_LEVEL = 0.01
 """The seed-to-seed spread is flagged when a chi-square test of the seed means against the within-seed standard
 errors rejects at this level (one test per method, so rare by chance)."""
+
+
+def check_probability(name: str, value, owner: str) -> float:
+    """``value`` as a float if it is a number strictly between 0 and 1 (a level, a significance, a quantile); a
+    ValueError naming ``owner`` and ``name`` otherwise (NaN, 0, 1, 5 and non-numbers included)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not 0 < float(value) < 1:
+        raise ValueError(f"{owner}: {name} must be a number between 0 and 1 (exclusive), got {value!r}")
+    return float(value)
+
+
+def check_count(name: str, value, owner: str, least: int = 1) -> int:
+    """``value`` if it is an integer of at least ``least``; a ValueError naming ``owner`` and ``name`` otherwise."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < least:
+        raise ValueError(f"{owner}: {name} must be an integer >= {least}, got {value!r}")
+    return int(value)
 
 
 def _finite(values: Tensor, strata: Tensor) -> tuple[Tensor, Tensor]:
@@ -47,6 +63,7 @@ def bootstrap_means(values: Tensor, strata=None, reps: int = BOOTSTRAP_REPS, see
     resampled mean has the unbiased variance sum_s n_s^2 (s_s^2 / n_s) / n^2 however small the strata (the plain
     within-stratum bootstrap shrinks it by (n_s - 1) / n_s: 0.5 for two runs a seed). Where a stratum holds a
     single value nothing can be resampled within it, and all values are resampled as one stratum."""
+    check_count("reps", reps, "bootstrap_means")
     values = torch.as_tensor(values, dtype=torch.float64)
     values, strata = _finite(values, _strata(values, strata))
     if values.numel() == 0:
@@ -73,6 +90,8 @@ def bootstrap_interval(values: Tensor, strata=None, level: float = 0.95, reps: i
     normal tail of the resampled means beyond 0 (at most the share's floor 2 / (reps + 1)), so that a large table
     can still pass Holm's smallest threshold. {"low", "high", "p_value"}; NaN where fewer than two values are
     finite."""
+    check_probability("level", level, "bootstrap_interval")
+    check_count("reps", reps, "bootstrap_interval")
     values = torch.as_tensor(values, dtype=torch.float64)
     if int(torch.isfinite(values).sum()) < 2:
         return {"low": math.nan, "high": math.nan, "p_value": math.nan}
@@ -131,7 +150,13 @@ def holm(p_values: list[float], alpha: float = 0.05) -> list[bool]:
     """Holm's step-down procedure: which hypotheses are rejected with family-wise error rate ``alpha``.
 
     Sort the m p-values ascending; reject the i-th smallest (i = 1..m) while p_(i) <= alpha / (m - i + 1), and
-    stop at the first that is not. A NaN p-value (no test possible) is never rejected but counts in m."""
+    stop at the first that is not. A NaN p-value (no test possible) is never rejected but counts in m; a p-value
+    outside [0, 1], or an ``alpha`` outside (0, 1), is refused."""
+    alpha = check_probability("alpha", alpha, "holm")
+    bad = [p for p in p_values if isinstance(p, bool) or not isinstance(p, numbers.Real)
+           or not (math.isnan(p) or 0 <= p <= 1)]
+    if bad:
+        raise ValueError(f"holm: p-values must lie in [0, 1] (or be NaN: no test), got {bad[0]!r}")
     m = len(p_values)
     order = sorted(range(m), key=lambda i: (math.isnan(p_values[i]), p_values[i]))
     rejected = [False] * m
@@ -167,6 +192,7 @@ def seed_spread(means: list[float], standard_errors: list[float], level: float =
     (S - 1) s^2 / mean(SE^2) is about chi-square with S - 1 degrees of freedom; ``warn`` is True when it exceeds
     the 1 - ``level`` quantile: a heavy tail (one seed drew a rare, costly run) or a setting that is unstable
     across seeds. NaN and False with fewer than two seeds."""
+    level = check_probability("level", level, "seed_spread")
     pairs = [(m, se) for m, se in zip(means, standard_errors)
              if m is not None and se is not None and math.isfinite(m) and math.isfinite(se)]
     if len(pairs) < 2:
@@ -205,6 +231,7 @@ def paired_differences(records: dict[str, dict], cost: str = "stop-adjusted", al
     paired run by run within each seed (the same noise), then pooled (``paired_statistics``, resampled within
     seeds), with the per-seed means and standard errors beside. "significant": rejected by ``holm`` over all the
     rows at family-wise level ``alpha``."""
+    check_probability("alpha", alpha, "paired_differences")
     labels = [label for label, r in records.items() if r.get("complete", True)]
     costs = {label: record_costs(records[label], cost) for label in labels}
     rows = []

@@ -12,6 +12,7 @@ Nothing in DIR is written.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import re
@@ -26,9 +27,9 @@ from ..sim.closed_loop import SimulationResult
 from ..sim.replay import HalfSpace, escape_lost, rebuild_measurements, recorded_probability, replay
 from .check import config_from_record
 from .config import ConfigError
-from .experiment import methods_of, slug
-from .provenance import check_seal
-from .store import ResultsError
+from .experiment import _what_it_runs, methods_of, slug
+from .provenance import check_seal, seal_problem
+from .store import ResultsError, load_results
 
 TOLERANCE = 0.05
 """The agreement in P(event) that ``audit`` counts steps by."""
@@ -68,6 +69,38 @@ def seed_files(folder: Path, method: str) -> list[Path]:
         present = sorted(p.name for p in root.iterdir() if p.is_dir())
         raise ConfigError(f"{folder}: no simulation files of method {method!r} (folders there: {', '.join(present)})")
     return files
+
+
+def own_files(folder: Path, method: str, files: list[Path]) -> tuple[list[Path], list[str]]:
+    """Split ``files`` (``method``'s seed files in ``folder``) into the folder's own and the others, as ``table`` and
+    ``--resume`` would: a file is the folder's own if its provenance names this results.json's config (its hash),
+    resolved system, the method and the seed of its name, the seed is one results.json pools for the method, and its
+    seal holds. Returns (own files, "path (why not)" for each other file); ResultsError without a results.json."""
+    stored = load_results(Path(folder) / "results.json")
+    config_hash = hashlib.sha256(json.dumps(_what_it_runs(stored["config"]), sort_keys=True).encode()).hexdigest()
+    record = stored["methods"].get(method)
+    pooled = set(record.get("seeds", [])) if isinstance(record, dict) else set()
+    own, others = [], []
+    for path in files:
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError) as error:
+            others.append(f"{path} (not readable: {error})")
+            continue
+        found = data.get("provenance") if isinstance(data, dict) else None
+        found = found if isinstance(found, dict) else {}
+        seed = int(path.stem.split("-")[1])
+        why = ("another config" if found.get("config_hash") != config_hash else
+               "another resolved system" if found.get("system") != stored.get("system_resolved") else
+               "another method" if found.get("label") != method else
+               "another seed than its name" if found.get("seed") != seed else
+               "a seed results.json does not pool" if seed not in pooled else
+               seal_problem(data))
+        if why:
+            others.append(f"{path} ({why})")
+        else:
+            own.append(path)
+    return own, others
 
 
 def audit_seed(path: Path, particles: int, event: HalfSpace | None = None, chunk: int = 10) -> SeedAudit:
@@ -189,7 +222,11 @@ def audit_markdown(folder: Path, method: str, particles: int = 100_000) -> str:
              f"| seed | steps | within {TOLERANCE} | runs with an error > 0.1 | largest error | own filter |",
              "|---|---|---|---|---|---|"]
     stops, pooled, started_unsafe, event = [], [], 0, None
-    for path in seed_files(folder, method):
+    files, foreign = own_files(folder, method, seed_files(folder, method))
+    if not files:
+        raise ConfigError(f"{folder}: none of the simulation files of {method} was produced by this folder's "
+                          f"results.json: {'; '.join(foreign)}")
+    for path in files:
         audit = audit_seed(path, particles)
         event = audit.event
         ok = torch.isfinite(audit.errors)
@@ -203,6 +240,8 @@ def audit_markdown(folder: Path, method: str, particles: int = 100_000) -> str:
         started_unsafe += int((audit.result.stop_step == 0).sum())
     everything = torch.cat(pooled)
     lines.append(f"| all | {everything.numel()} | {_share(everything)} | | {_largest(everything)} | |")
+    if foreign:  # listed apart, never pooled
+        lines += ["", "Not audited (not produced by this folder's results.json): " + "; ".join(foreign) + "."]
     lines += ["", f"Event: a = {list(event.normal)}, b = {event.offset:g}.", "", "## Safety stops", ""]
     if started_unsafe:
         lines += [f"{started_unsafe} run(s) started outside the safe set (a stop at step 0) and are not listed.", ""]

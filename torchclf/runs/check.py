@@ -112,6 +112,9 @@ def check_results(results_dir: Path, out: Path, progress=None) -> dict:
     with the torch thread count the stored run recorded. Writes ``out``/check.json and check.md; returns
     check.json's content. Nothing in ``results_dir`` is written."""
     results_dir, out = Path(results_dir), Path(out)
+    if not results_dir.is_dir():
+        raise ConfigError(f"--check {results_dir}: " + ("a file; give the results folder that holds it"
+                                                        if results_dir.exists() else "no such folder"))
     if results_dir.resolve() == out.resolve() or results_dir.resolve() in out.resolve().parents:
         raise ConfigError(f"--out {out}: the fresh run must go outside {results_dir}, which is only read")
     stored = load_results(results_dir / "results.json")

@@ -67,6 +67,8 @@ def load_results(path: str | Path) -> dict:
         data = json.loads(path.read_text())
     except FileNotFoundError:
         raise ResultsError(f"{path}: no such file") from None
+    except (NotADirectoryError, IsADirectoryError):
+        raise ResultsError(f"{path}: not a results file (a file where a folder belongs, or a folder)") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise DamagedResults(f"{path}: not valid JSON ({error})") from None
     except RecursionError:

@@ -13,10 +13,17 @@ bounds::
 
 A measurement with NaN or inf is skipped (the belief is only predicted), counted in ``skipped`` and reported
 in ``last_step``; ``strict=True`` raises instead, naming the step.
+
+A call that raises changes nothing: ``reset`` checks everything before it changes anything, and ``step`` restores
+the controller, the planner's attributes and the filter's random number generators (a particle filter's) as they
+were. ``step`` never returns a non-finite input: a plan with one is a failed plan, and its robots get the last
+input applied to them, clipped to the bounds (zero before the first), counted in ``last_step.fallback``; the next
+prediction uses that input. ``strict=True`` raises instead, naming the step and the robots.
 """
 
 from __future__ import annotations
 
+import copy
 import numbers
 import operator
 from dataclasses import dataclass
@@ -41,6 +48,8 @@ class StepInfo:
     """[B] bool: a measurement was folded in (False at k = 0 without one, and where it was skipped)."""
     skipped: Tensor
     """[B] bool: the measurement was not finite and was skipped (predict only)."""
+    fallback: Tensor | None = None
+    """[B] bool: the plan's input was not finite, and the last applied input (zero before the first) was returned."""
 
 
 class Controller:
@@ -82,15 +91,18 @@ class Controller:
         system = self.system
         if belief is None:
             belief = Gaussian(system.initial_mean, system.initial_cov)
-        self._batched = len(belief.batch_shape) == 1
         if len(belief.batch_shape) not in (0, 1):
             raise ValueError(f"Controller.reset: expected a belief of one robot [n] or a batch [B, n], got batch "
                              f"shape {tuple(belief.batch_shape)}")
-        if not self._batched:  # one robot: a batch of one inside
+        batched = len(belief.batch_shape) == 1
+        if not batched:  # one robot: a batch of one inside
             belief = GaussianMixture(belief.log_weights[None], belief.means[None], belief.covs[None]) \
                 if isinstance(belief, GaussianMixture) else Gaussian(belief.mean[None], belief.cov[None])
         if belief.dim != system.state_dim:
             raise ValueError(f"Controller.reset: the belief has {belief.dim} states, the system {system.state_dim}")
+        if belief.dtype != system.dtype:
+            raise ValueError(f"Controller.reset: the belief is {belief.dtype} and the system {system.dtype}; convert "
+                             "the belief (belief.to(dtype=...)) or build the system in the belief's dtype")
         if isinstance(belief, GaussianMixture):  # taken as the filter's own belief: it must be one it can hold
             slots = getattr(getattr(self.estimator, "gaussian_sum", None), "max_components", None)
             if slots != belief.components:
@@ -98,6 +110,7 @@ class Controller:
                                  f"{type(self.estimator).__name__} holds " + (f"{slots} components: give it a "
                                  "Gaussian (it starts its own mixture) or a mixture of that many" if slots else
                                  "no mixture: give it a Gaussian"))
+        self._batched = batched
         self.estimator.reset(seed)
         self.belief = self.estimator.initial(belief) if isinstance(belief, Gaussian) else belief
         self.planner.reset()
@@ -127,6 +140,14 @@ class Controller:
                                      or not float(deadline) >= 0):
             raise ValueError(f"Controller.step: deadline must be a number of seconds >= 0 or None, got {deadline!r}")
         deadline = None if deadline is None else float(deadline)
+        state = self._snapshot()
+        try:
+            return self._step(y, k, deadline)
+        except BaseException:  # a refused or failed call changes nothing (an interrupt neither)
+            self._restore(state)
+            raise
+
+    def _step(self, y, k: int, deadline: float | None) -> Tensor:
         batch = self.skipped.shape[0]
         measured = torch.zeros(batch, dtype=torch.bool)
         skipped = torch.zeros(batch, dtype=torch.bool)
@@ -156,11 +177,39 @@ class Controller:
             with torch.no_grad():
                 belief = self._prior(k)
             skipped = torch.ones(batch, dtype=torch.bool)
+        applied = self._input
         u = self._plan_on(belief, k, deadline)
+        fallback = ~torch.isfinite(u).all(-1)
+        if bool(fallback.any()):  # a failed plan: never a non-finite input to the robot
+            robots = torch.nonzero(fallback).flatten().tolist()
+            if self.strict:
+                raise ValueError(f"Controller.step: the plan of step {k} has a non-finite input for robot(s) {robots} "
+                                 "(strict mode)")
+            safe = self.system.clip_input(torch.zeros_like(u)) if applied is None else applied
+            u = torch.where(fallback[:, None], safe, u)
+            self._input = u  # the next prediction uses the input applied
         self.belief = belief
         self.skipped = self.skipped + skipped.long()
-        self.last_step = StepInfo(k, measured, skipped)
+        self.last_step = StepInfo(k, measured, skipped, fallback.cpu())
         return u.clone() if self._batched else u[0].clone()
+
+    def _snapshot(self) -> tuple:
+        """What a ``step`` may change: the controller's and the planner's attributes, the filter's attributes and
+        the state of its random number generators."""
+        generators = {name: value.get_state() for name, value in vars(self.estimator).items()
+                      if isinstance(value, torch.Generator)}
+        return (dict(vars(self)), copy.copy(vars(self.planner)), dict(vars(self.estimator)), generators)
+
+    def _restore(self, state: tuple) -> None:
+        mine, planner, estimator, generators = state
+        vars(self).clear()
+        vars(self).update(mine)
+        vars(self.planner).clear()
+        vars(self.planner).update(planner)
+        vars(self.estimator).clear()
+        vars(self.estimator).update(estimator)
+        for name, generator_state in generators.items():
+            getattr(self.estimator, name).set_state(generator_state)
 
     # ------------------------------------------------------ the loop's pieces
     def _plan_on(self, belief, k: int, deadline: float | None) -> Tensor:
