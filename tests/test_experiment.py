@@ -175,3 +175,22 @@ def test_progress_lines_redraw_on_a_terminal_and_thin_out_in_a_log():
     bar(task, False)
     bar(task, True)
     assert sweep.getvalue().splitlines()[-1].startswith("sweep 2/2 tasks  1 done  1 failed")
+
+
+@pytest.mark.parametrize("command", ["run", "sweep", "table", "plot", "audit", "compile", "check"])
+def test_every_command_says_a_wrong_path_in_one_line_and_exits_2(command, tmp_path, capsys):
+    """A missing path, a file where a folder belongs and a folder where a file belongs are usage errors: exit 2 with
+    one line naming the path; exit 1 is kept for a command that ran and found a difference or a failure."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import benchmark  # --check is the main job's option
+
+    (tmp_path / "a-file.toml").write_text("x = 1\n")
+    (tmp_path / "a-folder").mkdir()
+    wants_folder = command in ("table", "plot", "audit", "check")
+    for wrong in ("missing", "a-file.toml" if wants_folder else "a-folder"):
+        path = str(tmp_path / wrong)
+        argv = {"audit": ["audit", path, "--method", "LQG"], "check": ["--check", path]}.get(command, [command, path])
+        code = benchmark.main(argv) if command == "check" else cli.main(argv)
+        err = capsys.readouterr().err
+        assert code == 2, (command, wrong, err)
+        assert path in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, (command, wrong, err)

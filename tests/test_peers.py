@@ -91,3 +91,55 @@ def test_a_scenario_naming_a_peer_says_how_to_install_it_when_the_extra_is_missi
                                                r'install the peers extra, pip install -e "\.\[peers\]"'):
             run_experiment(config, tmp_path / kind, progress=None)
         assert not (tmp_path / kind).exists()  # refused before anything is written
+
+
+def flipping_system(flip_at=3):
+    """The tunnel's walker whose input acts with the opposite sign from step ``flip_at`` on (torch and CasADi)."""
+    tunnel = tc.systems.tunnel()
+
+    def dynamics(x, u, k):
+        sign = 1.0 if k < flip_at else -1.0
+        heading = x[..., 1] + sign * u[..., 0]
+        return torch.stack([x[..., 0] + torch.sin(heading), heading], -1)
+
+    def symbolic(x, u, k, ca):
+        sign = ca.if_else(k < flip_at, 1.0, -1.0)
+        return ca.vertcat(x[0] + ca.sin(x[1] + sign * u[0]), x[1] + sign * u[0])
+
+    return tunnel.replace(dynamics=dynamics, symbolic_dynamics=symbolic, name="flipping")
+
+
+def test_nmpc_plans_each_stage_on_its_own_steps_model_of_a_time_variant_system():
+    """Before the flip the walker steers toward the centre with +u, after it with -u: NMPC's input at k = 5 has the
+    sign of the model of k >= 3, and equals its input on the same system shifted to a flip at step 0."""
+    pytest.importorskip("do_mpc", reason="the peers extra is not installed")
+    from torchclf.planners.peers import NMPC, NMPCSettings
+
+    belief = beliefs(tc.systems.tunnel(), [[3.0, 0.0]])
+    settings = NMPCSettings(horizon=4)
+    early, late = NMPC(flipping_system(), settings).plan(belief, 0), NMPC(flipping_system(), settings).plan(belief, 5)
+    flipped = NMPC(flipping_system(flip_at=-100), settings).plan(belief, 5)
+    assert float(early.input) < 0 < float(late.input)
+    torch.testing.assert_close(late.input, flipped.input, rtol=0, atol=1e-6)
+    assert early.status.tolist() == [0] and late.status.tolist() == [0]
+
+
+def test_nmpc_refuses_dynamics_that_branch_on_the_step_in_python():
+    pytest.importorskip("do_mpc", reason="the peers extra is not installed")
+    from torchclf.planners.peers import NMPC
+
+    system = flipping_system().replace(
+        symbolic_dynamics=lambda x, u, k, ca: ca.vertcat(x[0] + ca.sin(x[1] + (u[0] if k < 3 else -u[0])),
+                                                         x[1] + (u[0] if k < 3 else -u[0])))
+    with pytest.raises(ValueError, match="cannot take the time step as a CasADi symbol"):
+        NMPC(system)
+
+
+def test_mppi_plans_a_time_variant_system_on_each_steps_model():
+    pytest.importorskip("pytorch_mppi", reason="the peers extra is not installed")
+    from torchclf.planners.peers import MPPI, MPPISettings
+
+    belief = beliefs(tc.systems.tunnel(), [[3.0, 0.0]])
+    settings = MPPISettings(horizon=4, samples=500, seed=1)
+    early, late = MPPI(flipping_system(), settings).plan(belief, 0), MPPI(flipping_system(), settings).plan(belief, 5)
+    assert float(early.input) < 0 < float(late.input)

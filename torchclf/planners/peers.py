@@ -170,9 +170,12 @@ class NMPCSettings:
 
 class NMPC(_PeerPlanner):
     """Nonlinear MPC (do-mpc: a CasADi NLP solved by IPOPT, a local optimum) on the estimate's mean, the system's
-    dynamics as its ``symbolic_dynamics`` (at the plan's step: the shipped systems are time-invariant), its
-    quadratic cost and input bounds; one warm-started solver per robot. Status MAX_ITERATIONS where IPOPT did not
-    succeed; a deadline does not change it (IPOPT runs to its tolerance or iteration limit)."""
+    dynamics as its ``symbolic_dynamics``, its quadratic cost and input bounds; one warm-started solver per robot.
+    The time step is a time-varying parameter of the model (do-mpc's ``_tvp``): each stage of a plan at step k sees
+    its own k + d, so a time-variant system is planned on the model of each step. Its ``symbolic_dynamics`` must
+    then be written with CasADi operations on k (``ca.if_else``, not Python's ``if``): one that cannot take a symbolic
+    k is refused. Status MAX_ITERATIONS where IPOPT did not succeed; a deadline does not change it (IPOPT runs to its
+    tolerance or iteration limit)."""
 
     name = "NMPC"
 
@@ -185,6 +188,16 @@ class NMPC(_PeerPlanner):
         self._ca = import_peer("casadi", "casadi", "NMPC")
         self._do_mpc = import_peer("do_mpc", "do-mpc", "NMPC")
         self._solvers: list = []
+        self._step = 0  # the plan's time step, read by the solvers' time-varying parameter
+        n, m = system.state_dim, system.input_dim
+        x, u, k = self._ca.SX.sym("x", n), self._ca.SX.sym("u", m), self._ca.SX.sym("k")
+        try:  # the model takes the step as a CasADi symbol: dynamics that branch on it in Python cannot
+            self._ca.vertcat(system.symbolic_dynamics(x, u, k, self._ca))
+        except Exception as error:  # noqa: BLE001 - whatever the user's function raises on a symbolic k
+            raise ValueError(f"NMPC: the symbolic_dynamics of {system.name!r} cannot take the time step as a CasADi "
+                             f"symbol ({type(error).__name__}: {error}); write its dependence on k with CasADi "
+                             "operations (e.g. ca.if_else(k >= 3, a, b)), so each stage of a plan sees its own "
+                             "step") from None
 
     def _solver(self):
         ca, do_mpc, system, cost, s = self._ca, self._do_mpc, self.system, self.cost, self.settings
@@ -192,7 +205,8 @@ class NMPC(_PeerPlanner):
         model = do_mpc.model.Model("discrete")
         x = model.set_variable("_x", "x", shape=(n, 1))
         u = model.set_variable("_u", "u", shape=(m, 1))
-        model.set_rhs("x", system.symbolic_dynamics(x, u, 0, ca))
+        k = model.set_variable("_tvp", "k")
+        model.set_rhs("x", system.symbolic_dynamics(x, u, k, ca))
         model.setup()
         numbers = lambda t: ca.DM(t.detach().cpu().double().numpy())  # noqa: E731
         Q, R, QN, target = (numbers(t) for t in (cost.state_weight, cost.input_weight, cost.terminal_weight,
@@ -210,6 +224,14 @@ class NMPC(_PeerPlanner):
         lower, upper = system.input_lower.cpu().double().numpy(), system.input_upper.cpu().double().numpy()
         mpc.bounds["lower", "_u", "u"] = lower.reshape(m, 1)
         mpc.bounds["upper", "_u", "u"] = upper.reshape(m, 1)
+        steps = mpc.get_tvp_template()
+
+        def step_of_each_stage(_):  # stage d of the plan at step k: k + d
+            for d in range(s.horizon + 1):
+                steps["_tvp", d, "k"] = self._step + d
+            return steps
+
+        mpc.set_tvp_fun(step_of_each_stage)
         with warnings.catch_warnings():  # do-mpc's checks call numpy on CasADi values, which CasADi warns about
             warnings.filterwarnings("ignore", category=FutureWarning, module="casadi")
             mpc.setup()
@@ -227,6 +249,7 @@ class NMPC(_PeerPlanner):
             self._solvers = [self._solver() for _ in range(batch)]
         mean = belief.mean.detach()
         inputs, statuses, plans = [], [], []
+        self._step = k
         for b, mpc in enumerate(self._solvers):
             x0 = mean[b].cpu().double().numpy().reshape(-1, 1)
             mpc.x0 = x0

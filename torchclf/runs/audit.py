@@ -60,6 +60,8 @@ class SeedAudit:
 def seed_files(folder: Path, method: str) -> list[Path]:
     """The seed files of ``method`` in a results folder; ConfigError naming the methods there if it has none."""
     folder = Path(folder)
+    if not folder.is_dir():
+        raise ConfigError(f"{folder}: " + ("is a file, not a results folder" if folder.exists() else "no such folder"))
     root = folder / "methods"
     if not root.is_dir():
         raise ConfigError(f"{folder}: no methods/ folder of simulation files (not a results folder of torchclf run)")
