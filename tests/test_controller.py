@@ -325,9 +325,80 @@ def test_a_non_finite_plan_never_reaches_the_robot():
         assert torch.equal(guarded.belief.mean, reference.belief.mean)
     strict = tc.Controller(system, Scripted(system, nan_at={0}, rows=[0, 2]), strict=True)
     strict.reset(root)
-    with pytest.raises(ValueError, match=r"step 0 has a non-finite input for robot\(s\) \[0, 2\]"):
+    with pytest.raises(ValueError, match=r"plan of step 0 failed .* robot\(s\) \[0, 2\]"):
         strict.step()
     assert strict.k == -1 and strict.last_step is None
     first = tc.Controller(system, Scripted(system, nan_at={0}, rows=[0]))
     first.reset(root)
     assert torch.equal(first.step()[0], system.clip_input(torch.zeros(1, **F64)))  # before any input: zero, clipped
+
+
+@pytest.mark.parametrize("seed", [1.5, "x", None, -1, True, 2**63])
+def test_a_reset_refused_on_its_seed_keeps_the_mode(seed):
+    system = tc.systems.tunnel()
+    controller = tc.Controller(system, tc.LQG(system), tc.ParticleFilter(system, 100, seed=1))
+    controller.reset(seed=3)  # one robot
+    batch = tc.Gaussian(system.initial_mean.expand(2, 2), system.initial_cov.expand(2, 2, 2))
+    with pytest.raises(ValueError, match="seed must be an integer"):
+        controller.reset(batch, seed=seed)
+    assert controller.step(torch.tensor([12.0])).shape == (1,)  # still one robot
+
+
+def test_a_planners_numerical_failure_gets_the_last_applied_input_too():
+    """A planner whose solve fails (its ``_plan`` returns NaN: ``Planner.plan`` marks NUMERICAL_FAILURE and stands
+    in the bounds' midpoint) is a failed plan for the Controller: the last applied input, flagged; strict raises."""
+    system = tc.systems.tunnel()
+
+    class Failing(tc.LQG):
+        def _plan(self, belief, k, until=None):
+            result = super()._plan(belief, k, until)
+            if k == 1:
+                result = tc.PlanResult(input=torch.full_like(result.input, float("nan")), status=result.status,
+                                       iterations=result.iterations, expected_cost=result.expected_cost)
+            return result
+
+    controller = tc.Controller(system, Failing(system))
+    controller.reset(tc.Gaussian(torch.tensor([3.0, 0.1], **F64), system.initial_cov))
+    first = controller.step()
+    assert controller.last_step.fallback.tolist() == [False] and float(first) != 0.0
+    second = controller.step(torch.tensor([14.0], **F64))
+    assert torch.equal(second, first) and controller.last_step.fallback.tolist() == [True]
+    assert controller.last_plan.status.tolist() == [int(tc.PlanStatus.NUMERICAL_FAILURE)]
+    assert torch.equal(controller.last_plan.input[0], second)  # the record says what the robot got
+    strict = tc.Controller(system, Failing(system), strict=True)
+    strict.reset(tc.Gaussian(torch.tensor([3.0, 0.1], **F64), system.initial_cov))
+    strict.step()
+    with pytest.raises(ValueError, match=r"plan of step 1 failed .* robot\(s\) \[0\]"):
+        strict.step(torch.tensor([14.0], **F64))
+    assert strict.k == 0
+
+
+def test_a_step_undone_after_mppi_planned_leaves_its_samplers_as_they_were():
+    """MPPI moves its samplers' nominal sequences in place: a step that raises after it planned (an interrupt)
+    restores them, so the next inputs equal those of a controller that never saw the call."""
+    pytest.importorskip("pytorch_mppi", reason="the peers extra is not installed")
+    from torchclf.planners.peers import MPPI, MPPISettings
+
+    system = tc.systems.tunnel()
+
+    armed = []  # outside the planner: what the controller restores cannot re-arm it
+
+    class Interrupted(MPPI):
+        def _plan(self, belief, k, until=None):
+            result = super()._plan(belief, k, until)
+            if armed:
+                armed.pop()
+                raise KeyboardInterrupt
+            return result
+
+    settings = MPPISettings(horizon=3, samples=64, seed=2)
+    clean, probed = (tc.Controller(system, Interrupted(system, settings)) for _ in range(2))
+    for c in (clean, probed):
+        c.reset()
+        c.step()
+        c.step(torch.tensor([12.0], **F64))
+    armed.append(True)
+    with pytest.raises(KeyboardInterrupt):
+        probed.step(torch.tensor([12.5], **F64))
+    for y in (12.5, 12.9, 12.2):
+        assert torch.equal(clean.step(torch.tensor([y], **F64)), probed.step(torch.tensor([y], **F64)))

@@ -93,17 +93,18 @@ def test_a_scenario_naming_a_peer_says_how_to_install_it_when_the_extra_is_missi
         assert not (tmp_path / kind).exists()  # refused before anything is written
 
 
-def flipping_system(flip_at=3):
-    """The tunnel's walker whose input acts with the opposite sign from step ``flip_at`` on (torch and CasADi)."""
+def flipping_system(flip_at=3, after=-1.0):
+    """The tunnel's walker whose input acts with the gain ``after`` (the opposite sign by default) from step
+    ``flip_at`` on (torch and CasADi)."""
     tunnel = tc.systems.tunnel()
 
     def dynamics(x, u, k):
-        sign = 1.0 if k < flip_at else -1.0
+        sign = 1.0 if k < flip_at else after
         heading = x[..., 1] + sign * u[..., 0]
         return torch.stack([x[..., 0] + torch.sin(heading), heading], -1)
 
     def symbolic(x, u, k, ca):
-        sign = ca.if_else(k < flip_at, 1.0, -1.0)
+        sign = ca.if_else(k < flip_at, 1.0, after)
         return ca.vertcat(x[0] + ca.sin(x[1] + sign * u[0]), x[1] + sign * u[0])
 
     return tunnel.replace(dynamics=dynamics, symbolic_dynamics=symbolic, name="flipping")
@@ -122,6 +123,16 @@ def test_nmpc_plans_each_stage_on_its_own_steps_model_of_a_time_variant_system()
     assert float(early.input) < 0 < float(late.input)
     torch.testing.assert_close(late.input, flipped.input, rtol=0, atol=1e-6)
     assert early.status.tolist() == [0] and late.status.tolist() == [0]
+    # a weaker input inside the horizon (a sign flip alone leaves the optimal cost unchanged: u -> -u): stage d of
+    # a plan at step k is modelled at k + d, so the plan at k = 1 with the change at 3 is the plan at k = 0 with it
+    # at 2, which is not the plan without a change
+    near = beliefs(tc.systems.tunnel(), [[1.0, 0.05]])
+    shifted = NMPC(flipping_system(3, after=0.3), settings).plan(near, 1)
+    inside = NMPC(flipping_system(2, after=0.3), settings).plan(near, 0)
+    never = NMPC(flipping_system(100, after=0.3), settings).plan(near, 0)
+    sooner = NMPC(flipping_system(1, after=0.3), settings).plan(near, 0)
+    torch.testing.assert_close(shifted.input, inside.input, rtol=0, atol=1e-6)
+    assert float((inside.input - never.input).abs()) > 1e-3 and float((inside.input - sooner.input).abs()) > 1e-3
 
 
 def test_nmpc_refuses_dynamics_that_branch_on_the_step_in_python():

@@ -170,6 +170,18 @@ class Planner:
         reading (None: none)."""
         raise NotImplementedError
 
+    def save_state(self):
+        """What ``restore_state`` needs to undo a ``plan`` call that raised (``Controller`` calls both): a shallow copy
+        of the attributes, which undoes every attribute a plan rebinds (a warm start). A planner that changes its
+        objects in place overrides both."""
+        return dict(getattr(self, "__dict__", {}))
+
+    def restore_state(self, state) -> None:
+        """Put back what ``save_state`` returned."""
+        if hasattr(self, "__dict__"):
+            vars(self).clear()
+            vars(self).update(state)
+
     def prepare(self, calls: int) -> None:
         """Told before a closed loop of ``calls`` plan calls (``simulate`` does): a planner that can trade a one-off
         cost for faster calls (compiling its kernel) decides here. Nothing by default."""

@@ -8,6 +8,8 @@ walls apart at the centre, that is exactly what the comparison shows.
 
 from __future__ import annotations
 
+import copy
+
 import importlib
 import math
 import warnings
@@ -130,6 +132,10 @@ class MPPI(_PeerPlanner):
     def reset(self) -> None:
         self._samplers, self._step, self._calls = [], -1, 0
 
+    def save_state(self):
+        """The samplers' nominal sequences change in place with each plan: they are copied too."""
+        return {**super().save_state(), "_samplers": copy.deepcopy(self._samplers)}
+
     def _plan(self, belief: Gaussian, k: int, until: float | None = None) -> PlanResult:
         # one sampling round per robot: a deadline does not change it
         batch = check_belief_batch(belief, self.system.state_dim)
@@ -239,6 +245,11 @@ class NMPC(_PeerPlanner):
 
     def reset(self) -> None:
         self._solvers = []
+
+    def save_state(self):
+        """do-mpc's solvers change in place with each solve (their warm start and clock): a plan that is undone
+        drops them, and the next plan builds fresh, cold-started solvers."""
+        return {**super().save_state(), "_solvers": []}
 
     def _plan(self, belief: Gaussian, k: int, until: float | None = None) -> PlanResult:
         # one IPOPT solve per robot, to its tolerance: a deadline does not change it

@@ -76,12 +76,13 @@ def seed_files(folder: Path, method: str) -> list[Path]:
 def own_files(folder: Path, method: str, files: list[Path]) -> tuple[list[Path], list[str]]:
     """Split ``files`` (``method``'s seed files in ``folder``) into the folder's own and the others, as ``table`` and
     ``--resume`` would: a file is the folder's own if its provenance names this results.json's config (its hash),
-    resolved system, the method and the seed of its name, the seed is one results.json pools for the method, and its
-    seal holds. Returns (own files, "path (why not)" for each other file); ResultsError without a results.json."""
+    resolved system, the method and the seed of its name, the seed is one results.json pools for the method (one of
+    the run's seeds, where the method has no record yet), and its seal holds. Returns (own files, "path (why not)" for each other file); ResultsError without a results.json."""
     stored = load_results(Path(folder) / "results.json")
     config_hash = hashlib.sha256(json.dumps(_what_it_runs(stored["config"]), sort_keys=True).encode()).hexdigest()
     record = stored["methods"].get(method)
-    pooled = set(record.get("seeds", [])) if isinstance(record, dict) else set()
+    # a method whose record is not written yet (a run cut before all its seeds finished): the run's seeds
+    pooled = set(record.get("seeds", []) if isinstance(record, dict) else stored.get("seeds") or [])
     own, others = [], []
     for path in files:
         try:

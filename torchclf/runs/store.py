@@ -69,6 +69,8 @@ def load_results(path: str | Path) -> dict:
         raise ResultsError(f"{path}: no such file") from None
     except (NotADirectoryError, IsADirectoryError):
         raise ResultsError(f"{path}: not a results file (a file where a folder belongs, or a folder)") from None
+    except PermissionError as error:
+        raise ResultsError(f"{path}: cannot be read ({error})") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise DamagedResults(f"{path}: not valid JSON ({error})") from None
     except RecursionError:

@@ -23,7 +23,7 @@ prediction uses that input. ``strict=True`` raises instead, naming the step and 
 
 from __future__ import annotations
 
-import copy
+import dataclasses
 import numbers
 import operator
 from dataclasses import dataclass
@@ -35,7 +35,7 @@ from ..beliefs.gaussian import Gaussian
 from ..beliefs.mixture import GaussianMixture
 from ..filters.ukf import UKF
 from ..models.system import System
-from ..planners.base import Planner, PlanResult
+from ..planners.base import Planner, PlanResult, PlanStatus
 
 
 @dataclass(frozen=True, eq=False)
@@ -86,8 +86,8 @@ class Controller:
     # --------------------------------------------------------------- the loop
     def reset(self, belief: Gaussian | GaussianMixture | None = None, seed: int = 0) -> None:
         """Start from ``belief``: a Gaussian [n] (one robot; ``step`` then takes y [p] and returns u [m]), a batch
-        [B], or a mixture [B] for a mixture filter; None: the system's initial belief, one robot. ``seed`` seeds
-        the filter's own random numbers (a particle filter's)."""
+        [B], or a mixture [B] for a mixture filter; None: the system's initial belief, one robot. ``seed`` (an integer
+        in [0, 2**63)) seeds the filter's own random numbers (a particle filter's)."""
         system = self.system
         if belief is None:
             belief = Gaussian(system.initial_mean, system.initial_cov)
@@ -110,6 +110,21 @@ class Controller:
                                  f"{type(self.estimator).__name__} holds " + (f"{slots} components: give it a "
                                  "Gaussian (it starts its own mixture) or a mixture of that many" if slots else
                                  "no mixture: give it a Gaussian"))
+        given = seed
+        try:
+            seed = operator.index(seed)
+        except TypeError:
+            seed = None
+        if seed is None or isinstance(given, bool) or not 0 <= seed < 2**63:
+            raise ValueError(f"Controller.reset: seed must be an integer in [0, 2**63), got {given!r}")
+        state = self._snapshot()
+        try:
+            self._reset(belief, batched, seed)
+        except BaseException:
+            self._restore(state)
+            raise
+
+    def _reset(self, belief, batched: bool, seed: int) -> None:
         self._batched = batched
         self.estimator.reset(seed)
         self.belief = self.estimator.initial(belief) if isinstance(belief, Gaussian) else belief
@@ -179,37 +194,41 @@ class Controller:
             skipped = torch.ones(batch, dtype=torch.bool)
         applied = self._input
         u = self._plan_on(belief, k, deadline)
-        fallback = ~torch.isfinite(u).all(-1)
-        if bool(fallback.any()):  # a failed plan: never a non-finite input to the robot
+        failed = int(PlanStatus.NUMERICAL_FAILURE)
+        fallback = ~torch.isfinite(u).all(-1) | (self.last_plan.status.to(u.device) == failed)
+        if bool(fallback.any()):  # a failed plan: never a non-finite input, nor a planner's stand-in, to the robot
             robots = torch.nonzero(fallback).flatten().tolist()
             if self.strict:
-                raise ValueError(f"Controller.step: the plan of step {k} has a non-finite input for robot(s) {robots} "
-                                 "(strict mode)")
+                raise ValueError(f"Controller.step: the plan of step {k} failed (a non-finite input, or the planner's "
+                                 f"numerical failure) for robot(s) {robots} (strict mode)")
             safe = self.system.clip_input(torch.zeros_like(u)) if applied is None else applied
             u = torch.where(fallback[:, None], safe, u)
             self._input = u  # the next prediction uses the input applied
+            plan = self.last_plan
+            self.last_plan = dataclasses.replace(plan, input=u.to(plan.input.device), status=torch.where(
+                fallback.to(plan.status.device), torch.full_like(plan.status, failed), plan.status))
         self.belief = belief
         self.skipped = self.skipped + skipped.long()
         self.last_step = StepInfo(k, measured, skipped, fallback.cpu())
         return u.clone() if self._batched else u[0].clone()
 
     def _snapshot(self) -> tuple:
-        """What a ``step`` may change: the controller's and the planner's attributes, the filter's attributes and
-        the state of its random number generators."""
-        generators = {name: value.get_state() for name, value in vars(self.estimator).items()
-                      if isinstance(value, torch.Generator)}
-        return (dict(vars(self)), copy.copy(vars(self.planner)), dict(vars(self.estimator)), generators)
+        """What a call may change: the controller's attributes, the planner's state (``Planner.save_state``), the
+        filter's attributes, and the state of the random number generators of the filter and the planner (their
+        attributes and their attributes' attributes)."""
+        return (dict(vars(self)), self.planner.save_state(), dict(getattr(self.estimator, "__dict__", {})),
+                [(generator, generator.get_state()) for generator in _generators(self.estimator, self.planner)])
 
     def _restore(self, state: tuple) -> None:
         mine, planner, estimator, generators = state
         vars(self).clear()
         vars(self).update(mine)
-        vars(self.planner).clear()
-        vars(self.planner).update(planner)
-        vars(self.estimator).clear()
-        vars(self.estimator).update(estimator)
-        for name, generator_state in generators.items():
-            getattr(self.estimator, name).set_state(generator_state)
+        self.planner.restore_state(planner)
+        if hasattr(self.estimator, "__dict__"):
+            vars(self.estimator).clear()
+            vars(self.estimator).update(estimator)
+        for generator, generator_state in generators:
+            generator.set_state(generator_state)
 
     # ------------------------------------------------------ the loop's pieces
     def _plan_on(self, belief, k: int, deadline: float | None) -> Tensor:
@@ -262,3 +281,15 @@ class Controller:
     def estimate(self) -> Gaussian:
         """The filter's Gaussian estimate of the current belief [B]."""
         return self.estimator.estimate(self.belief)
+
+
+def _generators(*owners) -> list[torch.Generator]:
+    """The torch generators among the attributes of ``owners`` and of their attributes (a filter's, one it wraps)."""
+    found, seen = [], set()
+    for owner in owners:
+        for value in getattr(owner, "__dict__", {}).values():
+            for item in [value, *getattr(value, "__dict__", {}).values()] if not isinstance(value, Tensor) else [value]:
+                if isinstance(item, torch.Generator) and id(item) not in seen:
+                    seen.add(id(item))
+                    found.append(item)
+    return found
