@@ -59,6 +59,8 @@ def main(argv=None) -> int:
                              "results/check-<timestamp>) and report per method whether the numbers are the same")
     add_run_arguments(parser)
     args = parser.parse_args(argv)
+    if args.threads < 1:
+        parser.error(f"--threads {args.threads}: must be at least 1")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(args.threads)
     if args.check:

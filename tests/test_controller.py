@@ -402,3 +402,49 @@ def test_a_step_undone_after_mppi_planned_leaves_its_samplers_as_they_were():
         probed.step(torch.tensor([12.5], **F64))
     for y in (12.5, 12.9, 12.2):
         assert torch.equal(clean.step(torch.tensor([y], **F64)), probed.step(torch.tensor([y], **F64)))
+
+
+def test_what_a_planner_returns_is_checked_before_it_reaches_the_robot():
+    """An infinite input (which the bounds would clip to a finite one) is a failed plan; an input of the wrong shape
+    or kind is refused, naming the planner and the shape, and leaves the controller as it was."""
+    system = tc.systems.tunnel()
+
+    class Returns(tc.LQG):
+        def __init__(self, system, make):
+            super().__init__(system)
+            self.make = make
+
+        def plan(self, belief, k, deadline=None):
+            result = super().plan(belief, k, deadline)
+            return tc.PlanResult(input=self.make(result.input), status=result.status, iterations=result.iterations,
+                                 expected_cost=result.expected_cost)
+
+    root = tc.Gaussian(system.initial_mean.expand(2, 2), system.initial_cov.expand(2, 2, 2))
+    infinite = tc.Controller(system, Returns(system, lambda u: torch.full_like(u, float("inf"))))
+    infinite.reset(root)
+    assert torch.equal(infinite.step(), system.clip_input(torch.zeros(2, 1, **F64)))
+    assert infinite.last_step.fallback.tolist() == [True, True] and torch.isinf(infinite.raw_input).all()
+    for make, says in ((lambda u: u[0], r"shape \(1,\)"), (lambda u: u[:1], r"shape \(1, 1\)"),
+                       (lambda u: torch.cat([u, u], -1), r"shape \(2, 2\)"), (lambda u: u.numpy(), "ndarray"),
+                       (lambda u: u.long(), "torch.int64")):
+        controller = tc.Controller(system, Returns(system, make))
+        controller.reset(root)
+        with pytest.raises(ValueError, match=says + r".*expected a floating tensor of shape \(2, 1\)"):
+            controller.step()
+        assert controller.k == -1 and controller.last_plan is None and controller.skipped.shape == (2,)
+
+
+def test_reset_refuses_a_belief_that_no_filter_can_start_from_and_step_a_measurement_that_is_not_numbers():
+    system = tc.systems.tunnel()
+    controller = tc.Controller(system, tc.LQG(system), tc.ParticleFilter(system, 50, seed=1))
+    for bad, says in ((tc.Gaussian(system.initial_mean, -system.initial_cov), "positive definite|not positive"),
+                      (tc.Gaussian(torch.tensor([float("nan"), 0.0], **F64), system.initial_cov), "NaN"),
+                      (tc.Gaussian(system.initial_mean.to("meta"), system.initial_cov.to("meta")), "meta")):
+        with pytest.raises(ValueError, match=says):
+            controller.reset(bad)
+    controller.reset()
+    for y, says in ((torch.tensor([True]), "boolean"), ("twelve", "not numbers"), (torch.tensor([1.0 + 1j]), "complex")):
+        with pytest.raises(ValueError, match=says):
+            controller.step(y)
+    with pytest.raises(ValueError, match="k must be an integer, got True"):
+        controller.step(None, k=True)

@@ -144,6 +144,10 @@ def test_nmpc_refuses_dynamics_that_branch_on_the_step_in_python():
                                                          x[1] + (u[0] if k < 3 else -u[0])))
     with pytest.raises(ValueError, match="cannot take the time step as a CasADi symbol"):
         NMPC(system)
+    with pytest.raises(ValueError, match=r"next state of shape \(3, 1\), expected \(2, 1\)"):
+        NMPC(system.replace(symbolic_dynamics=lambda x, u, k, ca: ca.vertcat(x[0], x[1], u[0])))
+    with pytest.raises(ValueError, match="must be a function"):
+        NMPC(system.replace(symbolic_dynamics=5))
 
 
 def test_mppi_plans_a_time_variant_system_on_each_steps_model():

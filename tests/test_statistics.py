@@ -225,3 +225,18 @@ def test_statistics_refuse_p_values_levels_and_resample_counts_out_of_range():
     for reps in (0, -5, 2.5, True):
         with pytest.raises(ValueError, match="reps must be an integer >= 1"):
             bootstrap_means(values, reps=reps)
+
+
+def test_a_bootstrap_p_value_needs_enough_resamples_and_seed_spread_one_error_per_seed():
+    from torchclf.report.stats import MIN_INTERVAL_REPS, bootstrap_interval, holm, seed_spread
+
+    values = torch.tensor([-1.0, 1.0, -2.0, 2.0, -3.0, 3.0, 0.5, -0.5])
+    for reps in (1, 2, MIN_INTERVAL_REPS - 1):
+        with pytest.raises(ValueError, match=f"reps must be an integer >= {MIN_INTERVAL_REPS}"):
+            bootstrap_interval(values, reps=reps)
+    assert bootstrap_interval(values, reps=MIN_INTERVAL_REPS)["p_value"] > 0.5
+    with pytest.raises(ValueError, match="3 means and 2 standard errors"):
+        seed_spread([1.0, 2.0, 30.0], [0.1, 0.1])
+    with pytest.raises(ValueError, match="standard errors must be >= 0"):
+        seed_spread([1.0, 2.0], [0.1, -0.1])
+    assert holm(torch.tensor([0.001, 0.5])) == [True, False]  # a tensor of p-values reads as its numbers

@@ -197,13 +197,19 @@ class NMPC(_PeerPlanner):
         self._step = 0  # the plan's time step, read by the solvers' time-varying parameter
         n, m = system.state_dim, system.input_dim
         x, u, k = self._ca.SX.sym("x", n), self._ca.SX.sym("u", m), self._ca.SX.sym("k")
+        if not callable(system.symbolic_dynamics):
+            raise ValueError(f"NMPC: symbolic_dynamics of {system.name!r} must be a function (x, u, k, ca) -> x_next, "
+                             f"got {system.symbolic_dynamics!r}")
         try:  # the model takes the step as a CasADi symbol: dynamics that branch on it in Python cannot
-            self._ca.vertcat(system.symbolic_dynamics(x, u, k, self._ca))
+            following = self._ca.vertcat(system.symbolic_dynamics(x, u, k, self._ca))
         except Exception as error:  # noqa: BLE001 - whatever the user's function raises on a symbolic k
             raise ValueError(f"NMPC: the symbolic_dynamics of {system.name!r} cannot take the time step as a CasADi "
                              f"symbol ({type(error).__name__}: {error}); write its dependence on k with CasADi "
                              "operations (e.g. ca.if_else(k >= 3, a, b)), so each stage of a plan sees its own "
                              "step") from None
+        if following.shape != (n, 1):
+            raise ValueError(f"NMPC: symbolic_dynamics of {system.name!r} gives a next state of shape "
+                             f"{following.shape}, expected ({n}, 1) (the system's {n} states)")
 
     def _solver(self):
         ca, do_mpc, system, cost, s = self._ca, self._do_mpc, self.system, self.cost, self.settings

@@ -26,6 +26,10 @@ SPREAD_LEVEL = 0.01
 errors rejects at this level (one test per method, so rare by chance)."""
 
 
+MIN_INTERVAL_REPS = 100
+"""The fewest resamples of a bootstrap interval and its p-value (whose resolution is 2 / (reps + 1))."""
+
+
 def check_probability(name: str, value, owner: str) -> float:
     """``value`` as a float if it is a number strictly between 0 and 1 (a level, a significance, a quantile); a
     ValueError naming ``owner`` and ``name`` otherwise (NaN, 0, 1, 5 and non-numbers included)."""
@@ -91,7 +95,7 @@ def bootstrap_interval(values: Tensor, strata=None, level: float = 0.95, reps: i
     can still pass Holm's smallest threshold. {"low", "high", "p_value"}; NaN where fewer than two values are
     finite."""
     check_probability("level", level, "bootstrap_interval")
-    check_count("reps", reps, "bootstrap_interval")
+    check_count("reps", reps, "bootstrap_interval", MIN_INTERVAL_REPS)
     values = torch.as_tensor(values, dtype=torch.float64)
     if int(torch.isfinite(values).sum()) < 2:
         return {"low": math.nan, "high": math.nan, "p_value": math.nan}
@@ -153,6 +157,8 @@ def holm(p_values: list[float], alpha: float = 0.05) -> list[bool]:
     stop at the first that is not. A NaN p-value (no test possible) is never rejected but counts in m; a p-value
     outside [0, 1], or an ``alpha`` outside (0, 1), is refused."""
     alpha = check_probability("alpha", alpha, "holm")
+    p_values = [float(p) if isinstance(p, Tensor) and p.numel() == 1 and not p.dtype == torch.bool else p
+                for p in list(p_values)]
     bad = [p for p in p_values if isinstance(p, bool) or not isinstance(p, numbers.Real)
            or not (math.isnan(p) or 0 <= p <= 1)]
     if bad:
@@ -193,6 +199,11 @@ def seed_spread(means: list[float], standard_errors: list[float], level: float =
     the 1 - ``level`` quantile: a heavy tail (one seed drew a rare, costly run) or a setting that is unstable
     across seeds. NaN and False with fewer than two seeds."""
     level = check_probability("level", level, "seed_spread")
+    if len(means) != len(standard_errors):
+        raise ValueError(f"seed_spread: {len(means)} means and {len(standard_errors)} standard errors; expected one "
+                         "of each per seed")
+    if any(se is not None and se < 0 for se in standard_errors):
+        raise ValueError(f"seed_spread: standard errors must be >= 0, got {list(standard_errors)}")
     pairs = [(m, se) for m, se in zip(means, standard_errors)
              if m is not None and se is not None and math.isfinite(m) and math.isfinite(se)]
     if len(pairs) < 2:

@@ -97,6 +97,7 @@ def own_files(folder: Path, method: str, files: list[Path]) -> tuple[list[Path],
                "another resolved system" if found.get("system") != stored.get("system_resolved") else
                "another method" if found.get("label") != method else
                "another seed than its name" if found.get("seed") != seed else
+               "a copy under another name" if path.name != f"seed-{seed}.json" else
                "a seed results.json does not pool" if seed not in pooled else
                seal_problem(data))
         if why:

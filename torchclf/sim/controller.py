@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .._validate import check_finite, check_spd
 from ..beliefs.gaussian import Gaussian
 from ..beliefs.mixture import GaussianMixture
 from ..filters.ukf import UKF
@@ -80,6 +81,8 @@ class Controller:
         self.last_step: StepInfo | None = None
         self.k = -1
         self.skipped: Tensor | None = None
+        self.raw_input: Tensor | None = None
+        """[B, m] the last plan's input as the planner returned it (before the bounds' clipping and any fallback)."""
         self._input: Tensor | None = None
         self._batched = True
 
@@ -103,6 +106,16 @@ class Controller:
         if belief.dtype != system.dtype:
             raise ValueError(f"Controller.reset: the belief is {belief.dtype} and the system {system.dtype}; convert "
                              "the belief (belief.to(dtype=...)) or build the system in the belief's dtype")
+        if torch.device(belief.device) != torch.device(system.device):
+            raise ValueError(f"Controller.reset: the belief is on {belief.device} and the system on {system.device}; "
+                             "move the belief (belief.to(device=...))")
+        # finite, symmetric positive definite: a filter would start from nonsense otherwise
+        if isinstance(belief, GaussianMixture):
+            check_finite(belief.means, "Controller.reset: the belief's means")
+            check_finite(belief.log_weights, "Controller.reset: the belief's log weights", allow_inf=True)
+            check_spd(belief.covs, "Controller.reset: the belief's covariances")
+        else:
+            belief.check("Controller.reset: the belief")
         if isinstance(belief, GaussianMixture):  # taken as the filter's own belief: it must be one it can hold
             slots = getattr(getattr(self.estimator, "gaussian_sum", None), "max_components", None)
             if slots != belief.components:
@@ -144,10 +157,12 @@ class Controller:
                              "not have (simulate hands it to Controller.plan)")
         k = self.k + 1 if k is None else k
         try:
+            if isinstance(k, bool):
+                raise TypeError
             k = operator.index(k)  # numpy integers too
         except TypeError:
             raise ValueError(f"Controller.step: k must be an integer, got {k!r}") from None
-        if isinstance(k, bool) or k < 0 or (self._input is not None and k != self.k + 1):
+        if k < 0 or (self._input is not None and k != self.k + 1):
             raise ValueError(f"Controller.step: k must be the step after the last planned one ({self.k + 1}), got "
                              f"{k!r}: the filter predicts one step per call (pass y=None for a step without a "
                              "measurement)")
@@ -168,9 +183,15 @@ class Controller:
         skipped = torch.zeros(batch, dtype=torch.bool)
         belief = self.belief  # the new belief is kept only once the plan on it has returned
         if y is not None:
-            y = torch.as_tensor(y, device=self.system.device)
+            try:
+                y = torch.as_tensor(y).to(self.system.device)
+            except (TypeError, ValueError, RuntimeError, NotImplementedError) as error:
+                raise ValueError(f"Controller.step: the measurement is not numbers on a device torch can copy from "
+                                 f"({type(error).__name__}: {error})") from None
             if y.is_complex():
                 raise ValueError("Controller.step: the measurement is complex; expected real numbers")
+            if y.dtype == torch.bool:
+                raise ValueError("Controller.step: the measurement is boolean; expected real numbers")
             y = y.to(self.system.dtype)
             y = y if self._batched else y[None]
             if y.shape != (batch, self.system.measurement_dim):
@@ -195,7 +216,7 @@ class Controller:
         applied = self._input
         u = self._plan_on(belief, k, deadline)
         failed = int(PlanStatus.NUMERICAL_FAILURE)
-        fallback = ~torch.isfinite(u).all(-1) | (self.last_plan.status.to(u.device) == failed)
+        fallback = ~torch.isfinite(self.raw_input).all(-1).to(u.device) | (self.last_plan.status.to(u.device) == failed)
         if bool(fallback.any()):  # a failed plan: never a non-finite input, nor a planner's stand-in, to the robot
             robots = torch.nonzero(fallback).flatten().tolist()
             if self.strict:
@@ -216,14 +237,20 @@ class Controller:
         """What a call may change: the controller's attributes, the planner's state (``Planner.save_state``), the
         filter's attributes, and the state of the random number generators of the filter and the planner (their
         attributes and their attributes' attributes)."""
-        return (dict(vars(self)), self.planner.save_state(), dict(getattr(self.estimator, "__dict__", {})),
+        planner = getattr(self.planner, "save_state", None)
+        return (dict(vars(self)), planner() if planner else dict(getattr(self.planner, "__dict__", {})),
+                dict(getattr(self.estimator, "__dict__", {})),
                 [(generator, generator.get_state()) for generator in _generators(self.estimator, self.planner)])
 
     def _restore(self, state: tuple) -> None:
         mine, planner, estimator, generators = state
         vars(self).clear()
         vars(self).update(mine)
-        self.planner.restore_state(planner)
+        if hasattr(self.planner, "restore_state"):
+            self.planner.restore_state(planner)
+        elif hasattr(self.planner, "__dict__"):
+            vars(self.planner).clear()
+            vars(self.planner).update(planner)
         if hasattr(self.estimator, "__dict__"):
             vars(self.estimator).clear()
             vars(self.estimator).update(estimator)
@@ -239,9 +266,17 @@ class Controller:
         """Plan on ``belief`` [B] at step ``k``; keeps the ``PlanResult`` and the input (clipped to the bounds), the
         next prediction's input. Returns the input [B, m]."""
         # a planner of one's own may override plan(belief, k) without a deadline: it is passed only when given
-        self.last_plan = self.planner.plan(belief, k) if deadline is None else \
-            self.planner.plan(belief, k, deadline=deadline)
-        self._input = self.system.clip_input(self.last_plan.input.detach())
+        result = self.planner.plan(belief, k) if deadline is None else self.planner.plan(belief, k, deadline=deadline)
+        expected = (belief.batch_shape[0], self.system.input_dim)
+        u = getattr(result, "input", None)
+        if not isinstance(u, Tensor) or tuple(u.shape) != expected or not u.is_floating_point():
+            raise ValueError(f"Controller: {getattr(self.planner, 'name', type(self.planner).__name__)} returned an "
+                             f"input of {'shape ' + str(tuple(u.shape)) if isinstance(u, Tensor) else type(u).__name__}"
+                             f"{'' if not isinstance(u, Tensor) or u.is_floating_point() else ' of ' + str(u.dtype)}, "
+                             f"expected a floating tensor of shape {expected} ([B, m])")
+        self.last_plan = result
+        self.raw_input = u.detach()
+        self._input = self.system.clip_input(self.raw_input)
         self.k = k
         return self._input
 
