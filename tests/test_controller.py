@@ -442,6 +442,8 @@ def test_reset_refuses_a_belief_that_no_filter_can_start_from_and_step_a_measure
                       (tc.Gaussian(system.initial_mean.to("meta"), system.initial_cov.to("meta")), "meta")):
         with pytest.raises(ValueError, match=says):
             controller.reset(bad)
+    with pytest.raises(ValueError, match="expected a tc.Gaussian or tc.GaussianMixture belief"):
+        controller.reset(system.initial_mean)
     controller.reset()
     for y, says in ((torch.tensor([True]), "boolean"), ("twelve", "not numbers"), (torch.tensor([1.0 + 1j]), "complex")):
         with pytest.raises(ValueError, match=says):

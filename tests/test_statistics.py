@@ -240,3 +240,15 @@ def test_a_bootstrap_p_value_needs_enough_resamples_and_seed_spread_one_error_pe
     with pytest.raises(ValueError, match="standard errors must be >= 0"):
         seed_spread([1.0, 2.0], [0.1, -0.1])
     assert holm(torch.tensor([0.001, 0.5])) == [True, False]  # a tensor of p-values reads as its numbers
+
+
+def test_the_statistics_name_a_wrong_kind_of_argument():
+    from torchclf.report.stats import bootstrap_means, chi2_quantile
+
+    with pytest.raises(ValueError, match="seed must be an integer >= 0"):
+        bootstrap_means(torch.tensor([1.0, 2.0]), seed="a")
+    with pytest.raises(ValueError, match="probability must be a number between 0 and 1"):
+        chi2_quantile("0.5", 3)
+    with pytest.raises(ValueError, match="df must be an integer >= 1"):
+        chi2_quantile(0.5, True)
+    assert chi2_quantile(0.5, 2) == pytest.approx(1.3862943611, rel=1e-6)

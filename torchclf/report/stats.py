@@ -68,6 +68,7 @@ def bootstrap_means(values: Tensor, strata=None, reps: int = BOOTSTRAP_REPS, see
     within-stratum bootstrap shrinks it by (n_s - 1) / n_s: 0.5 for two runs a seed). Where a stratum holds a
     single value nothing can be resampled within it, and all values are resampled as one stratum."""
     check_count("reps", reps, "bootstrap_means")
+    check_count("seed", seed, "bootstrap_means", 0)
     values = torch.as_tensor(values, dtype=torch.float64)
     values, strata = _finite(values, _strata(values, strata))
     if values.numel() == 0:
@@ -177,8 +178,8 @@ def holm(p_values: list[float], alpha: float = 0.05) -> list[bool]:
 def chi2_quantile(probability: float, df: int) -> float:
     """The ``probability`` quantile of the chi-square distribution with ``df`` degrees of freedom (bisection on
     its CDF, the regularized lower incomplete gamma function)."""
-    if not 0 < probability < 1 or df < 1:
-        raise ValueError(f"chi2_quantile: needs 0 < probability < 1 and df >= 1, got {probability}, {df}")
+    check_probability("probability", probability, "chi2_quantile")
+    df = check_count("df", df, "chi2_quantile")
     half = torch.tensor(df / 2, dtype=torch.float64)
     low, high = 0.0, max(4.0 * df, 100.0)
     for _ in range(200):

@@ -94,6 +94,9 @@ class Controller:
         system = self.system
         if belief is None:
             belief = Gaussian(system.initial_mean, system.initial_cov)
+        if not isinstance(belief, (Gaussian, GaussianMixture)):
+            raise ValueError(f"Controller.reset: expected a tc.Gaussian or tc.GaussianMixture belief (or None), got "
+                             f"{type(belief).__name__}")
         if len(belief.batch_shape) not in (0, 1):
             raise ValueError(f"Controller.reset: expected a belief of one robot [n] or a batch [B, n], got batch "
                              f"shape {tuple(belief.batch_shape)}")
