@@ -177,6 +177,11 @@ def test_check_of_a_file_or_a_missing_folder_is_a_usage_error_not_a_failed_check
         err = capsys.readouterr().err
         assert says in err and "Traceback" not in err
     assert not (tmp_path / "out").exists()
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "x").write_text("")
+    (tmp_path / "r").mkdir()
+    assert benchmark.main(["--check", str(tmp_path / "r"), "--out", str(tmp_path / "busy")]) == 2
+    assert "--check reruns into a new one (it never resumes)" in capsys.readouterr().err
     from torchclf.runs.store import ResultsError, load_results
     with pytest.raises(ResultsError, match="not a results file"):
         load_results(results / "results.json")

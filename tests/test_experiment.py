@@ -194,3 +194,10 @@ def test_every_command_says_a_wrong_path_in_one_line_and_exits_2(command, tmp_pa
         err = capsys.readouterr().err
         assert code == 2, (command, wrong, err)
         assert path in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, (command, wrong, err)
+
+
+def test_resume_of_a_folder_that_does_not_exist_is_a_usage_error(tmp_path, capsys):
+    (tmp_path / "small.toml").write_text(SMALL)
+    assert cli.main(["run", str(tmp_path / "small.toml"), "--resume", str(tmp_path / "nowhere")]) == 2
+    assert "no such folder to continue; to start a run there, give --out" in capsys.readouterr().err
+    assert not (tmp_path / "nowhere").exists()

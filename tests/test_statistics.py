@@ -252,3 +252,13 @@ def test_the_statistics_name_a_wrong_kind_of_argument():
     with pytest.raises(ValueError, match="df must be an integer >= 1"):
         chi2_quantile(0.5, True)
     assert chi2_quantile(0.5, 2) == pytest.approx(1.3862943611, rel=1e-6)
+
+
+def test_strata_are_integer_labels():
+    from torchclf.report.stats import bootstrap_means
+
+    values = torch.tensor([1.0, 2.0, 3.0, 4.0])
+    with pytest.raises(ValueError, match="strata must be integer labels"):
+        bootstrap_means(values, torch.tensor([0.5, 0.5, 1.5, 1.5]))
+    assert torch.equal(bootstrap_means(values, torch.tensor([0.0, 0.0, 1.0, 1.0])),
+                       bootstrap_means(values, torch.tensor([0, 0, 1, 1])))

@@ -53,7 +53,10 @@ def _finite(values: Tensor, strata: Tensor) -> tuple[Tensor, Tensor]:
 def _strata(values: Tensor, strata) -> Tensor:
     if strata is None:
         return torch.zeros(values.shape[0], dtype=torch.int64)
-    strata = torch.as_tensor(strata, dtype=torch.int64)
+    given = torch.as_tensor(strata)
+    if given.is_floating_point() and not bool((given == given.round()).all()):
+        raise ValueError(f"strata must be integer labels (e.g. the seed of each run), got {given.tolist()[:5]}")
+    strata = given.to(torch.int64)
     if strata.shape != values.shape:
         raise ValueError(f"strata must give one stratum per value: {tuple(strata.shape)} for {tuple(values.shape)}")
     return strata
