@@ -450,3 +450,37 @@ def test_reset_refuses_a_belief_that_no_filter_can_start_from_and_step_a_measure
             controller.step(y)
     with pytest.raises(ValueError, match="k must be an integer, got True"):
         controller.step(None, k=True)
+
+
+def test_a_status_of_the_wrong_shape_another_batch_and_broken_mixture_weights_are_refused():
+    system = tc.systems.tunnel()
+
+    class Status(tc.LQG):
+        def plan(self, belief, k, deadline=None):
+            result = super().plan(belief, k, deadline)
+            return tc.PlanResult(input=result.input, status=result.status[:, None], iterations=result.iterations,
+                                 expected_cost=result.expected_cost)
+
+    def batch(size):
+        return tc.Gaussian(system.initial_mean.expand(size, 2), system.initial_cov.expand(size, 2, 2))
+
+    controller = tc.Controller(system, Status(system))
+    controller.reset(batch(3))
+    with pytest.raises(ValueError, match=r"status of shape \(3, 1\), expected integer codes of shape \(3,\)"):
+        controller.step()
+    plain = tc.Controller(system, tc.LQG(system))
+    plain.reset(batch(3))
+    plain.step()
+    with pytest.raises(ValueError, match="a belief of 5 robots, but the controller was reset for 3"):
+        plain.plan(batch(5), 1)
+    assert plain.step(torch.full((3, 1), 12.0, **F64)).shape == (3, 1)
+    with pytest.raises(ValueError, match=r"B >= 1"):
+        plain.reset(batch(0))
+    mixtures = tc.Controller(system, tc.LQG(system), tc.GaussianSumUKF(
+        system, tc.UnscentedSettings.isas(), tc.GaussianSumSettings(max_components=4, planning_components=2)))
+    means, covs = system.initial_mean.expand(1, 4, 2), system.initial_cov.expand(1, 4, 2, 2)
+    for weights in ([float("inf"), 0.0, 0.0, 0.0], [-float("inf")] * 4, [float("nan"), 0.0, 0.0, 0.0]):
+        with pytest.raises(ValueError, match="log weights must be finite or -inf"):
+            mixtures.reset(tc.GaussianMixture(torch.tensor([weights], **F64), means, covs))
+    mixtures.reset(tc.GaussianMixture(torch.tensor([[0.0, -float("inf"), 0.0, -float("inf")]], **F64), means, covs))
+    assert torch.isfinite(mixtures.step()).all()

@@ -115,7 +115,9 @@ def check_results(results_dir: Path, out: Path, progress=None) -> dict:
     if not results_dir.is_dir():
         raise ConfigError(f"--check {results_dir}: " + ("a file; give the results folder that holds it"
                                                         if results_dir.exists() else "no such folder"))
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: is a file; --check reruns into a new folder")
+    if out.exists() and any(out.iterdir()):
         raise ConfigError(f"--out {out}: not an empty folder; --check reruns into a new one (it never resumes)")
     if results_dir.resolve() == out.resolve() or results_dir.resolve() in out.resolve().parents:
         raise ConfigError(f"--out {out}: the fresh run must go outside {results_dir}, which is only read")

@@ -239,7 +239,8 @@ def _prepare_output(out: Path, resume: bool) -> None:
     """Refuse a non-empty --out folder (it is --resume's job; a --resume folder without results.json may hold
     only simulation files) and prove the folder is writable, before any simulation."""
     if resume and not Path(out).is_dir():
-        raise ConfigError(f"--resume {out}: no such folder to continue; to start a run there, give --out {out}")
+        raise ConfigError(f"--resume {out}: " + ("is a file, not a results folder" if Path(out).exists() else
+                                                 f"no such folder to continue; to start a run there, give --out {out}"))
     contents = folder_contents(out)
     if not resume and contents:
         raise ConfigError(f"--out {out}: the folder is not empty; continue it with --resume {out}, "

@@ -97,8 +97,8 @@ class Controller:
         if not isinstance(belief, (Gaussian, GaussianMixture)):
             raise ValueError(f"Controller.reset: expected a tc.Gaussian or tc.GaussianMixture belief (or None), got "
                              f"{type(belief).__name__}")
-        if len(belief.batch_shape) not in (0, 1):
-            raise ValueError(f"Controller.reset: expected a belief of one robot [n] or a batch [B, n], got batch "
+        if len(belief.batch_shape) not in (0, 1) or (len(belief.batch_shape) == 1 and belief.batch_shape[0] == 0):
+            raise ValueError(f"Controller.reset: expected a belief of one robot [n] or a batch [B >= 1, n], got batch "
                              f"shape {tuple(belief.batch_shape)}")
         batched = len(belief.batch_shape) == 1
         if not batched:  # one robot: a batch of one inside
@@ -115,7 +115,11 @@ class Controller:
         # finite, symmetric positive definite: a filter would start from nonsense otherwise
         if isinstance(belief, GaussianMixture):
             check_finite(belief.means, "Controller.reset: the belief's means")
-            check_finite(belief.log_weights, "Controller.reset: the belief's log weights", allow_inf=True)
+            weights = belief.log_weights
+            if bool(torch.isnan(weights).any() | (weights == torch.inf).any()) or \
+                    not bool(torch.isfinite(weights).any(-1).all()):
+                raise ValueError("Controller.reset: the belief's log weights must be finite or -inf (an unused "
+                                 "component), with a finite one in every mixture")
             check_spd(belief.covs, "Controller.reset: the belief's covariances")
         else:
             belief.check("Controller.reset: the belief")
@@ -270,7 +274,16 @@ class Controller:
         next prediction's input. Returns the input [B, m]."""
         # a planner of one's own may override plan(belief, k) without a deadline: it is passed only when given
         result = self.planner.plan(belief, k) if deadline is None else self.planner.plan(belief, k, deadline=deadline)
-        expected = (belief.batch_shape[0], self.system.input_dim)
+        batch = belief.batch_shape[0]
+        if self.skipped is not None and batch != self.skipped.shape[0]:
+            raise ValueError(f"Controller.plan: a belief of {batch} robots, but the controller was reset for "
+                             f"{self.skipped.shape[0]}")
+        expected = (batch, self.system.input_dim)
+        status = getattr(result, "status", None)
+        if not isinstance(status, Tensor) or tuple(status.shape) != (batch,) or status.is_floating_point():
+            raise ValueError(f"Controller: {getattr(self.planner, 'name', type(self.planner).__name__)} returned a "
+                             f"status of {'shape ' + str(tuple(status.shape)) if isinstance(status, Tensor) else type(status).__name__}"
+                             f", expected integer codes of shape ({batch},) ([B])")
         u = getattr(result, "input", None)
         if not isinstance(u, Tensor) or tuple(u.shape) != expected or not u.is_floating_point():
             raise ValueError(f"Controller: {getattr(self.planner, 'name', type(self.planner).__name__)} returned an "
