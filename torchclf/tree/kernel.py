@@ -303,6 +303,24 @@ def _mark_batch_dynamic(t: Tensor) -> Tensor:
     return t
 
 
+def _compiled(function, mode: str | None):
+    """``function`` compiled as torchclf compiles its kernels: inductor, ``fullgraph=True``, torchclf's cache folder
+    and recompile limit; ``dynamic=True`` makes the time step k symbolic from the first compile (an int is otherwise
+    specialised, and the first other k recompiles); ``_mark_batch_dynamic`` keeps the event dimensions static."""
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, COMPILE_RECOMPILE_LIMIT)
+    use_cache_folder()
+    return torch.compile(function, fullgraph=True, dynamic=True, mode=mode,
+                         options=None if mode is not None else COMPILE_OPTIONS)
+
+
+def _shared(system, key: tuple, build):
+    """The object ``build()`` made for ``key`` on ``system``, built once (it lives as long as the system object)."""
+    per_system = _SHARED_STEPS.setdefault(system, {})
+    if key not in per_system:
+        per_system[key] = build()
+    return per_system[key]
+
+
 _SHARED_STEPS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # system -> {(filter type, settings, rule): step}
 
 
@@ -333,24 +351,15 @@ class CompiledDepthStep:
             stage, predicted, posterior, weights = depth_step(bank if len(parts) == 4 else ukf, rule, node, u, k)
             return stage, _parts(predicted), _parts(posterior), weights
 
-        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, COMPILE_RECOMPILE_LIMIT)
-        use_cache_folder()
         self._eager = flat_step
-        # dynamic=True makes the time step k symbolic from the first compile (an int is otherwise specialised, and
-        # the first other k recompiles); _mark_batch_dynamic keeps the event dimensions static
-        self._step = torch.compile(flat_step, fullgraph=True, dynamic=True, mode=mode,
-                                   options=None if mode is not None else COMPILE_OPTIONS)
+        self._step = _compiled(flat_step, mode)
 
     @classmethod
     def shared(cls, ukf: UKF, rule: MeasurementRule) -> "CompiledDepthStep":
         """The compiled step of this filter's system, unscented settings and rule, built once and shared by
         every planner on the same system object (each compile costs seconds to tens of seconds). Like dynamo's
         own code cache, it lives as long as the process (the step refers to its system)."""
-        per_system = _SHARED_STEPS.setdefault(ukf.system, {})
-        key = (type(ukf), ukf.settings, rule)
-        if key not in per_system:
-            per_system[key] = cls(ukf, rule)
-        return per_system[key]
+        return _shared(ukf.system, (type(ukf), ukf.settings, rule), lambda: cls(ukf, rule))
 
     def matches(self, ukf: UKF, rule: MeasurementRule) -> bool:
         """True if this step computes what ``ukf`` and ``rule`` compute (same system object, settings, rule)."""
@@ -472,21 +481,14 @@ class ChainBlock:
                 weights.append(weight.reshape(-1).expand(rows))
             return torch.stack(stages, -1), torch.stack(weights, -1), _parts(belief)
 
-        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, COMPILE_RECOMPILE_LIMIT)
-        use_cache_folder()
         self._eager = run_block
-        self._compiled = torch.compile(run_block, fullgraph=True, dynamic=True, mode=mode,
-                                       options=None if mode is not None else COMPILE_OPTIONS)
+        self._compiled = _compiled(run_block, mode)
 
     @classmethod
     def shared(cls, ukf: UKF, rule: MeasurementRule, block: int) -> "ChainBlock":
         """The block of this filter's system, settings and rule, built once and shared by every chain and planner on
         the same system object (as ``CompiledDepthStep.shared``)."""
-        per_system = _SHARED_STEPS.setdefault(ukf.system, {})
-        key = (cls, type(ukf), ukf.settings, rule, block)
-        if key not in per_system:
-            per_system[key] = cls(ukf, rule, block)
-        return per_system[key]
+        return _shared(ukf.system, (cls, type(ukf), ukf.settings, rule, block), lambda: cls(ukf, rule, block))
 
     def case(self, parts: tuple[Tensor, ...]) -> str:
         return f"{'mixture' if len(parts) == 4 else 'gaussian'} {parts[-2].dtype} {parts[-2].device}"
@@ -537,8 +539,7 @@ class CompiledChain:
         block = chain_block(horizon) if block is None else block
         if not (isinstance(block, int) and 1 <= block <= horizon and horizon % block == 0):
             raise ValueError(f"CompiledChain: block must divide the horizon {horizon}, got {block!r}")
-        components = 1
-        if not CompiledChain.applies(rule, horizon, components, ukf.system.measurement_dim):
+        if not CompiledChain.applies(rule, horizon, 1, ukf.system.measurement_dim):
             raise ValueError(f"CompiledChain: {rule!r} over {horizon} steps is not a chain of one rule")
         check_aggregation(aggregation)
         self.ukf, self.rule, self.horizon, self.aggregation = ukf, rule.at_depth(0), horizon, aggregation
@@ -567,11 +568,8 @@ class CompiledChain:
     def shared(cls, ukf: UKF, rule: MeasurementRule, horizon: int, aggregation: Aggregation = "mean") -> "CompiledChain":
         """The compiled chain of this filter's system, settings, rule, horizon and aggregation, built once per
         system object; its block graph is shared with every horizon the block divides."""
-        per_system = _SHARED_STEPS.setdefault(ukf.system, {})
-        key = (cls, type(ukf), ukf.settings, rule.at_depth(0), horizon, aggregation)
-        if key not in per_system:
-            per_system[key] = cls(ukf, rule, horizon, aggregation)
-        return per_system[key]
+        return _shared(ukf.system, (cls, type(ukf), ukf.settings, rule.at_depth(0), horizon, aggregation),
+                       lambda: cls(ukf, rule, horizon, aggregation))
 
     @staticmethod
     def applies(rule: MeasurementRule, horizon: int, components: int, measurement_dim: int) -> bool:
