@@ -1,7 +1,7 @@
 """The compiled belief-tree depth step (``tree.CompiledDepthStep``) and whole chain (``tree.CompiledChain``) against
 the eager kernel.
 
-Each filter, rule and belief kind compiles once (about a minute on a cold cache), so the tests share two
+Each filter, rule and belief kind compiles once (about half a minute on a cold cache), so the tests share two
 compiled steps: a linear-Gaussian system with Gauss-Hermite 3 branches (trees, a planner and a closed loop) and
 the tunnel's mixture tree with Hypotheses branching; and one compiled chain block of two depths, the tunnel's with
 Expected() (trees over four steps, planners, and ``torchclf compile``). ``fullgraph=True`` makes
@@ -59,18 +59,26 @@ GH3 = tc.GaussHermite(3)
 
 
 def test_compiled_tree_equals_eager_on_gauss_hermite_branches_for_any_batch(linear):
+    """The linear system's model is written with matrix products (``u @ B.T`` with one input, which inductor turns
+    into a broadcast below 32 elements): after the first tree, every batch, depth (1 to 63 rows) and evaluation
+    without a gradient still runs on the one graph, so a recompile is an error here."""
     ukf, rule, horizon = tc.UKF(linear), GH3, 3
     step = CompiledDepthStep.shared(ukf, rule)
     assert CompiledDepthStep.shared(tc.UKF(linear), rule) is step  # the same system: one shared step
     T = tc.tree_control_count(horizon, 3)
-    for batch in (4, 1, 7):  # one robot is padded to two rows
+    for batch in (4, 1, 7):
         means = linear.initial_mean + torch.randn(batch, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(batch))
         root = tc.Gaussian(means, linear.initial_cov.expand(batch, 2, 2))
         controls = random_controls(batch, T, batch)
-        compiled = objective(ukf, rule, root, controls, horizon, step)
+        with torch._dynamo.config.patch(error_on_recompile=batch != 4):
+            compiled = objective(ukf, rule, root, controls, horizon, step)
+            with torch.no_grad():
+                value = tc.expand_tree(ukf, rule, root, horizon, controls=controls, step=step).expected_cost
         eager = objective(ukf, rule, root, controls, horizon, None)
         assert_relatively_close(compiled[0], eager[0])
         assert_relatively_close(compiled[1], eager[1])
+        assert_relatively_close(value, eager[0])
+        assert not value.requires_grad
         assert torch.equal(compiled[2], eager[2])
     assert step.compiled_cases == ["gaussian torch.float64 cpu"] and step.compile_seconds > 0
     with pytest.raises(ValueError, match="another filter or measurement rule"):
@@ -151,12 +159,12 @@ def test_compile_auto_compiles_only_for_enough_announced_calls(linear):
 @pytest.mark.parametrize("case", ["input set", "no measurement", "hypotheses", "sequence"])
 def test_the_flattened_step_equals_the_tree_layout_for_every_kind_of_tree(tunnel, case, monkeypatch):
     """``CompiledDepthStep``'s flattening of nodes x controls and its reshapes back, with the eager function in
-    place of the compiled one (no compile): the tree must be the eager tree to rounding."""
+    place of the compiled one (no compile; padded to the compiled graph's fewest rows, its inputs marked as the graph's
+    are): the tree must be the eager tree to rounding."""
     ukf = tc.UKF(tunnel, tc.UnscentedSettings.isas())
     rule = {"hypotheses": tc.Hypotheses(), "no measurement": tc.NoMeasurement()}.get(case, tc.GaussHermite(3))
     step = CompiledDepthStep(ukf, rule)
     monkeypatch.setattr(step, "_step", step._eager)
-    monkeypatch.setattr(step, "_compile", lambda *args: None)
     root = tc.Gaussian(tunnel.initial_mean + torch.tensor([[0.0, 0.0], [1.0, 0.1], [-2.0, 0.0]], dtype=torch.float64),
                        tunnel.initial_cov.expand(3, 2, 2))
     if case == "hypotheses":

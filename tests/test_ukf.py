@@ -216,3 +216,17 @@ def test_correct_branches_equals_one_update_per_branch():
         single = ukf.correct(prior, prediction, ys[:, j])
         torch.testing.assert_close(branches.mean[:, j], single.mean, rtol=1e-13, atol=1e-13)
         torch.testing.assert_close(branches.cov[:, j], single.cov, rtol=1e-13, atol=1e-13)
+
+
+@pytest.mark.parametrize("n", [1, 2, 4, 5])
+def test_the_unrolled_triangular_solve_equals_lapacks_and_broadcasts(n):
+    """``solve_lower`` (forward substitution in elementwise ops up to UNROLLED_MAX_DIM, LAPACK above) against
+    ``torch.linalg.solve_triangular``, with one factor shared by a batch of vectors as in a particle filter."""
+    generator = torch.Generator().manual_seed(n)
+    a = torch.randn(3, 1, n, n, dtype=torch.float64, generator=generator)
+    factor = torch.linalg.cholesky(a @ a.mT + n * torch.eye(n, dtype=torch.float64))
+    vectors = torch.randn(3, 7, n, dtype=torch.float64, generator=generator)
+    solved = tc.beliefs.gaussian.solve_lower(factor, vectors)
+    expected = torch.linalg.solve_triangular(factor, vectors.unsqueeze(-1), upper=False).squeeze(-1)
+    assert solved.shape == (3, 7, n)
+    torch.testing.assert_close(solved, expected, rtol=1e-13, atol=1e-13)

@@ -57,6 +57,25 @@ def cholesky_ex(matrix: Tensor) -> tuple[Tensor, Tensor]:
     return flat.unflatten(-1, (n, n)), ok
 
 
+def solve_lower(factor: Tensor, vector: Tensor) -> Tensor:
+    """L^-1 v [..., n] for a lower triangular ``factor`` L [..., n, n] with a nonzero diagonal and v [..., n]:
+    ``torch.linalg.solve_triangular`` up to rounding, by forward substitution in elementwise ops up to
+    ``UNROLLED_MAX_DIM`` (on large batches of small systems, e.g. a particle filter's likelihoods, LAPACK's
+    per-matrix calls cost far more)."""
+    n = factor.shape[-1]
+    if n > UNROLLED_MAX_DIM:
+        return torch.linalg.solve_triangular(factor, vector.unsqueeze(-1), upper=False).squeeze(-1)
+    rows = factor.flatten(-2).unbind(-1)  # rows[i*n + j] = L[i, j]
+    values = vector.unbind(-1)
+    solved: list[Tensor] = []
+    for i in range(n):
+        entry = values[i]
+        for j in range(i):
+            entry = entry - rows[i * n + j] * solved[j]
+        solved.append(entry / rows[i * n + i])
+    return torch.stack(solved, -1)
+
+
 def robust_cholesky(cov: Tensor) -> tuple[Tensor, Tensor]:
     """Lower Cholesky factor of ``cov`` [..., n, n], read from its lower triangle.
 

@@ -23,7 +23,7 @@ from typing import ClassVar
 import torch
 from torch import Tensor
 
-from ..beliefs.gaussian import Gaussian, cholesky_ex
+from ..beliefs.gaussian import Gaussian, cholesky_ex, solve_lower
 from ..beliefs.mixture import MAX_SPLIT_CHILDREN, MIN_SPLIT_VARIANCE, THREE_WAY, GaussianMixture, SplitLibrary, reduce, split
 from ..models.system import System
 from .ukf import UKF, MeasurementPrediction, UnscentedSettings
@@ -133,7 +133,7 @@ def _library(name) -> SplitLibrary:
 def log_likelihood(y: Tensor, mean: Tensor, cov: Tensor) -> Tensor:
     """log N(y; mean, cov) [...] for y, mean [..., p] and cov [..., p, p]."""
     factor, _ = cholesky_ex(cov)
-    residual = torch.linalg.solve_triangular(factor, (y - mean).unsqueeze(-1), upper=False).squeeze(-1)
+    residual = solve_lower(factor, y - mean)
     log_det = 2.0 * factor.diagonal(dim1=-2, dim2=-1).clamp_min(torch.finfo(cov.dtype).tiny).log().sum(-1)
     return -0.5 * ((residual**2).sum(-1) + log_det + y.shape[-1] * math.log(2 * math.pi))
 

@@ -58,7 +58,7 @@ class HalfSpace:
 
     def holds(self, x: Tensor) -> Tensor:
         """[...] bool for states x [..., n]."""
-        return (x * self._a(x)).sum(-1) > self.offset
+        return x @ self._a(x) > self.offset  # a product, not (x * a).sum(-1): a particle cloud's reduction is slow
 
     def probability(self, belief) -> Tensor:
         """P(a'x > b) [...] under a Gaussian, a GaussianMixture (closed form per component) or a ParticleBelief."""

@@ -294,13 +294,28 @@ def _inductor_default() -> str | None:
     return os.path.abspath(default_cache_dir())
 
 
+COMPILED_MIN_ROWS = 32
+"""The fewest rows a compiled graph is called with (fewer are padded with copies of the first). The batch dimension
+is declared at least this large, so that no size test inside a graph depends on it: inductor writes a product with
+an inner dimension of one (``u @ B.T`` with one input) as a broadcast when both operands have at most 32 elements
+together, which would guard on the rows and compile a second graph per range; a batch of one would be specialised."""
+COMPILED_MAX_ROWS = 1 << 40  # the declared range needs an upper end too; any batch that fits in memory is below it
+
+
 def _mark_batch_dynamic(t: Tensor) -> Tensor:
-    """Mark the batch dimension of a compiled step's input dynamic and its event dimensions static (under
-    ``dynamic=True`` they would be symbolic too, and the kernels slower)."""
-    torch._dynamo.mark_dynamic(t, 0)
+    """Mark the batch dimension of a compiled step's input dynamic (at least ``COMPILED_MIN_ROWS``) and its event
+    dimensions static (under ``dynamic=True`` they would be symbolic too, and the kernels slower)."""
+    torch._dynamo.mark_dynamic(t, 0, min=COMPILED_MIN_ROWS, max=COMPILED_MAX_ROWS)
     for dim in range(1, t.ndim):
         torch._dynamo.mark_static(t, dim)
     return t
+
+
+def _padded(tensors: tuple[Tensor, ...], rows: int) -> tuple[Tensor, ...]:
+    """``tensors`` (batch [rows]) padded to ``COMPILED_MIN_ROWS`` rows with copies of the first row where fewer."""
+    if rows >= COMPILED_MIN_ROWS:
+        return tuple(tensors)
+    return tuple(torch.cat([t, t[:1].expand(COMPILED_MIN_ROWS - rows, *t.shape[1:])]) for t in tensors)
 
 
 def _compiled(function, mode: str | None):
@@ -328,20 +343,19 @@ class CompiledDepthStep:
     """``depth_step`` for one filter and rule, compiled by ``torch.compile`` (inductor, ``fullgraph=True``).
 
     The tree's nodes and their controls are flattened into one batch dimension [M = B * nodes * C], marked
-    dynamic (the event dimensions static, the time step k symbolic), so the same three graphs serve every depth,
-    number of roots, stencil size and time step: without gradient, with the gradient of the controls alone (the
-    root depth) and of the beliefs too (deeper depths). Autograd differentiates through them (AOTAutograd
-    compiles the backward as well). The first call of each new case (Gaussian or mixture nodes, dtype, device)
-    compiles all three with their backward: on a 2-core CPU about a minute cold, less from inductor's on-disk
-    cache; ``compile_seconds`` sums it up. A model with matrix products on the batch (``x @ A.T``) can add a
-    graph per batch-size range (inductor's decomposition of small products guards on sizes);
-    ``torchclf._ops.matmul`` or elementwise code avoids that.
+    dynamic (at least ``COMPILED_MIN_ROWS``, the event dimensions static, the time step k symbolic), so one graph
+    serves every depth, number of roots, stencil size and time step. It always runs with a gradient, the controls
+    and the beliefs' tensors marked as needing one as they do below the root, and autograd differentiates through
+    it (AOTAutograd compiles the backward as well); without grad mode its outputs are detached. The first call of
+    each new case (Gaussian or mixture nodes, dtype, device) compiles the graph with its backward: on a 2-core CPU
+    about half a minute cold, seconds from inductor's on-disk cache; ``compile_seconds`` sums it up.
     """
 
     def __init__(self, ukf: UKF, rule: MeasurementRule, mode: str | None = None):
         self.ukf, self.rule = ukf, rule
         self.compile_seconds = 0.0
         self.compiled_cases: list[str] = []
+        self._needs_grad: dict[str, tuple[bool, ...]] = {}
         self.calls = 0
         """Compiled forward calls so far (one per depth of every evaluation; their backward passes come on top)."""
         bank = GaussianSumUKF.bank(ukf)
@@ -367,51 +381,56 @@ class CompiledDepthStep:
                                     and ukf.settings == self.ukf.settings)) and rule == self.rule
 
     def _compile(self, case: str, flat: tuple[Tensor, ...], flat_u: Tensor, k: int) -> None:
-        """Compile everything a new case needs now, and time it: one eager call first fills the constant caches
-        that the graph reads (rule points, UKF maps), then the inference graph (no gradient) and the two training
-        graphs with their backward (which AOTAutograd would otherwise compile lazily at the first backward pass):
-        the root depth, where only the controls need a gradient, and the deeper ones, where the beliefs do too."""
-        def copy(t: Tensor, grad: bool) -> Tensor:
-            return _mark_batch_dynamic(t.detach().clone().requires_grad_(grad))
-
+        """Compile the graph of a new case with its backward now (AOTAutograd would otherwise compile the backward
+        lazily, at the first backward pass), and time it. One eager call first fills the constant caches that the
+        graph reads (rule points, UKF maps) and tells which of the beliefs' tensors carry a gradient below the root
+        depth: every call marks its inputs so, the root depth's too (one graph for every depth)."""
         tick = time.perf_counter()
-        with torch.enable_grad():  # eager: which belief tensors of the next depth need a gradient
+        with torch.enable_grad():
             _, _, posterior, _ = self._eager(tuple(t.detach() for t in flat), flat_u.detach().requires_grad_(True), k)
-            deeper = tuple(t.requires_grad for t in posterior)
-        with torch.no_grad():
-            self._step(tuple(copy(t, False) for t in flat), copy(flat_u, False), k)
-        for pattern in ((False,) * len(flat), deeper):  # the root depth, then every deeper one
-            with torch.enable_grad():
-                parts = tuple(copy(t, grad) for t, grad in zip(flat, pattern))
-                u = copy(flat_u, True)
-                outputs = torch.utils._pytree.tree_leaves(self._step(parts, u, k))
-                total = sum(o.sum() for o in outputs if o.is_floating_point() and o.requires_grad)
-                torch.autograd.grad(total, [t for t in (*parts, u) if t.requires_grad], allow_unused=True)
+            self._needs_grad[case] = tuple(t.requires_grad for t in posterior)
+            parts, u = self._marked(case, tuple(t.detach().clone() for t in flat), flat_u.detach().clone())
+            outputs = torch.utils._pytree.tree_leaves(self._step(parts, u, k))
+            total = sum(o.sum() for o in outputs if o.is_floating_point() and o.requires_grad)
+            torch.autograd.grad(total, [t for t in (*parts, u) if t.requires_grad], allow_unused=True)
         seconds = time.perf_counter() - tick
         self.compiled_cases.append(case)
         self.compile_seconds += seconds
-        log.info("compiled the belief-tree depth step (%s, %s; forward with and without gradient, backward) in %.1f s",
+        log.info("compiled the belief-tree depth step (%s, %s; with its backward) in %.1f s",
                  case, type(self.rule).__name__, seconds)
+
+    def _marked(self, case: str, parts: tuple[Tensor, ...], u: Tensor) -> tuple[tuple[Tensor, ...], Tensor]:
+        """The graph's inputs: the controls and the beliefs' tensors that carry a gradient below the root marked as
+        needing one (a tensor without a gradient of its own becomes a leaf, whose gradient nobody reads), the
+        batch dimension dynamic."""
+        def mark(t: Tensor, grad: bool) -> Tensor:
+            return _mark_batch_dynamic(t if t.requires_grad or not grad else t.detach().requires_grad_(True))
+
+        return tuple(mark(t, grad) for t, grad in zip(parts, self._needs_grad[case])), mark(u, True)
 
     def flat(self, parts: tuple[Tensor, ...], u: Tensor, k: int):
         """``depth_step`` of flat nodes: the belief's tensors with batch [M] and u [M, m] -> stage [M], the predicted
-        belief's tensors [M], the posteriors' [M, L] and the weights ([L] or [M, L])."""
+        belief's tensors [M], the posteriors' [M, L] and the weights ([L] or [M, L]). Differentiable in grad mode;
+        the graph always runs with a gradient (one graph per case), and its outputs are detached where no input
+        needs one."""
         rows = u.shape[0]
-        if rows == 1:  # a batch of one would be specialised (a second compile): pad it to two rows
-            parts, u = tuple(t.expand(2, *t.shape[1:]) for t in parts), u.expand(2, -1)
+        gradient = torch.is_grad_enabled() and any(t.requires_grad for t in (*parts, u))
         # contiguous inputs: the graph is guarded on strides, and expanded (stride-0) views would each recompile
-        parts, u = tuple(t.contiguous() for t in parts), u.contiguous()
-        for t in (*parts, u):
-            _mark_batch_dynamic(t)
+        *parts, u = (t.contiguous() if gradient else t.detach().contiguous() for t in _padded((*parts, u), rows))
+        parts = tuple(parts)
         case = f"{'mixture' if len(parts) == 4 else 'gaussian'} {u.dtype} {u.device}"
         if case not in self.compiled_cases:
             self._compile(case, parts, u, k)
         self.calls += 1
-        stage, predicted, posterior, weights = self._step(parts, u, k)
-        if rows == 1:
-            stage, weights = stage[:1], (weights[:1] if weights.ndim > 1 else weights)
-            predicted, posterior = tuple(t[:1] for t in predicted), tuple(t[:1] for t in posterior)
-        return stage, predicted, posterior, weights
+        with torch.enable_grad():
+            stage, predicted, posterior, weights = self._step(*self._marked(case, parts, u), k)
+        outputs = stage, predicted, posterior, weights
+        if not gradient:
+            outputs = torch.utils._pytree.tree_map(Tensor.detach, outputs)
+        if rows < COMPILED_MIN_ROWS:
+            outputs = torch.utils._pytree.tree_map(lambda t: t[:rows], outputs[:3]) + \
+                (outputs[3][:rows] if outputs[3].ndim > 1 else outputs[3],)
+        return outputs
 
     def __call__(self, node, u: Tensor, controls_per_node: int, k: int):
         """``depth_step`` of nodes [B, nodes, 1] under u [B, nodes or 1, C, m]: stage [B, nodes, C], predicted
@@ -502,7 +521,7 @@ class ChainBlock:
         return self._needs_grad[case]
 
     def __call__(self, parts: tuple[Tensor, ...], controls: Tensor, k: int):
-        """One block, of a belief kind ``prepare`` compiled. parts: the beliefs' tensors [R] (R >= 2), marked as
+        """One block, of a belief kind ``prepare`` compiled. parts: the beliefs' tensors [R] (R >= COMPILED_MIN_ROWS), marked as
         ``prepare`` says; controls [R, block, m]; call in grad mode."""
         self.calls += 1
         return self._compiled(tuple(_mark_batch_dynamic(t) for t in parts), _mark_batch_dynamic(controls), k)
@@ -597,8 +616,7 @@ class CompiledChain:
             root = root.with_unused_filled()
         ukf = GaussianSumUKF.bank(self.ukf) if isinstance(root, GaussianMixture) else self.ukf
         parts, rows = _parts(root), controls.shape[0]
-        if rows == 1:  # a batch of one would be specialised (a second compile): pad it to two rows
-            parts, controls = tuple(t.expand(2, *t.shape[1:]) for t in parts), controls.expand(2, -1, -1)
+        *parts, controls = _padded((*parts, controls), rows)
         parts = tuple(t.detach().contiguous() for t in parts)
         gradient = torch.is_grad_enabled() and controls.requires_grad
         if not gradient:
