@@ -298,26 +298,32 @@ def test_chain_blocks_divide_the_horizon():
 
 
 def test_compiled_trees_keep_inductor_artifacts_in_torchclfs_cache_folder_unless_the_user_chose_one(tmp_path):
+    """One fresh process (its first choice is the real one, as a user's process makes it) tries four settings in
+    turn, the process's choice forgotten between them: torchclf's folder, a user's TORCHINDUCTOR_CACHE_DIR, a
+    relative TORCHCLF_CACHE, and a folder that cannot be made (inductor's own, with a warning)."""
+    import json as json_
     import os
     import subprocess
     import sys
 
-    probe = ("import os, torchclf as tc\n"
-             "from torchclf.tree.kernel import CompiledChain\n"
-             "CompiledChain(tc.UKF(tc.systems.tunnel()), tc.Expected(), 2)\n"
-             "print(os.environ['TORCHINDUCTOR_CACHE_DIR'])\n")
-    env = {k: v for k, v in os.environ.items() if k != "TORCHINDUCTOR_CACHE_DIR"}
-    ours = subprocess.run([sys.executable, "-c", probe], env={**env, "TORCHCLF_CACHE": str(tmp_path / "cache")},
+    (tmp_path / "a-file").write_text("")
+    cases = [{"TORCHCLF_CACHE": str(tmp_path / "cache")},
+             {"TORCHCLF_CACHE": str(tmp_path / "cache"), "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "mine")},
+             {"TORCHCLF_CACHE": "cache"}, {"TORCHCLF_CACHE": str(tmp_path / "a-file")}]
+    probe = ("import json, os, sys, torchclf as tc\n"
+             "from torchclf.tree import kernel\n"
+             "default = os.environ.pop('TORCHINDUCTOR_CACHE_DIR', None)\n"
+             "for case in json.loads(sys.argv[1]):\n"
+             "    kernel._CACHE_SET.clear()\n"
+             "    os.environ.pop('TORCHINDUCTOR_CACHE_DIR', None)\n"
+             "    os.environ.update(case)\n"
+             "    kernel.CompiledChain(tc.UKF(tc.systems.tunnel()), tc.Expected(), 2)\n"
+             "    print(os.environ.get('TORCHINDUCTOR_CACHE_DIR', default), flush=True)\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("TORCHINDUCTOR_CACHE_DIR", "TORCHCLF_CACHE")}
+    done = subprocess.run([sys.executable, "-c", probe, json_.dumps(cases)], env=env, cwd=tmp_path,
                           capture_output=True, text=True, check=True)
-    assert ours.stdout.strip() == str(tmp_path / "cache" / "inductor") and (tmp_path / "cache" / "inductor").is_dir()
-    theirs = subprocess.run([sys.executable, "-c", probe], env={**env, "TORCHCLF_CACHE": str(tmp_path / "cache"),
-                                                                 "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "mine")},
-                            capture_output=True, text=True, check=True)
-    assert theirs.stdout.strip() == str(tmp_path / "mine")
-    relative = subprocess.run([sys.executable, "-c", probe], env={**env, "TORCHCLF_CACHE": "cache"}, cwd=tmp_path,
-                              capture_output=True, text=True, check=True)
-    assert relative.stdout.strip() == str(tmp_path / "cache" / "inductor")
-    (tmp_path / "a-file").write_text("")  # a folder that cannot be made: inductor's own, with a warning
-    fallback = subprocess.run([sys.executable, "-c", probe], env={**env, "TORCHCLF_CACHE": str(tmp_path / "a-file")},
-                              capture_output=True, text=True, check=True)
-    assert "torchinductor" in fallback.stdout and "cannot create the compile cache folder" in fallback.stderr
+    ours, theirs, relative, fallback = done.stdout.split()
+    assert ours == str(tmp_path / "cache" / "inductor") and (tmp_path / "cache" / "inductor").is_dir()
+    assert theirs == str(tmp_path / "mine")
+    assert relative == str(tmp_path / "cache" / "inductor")
+    assert "torchinductor" in fallback and "cannot create the compile cache folder" in done.stderr
