@@ -468,6 +468,18 @@ def test_a_status_of_the_wrong_shape_another_batch_and_broken_mixture_weights_ar
     controller.reset(batch(3))
     with pytest.raises(ValueError, match=r"status of shape \(3, 1\), expected integer codes of shape \(3,\)"):
         controller.step()
+
+    class Cost(tc.LQG):  # an expected cost per robot and input, where simulate records one per robot
+        def plan(self, belief, k, deadline=None):
+            result = super().plan(belief, k, deadline)
+            return tc.PlanResult(input=result.input, status=result.status, iterations=result.iterations,
+                                 expected_cost=result.expected_cost[:, None])
+
+    costly = tc.Controller(system, Cost(system))
+    costly.reset(batch(3))
+    with pytest.raises(ValueError, match=r"returned expected_cost of shape \(3, 1\), expected a tensor of shape \(3,\)"):
+        costly.step()
+    assert costly.last_plan is None and costly.k == -1  # refused: nothing changed
     plain = tc.Controller(system, tc.LQG(system))
     plain.reset(batch(3))
     plain.step()

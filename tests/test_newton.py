@@ -39,8 +39,10 @@ def test_newton_and_gradient_reach_the_closed_form_optimum_of_a_linear_quadratic
     common = dict(horizon=4, measurement_rule=rule, continuation_steps=0, candidates=1)
     newton = ApproxCLF(system, ApproxCLFSettings(**common, optimizer=ProjectedNewton(
         iterations=3, tolerance=1e-10, fallback=None))).plan(belief, 0)
+    # 300 iterations reach the optimum to 1e-15 here (measured); one of the rows never meets the tolerance and
+    # spends any budget to its end (2000 of 2000 measured), at about 10 ms an iteration
     gradient = ApproxCLF(system, ApproxCLFSettings(**common, optimizer=GradientDescent(
-        iterations=2000, tolerance=1e-10))).plan(belief, 0)
+        iterations=300, tolerance=1e-10))).plan(belief, 0)
     assert (newton.input - lqg).abs().max() <= 1e-6
     assert (newton.input - gradient.input).abs().max() <= 1e-6
     assert (newton.expected_cost - gradient.expected_cost).abs().max() <= 1e-9 * gradient.expected_cost.abs().max()

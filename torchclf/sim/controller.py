@@ -284,6 +284,12 @@ class Controller:
             raise ValueError(f"Controller: {getattr(self.planner, 'name', type(self.planner).__name__)} returned a "
                              f"status of {'shape ' + str(tuple(status.shape)) if isinstance(status, Tensor) else type(status).__name__}"
                              f", expected integer codes of shape ({batch},) ([B])")
+        for field, shape in (("expected_cost", (batch,)), ("iterations", (batch,))):  # what simulate records
+            value = getattr(result, field, None)
+            if not isinstance(value, Tensor) or tuple(value.shape) != shape or value.is_complex():
+                raise ValueError(f"Controller: {getattr(self.planner, 'name', type(self.planner).__name__)} returned "
+                                 f"{field} of {'shape ' + str(tuple(value.shape)) if isinstance(value, Tensor) else type(value).__name__}"
+                                 f", expected a tensor of shape {shape} ([B])")
         u = getattr(result, "input", None)
         if not isinstance(u, Tensor) or tuple(u.shape) != expected or not u.is_floating_point():
             raise ValueError(f"Controller: {getattr(self.planner, 'name', type(self.planner).__name__)} returned an "
