@@ -225,6 +225,8 @@ def test_statistics_refuse_p_values_levels_and_resample_counts_out_of_range():
     for reps in (0, -5, 2.5, True):
         with pytest.raises(ValueError, match="reps must be an integer >= 1"):
             bootstrap_means(values, reps=reps)
+    with pytest.raises(ValueError, match=r"expected one value per run, a 1-D \[n\] array; got shape \(2, 3\)"):
+        cost_statistics(torch.ones(2, 3))  # seeds x runs: the runs of several seeds are not flattened for it
 
 
 def test_a_bootstrap_p_value_needs_enough_resamples_and_seed_spread_one_error_per_seed():

@@ -136,6 +136,9 @@ def cost_statistics(values: Tensor, strata=None) -> dict:
     """Mean, standard error, normal 95% CI, median, the bootstrap 95% interval of the mean of ``values`` [n] (NaN,
     a failed run, dropped; resampled within ``strata``) and the bootstrap p-value of "mean = 0"."""
     values = torch.as_tensor(values, dtype=torch.float64)
+    if values.ndim != 1:
+        raise ValueError(f"cost_statistics: expected one value per run, a 1-D [n] array; got shape {tuple(values.shape)}"
+                         " (flatten the runs of several seeds, and pass the seed of each run as strata)")
     strata = _strata(values, strata)
     mean, se, n = mean_and_error(values)
     boot = bootstrap_interval(values, strata)
