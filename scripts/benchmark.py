@@ -110,8 +110,8 @@ def check_job(args) -> int:
         if others:
             raise ConfigError(f"--check reruns exactly what {args.check} records: {', '.join(others)} would change it")
         if args.workers is not None:
-            raise ConfigError(f"--workers {args.workers}: --check reruns in this process, on the torch threads "
-                              f"{args.check} records")
+            raise ConfigError(f"--workers {args.workers}: --check takes no --workers; it reruns the runs one after "
+                              f"the other, with the torch threads that {args.check} records (leave --workers out)")
         out = args.out or default_out("check-")
         outcome["report"] = check_results(args.check, out)
         print((out / "check.md").read_text())

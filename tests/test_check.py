@@ -70,7 +70,7 @@ def test_check_reruns_and_finds_every_method_identical_on_this_machine(tmp_path,
     assert benchmark.main(["--check", str(tmp_path / "a"), "--kernel"]) == 2
     assert "--kernel would change it" in capsys.readouterr().err
     assert benchmark.main(["--check", str(tmp_path / "a"), "--workers", "2"]) == 2
-    assert "--check reruns in this process" in capsys.readouterr().err
+    assert "--check takes no --workers" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # argparse's usage error: --kernel times plans in this process
         benchmark.main(["--kernel", "--workers", "2"])
     assert "--workers: --kernel and --planners time plans in this process" in capsys.readouterr().err

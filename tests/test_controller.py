@@ -1,6 +1,7 @@
 """The online Controller: the same filter and planner code as simulate (bit for bit), skipped measurements, strict
 mode, and plan deadlines."""
 
+import dataclasses
 import math
 
 import pytest
@@ -466,7 +467,7 @@ def test_a_status_of_the_wrong_shape_another_batch_and_broken_mixture_weights_ar
 
     controller = tc.Controller(system, Status(system))
     controller.reset(batch(3))
-    with pytest.raises(ValueError, match=r"status of shape \(3, 1\), expected integer codes of shape \(3,\)"):
+    with pytest.raises(ValueError, match=r"status of shape \(3, 1\) of torch.int64, expected integer PlanStatus codes of shape \(3,\)"):
         controller.step()
 
     class Cost(tc.LQG):  # an expected cost per robot and input, where simulate records one per robot
@@ -477,7 +478,7 @@ def test_a_status_of_the_wrong_shape_another_batch_and_broken_mixture_weights_ar
 
     costly = tc.Controller(system, Cost(system))
     costly.reset(batch(3))
-    with pytest.raises(ValueError, match=r"returned expected_cost of shape \(3, 1\), expected a tensor of shape \(3,\)"):
+    with pytest.raises(ValueError, match=r"returned expected_cost of shape \(3, 1\) of torch.float64, expected a real tensor of shape \(3,\)"):
         costly.step()
     assert costly.last_plan is None and costly.k == -1  # refused: nothing changed
     plain = tc.Controller(system, tc.LQG(system))
@@ -496,3 +497,53 @@ def test_a_status_of_the_wrong_shape_another_batch_and_broken_mixture_weights_ar
             mixtures.reset(tc.GaussianMixture(torch.tensor([weights], **F64), means, covs))
     mixtures.reset(tc.GaussianMixture(torch.tensor([[0.0, -float("inf"), 0.0, -float("inf")]], **F64), means, covs))
     assert torch.isfinite(mixtures.step()).all()
+
+
+def test_a_controller_refuses_a_planner_or_filter_of_another_system_and_any_plan_that_is_not_one():
+    """The unknown-gain integrator has the tunnel's dimensions: a planner or filter built for it would silently plan
+    or filter the walker with the wrong model. Another call of tc.systems.tunnel() is the same model, and so is the
+    scenario's planning model. A planner's result with a float, unknown or missing field is named."""
+    system, gain = tc.systems.tunnel(), tc.systems.unknown_gain()
+    for planner, estimator, role in ((tc.LQG(gain), None, "planner LQG"), (tc.LQG(system), tc.UKF(gain), "estimator UKF")):
+        with pytest.raises(ValueError, match=f"the {role} was built for the system 'unknown_gain', whose model is "
+                                             "not the controller's 'tunnel'"):
+            tc.Controller(system, planner, estimator)
+    with pytest.raises(ValueError, match=r"expected a planner \(with plan\(\) and reset\(\)"):
+        tc.Controller(system, None)
+    twin = tc.Controller(system, tc.LQG(tc.systems.tunnel()), tc.UKF(tc.systems.tunnel()))
+    twin.reset()
+    torch.testing.assert_close(twin.step(), tc.Controller(system, tc.LQG(system)).plan(
+        tc.Gaussian(system.initial_mean[None], system.initial_cov[None]), 0)[0], rtol=0, atol=0)
+    # planning on another model is what the scenario's planning model is for
+    mismatched = system.replace(scenario=dataclasses.replace(system.scenario, planning_model=gain))
+    tc.Controller(mismatched, tc.LQG(gain), tc.UKF(gain))
+
+    class Broken(tc.LQG):
+        def __init__(self, system, field, value):
+            super().__init__(system)
+            self.field, self.value = field, value
+
+        def plan(self, belief, k, deadline=None):
+            result = super().plan(belief, k, deadline)
+            return dataclasses.replace(result, **{self.field: self.value(result)})
+
+    for field, value, says in (
+            ("status", lambda r: r.status.double(), r"status of shape \(1,\) of torch.float64, expected integer PlanStatus"),
+            ("status", lambda r: torch.full_like(r.status, 99), r"status codes \[99\], which are not PlanStatus codes"),
+            ("status", lambda r: r.status.bool(), r"status of shape \(1,\) of torch.bool"),
+            ("input", lambda r: None, r"returned an input of NoneType, expected a floating tensor of shape \(1, 1\)")):
+        controller = tc.Controller(system, Broken(system, field, value))
+        controller.reset()
+        with pytest.raises(ValueError, match=says):
+            controller.step()
+        assert controller.last_plan is None and controller.k == -1
+
+
+@pytest.mark.parametrize("k, says", [(1.5, "must be an integer, got 1.5"), (-5, "must be >= 0, got -5"),
+                                     (True, "must be an integer, got True")])
+def test_a_planner_refuses_a_step_that_is_not_a_time_step(k, says):
+    system = tc.systems.tunnel()
+    belief = tc.Gaussian(system.initial_mean[None], system.initial_cov[None])
+    with pytest.raises(ValueError, match=f"LQG.plan: the time step k {says}"):
+        tc.LQG(system).plan(belief, k)
+    assert tc.LQG(system).plan(belief, torch.tensor(2)).input.shape == (1, 1)  # a 0-d integer tensor is a step

@@ -150,6 +150,23 @@ def test_nmpc_refuses_dynamics_that_branch_on_the_step_in_python():
         NMPC(system.replace(symbolic_dynamics=5))
 
 
+def test_nmpc_refuses_symbolic_dynamics_that_are_not_the_systems_own():
+    """A system changed with ``replace(dynamics=...)`` loses its old CasADi form (it described the old f), and a CasADi
+    form that disagrees with f (here at k >= 3 only) is refused, naming where."""
+    pytest.importorskip("do_mpc", reason="the peers extra is not installed")
+    from torchclf.planners.peers import NMPC
+
+    tunnel = flipping_system()
+    changed = tunnel.replace(dynamics=tunnel.dynamics, name="changed")
+    assert changed.symbolic_dynamics is None and tunnel.replace(name="renamed").symbolic_dynamics is not None
+    with pytest.raises(ValueError, match="has no symbolic_dynamics"):
+        NMPC(changed)
+    stale = tunnel.replace(symbolic_dynamics=lambda x, u, k, ca: ca.vertcat(x[0] + ca.sin(x[1] + u[0]), x[1] + u[0]))
+    with pytest.raises(ValueError, match=r"are not its dynamics: at the initial mean, u = \[-0.2\], k = 3"):
+        NMPC(stale)
+    NMPC(tunnel)  # the matching pair is accepted
+
+
 def test_mppi_plans_a_time_variant_system_on_each_steps_model():
     pytest.importorskip("pytorch_mppi", reason="the peers extra is not installed")
     from torchclf.planners.peers import MPPI, MPPISettings

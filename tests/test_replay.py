@@ -287,11 +287,13 @@ def test_audit_pools_only_the_folders_own_simulation_files_and_lists_the_others(
     shutil.copy(tmp_path / "b" / "methods" / "LQG-GM" / "seed-7.json", foreign)
     copy = own[0].with_name(own[0].name.replace("seed-", "seed-0"))  # the folder's own file under another name
     shutil.copy(own[0], copy)
+    notes = own[0].with_name("notes.json")
+    notes.write_text("garbage{")
     capsys.readouterr()
     assert cli.main(["audit", str(tmp_path / "a"), "--method", "LQG-GM", "--particles", "100"]) == 0
     report = capsys.readouterr().out
     assert f"Not audited (not produced by this folder's results.json): {copy} (a copy under another name); " \
-           f"{foreign} (another config)" in report
+           f"{foreign} (another config); {notes} (not a seed file)" in report
     assert "| 7 |" not in report and len(own) == 1 and f"| {own[0].stem.split('-')[1]} |" in report
     for path in own + [copy]:
         path.unlink()

@@ -227,6 +227,12 @@ def test_statistics_refuse_p_values_levels_and_resample_counts_out_of_range():
             bootstrap_means(values, reps=reps)
     with pytest.raises(ValueError, match=r"expected one value per run, a 1-D \[n\] array; got shape \(2, 3\)"):
         cost_statistics(torch.ones(2, 3))  # seeds x runs: the runs of several seeds are not flattened for it
+    for infinite in (bootstrap_interval, cost_statistics, bootstrap_means):  # a diverged run does not vanish
+        with pytest.raises(ValueError, match=r"1 of 3 values are infinite \(at \[1\]\)"):
+            infinite(torch.tensor([1.0, float("inf"), 2.0]))
+    assert cost_statistics(torch.tensor([1.0, float("nan"), 2.0, 4.0]))["runs"] == 3  # a failed run (NaN) is dropped
+    with pytest.raises(ValueError, match=r"a and b must pair run for run.*shapes \(2,\) and \(3,\)"):
+        paired_statistics(torch.tensor([1.0, 2.0]), torch.tensor([1.0, 2.0, 3.0]))
 
 
 def test_a_bootstrap_p_value_needs_enough_resamples_and_seed_spread_one_error_per_seed():

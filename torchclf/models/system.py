@@ -414,7 +414,10 @@ class System:
         return torch.maximum(torch.minimum(u, self.input_upper), self.input_lower)
 
     def replace(self, **changes) -> "System":
-        """A validated copy with some fields changed (``dataclasses.replace``)."""
+        """A validated copy with some fields changed (``dataclasses.replace``). New ``dynamics`` without new
+        ``symbolic_dynamics`` drop the old ones (they described the old f)."""
+        if "dynamics" in changes and "symbolic_dynamics" not in changes:
+            changes["symbolic_dynamics"] = None
         return dataclasses.replace(self, **changes)
 
     def with_functions(self, dynamics: Dynamics | None = None, measure: Measurement | None = None) -> "System":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import operator
 import time
 from dataclasses import dataclass
 from enum import IntEnum
@@ -130,6 +131,7 @@ class Planner:
                                      or not deadline >= 0):
             raise ValueError(f"plan: deadline must be a number of seconds >= 0 or None, got {deadline!r}")
         until = None if deadline is None else time.perf_counter() + deadline
+        k = check_step(k, f"{type(self).__name__}.plan")
         batch = check_belief_batch(belief, self.system.state_dim)
         if belief.dtype != self.system.dtype:
             raise ValueError(f"plan: the belief is {belief.dtype} and the system {self.system.dtype}; convert the "
@@ -152,6 +154,7 @@ class Planner:
             else:
                 belief = Gaussian(belief.mean, belief.cov).where(usable, stand_in)
         result = self._plan(belief, k, until)
+        check_plan_result(result, batch, self.system.input_dim, type(self).__name__)
         ok = usable & torch.isfinite(result.input).all(-1) & (result.status != int(PlanStatus.NUMERICAL_FAILURE))
         if bool(ok.all()):
             return result
@@ -188,6 +191,48 @@ class Planner:
 
     def reset(self) -> None:
         """Forget any warm start (call between independent simulations)."""
+
+
+def check_step(k, owner: str) -> int:
+    """The time step ``k`` as an int, or ValueError naming the problem (an integer >= 0; numpy and 0-d integer tensors
+    count; a bool does not)."""
+    try:
+        if isinstance(k, bool) or (isinstance(k, Tensor) and k.dtype == torch.bool):
+            raise TypeError
+        step = operator.index(k)
+    except TypeError:
+        raise ValueError(f"{owner}: the time step k must be an integer, got {k!r}") from None
+    if step < 0:
+        raise ValueError(f"{owner}: the time step k must be >= 0, got {step}")
+    return step
+
+
+def check_plan_result(result, batch: int, input_dim: int, owner: str) -> None:
+    """ValueError, naming the field, unless ``result`` is a plan of ``batch`` robots: a floating input [B, m], integer
+    ``PlanStatus`` codes [B], an expected cost and iterations [B]."""
+    def described(value) -> str:
+        return f"shape {tuple(value.shape)} of {value.dtype}" if isinstance(value, Tensor) else type(value).__name__
+
+    u = getattr(result, "input", None)
+    if not isinstance(u, Tensor) or tuple(u.shape) != (batch, input_dim) or not u.is_floating_point():
+        raise ValueError(f"{owner} returned an input of {described(u)}, expected a floating tensor of shape "
+                         f"{(batch, input_dim)} ([B, m])")
+    status = getattr(result, "status", None)
+    integer = isinstance(status, Tensor) and not status.is_floating_point() and not status.is_complex() \
+        and status.dtype != torch.bool
+    if not integer or tuple(status.shape) != (batch,):
+        raise ValueError(f"{owner} returned a status of {described(status)}, expected integer PlanStatus codes of "
+                         f"shape ({batch},) ([B])")
+    codes = [int(code) for code in PlanStatus]
+    unknown = ~torch.isin(status, torch.tensor(codes, device=status.device))
+    if bool(unknown.any()):
+        raise ValueError(f"{owner} returned status codes {sorted(set(status[unknown].tolist()))}, which are not "
+                         f"PlanStatus codes ({', '.join(f'{c.value} {c.name}' for c in PlanStatus)})")
+    for field in ("expected_cost", "iterations"):  # what simulate records
+        value = getattr(result, field, None)
+        if not isinstance(value, Tensor) or tuple(value.shape) != (batch,) or value.is_complex():
+            raise ValueError(f"{owner} returned {field} of {described(value)}, expected a real tensor of shape "
+                             f"({batch},) ([B])")
 
 
 def fallback_input(system: "System") -> Tensor:

@@ -210,6 +210,24 @@ class NMPC(_PeerPlanner):
         if following.shape != (n, 1):
             raise ValueError(f"NMPC: symbolic_dynamics of {system.name!r} gives a next state of shape "
                              f"{following.shape}, expected ({n}, 1) (the system's {n} states)")
+        self._check_agrees(self._ca.Function("f", [x, u, k], [following]))
+
+    def _check_agrees(self, symbolic) -> None:
+        """Refuse symbolic dynamics that are not the system's f: compared at the initial mean, at the input bounds and
+        their midpoint, at steps 0 to 3 (a model given twice, once in torch and once in CasADi, can drift apart)."""
+        system = self.system
+        x = system.initial_mean.detach().cpu().double()
+        low, high = (bound.detach().cpu().double().clamp(-1e3, 1e3) for bound in (system.input_lower, system.input_upper))
+        for u in (low, high, 0.5 * (low + high)):
+            for k in range(4):
+                with torch.no_grad():
+                    expected = system.dynamics(system.initial_mean, u.to(system.initial_mean), k).detach().cpu().double()
+                got = torch.as_tensor(symbolic(x.numpy(), u.numpy(), k).full(), dtype=torch.float64).reshape(-1)
+                if not torch.allclose(got, expected, rtol=1e-8, atol=1e-10):
+                    raise ValueError(f"NMPC: the symbolic_dynamics of {system.name!r} are not its dynamics: at the "
+                                     f"initial mean, u = {u.tolist()}, k = {k} they give {got.tolist()}, the dynamics "
+                                     f"{expected.tolist()} (a system changed with replace(dynamics=...) needs its "
+                                     "symbolic_dynamics changed too)")
 
     def _solver(self):
         ca, do_mpc, system, cost, s = self._ca, self._do_mpc, self.system, self.cost, self.settings

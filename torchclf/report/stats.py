@@ -45,7 +45,18 @@ def check_count(name: str, value, owner: str, least: int = 1) -> int:
     return int(value)
 
 
+def _check_not_infinite(values: Tensor) -> None:
+    """NaN marks a failed run, which the statistics drop; an infinite cost is refused rather than dropped with them
+    (a diverged run would vanish from the mean)."""
+    infinite = torch.isinf(values)
+    if bool(infinite.any()):
+        raise ValueError(f"statistics: {int(infinite.sum())} of {values.numel()} values are infinite (at "
+                         f"{torch.nonzero(infinite).flatten().tolist()[:5]}); a failed run is NaN, which is dropped: "
+                         "record a diverged run as failed, or cap its cost")
+
+
 def _finite(values: Tensor, strata: Tensor) -> tuple[Tensor, Tensor]:
+    _check_not_infinite(values)
     keep = torch.isfinite(values)
     return values[keep].double(), strata[keep]
 
@@ -101,6 +112,7 @@ def bootstrap_interval(values: Tensor, strata=None, level: float = 0.95, reps: i
     check_probability("level", level, "bootstrap_interval")
     check_count("reps", reps, "bootstrap_interval", MIN_INTERVAL_REPS)
     values = torch.as_tensor(values, dtype=torch.float64)
+    _check_not_infinite(values)
     if int(torch.isfinite(values).sum()) < 2:
         return {"low": math.nan, "high": math.nan, "p_value": math.nan}
     means = bootstrap_means(values, strata, reps, seed)
@@ -117,7 +129,9 @@ def bootstrap_interval(values: Tensor, strata=None, level: float = 0.95, reps: i
 
 
 def mean_and_error(values: Tensor) -> tuple[float, float, int]:
-    """The mean and standard error of the finite ``values`` [n] (NaN, a failed run, dropped), and how many."""
+    """The mean and standard error of the finite ``values`` [n] (NaN, a failed run, dropped; an infinite one refused),
+    and how many."""
+    _check_not_infinite(values)
     finite = values[torch.isfinite(values)]
     n = finite.numel()
     return (float(finite.mean()) if n else math.nan, float(finite.std()) / math.sqrt(n) if n > 1 else math.nan, n)
@@ -151,7 +165,11 @@ def paired_statistics(a: Tensor, b: Tensor, strata=None) -> dict:
     """``cost_statistics`` of a - b [n] over paired runs (the same noise), pairs resampled within ``strata``; a
     pair with a NaN (a failed run) is left out and ``pairs`` counts the pairs used. "significant" is left to
     ``holm`` over a table's comparisons."""
-    difference = torch.as_tensor(a, dtype=torch.float64) - torch.as_tensor(b, dtype=torch.float64)
+    a, b = torch.as_tensor(a, dtype=torch.float64), torch.as_tensor(b, dtype=torch.float64)
+    if a.ndim != 1 or a.shape != b.shape:
+        raise ValueError(f"paired_statistics: a and b must pair run for run, two 1-D [n] arrays of one length; got "
+                         f"shapes {tuple(a.shape)} and {tuple(b.shape)}")
+    difference = a - b
     out = cost_statistics(difference, strata)
     out["pairs"] = out.pop("runs")
     return out

@@ -227,6 +227,9 @@ def audit_markdown(folder: Path, method: str, particles: int = 100_000) -> str:
              "|---|---|---|---|---|---|"]
     stops, pooled, started_unsafe, event = [], [], 0, None
     files, foreign = own_files(folder, method, seed_files(folder, method))
+    seeds = set(seed_files(folder, method))
+    foreign += [f"{path} (not a seed file)" for path in sorted((Path(folder) / "methods" / slug(method)).iterdir())
+                if path not in seeds]
     if not files:
         raise ConfigError(f"{folder}: none of the simulation files of {method} was produced by this folder's "
                           f"results.json: {'; '.join(foreign)}")

@@ -36,7 +36,7 @@ from ..beliefs.gaussian import Gaussian
 from ..beliefs.mixture import GaussianMixture
 from ..filters.ukf import UKF
 from ..models.system import System
-from ..planners.base import Planner, PlanResult, PlanStatus
+from ..planners.base import Planner, PlanResult, PlanStatus, check_plan_result
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,6 +73,18 @@ class Controller:
         if gate is not None and (isinstance(gate, bool) or not isinstance(gate, numbers.Real) or not gate > 0):
             raise ValueError(f"Controller: gate must be a number of standard deviations > 0 or None, got {gate!r}")
         self.gate = None if gate is None else float(gate)
+        if not isinstance(system, System):
+            raise ValueError(f"Controller: expected a tc.System, got {type(system).__name__}")
+        if not (callable(getattr(planner, "plan", None)) and callable(getattr(planner, "reset", None))):
+            raise ValueError(f"Controller: expected a planner (with plan() and reset(), e.g. tc.LQG(system)), got "
+                             f"{type(planner).__name__}")
+        for role, part in (("planner", planner), ("estimator", estimator)):
+            other = getattr(part, "system", None)
+            if isinstance(other, System) and not any(same_model(other, mine) for mine in (system, system.model)):
+                raise ValueError(f"Controller: the {role} {type(part).__name__} was built for the system "
+                                 f"{other.name!r}, whose model is not the controller's {system.name!r} (nor its "
+                                 "planning model); build it on the same system, or plan on another model through "
+                                 "system.scenario.planning_model")
         self._predictor = UKF(system)  # the predicted measurement of the filter's estimate, for the gate
         self.system, self.planner, self.strict = system, planner, strict
         self.estimator = estimator if estimator is not None else UKF(system)
@@ -278,24 +290,9 @@ class Controller:
         if self.skipped is not None and batch != self.skipped.shape[0]:
             raise ValueError(f"Controller.plan: a belief of {batch} robots, but the controller was reset for "
                              f"{self.skipped.shape[0]}")
-        expected = (batch, self.system.input_dim)
-        status = getattr(result, "status", None)
-        if not isinstance(status, Tensor) or tuple(status.shape) != (batch,) or status.is_floating_point():
-            raise ValueError(f"Controller: {getattr(self.planner, 'name', type(self.planner).__name__)} returned a "
-                             f"status of {'shape ' + str(tuple(status.shape)) if isinstance(status, Tensor) else type(status).__name__}"
-                             f", expected integer codes of shape ({batch},) ([B])")
-        for field, shape in (("expected_cost", (batch,)), ("iterations", (batch,))):  # what simulate records
-            value = getattr(result, field, None)
-            if not isinstance(value, Tensor) or tuple(value.shape) != shape or value.is_complex():
-                raise ValueError(f"Controller: {getattr(self.planner, 'name', type(self.planner).__name__)} returned "
-                                 f"{field} of {'shape ' + str(tuple(value.shape)) if isinstance(value, Tensor) else type(value).__name__}"
-                                 f", expected a tensor of shape {shape} ([B])")
-        u = getattr(result, "input", None)
-        if not isinstance(u, Tensor) or tuple(u.shape) != expected or not u.is_floating_point():
-            raise ValueError(f"Controller: {getattr(self.planner, 'name', type(self.planner).__name__)} returned an "
-                             f"input of {'shape ' + str(tuple(u.shape)) if isinstance(u, Tensor) else type(u).__name__}"
-                             f"{'' if not isinstance(u, Tensor) or u.is_floating_point() else ' of ' + str(u.dtype)}, "
-                             f"expected a floating tensor of shape {expected} ([B, m])")
+        check_plan_result(result, batch, self.system.input_dim,
+                          f"Controller: {getattr(self.planner, 'name', type(self.planner).__name__)}")
+        u = result.input
         self.last_plan = result
         self.raw_input = u.detach()
         self._input = self.system.clip_input(self.raw_input)
@@ -338,6 +335,30 @@ class Controller:
     def estimate(self) -> Gaussian:
         """The filter's Gaussian estimate of the current belief [B]."""
         return self.estimator.estimate(self.belief)
+
+
+def same_model(a: System, b: System) -> bool:
+    """Whether two systems are the same model as far as a filter or a planner can tell: the same object, or the same
+    dimensions, dtype and device, and the same f and h at the initial mean of ``a`` (at its input bounds and their
+    midpoint, steps 0 and 1). Two calls of ``tc.systems.tunnel()`` are the same model; the tunnel and the unknown-gain
+    integrator are not (their cost, noise and bounds may differ: a planner may plan on its own)."""
+    if a is b:
+        return True
+    if (a.state_dim, a.input_dim, a.measurement_dim, a.dtype, a.device) != \
+            (b.state_dim, b.input_dim, b.measurement_dim, b.dtype, b.device):
+        return False
+    x = a.initial_mean
+    low, high = (bound.clamp(-1e3, 1e3) for bound in (a.input_lower, a.input_upper))
+    try:
+        with torch.no_grad():
+            for u in (low, high, 0.5 * (low + high)):
+                for k in (0, 1):
+                    if not (torch.allclose(a.dynamics(x, u, k), b.dynamics(x, u, k), rtol=1e-9, atol=1e-12, equal_nan=True)
+                            and torch.allclose(a.measure(x, k), b.measure(x, k), rtol=1e-9, atol=1e-12, equal_nan=True)):
+                        return False
+    except (RuntimeError, ValueError, TypeError, IndexError):  # one of them cannot even be called like the other
+        return False
+    return True
 
 
 def _generators(*owners) -> list[torch.Generator]:
