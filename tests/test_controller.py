@@ -505,8 +505,8 @@ def test_a_controller_refuses_a_planner_or_filter_of_another_system_and_any_plan
     scenario's planning model. A planner's result with a float, unknown or missing field is named."""
     system, gain = tc.systems.tunnel(), tc.systems.unknown_gain()
     for planner, estimator, role in ((tc.LQG(gain), None, "planner LQG"), (tc.LQG(system), tc.UKF(gain), "estimator UKF")):
-        with pytest.raises(ValueError, match=f"the {role} was built for the system 'unknown_gain', whose model is "
-                                             "not the controller's 'tunnel'"):
+        with pytest.raises(ValueError, match=rf"the {role} was built for a system \('unknown_gain'\) whose f or h "
+                                             r"differs from those of the controller's system \('tunnel'\)"):
             tc.Controller(system, planner, estimator)
     with pytest.raises(ValueError, match=r"expected a planner \(with plan\(\) and reset\(\)"):
         tc.Controller(system, None)
@@ -547,3 +547,9 @@ def test_a_planner_refuses_a_step_that_is_not_a_time_step(k, says):
     with pytest.raises(ValueError, match=f"LQG.plan: the time step k {says}"):
         tc.LQG(system).plan(belief, k)
     assert tc.LQG(system).plan(belief, torch.tensor(2)).input.shape == (1, 1)  # a 0-d integer tensor is a step
+    controller = tc.Controller(system, tc.LQG(system))
+    controller.reset(tc.Gaussian(system.initial_mean[None], system.initial_cov[None]))
+    with pytest.raises(ValueError, match=f"Controller.plan: the time step k {says}"):
+        controller.plan(belief, k)
+    controller.plan(belief, torch.tensor(2))
+    assert type(controller.k) is int and controller.k == 2

@@ -164,7 +164,8 @@ def test_nmpc_refuses_symbolic_dynamics_that_are_not_the_systems_own():
     stale = tunnel.replace(symbolic_dynamics=lambda x, u, k, ca: ca.vertcat(x[0] + ca.sin(x[1] + u[0]), x[1] + u[0]))
     with pytest.raises(ValueError, match=r"are not its dynamics: at the initial mean, u = \[-0.2\], k = 3"):
         NMPC(stale)
-    NMPC(tunnel)  # the matching pair is accepted
+    NMPC(tunnel)  # the matching pair is accepted, in float32 too (compared to float32's rounding)
+    NMPC(tc.systems.tunnel(dtype=torch.float32))
 
 
 def test_mppi_plans_a_time_variant_system_on_each_steps_model():

@@ -231,6 +231,8 @@ def test_statistics_refuse_p_values_levels_and_resample_counts_out_of_range():
         with pytest.raises(ValueError, match=r"1 of 3 values are infinite \(at \[1\]\)"):
             infinite(torch.tensor([1.0, float("inf"), 2.0]))
     assert cost_statistics(torch.tensor([1.0, float("nan"), 2.0, 4.0]))["runs"] == 3  # a failed run (NaN) is dropped
+    with pytest.raises(ValueError, match=r"1 of 4 values are infinite \(at \[2\]\)"):  # both diverged: not a NaN pair
+        paired_statistics(torch.tensor([1.0, 2.0, float("inf"), 4.0]), torch.tensor([1.5, 2.5, float("inf"), 3.0]))
     with pytest.raises(ValueError, match=r"a and b must pair run for run.*shapes \(2,\) and \(3,\)"):
         paired_statistics(torch.tensor([1.0, 2.0]), torch.tensor([1.0, 2.0, 3.0]))
 

@@ -223,7 +223,8 @@ class NMPC(_PeerPlanner):
                 with torch.no_grad():
                     expected = system.dynamics(system.initial_mean, u.to(system.initial_mean), k).detach().cpu().double()
                 got = torch.as_tensor(symbolic(x.numpy(), u.numpy(), k).full(), dtype=torch.float64).reshape(-1)
-                if not torch.allclose(got, expected, rtol=1e-8, atol=1e-10):
+                tolerance = max(1e-8, 1e3 * torch.finfo(system.dtype).eps)  # the torch side in the system's dtype
+                if not torch.allclose(got, expected, rtol=tolerance, atol=tolerance):
                     raise ValueError(f"NMPC: the symbolic_dynamics of {system.name!r} are not its dynamics: at the "
                                      f"initial mean, u = {u.tolist()}, k = {k} they give {got.tolist()}, the dynamics "
                                      f"{expected.tolist()} (a system changed with replace(dynamics=...) needs its "

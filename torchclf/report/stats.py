@@ -169,6 +169,8 @@ def paired_statistics(a: Tensor, b: Tensor, strata=None) -> dict:
     if a.ndim != 1 or a.shape != b.shape:
         raise ValueError(f"paired_statistics: a and b must pair run for run, two 1-D [n] arrays of one length; got "
                          f"shapes {tuple(a.shape)} and {tuple(b.shape)}")
+    _check_not_infinite(a)  # inf - inf would be a NaN, dropped as a failed pair
+    _check_not_infinite(b)
     difference = a - b
     out = cost_statistics(difference, strata)
     out["pairs"] = out.pop("runs")

@@ -36,7 +36,7 @@ from ..beliefs.gaussian import Gaussian
 from ..beliefs.mixture import GaussianMixture
 from ..filters.ukf import UKF
 from ..models.system import System
-from ..planners.base import Planner, PlanResult, PlanStatus, check_plan_result
+from ..planners.base import Planner, PlanResult, PlanStatus, check_plan_result, check_step
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,10 +81,11 @@ class Controller:
         for role, part in (("planner", planner), ("estimator", estimator)):
             other = getattr(part, "system", None)
             if isinstance(other, System) and not any(same_model(other, mine) for mine in (system, system.model)):
-                raise ValueError(f"Controller: the {role} {type(part).__name__} was built for the system "
-                                 f"{other.name!r}, whose model is not the controller's {system.name!r} (nor its "
-                                 "planning model); build it on the same system, or plan on another model through "
-                                 "system.scenario.planning_model")
+                raise ValueError(f"Controller: the {role} {type(part).__name__} was built for a system "
+                                 f"({other.name!r}) whose f or h differs from those of the controller's system "
+                                 f"({system.name!r}) and of its planning model, at the initial mean (a filter or "
+                                 "planner of the wrong model would act on the robot silently); build it on the same "
+                                 "system, or plan on another model on purpose through system.scenario.planning_model")
         self._predictor = UKF(system)  # the predicted measurement of the filter's estimate, for the gate
         self.system, self.planner, self.strict = system, planner, strict
         self.estimator = estimator if estimator is not None else UKF(system)
@@ -284,6 +285,7 @@ class Controller:
     def plan(self, belief, k: int, deadline: float | None = None) -> Tensor:
         """Plan on ``belief`` [B] at step ``k``; keeps the ``PlanResult`` and the input (clipped to the bounds), the
         next prediction's input. Returns the input [B, m]."""
+        k = check_step(k, "Controller.plan")
         # a planner of one's own may override plan(belief, k) without a deadline: it is passed only when given
         result = self.planner.plan(belief, k) if deadline is None else self.planner.plan(belief, k, deadline=deadline)
         batch = belief.batch_shape[0]
@@ -339,26 +341,26 @@ class Controller:
 
 def same_model(a: System, b: System) -> bool:
     """Whether two systems are the same model as far as a filter or a planner can tell: the same object, or the same
-    dimensions, dtype and device, and the same f and h at the initial mean of ``a`` (at its input bounds and their
-    midpoint, steps 0 and 1). Two calls of ``tc.systems.tunnel()`` are the same model; the tunnel and the unknown-gain
-    integrator are not (their cost, noise and bounds may differ: a planner may plan on its own)."""
+    dimensions, dtype and device, and the same f and h (values and shapes) for one robot at the initial mean of ``a``,
+    at its input bounds and their midpoint, steps 0 and 1. Two calls of ``tc.systems.tunnel()`` are the same model;
+    the tunnel and the unknown-gain integrator are not (their cost, noise and bounds may differ: a planner may plan
+    on its own). Where the functions cannot be compared so (one raises), they are taken to be the same."""
     if a is b:
         return True
     if (a.state_dim, a.input_dim, a.measurement_dim, a.dtype, a.device) != \
             (b.state_dim, b.input_dim, b.measurement_dim, b.dtype, b.device):
         return False
-    x = a.initial_mean
-    low, high = (bound.clamp(-1e3, 1e3) for bound in (a.input_lower, a.input_upper))
+    x = a.initial_mean[None]
+    low, high = (bound.clamp(-1e3, 1e3)[None] for bound in (a.input_lower, a.input_upper))
+
+    def close(p: Tensor, q: Tensor) -> bool:
+        return p.shape == q.shape and torch.allclose(p, q, rtol=1e-9, atol=1e-12, equal_nan=True)
     try:
         with torch.no_grad():
-            for u in (low, high, 0.5 * (low + high)):
-                for k in (0, 1):
-                    if not (torch.allclose(a.dynamics(x, u, k), b.dynamics(x, u, k), rtol=1e-9, atol=1e-12, equal_nan=True)
-                            and torch.allclose(a.measure(x, k), b.measure(x, k), rtol=1e-9, atol=1e-12, equal_nan=True)):
-                        return False
-    except (RuntimeError, ValueError, TypeError, IndexError):  # one of them cannot even be called like the other
-        return False
-    return True
+            return all(close(a.dynamics(x, u, k), b.dynamics(x, u, k)) and close(a.measure(x, k), b.measure(x, k))
+                       for u in (low, high, 0.5 * (low + high)) for k in (0, 1))
+    except Exception:  # noqa: BLE001 - a function that cannot take this probe: no verdict, no refusal
+        return True
 
 
 def _generators(*owners) -> list[torch.Generator]:
