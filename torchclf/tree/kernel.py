@@ -348,7 +348,7 @@ class CompiledDepthStep:
     and the beliefs' tensors marked as needing one as they do below the root, and autograd differentiates through
     it (AOTAutograd compiles the backward as well); without grad mode its outputs are detached. The first call of
     each new case (Gaussian or mixture nodes, dtype, device) compiles the graph with its backward: on a 2-core CPU
-    about half a minute cold, seconds from inductor's on-disk cache; ``compile_seconds`` sums it up.
+    30-45 s cold, seconds from inductor's on-disk cache; ``compile_seconds`` sums it up.
     """
 
     def __init__(self, ukf: UKF, rule: MeasurementRule, mode: str | None = None):
