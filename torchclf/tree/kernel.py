@@ -521,8 +521,8 @@ class ChainBlock:
         return self._needs_grad[case]
 
     def __call__(self, parts: tuple[Tensor, ...], controls: Tensor, k: int):
-        """One block, of a belief kind ``prepare`` compiled. parts: the beliefs' tensors [R] (R >= COMPILED_MIN_ROWS), marked as
-        ``prepare`` says; controls [R, block, m]; call in grad mode."""
+        """One block, of a belief kind ``prepare`` compiled. parts: the beliefs' tensors [R] (R >= COMPILED_MIN_ROWS),
+        marked as ``prepare`` says; controls [R, block, m]; call in grad mode."""
         self.calls += 1
         return self._compiled(tuple(_mark_batch_dynamic(t) for t in parts), _mark_batch_dynamic(controls), k)
 
