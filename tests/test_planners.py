@@ -70,6 +70,32 @@ def test_final_cost_is_never_above_the_initial_solution():
         assert (result.expected_cost <= start + 1e-12).all()
 
 
+def test_linearize_along_equals_the_step_by_step_jacobians():
+    """One autograd graph over the horizon gives what linearizing each step alone gives, bit for bit, on a
+    time-varying model (the step index reaches f and h), and the closed form on a linear system."""
+    from torchclf.planners.linearize import linearize_dynamics, linearize_measurement
+    tunnel = tc.systems.tunnel()
+    varying = tunnel.replace(dynamics=lambda x, u, k: tunnel.dynamics(x, (1.0 + 0.1 * k) * u, k) + 0.01 * k * x,
+                             measure=lambda x, k: tunnel.measure(x, k) * (1.0 + 0.05 * k))
+    g = torch.Generator().manual_seed(1)
+    mean = varying.initial_mean + torch.randn(6, 2, generator=g, dtype=torch.float64)
+    controls = torch.randn(6, 5, 1, generator=g, dtype=torch.float64)
+    states = nominal_rollout(varying, mean, controls, 3)
+    terms = linearize_along(varying, states, controls, 3)
+    assert set(terms) == {"x", "u", "f0", "A", "B", "h0", "H"}
+    for d in range(5):
+        f0, A_d, B_d = linearize_dynamics(varying, states[:, d], controls[:, d], 3 + d)
+        h0, H_d = linearize_measurement(varying, states[:, d + 1], 4 + d)
+        for name, value in zip(("f0", "A", "B", "h0", "H"), (f0, A_d, B_d, h0, H_d)):
+            assert torch.equal(terms[name][:, d], value), (name, d)
+    assert not any(value.requires_grad for value in terms.values())
+    assert set(linearize_along(varying, states, controls, 3, measurement=False)) == {"x", "u", "f0", "A", "B"}
+    linear = linear_system()
+    terms = linearize_along(linear, nominal_rollout(linear, mean, controls, 0), controls, 0)
+    for name, exact in (("A", A), ("B", B), ("H", H)):
+        assert np.abs(terms[name].numpy() - np.asarray(exact)).max() <= 1e-14, name
+
+
 def test_gamma_zero_reproduces_the_linearized_problems_lq_solution():
     """At gamma = 0 the model is the affine linearization along the LQG nominal: a convex QP, solved here directly."""
     horizon = 4

@@ -25,6 +25,22 @@ def jacobians(function, *inputs: Tensor) -> list[Tensor]:
             for j, leaf in enumerate(leaves)]
 
 
+def jacobians_of_steps(outputs: Tensor, *inputs: list[Tensor]) -> list[Tensor]:
+    """Jacobians of per-step outputs [B, N, d] w.r.t. per-step inputs: each of ``inputs`` is a list of N leaves
+    [B, n_i], the output of step j depending only on the j-th leaf of each list -> one [B, N, d, n_i] tensor per
+    list. d backward passes in all, for every step at once (``jacobians`` step by step takes d per step)."""
+    leaves = [leaf for steps in inputs for leaf in steps]
+    rows = [torch.autograd.grad(outputs[..., i].sum(), leaves, retain_graph=True, allow_unused=True)
+            for i in range(outputs.shape[-1])]
+    result, start = [], 0
+    for steps in inputs:
+        per_step = [torch.stack([torch.zeros_like(leaf) if row[start + j] is None else row[start + j] for row in rows],
+                                dim=-2) for j, leaf in enumerate(steps)]
+        result.append(torch.stack(per_step, dim=1))
+        start += len(steps)
+    return result
+
+
 def linearize_dynamics(system: System, x: Tensor, u: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
     """f(x, u, k) ~ f0 + A (x' - x) + B (u' - u). x: [B, n], u: [B, m] -> f0 [B, n], A [B, n, n], B [B, n, m]."""
     A, B = jacobians(lambda x_, u_: system.dynamics(x_, u_, k), x, u)

@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from ...models.system import System
-from ..linearize import linearize_dynamics, linearize_measurement
+from ..linearize import jacobians_of_steps
 
 
 @dataclass(frozen=True, eq=False)
@@ -80,14 +80,19 @@ def nominal_rollout(system: System, mean: Tensor, controls: Tensor, start: int) 
 def linearize_along(system: System, states: Tensor, controls: Tensor, start: int,
                     measurement: bool = True) -> dict[str, Tensor]:
     """A, B, f0 at (x_d, u_d) and (if ``measurement``) H, h0 at x_{d+1}, d = 0..N-1,
-    for states [R, N+1, n] and controls [R, N, m]."""
-    names = ("f0", "A", "B", "h0", "H") if measurement else ("f0", "A", "B")
-    terms: dict[str, list] = {name: [] for name in names}
-    for d in range(controls.shape[1]):
-        values = linearize_dynamics(system, states[:, d], controls[:, d], start + d)
+    for states [R, N+1, n] and controls [R, N, m]: the values of ``linearize_dynamics`` and
+    ``linearize_measurement`` step by step, from one autograd graph over all N steps (n + p backward passes
+    in all instead of n + p per step)."""
+    horizon = controls.shape[1]
+    with torch.enable_grad():
+        xs = [states[:, d].detach().requires_grad_(True) for d in range(horizon)]
+        us = [controls[:, d].detach().requires_grad_(True) for d in range(horizon)]
+        f = torch.stack([system.dynamics(xs[d], us[d], start + d) for d in range(horizon)], dim=1)
+        A, B = jacobians_of_steps(f, xs, us)
+        terms = {"f0": f.detach(), "A": A, "B": B}
         if measurement:
-            values = (*values, *linearize_measurement(system, states[:, d + 1], start + d + 1))
-        for name, value in zip(names, values):
-            terms[name].append(value)
-    stacked = {name: torch.stack(values, dim=1) for name, values in terms.items()}
-    return {"x": states, "u": controls, **stacked}
+            ys = [states[:, d + 1].detach().requires_grad_(True) for d in range(horizon)]
+            h = torch.stack([system.measure(ys[d], start + d + 1) for d in range(horizon)], dim=1)
+            (H,) = jacobians_of_steps(h, ys)
+            terms.update(h0=h.detach(), H=H)
+    return {"x": states, "u": controls, **terms}
