@@ -44,7 +44,11 @@ def test_the_planner_job_compares_optimizers_on_closed_loop_beliefs(tmp_path, mo
     assert set(rows) == {("ApproxCLF", "reference: auto"), ("ApproxCLF", "gradient, 40 iterations per gamma"),
                          ("ApproxCLF", "gradient"), ("ApproxCLF", "newton"), ("ApproxCLF", "newton-cg"),
                          ("LQG", "as configured"), ("Big", "reference: auto"), ("Big", "gradient"), ("Big", "newton"),
-                         ("Big", "newton-cg")}
+                         ("Big", "newton-cg"), ("ApproxCLF", "reference: auto, keep_tree=True"),
+                         ("Big", "reference: auto, keep_tree=True")}
+    kept = rows[("ApproxCLF", "reference: auto, keep_tree=True")]  # the same plans, with their trees
+    assert kept["worst_change"] == kept["best_change"] == 0.0 and kept["share_not_higher"] == 1.0
+    assert kept["latency_ratio_single"] > 0 and kept["latency_ratio_batch"] > 0
     newton = rows[("ApproxCLF", "newton")]
     assert newton["beliefs"] == 2 * 2 * 4  # seeds x steps x per step
     assert 0.0 <= newton["share_not_higher"] <= 1.0 and newton["worst_change"] >= newton["best_change"]

@@ -158,6 +158,7 @@ def test_audit_compares_the_recorded_beliefs_with_a_particle_filter_and_lists_th
     report = capsys.readouterr().out
     assert {p: p.read_bytes() for p in (tmp_path / "a").rglob("*") if p.is_file()} == before  # only read
     assert "| 5 | " in report and "## Safety stops" in report
+    assert "torchclf explain" not in report  # LQG builds no tree to draw
     audit = audit_seed(tmp_path / "a" / "methods" / "LQG-GM" / "seed-5.json", 4000)
     assert audit.own_filter == 0.0  # the Gaussian-sum filter replayed reproduces the records bit for bit
     assert "| 0.0e+00 |" in report

@@ -108,12 +108,13 @@ def _cat(parts):
     return Gaussian(torch.cat([p.mean for p in parts]), torch.cat([p.cov for p in parts]))
 
 
-def measure(planner, groups) -> dict:
-    """Objectives on every belief (cold starts), one-robot and batched latency."""
+def measure(planner, groups, keep_tree: bool = False) -> dict:
+    """Objectives on every belief (cold starts), one-robot and batched latency; every plan with ``keep_tree``."""
+    options = {"keep_tree": True} if keep_tree else {}
     objectives, statuses = [], []
     for k, belief in groups:
         planner.reset()
-        result = planner.plan(belief, k)
+        result = planner.plan(belief, k, **options)
         objectives.append(result.expected_cost)
         statuses.append(result.status)
     single = []
@@ -124,7 +125,7 @@ def measure(planner, groups) -> dict:
         planner.reset()
         one = belief[torch.tensor([row])]
         tick = time.perf_counter()
-        planner.plan(one, k)
+        planner.plan(one, k, **options)
         single.append(time.perf_counter() - tick)
     calls_per_plan = (planner.compiled_calls - calls) / len(single) if compiles else None  # None: runs eagerly
     batched = []
@@ -133,7 +134,7 @@ def measure(planner, groups) -> dict:
     for _ in range(3):
         planner.reset()
         tick = time.perf_counter()
-        planner.plan(batch, k)
+        planner.plan(batch, k, **options)
         batched.append(time.perf_counter() - tick)
     return {"objectives": torch.cat(objectives), "statuses": torch.cat(statuses),
             "single_ms": 1e3 * statistics.median(single), "batch_ms": 1e3 * statistics.median(batched),
@@ -195,6 +196,17 @@ def planner_job(config_path: Path, out: Path, method_names=None, compiled: bool 
             rows.append(row)
             measured_rows.append((row, measured))
             print(_line(row), flush=True)
+            if position == 0 and getattr(planner, "keeps_trees", False) and not compiled:
+                # what keep_tree costs: the same plans, each also returning its PlanTree
+                kept = measure(planner, groups, keep_tree=True)
+                row = {"method": method.label, "optimizer": f"{name}, keep_tree=True",
+                       "beliefs": int(kept["objectives"].numel()), "single_robot_ms": kept["single_ms"],
+                       f"batch_{BATCH}_ms": kept["batch_ms"], "compiled_calls_per_plan": None,
+                       **quality(kept["objectives"], reference["objectives"]),
+                       "latency_ratio_single": kept["single_ms"] / reference["single_ms"],
+                       "latency_ratio_batch": kept["batch_ms"] / reference["batch_ms"]}
+                rows.append(row)
+                print(_line(row), flush=True)
         long = next((m for row, m in measured_rows if row["optimizer"] == LONG_GRADIENT), None)
         for row, measured in measured_rows if long is not None else ():  # the quality goal's yardstick
             if row["optimizer"] != LONG_GRADIENT:

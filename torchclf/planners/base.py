@@ -66,6 +66,9 @@ class PlanResult:
     OLF with a chance constraint; None for the other planners. NaN for a component of weight 0 (an unused slot) and
     where planning or the chosen plan's tree failed."""
 
+    trees: tuple | None = None
+    """[B] the ``PlanTree`` of each robot's plan (``plan(keep_tree=True)``); None where not asked for."""
+
     def info(self, index: int) -> PlanInfo:
         history = [] if self.history is None else [v for v in self.history[index].tolist() if v == v]
         return PlanInfo(PlanStatus(int(self.status[index])), int(self.iterations[index]),
@@ -121,12 +124,22 @@ class Planner:
     def check_size(self, batch: int) -> None:
         """Raise ValueError, with the numbers, if planning for ``batch`` beliefs would not fit in memory."""
 
-    def plan(self, belief: Gaussian, k: int, deadline: float | None = None) -> PlanResult:
+    keeps_trees = False
+    """Whether ``plan(keep_tree=True)`` can return the tree the plan anticipated (the tree planners)."""
+
+    def plan(self, belief: Gaussian, k: int, deadline: float | None = None, keep_tree: bool = False) -> PlanResult:
         """Plan for a belief batch [B] at time step k; the input is always finite and within the bounds.
 
         ``deadline``: seconds from now. An iterative planner stops optimizing there and returns its best input so
         far, with status ``DEADLINE``; a planner of fixed cost (LQG, DiscreteCLF, the Oracle) is not changed by it.
-        None: no deadline."""
+        None: no deadline. ``keep_tree``: also return each robot's ``PlanTree`` (``PlanResult.trees``), from one more
+        evaluation of the chosen plan without a gradient; the plan itself is the same. Only the tree planners
+        (``keeps_trees``) have one."""
+        if not isinstance(keep_tree, bool):
+            raise ValueError(f"plan: keep_tree must be true or false, got {keep_tree!r}")
+        if keep_tree and not self.keeps_trees:
+            raise ValueError(f"plan: {type(self).__name__} builds no belief tree, so keep_tree=True has none to keep "
+                             "(the tree planners ApproxCLF, OLF and DiscreteCLF do)")
         if deadline is not None and (isinstance(deadline, bool) or not isinstance(deadline, (int, float))
                                      or not deadline >= 0):
             raise ValueError(f"plan: deadline must be a number of seconds >= 0 or None, got {deadline!r}")
@@ -153,8 +166,11 @@ class Planner:
                     usable, stand_in)
             else:
                 belief = Gaussian(belief.mean, belief.cov).where(usable, stand_in)
-        result = self._plan(belief, k, until)
+        result = self._plan(belief, k, until, keep_tree=True) if keep_tree else self._plan(belief, k, until)
         check_plan_result(result, batch, self.system.input_dim, type(self).__name__)
+        if keep_tree and (result.trees is None or len(result.trees) != batch):
+            raise ValueError(f"{type(self).__name__} was asked for its trees and returned "
+                             f"{'none' if result.trees is None else len(result.trees)} for {batch} beliefs")
         ok = usable & torch.isfinite(result.input).all(-1) & (result.status != int(PlanStatus.NUMERICAL_FAILURE))
         if bool(ok.all()):
             return result
@@ -166,7 +182,8 @@ class Planner:
             expected_cost=torch.where(ok, result.expected_cost, torch.full_like(result.expected_cost, float("nan"))),
             history=result.history, history_gamma=result.history_gamma,
             violation=None if result.violation is None else
-            torch.where(ok[:, None], result.violation, torch.full_like(result.violation, float("nan"))))
+            torch.where(ok[:, None], result.violation, torch.full_like(result.violation, float("nan"))),
+            trees=result.trees)
 
     def _plan(self, belief: Gaussian, k: int, until: float | None = None) -> PlanResult:
         """The planner proper, on a batch [B] of usable beliefs; ``until``: the deadline as a ``time.perf_counter()``

@@ -13,6 +13,7 @@ from ..beliefs.gaussian import Gaussian
 from ..beliefs.mixture import GaussianMixture
 from ..tree.rules import Expected, MeasurementRule, check_aggregation, check_aggregation_over
 from ..models.system import System
+from ..tree.plan_tree import plan_trees
 from ..tree.kernel import check_tree_size, expand_tree, penalty_beliefs, spelled_branches, tree_nodes
 from ..filters.ukf import UKF
 from .base import MIXTURE_VIEWS, Planner, PlanResult, PlanStatus, check_belief_batch
@@ -84,6 +85,7 @@ class DiscreteCLF(Planner):
 
     name = "DiscreteCLF"
     models_the_filter = True
+    keeps_trees = True
     dual = True
 
     def __init__(self, system: System, settings: DiscreteCLFSettings | None = None, estimator: UKF | None = None,
@@ -125,7 +127,8 @@ class DiscreteCLF(Planner):
                         penalty_beliefs=penalty_beliefs(getattr(self.penalty, "prediction", None),
                                                         self.settings.measurement_rule, self.settings.horizon))
 
-    def _plan(self, belief: Gaussian | GaussianMixture, k: int, until: float | None = None) -> PlanResult:
+    def _plan(self, belief: Gaussian | GaussianMixture, k: int, until: float | None = None,
+              keep_tree: bool = False) -> PlanResult:
         # one tree search of fixed size: a deadline does not change it
         s = self.settings
         batch = check_belief_batch(belief, self.system.state_dim)
@@ -137,5 +140,10 @@ class DiscreteCLF(Planner):
         best = values.argmin(-1)
         ok = tree.valid & torch.isfinite(values.amin(-1))
         status = torch.where(ok, int(PlanStatus.CONVERGED), int(PlanStatus.NUMERICAL_FAILURE))
+        trees = None
+        if keep_tree:  # the root inputs are the candidates
+            trees = tuple(plan_trees(tree, self.ukf, s.measurement_rule, k, s.aggregation, values, best,
+                                     tuple(f"u = {u}" for u in self.inputs.tolist()), input_set=self.inputs,
+                                     bound=s.chance.bound if s.chance is not None else "union"))
         return PlanResult(input=self.inputs[best], status=status, iterations=torch.zeros(batch, dtype=torch.int64, device=belief.device),
-                          expected_cost=tree.expected_cost)
+                          expected_cost=tree.expected_cost, trees=trees)

@@ -7,6 +7,7 @@ display or another program's matplotlib state.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -156,3 +157,136 @@ def all_figures(results: dict, out: Path) -> list[Path]:
     paths = [fig3_runs(results, out / "fig3_runs.png"), fig4_trajectories(results, out / "fig4_trajectories.png"),
              fig5_covariance(results, out / "fig5_covariance.png")]
     return paths
+
+
+def _ellipse(ax, mean: np.ndarray, cov: np.ndarray, color, alpha: float, sigmas: float = 2.0) -> None:
+    """The ``sigmas``-sigma ellipse of a 2-D Gaussian (mean [2], cov [2, 2])."""
+    from matplotlib.patches import Ellipse
+
+    values, vectors = np.linalg.eigh(0.5 * (cov + cov.T))
+    values = np.clip(values, 0.0, None)
+    angle = np.degrees(np.arctan2(vectors[1, 1], vectors[0, 1]))
+    ax.add_patch(Ellipse(mean, 2 * sigmas * np.sqrt(values[1]), 2 * sigmas * np.sqrt(values[0]), angle=angle,
+                         facecolor="none", edgecolor=color, alpha=alpha, lw=0.8))
+
+
+def _state_axes(system) -> tuple[int, int]:
+    """The two states a plan's state-space panel shows: the plotted state and the next one."""
+    first = system.scenario.plotted_state if system.scenario else 0
+    return first, (first + 1) % system.state_dim
+
+
+def _constraint_lines(ax, system, k: int, axes: tuple[int, int], vertical: bool = True) -> None:
+    """The state constraints a'x <= b that involve only the panel's first state, as dashed lines (red)."""
+    constraints = system.state_constraints
+    if constraints is None:
+        return
+    A, b = (t.detach().cpu().numpy() for t in constraints.at(k))
+    others = [i for i in range(A.shape[1]) if i != axes[0]]
+    for row, offset in zip(A, b):
+        if row[axes[0]] != 0 and not np.any(row[others]):
+            value = offset / row[axes[0]]
+            (ax.axvline if vertical else ax.axhline)(value, color="tab:red", ls="--", lw=0.9)
+
+
+def plan_figure(tree, system, path: Path | None = None, title: str | None = None):
+    """Three panels of one plan's ``PlanTree`` (``plan(keep_tree=True)``) on ``system``: (a) the nodes' means in
+    state space (the plotted state and the next one) with 2-sigma ellipses, the branches' opacity their path
+    probability, the state constraints dashed red; (b) the anticipated measurement of every branch against the
+    step; (c) the controls against the step, with the input bounds. A Gaussian tree is coloured by path probability;
+    a mixture's components get one colour each (C0, C1, ...), their ellipses' opacity the component weight. Returns
+    the matplotlib Figure; with ``path`` it is also saved there (PNG, 130 dpi)."""
+    from matplotlib import cm
+    from matplotlib.colors import Normalize
+
+    fig = _figure(figsize=(13, 4.3))
+    space, measured, controls = fig.subplots(1, 3)
+    i, j = _state_axes(system)
+    to = lambda t: t.detach().cpu().numpy()  # noqa: E731
+    depth, parent, path_p = to(tree.depth), to(tree.parent), to(tree.path_probability)
+    means, covs, weights = to(tree.means), to(tree.covs), to(tree.weights)
+    mean = to(tree.mean)
+    steps = tree.step + depth
+    components = weights.shape[1]
+    norm = Normalize(0.0, 1.0)
+    from matplotlib import colormaps
+
+    colormap = colormaps["viridis"]
+    shade = lambda p: colormap(norm(p))  # noqa: E731
+    for node in range(tree.nodes):  # edges first, under the nodes
+        up = parent[node]
+        if up < 0:
+            continue
+        alpha = 0.25 + 0.75 * float(path_p[node])
+        space.plot(mean[[up, node], i], mean[[up, node], j], color="0.45", lw=0.5 + 1.5 * path_p[node], alpha=alpha)
+    for node in range(tree.nodes):
+        for c in range(components):
+            w = float(weights[node, c])
+            if w <= 1e-3:
+                continue
+            color = shade(path_p[node]) if components == 1 else f"C{c}"
+            alpha = 0.35 + 0.65 * (float(path_p[node]) if components == 1 else w)
+            block = np.ix_([i, j], [i, j])
+            _ellipse(space, means[node, c, [i, j]], covs[node, c][block], color, alpha)
+            space.plot(*means[node, c, [i, j]], "o", ms=2.5, color=color, alpha=alpha)
+    space.plot(*mean[0, [i, j]], "k*", ms=9, label=f"root (step {tree.step})")
+    _constraint_lines(space, system, tree.step, (i, j))
+    labels = _state_labels(system)
+    space.set_xlabel(labels[i])
+    space.set_ylabel(labels[j])
+    space.autoscale_view()
+    if components == 1:
+        fig.colorbar(cm.ScalarMappable(norm=norm, cmap=colormap), ax=space, label="path probability")
+        space.set_title("(a) anticipated beliefs: means, 2-sigma ellipses", fontsize=9)
+    else:
+        from matplotlib.lines import Line2D
+
+        handles = [Line2D([], [], color=f"C{c}", marker="o", ls="", label=f"hypothesis {c}") for c in range(components)]
+        space.legend(handles=handles + [Line2D([], [], color="k", marker="*", ls="", label=f"root (step {tree.step})")],
+                     fontsize=7, loc="best")
+        space.set_title("(a) anticipated beliefs per hypothesis (opacity: weight)", fontsize=9)
+    if components == 1:
+        space.legend(fontsize=7, loc="best")
+    y = to(tree.measurement)[:, 0]
+    u = to(tree.control)[:, system.scenario.plotted_input if system.scenario else 0]
+    for node in range(1, tree.nodes):
+        up = parent[node]
+        color = shade(path_p[node])
+        if up > 0 and np.isfinite(y[up]) and np.isfinite(y[node]):
+            measured.plot(steps[[up, node]], y[[up, node]], color="0.6", lw=0.6)
+        if np.isfinite(u[node]) and np.isfinite(u[up]):
+            controls.plot(steps[[up, node]], u[[up, node]], color="0.6", lw=0.6)
+    finite = np.isfinite(y)
+    if finite.any():
+        measured.scatter(steps[finite], y[finite], c=[shade(p) for p in path_p[finite]], s=14, edgecolors="none")
+    else:
+        measured.text(0.5, 0.5, "this rule anticipates no measurement", ha="center", transform=measured.transAxes)
+    measured.set_xlabel("time step k")
+    measured.set_ylabel("anticipated measurement y" + (" (first)" if tree.measurement.shape[1] > 1 else ""))
+    measured.set_title("(b) the representative measurement of each branch", fontsize=9)
+    inner = np.isfinite(u)
+    controls.scatter(steps[inner], u[inner], c=[shade(p) for p in path_p[inner]], s=14, edgecolors="none")
+    for bound in (system.input_lower, system.input_upper):
+        value = float(bound[system.scenario.plotted_input if system.scenario else 0])
+        if math.isfinite(value):
+            controls.axhline(value, color="k", ls=":", lw=0.9)
+    controls.set_xlabel("time step k")
+    controls.set_ylabel("control u (input bounds dotted)")
+    controls.set_title("(c) the control of each node", fontsize=9)
+    for ax in (measured, controls):
+        ax.set_xticks(np.arange(tree.step, tree.step + tree.horizon + 1))
+    chosen = tree.candidate_names[tree.chosen] if tree.candidate_names else str(tree.chosen)
+    fig.suptitle(title or f"plan at step {tree.step}: expected cost {tree.expected_cost:.3f}, candidate "
+                          f"'{chosen}' of {len(tree.candidate_costs)}, {tree.nodes} nodes", fontsize=10)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=130)
+    return fig
+
+
+def _state_labels(system) -> list[str]:
+    """Axis labels of the states: the scenario's for the plotted one, x_i for the others."""
+    labels = [f"x_{index}" for index in range(system.state_dim)]
+    if system.scenario is not None:
+        labels[system.scenario.plotted_state] = system.scenario.state_label
+    return labels

@@ -55,6 +55,8 @@ class SeedAudit:
     planning_belief: object = None
     """The method's estimator's ``planning_belief``: the belief its planner was handed, from the recorded one (None:
     the recorded one, as for a particle filter)."""
+    keeps_trees: bool = False
+    """Whether the method's planner builds a belief tree (``torchclf explain`` can draw its plans)."""
 
 
 def seed_files(folder: Path, method: str) -> list[Path]:
@@ -145,8 +147,12 @@ def audit_seed(path: Path, particles: int, event: HalfSpace | None = None, chunk
     recorded = recorded_probability(result, event).cpu()
     # a particle filter's recorded mixture is already the one fitted for its planner
     planning_belief = None if method.filter.type == "particle" else estimator.planning_belief
+    try:
+        keeps_trees = bool(getattr(method.build(system.model), "keeps_trees", False))
+    except (ImportError, ValueError):  # a peer whose optional package is missing: explain could not replan it either
+        keeps_trees = False
     return SeedAudit(seed, (recorded - reference[:, :-1]).abs(), result, system, event, reference, recorded, own,
-                     planning_belief)
+                     planning_belief, keeps_trees)
 
 
 def _largest_difference(replayed, result: SimulationResult) -> float:
@@ -225,7 +231,7 @@ def audit_markdown(folder: Path, method: str, particles: int = 100_000) -> str:
              "belief is the mixture fitted to its particles for the planner).", "",
              f"| seed | steps | within {TOLERANCE} | runs with an error > 0.1 | largest error | own filter |",
              "|---|---|---|---|---|---|"]
-    stops, pooled, started_unsafe, event = [], [], 0, None
+    stops, pooled, started_unsafe, event, explainable = [], [], 0, None, False
     files, foreign = own_files(folder, method, seed_files(folder, method))
     seeds = set(seed_files(folder, method))
     foreign += [f"{path} (not a seed file)" for path in sorted((Path(folder) / "methods" / slug(method)).iterdir())
@@ -244,6 +250,7 @@ def audit_markdown(folder: Path, method: str, particles: int = 100_000) -> str:
         lines.append(f"| {audit.seed} | {int(ok.sum())} | {_share(errors)} | {int((worst > 0.1).sum())} of "
                      f"{audit.result.runs} | {_largest(errors)} | {own} |")
         stops.extend(stop_rows(audit))
+        explainable = audit.keeps_trees
         started_unsafe += int((audit.result.stop_step == 0).sum())
     everything = torch.cat(pooled)
     lines.append(f"| all | {everything.numel()} | {_share(everything)} | | {_largest(everything)} | |")
@@ -268,4 +275,13 @@ def audit_markdown(folder: Path, method: str, particles: int = 100_000) -> str:
             lines.append(f"| {row['seed']} | {row['run']} | {row['stop']} | {row['k']} | "
                          f"{', '.join(f'{v:.2f}' for v in row['state'])} | {row['reference_true_side']:.3f} | "
                          f"{row['filter_true_side']:.3f} | {planned} | {'no return' if row['lost'] else ''} |")
+    if stops and explainable:
+        lines += ["", "### What the planner anticipated before each stop", "",
+                  "`torchclf explain` replans the 10 steps before a stop and draws each plan's tree (figures, notes, an "
+                  "animation) into the folder named here:", ""]
+        for seed, run, stop in sorted({(row["seed"], row["run"], row["stop"]) for row in stops}):
+            out = Path(folder) / "explain" / f"{slug(method)}-seed-{seed}-run-{run}"
+            done = " (written)" if (out / f"step-{stop - 1:03d}.md").exists() else ""
+            lines.append(f"- seed {seed}, run {run}, stop at step {stop}: [{out}]({out}/step-{stop - 1:03d}.md){done}: "
+                         f"`torchclf explain {folder} --method '{method}' --seed {seed} --run {run}`")
     return "\n".join(lines) + "\n"

@@ -234,6 +234,18 @@ def main(argv=None) -> int:
     audit.add_argument("results", type=Path)
     audit.add_argument("--method", required=True, help="the method's name in the results folder")
     audit.add_argument("--particles", type=int, default=100_000, help="particles of the reference filter")
+    explain = commands.add_parser("explain", help="replan steps of one recorded run and draw the trees its planner "
+                                                  "anticipated: plan figures, notes, an animation")
+    explain.add_argument("results", type=Path)
+    explain.add_argument("--method", required=True, help="the method's name in the results folder")
+    explain.add_argument("--seed", type=int, required=True)
+    explain.add_argument("--run", type=int, required=True, help="the run's index within its seed (0-based)")
+    explain.add_argument("--steps", help="a:b, the steps a..b-1 (default: the 10 before the run's stop, else its "
+                                         "first 10)")
+    explain.add_argument("--out", type=Path, help="a new or empty output folder (default "
+                                                  "RESULTS/explain/METHOD-seed-S-run-R)")
+    explain.add_argument("--particles", type=int, help="also compute the particle-filter reference's P(true side) "
+                                                       "with this many particles (as torchclf audit)")
     precompiled = commands.add_parser("compile", help="compile a scenario's belief trees into torchclf's cache folder, "
                                                       "and print what was compiled and how long it took")
     precompiled.add_argument("config", type=Path)
@@ -255,6 +267,18 @@ def main(argv=None) -> int:
                 print(audit_markdown(args.results, args.method, args.particles), end="")
             except ValueError as error:  # a record that cannot be replayed, or a particle filter too large
                 raise ConfigError(f"audit: {error}") from None
+        elif args.command == "explain":
+            from .experiment import slug
+            from .explain import explain_run, parse_steps
+
+            if args.particles is not None and args.particles < 2:
+                raise ConfigError(f"--particles {args.particles}: must be at least 2")
+            out = args.out or args.results / "explain" / f"{slug(args.method)}-seed-{args.seed}-run-{args.run}"
+            steps = None if args.steps is None else parse_steps(args.steps)
+            explained = explain_run(args.results, args.method, args.seed, args.run, out, steps, args.particles)
+            for path in [*explained.figures, *explained.notes, explained.animation, explained.video]:
+                if path is not None:
+                    print(path)
         elif args.command == "compile":
             from .precompile import precompile, report
 

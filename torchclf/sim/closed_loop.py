@@ -86,6 +86,10 @@ class SimulationResult:
     horizon, per component of the belief the planner saw (``PlanResult.violation``; K = 1 for a Gaussian); NaN after
     a stop. None for a planner that does not report it (one without a chance constraint) and for older records."""
 
+    trees: dict | None = None
+    """{k: the ``PlanTree`` of every run [runs]} at the steps ``simulate(keep_trees=...)`` named (stopped runs
+    included: their plans are not applied); in memory only, not written with the records. None: none kept."""
+
     FIELDS = ("true_states", "means", "covs", "inputs", "stage_costs", "expected_costs", "statuses",
               "planning_time", "stop_step", "estimator_valid", "failure", "failed_step",
               "mixture_weights", "mixture_means", "mixture_covs", "violations", "stop_charges", "planned_violations")
@@ -353,7 +357,7 @@ def measured(system: System, x: Tensor, z: Tensor, k: int) -> tuple[Tensor, Tens
 
 
 def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int, estimator: UKF | None = None,
-             progress: Progress | None = None) -> SimulationResult:
+             progress: Progress | None = None, keep_trees=None, stop_after: int | None = None) -> SimulationResult:
     """Simulate ``runs`` closed loops of ``steps`` steps, all as one batch.
 
     The simulator is the true system plus a ``Controller`` (the filter and the planner, as a robot runs them).
@@ -364,9 +368,22 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
 
     A planner with ``perfect_information`` (the Oracle) plans on the true state;
     the estimator still runs, so its records stay comparable.
+
+    ``keep_trees``: steps (integers in 0..steps-1) whose plans keep every run's ``PlanTree`` (``result.trees``; a
+    tree planner's, ``Planner.keeps_trees``); the plans are the same. ``stop_after``: simulate only the first
+    ``stop_after`` steps of the ``steps``-step simulation (its noise is drawn for all ``steps``, so those steps
+    are the full simulation's, bit for bit); the result holds them and is marked incomplete.
     """
     if not isinstance(runs, int) or runs < 1 or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"simulate: runs and steps must be integers >= 1, got runs={runs!r}, steps={steps!r}")
+    if stop_after is not None and (isinstance(stop_after, bool) or not isinstance(stop_after, int)
+                                   or not 1 <= stop_after <= steps):
+        raise ValueError(f"simulate: stop_after must be an integer in 1..{steps} or None, got {stop_after!r}")
+    keep_trees = set() if keep_trees is None else set(keep_trees)
+    if any(isinstance(k, bool) or not isinstance(k, int) or not 0 <= k < steps for k in keep_trees):
+        raise ValueError(f"simulate: keep_trees must be steps in 0..{steps - 1}, got {sorted(keep_trees, key=str)}")
+    if keep_trees and not planner.keeps_trees:
+        raise ValueError(f"simulate: {planner.name} builds no belief tree, so keep_trees has none to keep")
     lookahead = getattr(getattr(planner, "settings", None), "horizon", 0) or 0  # the planners' look beyond steps
     for checked in {id(system): system, id(system.model): system.model}.values():
         checked.check_constraints(steps + lookahead)
@@ -401,8 +418,9 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
         active = active & ~unsafe
     planner.prepare(steps)
     done, complete = 0, True
+    trees: dict[int, tuple] = {}
     try:
-        for k in range(steps):
+        for k in range(steps if stop_after is None else stop_after):
             keep = active.unsqueeze(-1)
             _record_violations(violations, system, x, k, active | _stopped_at(stop_step, k, device).squeeze(-1))
             true_states[:, k] = torch.where(keep | _stopped_at(stop_step, k, device), x, nan)
@@ -413,9 +431,11 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
             seen = Gaussian(x, torch.zeros_like(estimate.cov)) if planner.perfect_information else ukf.planning_belief(belief)
             _record_mixture(mixtures, belief if isinstance(belief, GaussianMixture) else seen, k, steps, active)
             tick = time.perf_counter()
-            u = controller.plan(seen, k)
+            u = controller.plan(seen, k, keep_tree=k in keep_trees)
             planning_time[k] = time.perf_counter() - tick
             result = controller.last_plan
+            if k in keep_trees:
+                trees[k] = result.trees
             with torch.no_grad():
                 inputs[:, k] = torch.where(keep, u, nan)
                 stage_costs[:, k] = torch.where(active, system.cost.stage(x, u, k), nan)
@@ -456,6 +476,7 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
     except KeyboardInterrupt:
         complete = False
         log.warning("simulation of %s interrupted after %d of %d steps", planner.name, done, steps)
+    complete = complete and done == steps
     keep = active.unsqueeze(-1)
     _record_violations(violations, system, x, done, active | _stopped_at(stop_step, done, device).squeeze(-1))
     true_states[:, done] = torch.where(keep | _stopped_at(stop_step, done, device), x, nan)
@@ -469,7 +490,8 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
         failed_step=failed_step, **{f"mixture_{name}": value[:, :done] for name, value in mixtures.items()},
         violations=None if violations is None else violations[:, :done + 1],
         stop_charges=stop_charges_of(system, true_states[:, :done + 1], stop_step, done),
-        planned_violations=planned["violations"][:, :done] if "violations" in planned else None)
+        planned_violations=planned["violations"][:, :done] if "violations" in planned else None,
+        trees=trees or None)
 
 
 def _record_violations(records: Tensor | None, system: System, x: Tensor, k: int, alive: Tensor) -> None:

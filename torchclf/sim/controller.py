@@ -165,11 +165,12 @@ class Controller:
         self.k, self._input, self.last_plan, self.last_step = -1, None, None, None
         self.skipped = torch.zeros(belief.batch_shape[0], dtype=torch.int64)
 
-    def step(self, y: Tensor | None = None, k: int | None = None, deadline: float | None = None) -> Tensor:
+    def step(self, y: Tensor | None = None, k: int | None = None, deadline: float | None = None,
+             keep_tree: bool = False) -> Tensor:
         """Fold in the measurement ``y`` of step ``k`` (default: one step after the last plan) and plan there;
         the input [B, m] (one robot: [m]), inside the bounds. Before the first input, ``y`` may be None (plan on
         the prior) or the first measurement (an update without a prediction). ``deadline``: seconds for the plan
-        (``Planner.plan``)."""
+        (``Planner.plan``). ``keep_tree``: the plan keeps each robot's ``PlanTree`` (``last_plan.trees``)."""
         if self.belief is None:
             raise ValueError("Controller.step: call reset() first")
         if self.planner.perfect_information:
@@ -190,14 +191,16 @@ class Controller:
                                      or not float(deadline) >= 0):
             raise ValueError(f"Controller.step: deadline must be a number of seconds >= 0 or None, got {deadline!r}")
         deadline = None if deadline is None else float(deadline)
+        if not isinstance(keep_tree, bool):
+            raise ValueError(f"Controller.step: keep_tree must be true or false, got {keep_tree!r}")
         state = self._snapshot()
         try:
-            return self._step(y, k, deadline)
+            return self._step(y, k, deadline, keep_tree)
         except BaseException:  # a refused or failed call changes nothing (an interrupt neither)
             self._restore(state)
             raise
 
-    def _step(self, y, k: int, deadline: float | None) -> Tensor:
+    def _step(self, y, k: int, deadline: float | None, keep_tree: bool = False) -> Tensor:
         batch = self.skipped.shape[0]
         measured = torch.zeros(batch, dtype=torch.bool)
         skipped = torch.zeros(batch, dtype=torch.bool)
@@ -234,7 +237,7 @@ class Controller:
                 belief = self._prior(k)
             skipped = torch.ones(batch, dtype=torch.bool)
         applied = self._input
-        u = self._plan_on(belief, k, deadline)
+        u = self._plan_on(belief, k, deadline, keep_tree)
         failed = int(PlanStatus.NUMERICAL_FAILURE)
         fallback = ~torch.isfinite(self.raw_input).all(-1).to(u.device) | (self.last_plan.status.to(u.device) == failed)
         if bool(fallback.any()):  # a failed plan: never a non-finite input, nor a planner's stand-in, to the robot
@@ -278,16 +281,20 @@ class Controller:
             generator.set_state(generator_state)
 
     # ------------------------------------------------------ the loop's pieces
-    def _plan_on(self, belief, k: int, deadline: float | None) -> Tensor:
+    def _plan_on(self, belief, k: int, deadline: float | None, keep_tree: bool = False) -> Tensor:
         """``plan`` on the filter's planning belief of ``belief``."""
-        return self.plan(self.estimator.planning_belief(belief), k, deadline)
+        return self.plan(self.estimator.planning_belief(belief), k, deadline, keep_tree=keep_tree)
 
-    def plan(self, belief, k: int, deadline: float | None = None) -> Tensor:
+    def plan(self, belief, k: int, deadline: float | None = None, keep_tree: bool = False) -> Tensor:
         """Plan on ``belief`` [B] at step ``k``; keeps the ``PlanResult`` and the input (clipped to the bounds), the
-        next prediction's input. Returns the input [B, m]."""
+        next prediction's input. Returns the input [B, m]. ``keep_tree``: as ``Planner.plan``."""
         k = check_step(k, "Controller.plan")
-        # a planner of one's own may override plan(belief, k) without a deadline: it is passed only when given
-        result = self.planner.plan(belief, k) if deadline is None else self.planner.plan(belief, k, deadline=deadline)
+        # a planner of one's own may override plan(belief, k) without a deadline or keep_tree: each is passed only
+        # when asked for
+        options = {} if deadline is None else {"deadline": deadline}
+        if keep_tree:
+            options["keep_tree"] = True
+        result = self.planner.plan(belief, k, **options)
         batch = belief.batch_shape[0]
         if self.skipped is not None and batch != self.skipped.shape[0]:
             raise ValueError(f"Controller.plan: a belief of {batch} robots, but the controller was reset for "

@@ -52,12 +52,13 @@ from ...optimizers.base import Evaluation, OptimizerResult
 from ...optimizers.newton import SecondOrder, hessian_from_stencil, stencil, stencil_size
 from ...tree.kernel import (CompiledChain, CompiledDepthStep, check_tree_size, expand_tree, penalty_beliefs, spelled_branches,
                             tree_control_count, tree_nodes)
+from ...tree.plan_tree import plan_trees
 from ...tree.rules import NoMeasurement
 from ..base import Planner, PlanResult, PlanStatus, check_belief_batch
 from ..lqg import require_quadratic_cost
 from .candidates import candidate_sequences, sequence_to_tree, tree_to_sequence
 from .homotopy import HomotopyModel, linearize_along, nominal_rollout
-from .settings import AUTO_COMPILE_CALLS, ApproxCLFSettings
+from .settings import AUTO_COMPILE_CALLS, CANDIDATE_KINDS, ApproxCLFSettings
 
 log = logging.getLogger(__name__)
 
@@ -218,6 +219,7 @@ class ApproxCLF(Planner):
 
     name = "ApproxCLF"
     models_the_filter = True
+    keeps_trees = True
 
     def __init__(self, system: System, settings: ApproxCLFSettings | None = None, estimator: UKF | None = None,
                  components: int = 1):
@@ -431,7 +433,8 @@ class ApproxCLF(Planner):
         return [self._chance.probability(p, k + d + 1).squeeze(-1) for d, p in enumerate(tree.penalized)]
 
     # -------------------------------------------------------------------- plan
-    def _plan(self, belief: Gaussian | GaussianMixture, k: int, until: float | None = None) -> PlanResult:
+    def _plan(self, belief: Gaussian | GaussianMixture, k: int, until: float | None = None,
+              keep_tree: bool = False) -> PlanResult:
         s, system = self.settings, self.system
         batch = check_belief_batch(belief, system.state_dim)
         belief = belief.detach()
@@ -473,12 +476,14 @@ class ApproxCLF(Planner):
         elif result.expired and schedule[-1] == 1.0:  # stopped early, maybe below gamma = 1: the exact model
             cost, _, ok, _ = problem.evaluate(result.controls)    # ranks the candidates and guards the start
             result = replace(result, cost=cost, ok=ok)
-        return self._choose(result, start, start_cost, start_ok, sequences, schedule, branches, belief, k)
+        return self._choose(result, start, start_cost, start_ok, sequences, schedule, branches, belief, k, keep_tree)
 
     def _choose(self, result: OptimizerResult, start: Tensor, start_cost: Tensor, start_ok: Tensor,
-                sequences: Tensor, schedule: list[float], branches, belief, k: int) -> PlanResult:
+                sequences: Tensor, schedule: list[float], branches, belief, k: int,
+                keep_tree: bool = False) -> PlanResult:
         """The safeguard against a worse optimum than the start, then the cheapest valid candidate per robot
-        (beliefs [B] at step k); with a chance constraint, what the chosen plan predicts it risks."""
+        (beliefs [B] at step k); with a chance constraint, what the chosen plan predicts it risks; with
+        ``keep_tree``, each robot's ``PlanTree`` of the chosen controls on the exact model."""
         batch = belief.batch_shape[0]
         s, K = self.settings, self.settings.candidates
         controls, final_cost, final_ok = result.controls, result.cost, result.ok
@@ -509,8 +514,18 @@ class ApproxCLF(Planner):
             violation = self._chance.planned_violation(evaluation.tree, k)
             unknown = failed | ~evaluation.ok
             violation = torch.where(unknown[:, None], torch.full_like(violation, float("nan")), violation)
+        trees = None
+        if keep_tree:
+            penalty = None if self._chance is None else self._chance.held_at(belief)
+            with torch.no_grad():
+                tree = expand_tree(self.ukf, s.measurement_rule, belief, s.horizon, controls=chosen, start_step=k,
+                                   aggregation=s.aggregation, stage_penalty=penalty)
+            trees = tuple(plan_trees(tree, self.ukf, s.measurement_rule, k, s.aggregation, ranked, best,
+                                     CANDIDATE_KINDS[:K], controls=chosen,
+                                     bound=s.chance.bound if s.chance is not None else "union"))
         return PlanResult(input=self.system.clip_input(u), status=status, iterations=result.iterations[pick],
-                          expected_cost=final_cost[pick], history=history, history_gamma=gammas, violation=violation)
+                          expected_cost=final_cost[pick], history=history, history_gamma=gammas, violation=violation,
+                          trees=trees)
 
 
 class OLF(ApproxCLF):
