@@ -3,8 +3,8 @@
 mkdocs refuses a ``docs_dir`` that is the folder holding ``mkdocs.yml``, so ``docs_dir`` is ``docs/reference/`` and
 this hook replaces the pages mkdocs found there with every ``*.md`` under ``docs/``, named by its path below
 ``docs/`` (``docs/guide.md`` is ``guide.md``, ``docs/results/index.md`` is ``results/index.md``,
-``docs/reference/models.md`` is ``reference/models.md``). The example scripts (``docs/examples/*.py``) are added as
-plain files. So a relative link between two pages resolves the same in the repository and in the site, and mkdocs
+``docs/reference/models.md`` is ``reference/models.md``). The example scripts and figures (``docs/examples/*.py``,
+``*.png``) are added as plain files. So a relative link between two pages resolves the same in the repository and in the site, and mkdocs
 checks every one of them (``--strict``).
 """
 
@@ -19,7 +19,7 @@ def on_files(files: Files, config) -> Files:
     site = Path(config.site_dir).resolve()
     for found in [f for f in files if f.is_documentation_page()]:  # docs_dir's pages, added again below
         files.remove(found)
-    paths = [*root.rglob("*.md"), *(root / "examples").glob("*.py")]
+    paths = [*root.rglob("*.md"), *(root / "examples").glob("*.py"), *(root / "examples").glob("*.png")]
     for path in sorted(paths):
         if site in path.resolve().parents:  # a site built inside docs/
             continue

@@ -126,17 +126,31 @@ horizon = 2
 """
 
 
-def test_audit_links_each_stop_to_the_explanation_of_its_last_steps(tmp_path, capsys):
+def test_audit_explains_each_stop_by_default_and_links_it(tmp_path, capsys):
+    import shutil
+
     (tmp_path / "s.toml").write_text(STOPPING)
     assert cli.main(["run", str(tmp_path / "s.toml"), "--out", str(tmp_path / "a"), "--workers", "1"]) == 0
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
     assert cli.main(["explain", str(tmp_path / "a"), "--method", "DiscreteCLF", "--seed", "5", "--run", "7"]) == 0
-    written = tmp_path / "a" / "explain" / "DiscreteCLF-seed-5-run-7"
-    capsys.readouterr()
+    first = tmp_path / "a" / "explain" / "DiscreteCLF-seed-5-run-7"
     stop = 15  # run 7 of seed 5 stops at step 15: the default window is its 10 steps before
-    assert sorted(p.name for p in written.glob("*.png")) == [f"step-{k:03d}.png" for k in range(stop - 10, stop)]
-    assert (written / "run.gif").exists()
+    assert sorted(p.name for p in first.glob("*.png")) == [f"step-{k:03d}.png" for k in range(stop - 10, stop)]
+    kept = {p: p.read_bytes() for p in (tmp_path / "a").rglob("*") if p.is_file()}
+    capsys.readouterr()
     assert cli.main(["audit", str(tmp_path / "a"), "--method", "DiscreteCLF", "--particles", "2000"]) == 0
     report = capsys.readouterr().out
+    assert all(p.read_bytes() == data for p, data in kept.items())  # nothing written before is changed
     assert "### What the planner anticipated before each stop" in report
-    assert f"({written}/step-{stop - 1:03d}.md) (written)" in report
-    assert "--seed 5 --run 1`" in report and "--seed 5 --run 6`" in report  # the other stops: their commands
+    for run, stop in ((1, 36), (6, 23), (7, 15)):  # the seed's stopped runs, each explained once
+        folder = tmp_path / "a" / "explain" / f"DiscreteCLF-seed-5-run-{run}"
+        assert f"({folder}/step-{stop - 1:03d}.md) (written)" in report
+        assert (folder / "run.gif").exists() and (folder / f"step-{stop - 1:03d}.md").exists()
+        assert f"--seed 5 --run {run}`" in report
+    assert "P(true side), the particle-filter reference" in (tmp_path / "a" / "explain" / "DiscreteCLF-seed-5-run-6"
+                                                              / "step-022.md").read_text()
+    before = {p: p.read_bytes() for p in (tmp_path / "b").rglob("*") if p.is_file()}
+    assert cli.main(["audit", str(tmp_path / "b"), "--method", "DiscreteCLF", "--particles", "2000",
+                     "--no-explain"]) == 0
+    assert "(not written (audit --no-explain))" in capsys.readouterr().out
+    assert {p: p.read_bytes() for p in (tmp_path / "b").rglob("*") if p.is_file()} == before  # only read

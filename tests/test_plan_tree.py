@@ -97,8 +97,10 @@ def test_the_plans_tree_equals_a_filterpy_recursion_node_by_node(rule, horizon, 
         assert float(tree.control[0, 0]) == float(result.input[b, 0])
         assert tree.candidate_names == ("lqg", "warm", "mirrored", "probe+", "probe-")
         assert tree.candidate_costs[tree.chosen] == tree.candidate_costs.min()
-        assert tree.violation.shape == (tree.nodes, 1) and bool(((tree.violation >= 0) & (tree.violation <= 1)).all())
-        assert tree.valid.all() and tree.penalty is None
+        inner = tree.violation[~leaves]  # of the prediction each control leads to; none below a leaf
+        assert tree.violation.shape == (tree.nodes, 1) and bool(((inner >= 0) & (inner <= 1)).all())
+        assert torch.isnan(tree.violation[leaves]).all() and torch.equal(inner[:, 0], tree.violation_mixture[~leaves])
+        assert tree.valid.all() and tree.penalty is None and tree.held is None and not tree.failed
 
 
 def hypotheses_nodes(ukf, weights, components, horizon, start, control_of):
@@ -200,3 +202,75 @@ def test_keeping_the_tree_changes_nothing_else_and_planners_without_one_say_so()
         LQG(system).plan(belief, 0, keep_tree=True)
     with pytest.raises(ValueError, match="keep_tree must be true or false"):
         planner.plan(belief, 0, keep_tree="yes")
+
+
+def mirror_pair(system):
+    return GaussianMixture(torch.tensor([[0.8, 0.2]], **F64).log(), torch.tensor([[[3.0, 0.1], [-3.0, -0.1]]], **F64),
+                           4 * system.initial_cov.expand(1, 2, 2, 2).clone())
+
+
+@pytest.mark.parametrize("prediction", ["tree", "open-loop", "hypothesis"])
+def test_the_trees_violation_is_what_the_chance_constraint_saw(prediction):
+    """The largest P(violation | component) over the tree's reachable nodes is the plan's own planned violation, on
+    the beliefs its chance constraint was evaluated on; the held hypotheses are those above the floor."""
+    system = tc.systems.tunnel(crash_limit=5.0)
+    chance = tc.ChanceConstraint(epsilon=0.05, method="penalty", prediction=prediction, hypothesis_floor=0.1)
+    planner = ApproxCLF(system, ApproxCLFSettings(horizon=3, measurement_rule=tc.GaussHermite(3), chance=chance),
+                        components=2)
+    result = planner.plan(mirror_pair(system), 0, keep_tree=True)
+    tree = result.trees[0]
+    reach = (tree.path_probability > 0)[:, None] & torch.isfinite(tree.violation)
+    largest = torch.where(reach, tree.violation, torch.full_like(tree.violation, -1.0)).amax(0)
+    assert torch.allclose(largest, result.violation[0], rtol=1e-12, atol=1e-15)
+    assert tree.penalty is not None and bool((tree.penalty[tree.depth < 3] >= 0).all())
+    assert tree.held.shape == (tree.nodes, 2) and bool(tree.held[0].all())  # both roots' weights exceed 0.1
+    assert torch.equal(tree.held[tree.depth < 3], tree.weights[tree.depth < 3] > 0.1) if prediction == "tree" else True
+
+
+@pytest.mark.parametrize("planner, belief", [
+    ("firstdepths", "gaussian"), ("olf", "gaussian"), ("discrete-hypotheses", "mixture"),
+    ("firstdepths-hypotheses", "mixture")])
+def test_plan_trees_add_up_for_every_tree_layout(planner, belief):
+    """Varying branches per depth, no anticipated measurement, an input set over per-node branch weights: each
+    node's value is its stage cost plus its children's, weighted, and the path probabilities sum to 1 per depth."""
+    system = tc.systems.tunnel()
+    ukf = tc.UKF(system, tc.UnscentedSettings.isas())
+    root = mirror_pair(system) if belief == "mixture" else \
+        tc.Gaussian(torch.tensor([[0.8, 0.05]], **F64), system.initial_cov.expand(1, 2, 2))
+    components = 2 if belief == "mixture" else 1
+    built = {"firstdepths": lambda: ApproxCLF(system, ApproxCLFSettings(
+                 horizon=3, measurement_rule=tc.FirstDepths(tc.GaussHermite(3), 1, tc.Expected())), estimator=ukf),
+             "olf": lambda: tc.planners.OLF(system, ApproxCLFSettings(horizon=3), estimator=ukf),
+             "discrete-hypotheses": lambda: DiscreteCLF(system, DiscreteCLFSettings(
+                 horizon=2, measurement_rule=tc.Hypotheses()), estimator=ukf, components=2),
+             "firstdepths-hypotheses": lambda: ApproxCLF(system, ApproxCLFSettings(
+                 horizon=3, measurement_rule=tc.FirstDepths(tc.Hypotheses(), 1, tc.Expected())), estimator=ukf,
+                 components=components)}[planner]()
+    result = built.plan(root, 1, keep_tree=True)
+    tree = result.trees[0]
+    assert torch.allclose(values_by_recursion(tree), tree.value, rtol=1e-12, atol=0)
+    assert abs(tree.expected_cost - float(result.expected_cost[0])) <= 1e-12 * tree.expected_cost
+    for depth in range(tree.horizon + 1):
+        assert abs(float(tree.path_probability[tree.at_depth(depth)].sum()) - 1.0) <= 1e-12
+    assert float(tree.control[0, 0]) == float(result.input[0, 0])
+    if planner == "olf":
+        assert torch.isnan(tree.measurement).all() and tree.nodes == 4
+
+
+def test_keep_tree_and_keep_trees_refuse_what_they_cannot_take():
+    system = tc.systems.tunnel()
+    planner = ApproxCLF(system, ApproxCLFSettings(horizon=2))
+    controller = tc.Controller(system, planner)
+    controller.reset()
+    with pytest.raises(ValueError, match="keep_tree must be true or false"):
+        controller.plan(controller.estimate, 0, keep_tree="no")
+    with pytest.raises(ValueError, match="keep_trees must be a collection of steps"):
+        tc.simulate(system, planner, 1, 2, 0, keep_trees=5)
+    with pytest.raises(ValueError, match=r"keep_trees must be steps in 0..1"):
+        tc.simulate(system, planner, 1, 2, 0, keep_trees=[2])
+    with pytest.raises(ValueError, match="LQG builds no belief tree"):
+        tc.simulate(system, LQG(system), 1, 2, 0, keep_trees=[0])
+    result = tc.simulate(system, planner, 2, 3, 0, keep_trees=[1], stop_after=2)
+    assert set(result.trees) == {1} and len(result.trees[1]) == 2 and result.steps == 2 and not result.complete
+    full = tc.simulate(system, planner, 2, 3, 0)
+    assert torch.equal(full.inputs[:, :2], result.inputs)  # the first steps of the full simulation, bit for bit

@@ -132,10 +132,10 @@ class DiscreteCLF(Planner):
         # one tree search of fixed size: a deadline does not change it
         s = self.settings
         batch = check_belief_batch(belief, self.system.state_dim)
+        penalty = None if self.penalty is None else self.penalty.held_at(belief)
         with torch.no_grad():
             tree = expand_tree(self.ukf, s.measurement_rule, belief.detach(), s.horizon, input_set=self.inputs,
-                               start_step=k, aggregation=s.aggregation,
-                               stage_penalty=None if self.penalty is None else self.penalty.held_at(belief))
+                               start_step=k, aggregation=s.aggregation, stage_penalty=penalty)
         values = torch.where(torch.isfinite(tree.root_values), tree.root_values, torch.full_like(tree.root_values, float("inf")))
         best = values.argmin(-1)
         ok = tree.valid & torch.isfinite(values.amin(-1))
@@ -144,6 +144,6 @@ class DiscreteCLF(Planner):
         if keep_tree:  # the root inputs are the candidates
             trees = tuple(plan_trees(tree, self.ukf, s.measurement_rule, k, s.aggregation, values, best,
                                      tuple(f"u = {u}" for u in self.inputs.tolist()), input_set=self.inputs,
-                                     bound=s.chance.bound if s.chance is not None else "union"))
+                                     penalty=penalty, failed=~ok))
         return PlanResult(input=self.inputs[best], status=status, iterations=torch.zeros(batch, dtype=torch.int64, device=belief.device),
                           expected_cost=tree.expected_cost, trees=trees)

@@ -7,7 +7,8 @@ side of the tunnel. For every safety stop it lists the steps before the point of
 constant input at the bounds keeps the noise-free true state safe) with the weight each put on the true side, and,
 where the planner recorded it (a chance-constrained ApproxCLF), what its plan predicted it risked there: the largest
 P(violation | component) over the horizon among the components of the belief it planned on that lie on the true side.
-Nothing in DIR is written.
+Nothing in DIR is changed: for a tree planner the last 10 plans before each stop are explained (``explain``) into new
+folders under DIR/explain/ (``--no-explain``: not), and the report links them.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import hashlib
 import json
 import math
 import re
+import shlex
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -221,8 +223,10 @@ def _largest(errors: torch.Tensor) -> str:
     return f"{float(errors.max()):.3f}" if errors.numel() else "-"
 
 
-def audit_markdown(folder: Path, method: str, particles: int = 100_000) -> str:
-    """The audit of ``method`` in ``folder`` as markdown (see the module docstring)."""
+def audit_markdown(folder: Path, method: str, particles: int = 100_000, explain: bool = True) -> str:
+    """The audit of ``method`` in ``folder`` as markdown (see the module docstring). With ``explain`` (and a tree
+    planner) each stopped run's last 10 plans before its stop are explained into ``folder/explain/`` (new folders
+    only: one that holds files already is linked as it is)."""
     lines = [f"# Audit of {method} in {folder}", "",
              f"Reference: a bootstrap particle filter of {particles:,} particles on the rebuilt measurements. "
              "Error: |P_filter(event) - P_reference(event)| at every step a run ran, the event a'x > b below. "
@@ -232,6 +236,7 @@ def audit_markdown(folder: Path, method: str, particles: int = 100_000) -> str:
              f"| seed | steps | within {TOLERANCE} | runs with an error > 0.1 | largest error | own filter |",
              "|---|---|---|---|---|---|"]
     stops, pooled, started_unsafe, event, explainable = [], [], 0, None, False
+    unexplained: dict[int, str | None] = {}  # seed: why its stops could not be explained (None: they were)
     files, foreign = own_files(folder, method, seed_files(folder, method))
     seeds = set(seed_files(folder, method))
     foreign += [f"{path} (not a seed file)" for path in sorted((Path(folder) / "methods" / slug(method)).iterdir())
@@ -249,8 +254,11 @@ def audit_markdown(folder: Path, method: str, particles: int = 100_000) -> str:
         own = "not replayed" if audit.own_filter is None else f"{audit.own_filter:.1e}"
         lines.append(f"| {audit.seed} | {int(ok.sum())} | {_share(errors)} | {int((worst > 0.1).sum())} of "
                      f"{audit.result.runs} | {_largest(errors)} | {own} |")
-        stops.extend(stop_rows(audit))
+        rows = stop_rows(audit)
+        stops.extend(rows)
         explainable = audit.keeps_trees
+        if explain and explainable and rows:
+            unexplained[audit.seed] = _explain_stops(folder, method, audit, rows)
         started_unsafe += int((audit.result.stop_step == 0).sum())
     everything = torch.cat(pooled)
     lines.append(f"| all | {everything.numel()} | {_share(everything)} | | {_largest(everything)} | |")
@@ -277,11 +285,37 @@ def audit_markdown(folder: Path, method: str, particles: int = 100_000) -> str:
                          f"{row['filter_true_side']:.3f} | {planned} | {'no return' if row['lost'] else ''} |")
     if stops and explainable:
         lines += ["", "### What the planner anticipated before each stop", "",
-                  "`torchclf explain` replans the 10 steps before a stop and draws each plan's tree (figures, notes, an "
-                  "animation) into the folder named here:", ""]
+                  "The 10 plans before each stop, replanned bit for bit by `torchclf explain` (each plan's tree as a "
+                  "figure and a note, and an animation), in the folder named here:", ""]
         for seed, run, stop in sorted({(row["seed"], row["run"], row["stop"]) for row in stops}):
-            out = Path(folder) / "explain" / f"{slug(method)}-seed-{seed}-run-{run}"
-            done = " (written)" if (out / f"step-{stop - 1:03d}.md").exists() else ""
-            lines.append(f"- seed {seed}, run {run}, stop at step {stop}: [{out}]({out}/step-{stop - 1:03d}.md){done}: "
-                         f"`torchclf explain {folder} --method '{method}' --seed {seed} --run {run}`")
+            out = explain_folder(folder, method, seed, run)
+            written = (out / f"step-{stop - 1:03d}.md").exists()
+            why = unexplained.get(seed)
+            state = "written" if written else f"not written: {why}" if why else "not written (audit --no-explain)"
+            lines.append(f"- seed {seed}, run {run}, stop at step {stop}: [{out}]({out}/step-{stop - 1:03d}.md) "
+                         f"({state}); `torchclf explain {shlex.quote(str(folder))} --method {shlex.quote(method)} "
+                         f"--seed {seed} --run {run}`")
     return "\n".join(lines) + "\n"
+
+
+def explain_folder(folder: Path, method: str, seed: int, run: int) -> Path:
+    """Where ``torchclf explain`` and ``audit`` write a run's explanation by default."""
+    return Path(folder) / "explain" / f"{slug(method)}-seed-{seed}-run-{run}"
+
+
+def _explain_stops(folder: Path, method: str, audit: SeedAudit, rows: list[dict]) -> str | None:
+    """Explain the last 10 plans before each stop of ``audit``'s seed whose folder is not written yet (one
+    simulation for all of them, with the audit's particle filter as the reference). Returns None, or why not."""
+    from .explain import explain_seed
+
+    runs = sorted({row["run"] for row in rows})
+    outs = {run: explain_folder(folder, method, audit.seed, run) for run in runs}
+    todo = {run: None for run, out in outs.items() if not (out.exists() and any(out.iterdir()))}
+    if not todo:
+        return None
+    try:
+        explain_seed(folder, method, audit.seed, todo, {run: outs[run] for run in todo},
+                     reference=(audit.reference, audit.event))
+    except (ConfigError, ResultsError) as error:
+        return str(error)
+    return None

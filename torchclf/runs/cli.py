@@ -234,6 +234,8 @@ def main(argv=None) -> int:
     audit.add_argument("results", type=Path)
     audit.add_argument("--method", required=True, help="the method's name in the results folder")
     audit.add_argument("--particles", type=int, default=100_000, help="particles of the reference filter")
+    audit.add_argument("--no-explain", action="store_true", help="only read DIR: do not explain the plans before "
+                                                                  "each stop into DIR/explain/")
     explain = commands.add_parser("explain", help="replan steps of one recorded run and draw the trees its planner "
                                                   "anticipated: plan figures, notes, an animation")
     explain.add_argument("results", type=Path)
@@ -264,16 +266,16 @@ def main(argv=None) -> int:
             if args.particles < 2:
                 raise ConfigError(f"--particles {args.particles}: must be at least 2")
             try:
-                print(audit_markdown(args.results, args.method, args.particles), end="")
+                print(audit_markdown(args.results, args.method, args.particles, explain=not args.no_explain), end="")
             except ValueError as error:  # a record that cannot be replayed, or a particle filter too large
                 raise ConfigError(f"audit: {error}") from None
         elif args.command == "explain":
-            from .experiment import slug
+            from .audit import explain_folder
             from .explain import explain_run, parse_steps
 
             if args.particles is not None and args.particles < 2:
                 raise ConfigError(f"--particles {args.particles}: must be at least 2")
-            out = args.out or args.results / "explain" / f"{slug(args.method)}-seed-{args.seed}-run-{args.run}"
+            out = args.out or explain_folder(args.results, args.method, args.seed, args.run)
             steps = None if args.steps is None else parse_steps(args.steps)
             explained = explain_run(args.results, args.method, args.seed, args.run, out, steps, args.particles)
             for path in [*explained.figures, *explained.notes, explained.animation, explained.video]:

@@ -76,8 +76,17 @@ def explain_run(folder: Path, method: str, seed: int, run: int, out: Path, steps
     """Replan steps ``steps`` (a, b: a..b-1; default ``default_window``) of ``run`` of ``method``'s seed file in the
     results ``folder`` and write the plan figures, notes and animation into ``out`` (module docstring). Refuses
     (ConfigError) before writing anything: a missing folder, method, seed or run, steps the run did not plan, a
-    planner without trees, and an ``out`` that is not an empty or new folder."""
-    folder, out = Path(folder), Path(out)
+    planner without trees, and an ``out`` that is not an empty or new folder. ``particles``: also the particle-filter
+    reference's P(true side), from a filter of that many particles."""
+    return explain_seed(folder, method, seed, {run: steps}, {run: out}, particles=particles, animate=animate)[run]
+
+
+def explain_seed(folder: Path, method: str, seed: int, windows: dict, outs: dict, particles: int | None = None,
+                 animate: bool = True, reference=None) -> dict[int, Explained]:
+    """``explain_run`` for several runs of one seed file at once (one simulation): ``windows`` {run: (a, b) or None
+    for ``default_window``}, ``outs`` {run: folder}. ``reference``: the particle filter's (P(event) [R, T+1], event)
+    where the caller has it (``torchclf audit``), else computed with ``particles`` (None: none)."""
+    folder = Path(folder)
     files = {int(p.stem.split("-")[1]): p for p in seed_files(folder, method)}
     if seed not in files:
         raise ConfigError(f"{folder}: {method} has no simulation file of seed {seed} (seeds: {sorted(files)})")
@@ -89,46 +98,58 @@ def explain_run(folder: Path, method: str, seed: int, run: int, out: Path, steps
     record = json.loads(path.read_text())
     check_seal(record, path, ResultsError)
     recorded = SimulationResult.from_dict(record["result"])
+    if not recorded.complete:
+        raise ResultsError(f"{path}: an interrupted simulation; resume the run before explaining it")
     config = config_from_record(record["config"], str(path))
     entry = next((m for m in methods_of(config) if m.label == record["label"]), None)
     if entry is None:
         raise ResultsError(f"{path}: its method {record['label']!r} is not among its config's methods")
-    if isinstance(run, bool) or not isinstance(run, int) or not 0 <= run < recorded.runs:
-        raise ConfigError(f"--run: expected a run in 0..{recorded.runs - 1}, got {run!r}")
-    a, b = steps if steps is not None else default_window(recorded, run)
-    planned = int(torch.isfinite(recorded.inputs[run]).all(-1).sum())
-    if b > planned or a >= b:
-        raise ConfigError(f"--steps {a}:{b}: run {run} of seed {seed} planned steps 0..{planned - 1}"
-                          + (" (it stopped at step 0)" if planned == 0 else ""))
+    chosen = {}
+    for run, steps in windows.items():
+        if isinstance(run, bool) or not isinstance(run, int) or not 0 <= run < recorded.runs:
+            raise ConfigError(f"--run: expected a run in 0..{recorded.runs - 1}, got {run!r}")
+        a, b = steps if steps is not None else default_window(recorded, run)
+        planned = int(torch.isfinite(recorded.inputs[run]).all(-1).cumprod(0).sum())  # the steps before any gap
+        if b > planned or a >= b:
+            raise ConfigError(f"--steps {a}:{b}: run {run} of seed {seed} planned steps 0..{planned - 1}"
+                              + (" (it stopped at step 0)" if planned == 0 else ""))
+        out = Path(outs[run])
+        if out.is_symlink() and not out.exists():
+            raise ConfigError(f"{out}: a link to nothing; explain writes only into a new or empty folder")
+        if out.exists() and (not out.is_dir() or any(out.iterdir())):
+            raise ConfigError(f"{out}: exists and is not an empty folder; explain writes only into a new or empty one")
+        chosen[run] = (a, b, out)
     system = config.make_system()
     planner = entry.build(system.model)
     if not getattr(planner, "keeps_trees", False):
         raise ConfigError(f"{method}: {planner.name} builds no belief tree, so there is no plan to explain")
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise ConfigError(f"{out}: exists and is not an empty folder; explain writes only into a new or empty one")
     ex = config.experiment
+    last = max(b for _, b, _ in chosen.values())
+    kept = sorted({k for a, b, _ in chosen.values() for k in range(a, b)})
     again = simulate(system, planner, ex.runs, ex.steps, seed, estimator=entry.build_estimator(system.model),
-                     keep_trees=range(a, b), stop_after=b)
-    _check_same(again, recorded, b, path)
-    reference = None
-    if particles is not None:
+                     keep_trees=kept, stop_after=last)
+    _check_same(again, recorded, last, path)
+    if reference is None and particles is not None:
         audit = audit_seed(path, particles)
         reference = (audit.reference, audit.event)
-    out.mkdir(parents=True, exist_ok=True)
-    figures, notes = [], []
-    for k in range(a, b):
-        tree = again.trees[k][run]
-        title = f"{method}, seed {seed}, run {run}: the plan at step {k} (expected cost {tree.expected_cost:.3f})"
-        figure = out / f"step-{k:03d}.png"
-        plan_figure(tree, system, figure, title=title)
-        figures.append(figure)
-        note = out / f"step-{k:03d}.md"
-        note.write_text(step_markdown(tree, system, recorded, run, k, method, seed, reference))
-        notes.append(note)
-    animation = video = None
-    if animate:
-        animation, video = write_animation(again, recorded, system, run, range(a, b), out)
-    return Explained(list(range(a, b)), figures, notes, animation, video, again)
+    explained = {}
+    for run, (a, b, out) in chosen.items():
+        out.mkdir(parents=True, exist_ok=True)
+        figures, notes = [], []
+        for k in range(a, b):
+            tree = again.trees[k][run]
+            title = f"{method}, seed {seed}, run {run}: the plan at step {k} (expected cost {tree.expected_cost:.3f})"
+            figure = out / f"step-{k:03d}.png"
+            plan_figure(tree, system, figure, title=title)
+            figures.append(figure)
+            note = out / f"step-{k:03d}.md"
+            note.write_text(step_markdown(tree, system, recorded, run, k, method, seed, reference))
+            notes.append(note)
+        animation = video = None
+        if animate:
+            animation, video = write_animation(again, recorded, system, run, range(a, b), out)
+        explained[run] = Explained(list(range(a, b)), figures, notes, animation, video, again)
+    return explained
 
 
 def _check_same(again: SimulationResult, recorded: SimulationResult, steps: int, path: Path) -> None:
@@ -156,7 +177,9 @@ def step_markdown(tree, system, recorded: SimulationResult, run: int, k: int, me
     lines += [f"- true state: {', '.join(f'{v:.4g}' for v in x)}; applied input (recorded = replanned): "
               f"{', '.join(f'{v:.4g}' for v in u)}",
               f"- expected cost of the plan: {tree.expected_cost:.4f} ({tree.nodes} nodes, horizon {tree.horizon})",
-              f"- winning candidate: '{tree.candidate_names[tree.chosen]}' of {len(tree.candidate_costs)}"]
+              f"- winning candidate: '{tree.candidate_names[tree.chosen]}' of {len(tree.candidate_costs)}"
+              + (" (every candidate failed: the plan applied its LQG start's first input instead)" if tree.failed
+                 else "")]
     lines += ["", "| candidate | expected cost |", "|---|---|"]
     lines += [f"| {name}{' (chosen)' if i == tree.chosen else ''} | {float(cost):.4f} |"
               for i, (name, cost) in enumerate(zip(tree.candidate_names, tree.candidate_costs))]
@@ -171,8 +194,13 @@ def step_markdown(tree, system, recorded: SimulationResult, run: int, k: int, me
             now = f"{float(tree.violation[0, c]):.3g}"
             reachable = (tree.path_probability > 0) & torch.isfinite(tree.violation[:, c])
             largest = f"{float(tree.violation[reachable, c].max()):.3g}" if bool(reachable.any()) else "-"
+        held = "" if tree.held is None else (" (held)" if bool(tree.held[0, c]) else " (released)")
         mean = ", ".join(f"{v:.3g}" for v in tree.means[0, c].tolist())
-        lines.append(f"| {c} | {float(weights[c]):.4f} | {mean} | {now} | {largest} |")
+        lines.append(f"| {c}{held} | {float(weights[c]):.4f} | {mean} | {now} | {largest} |")
+    lines += ["", "P(violation) is that of the belief a node's control leads to (the next step's prediction, or the "
+              "belief the chance constraint is evaluated on); 'now' is the root's, the largest over every node the "
+              "plan can reach." + (" Held: the chance constraint holds that hypothesis on its own." if tree.held
+                                   is not None else "")]
     if reference is not None:
         probability, event = reference
         side = bool(event.holds(recorded.true_states[run, k].to(torch.float64)))

@@ -379,10 +379,13 @@ def simulate(system: System, planner: Planner, runs: int, steps: int, seed: int,
     if stop_after is not None and (isinstance(stop_after, bool) or not isinstance(stop_after, int)
                                    or not 1 <= stop_after <= steps):
         raise ValueError(f"simulate: stop_after must be an integer in 1..{steps} or None, got {stop_after!r}")
+    if isinstance(keep_trees, (int, str)) or (keep_trees is not None and not hasattr(keep_trees, "__iter__")):
+        raise ValueError(f"simulate: keep_trees must be a collection of steps (e.g. range(3, 6)) or None, got "
+                         f"{keep_trees!r}")
     keep_trees = set() if keep_trees is None else set(keep_trees)
     if any(isinstance(k, bool) or not isinstance(k, int) or not 0 <= k < steps for k in keep_trees):
         raise ValueError(f"simulate: keep_trees must be steps in 0..{steps - 1}, got {sorted(keep_trees, key=str)}")
-    if keep_trees and not planner.keeps_trees:
+    if keep_trees and not getattr(planner, "keeps_trees", False):
         raise ValueError(f"simulate: {planner.name} builds no belief tree, so keep_trees has none to keep")
     lookahead = getattr(getattr(planner, "settings", None), "horizon", 0) or 0  # the planners' look beyond steps
     for checked in {id(system): system, id(system.model): system.model}.values():

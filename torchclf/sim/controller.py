@@ -289,6 +289,8 @@ class Controller:
         """Plan on ``belief`` [B] at step ``k``; keeps the ``PlanResult`` and the input (clipped to the bounds), the
         next prediction's input. Returns the input [B, m]. ``keep_tree``: as ``Planner.plan``."""
         k = check_step(k, "Controller.plan")
+        if not isinstance(keep_tree, bool):
+            raise ValueError(f"Controller.plan: keep_tree must be true or false, got {keep_tree!r}")
         # a planner of one's own may override plan(belief, k) without a deadline or keep_tree: each is passed only
         # when asked for
         options = {} if deadline is None else {"deadline": deadline}

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ..beliefs.chance import component_violation_log_probabilities
+from ..beliefs.chance import ChancePenalty, component_violation_log_probabilities, violation_probability
 from ..beliefs.gaussian import Gaussian
 from ..beliefs.mixture import GaussianMixture
 from ..filters.gaussian_sum import GaussianSumUKF
@@ -65,8 +65,15 @@ class PlanTree:
     value: Tensor
     """[V] the node's cost-to-go V_d; the root's is the plan's expected cost."""
     violation: Tensor | None
-    """[V, K] P(violation | component) of the state constraints under the node's belief at its step (NaN for an
-    unused slot); None for a system without state constraints."""
+    """[V, K] P(violation | component) of the state constraints at step k + d + 1 under the belief the node's
+    control leads to: its prediction, or, with a chance constraint, the belief that constraint was evaluated on
+    (``expand_tree``'s ``penalty_prediction``: the prediction, open-loop or per hypothesis). NaN at the leaves and
+    for an unused slot; None for a system without state constraints."""
+    violation_mixture: Tensor | None
+    """[V] P(violation) of that whole belief (what a chance constraint without ``hypothesis_floor`` bounds)."""
+    held: Tensor | None
+    """[V, K] bool: the components a per-hypothesis chance constraint holds there (heavier than its floor at the
+    node, or with floor_at = "root" at the root); None without such a constraint."""
     valid: Tensor
     """[V] bool: the node's belief stayed positive definite."""
     candidate_costs: Tensor
@@ -75,7 +82,10 @@ class PlanTree:
     candidate_names: tuple[str, ...]
     """[C] what each candidate is."""
     chosen: int
-    """The index of the candidate the plan applies."""
+    """The index of the candidate whose controls the tree holds."""
+    failed: bool = False
+    """True where no candidate evaluated to finite numbers: the plan then applied its LQG start's first input, not
+    this tree's root control."""
 
     @property
     def nodes(self) -> int:
@@ -87,6 +97,8 @@ class PlanTree:
 
     @property
     def expected_cost(self) -> float:
+        """The root's value: the plan's expected cost on the exact model, up to rounding (the plan may evaluate it in
+        another batch, or compiled)."""
         return float(self.value[0])
 
     def at_depth(self, depth: int) -> Tensor:
@@ -101,12 +113,15 @@ class PlanTree:
 def plan_trees(tree: BeliefTree, ukf: UKF, rule: MeasurementRule, k: int, aggregation: Aggregation,
                candidate_costs: Tensor, chosen: Tensor, candidate_names: tuple[str, ...], *,
                controls: Tensor | None = None, input_set: Tensor | None = None, system=None,
-               bound: str = "union") -> list[PlanTree]:
-    """The ``PlanTree`` of each root [B] of ``tree`` (rolled out by ``expand_tree`` with ``ukf``, ``rule`` and
-    ``aggregation`` from step k, with ``controls`` [B, N or T, m] or an ``input_set`` [M, m]).
+               penalty: ChancePenalty | None = None, failed: Tensor | None = None) -> list[PlanTree]:
+    """The ``PlanTree`` of each root [B] of ``tree`` (rolled out by ``expand_tree`` with ``ukf``, ``rule``,
+    ``aggregation`` and the chance ``penalty`` from step k, with ``controls`` [B, N or T, m] or an ``input_set``
+    [M, m]).
 
-    candidate_costs [B, C] and chosen [B] are the plan's candidates and its choice. P(violation) is evaluated under
-    the state constraints of ``system`` (default ``ukf.system``), combined over half-spaces by ``bound``."""
+    candidate_costs [B, C] and chosen [B] are the plan's candidates and its choice, ``failed`` [B] where no
+    candidate evaluated. P(violation) is evaluated under the state constraints of ``system`` (default
+    ``ukf.system``), combined over half-spaces by the penalty's bound (without one, Boole's "union")."""
+    bound = "union" if penalty is None else penalty.bound
     system = system or ukf.system
     roots = tree.beliefs[0]
     batch, horizon = roots.batch_shape[0], tree.horizon
@@ -122,7 +137,7 @@ def plan_trees(tree: BeliefTree, ukf: UKF, rule: MeasurementRule, k: int, aggreg
         path = torch.ones(batch, 1, dtype=roots.dtype, device=roots.device)
         parts: dict[str, list[Tensor]] = {name: [] for name in (
             "depth", "parent", "measurement", "branch_weight", "path", "control", "stage", "penalty", "value",
-            "index")}
+            "index", "violation", "violation_mixture", "held")}
         start = 0  # the breadth-first index of depth d's first node
         nan = math.nan
         p, m = system.measurement_dim, system.input_dim
@@ -140,6 +155,13 @@ def plan_trees(tree: BeliefTree, ukf: UKF, rule: MeasurementRule, k: int, aggreg
                 parts["control"].append(torch.full((batch, width, m), nan, dtype=roots.dtype, device=roots.device))
                 if tree.penalties is not None:
                     parts["penalty"].append(torch.full((batch, width), nan, dtype=roots.dtype, device=roots.device))
+                if system.state_constraints is not None:
+                    K = parts["violation"][-1].shape[-1]
+                    parts["violation"].append(torch.full((batch, width, K), nan, dtype=roots.dtype, device=roots.device))
+                    parts["violation_mixture"].append(torch.full((batch, width), nan, dtype=roots.dtype,
+                                                                 device=roots.device))
+                    if parts["held"]:
+                        parts["held"].append(torch.zeros(batch, width, K, dtype=torch.bool, device=roots.device))
                 break
             stage = tree.stage_costs[d].expand(batch, -1, choices)  # [B, nodes_d, C]
             L = branches[d]
@@ -157,6 +179,14 @@ def plan_trees(tree: BeliefTree, ukf: UKF, rule: MeasurementRule, k: int, aggreg
                 parts["penalty"].append(tree.penalties[d].expand(batch, -1, choices)[rows, kept, choice])
             branch = weights[rows, kept, choice]  # [B, V_d, L]
             predicted = _select(tree.predicted[d], batch, stage.shape[1], choices, rows, kept, choice)
+            if system.state_constraints is not None:  # on what the chance constraint saw, else on the prediction
+                constrained = predicted if tree.penalized is None else \
+                    _select(tree.penalized[d], batch, stage.shape[1], choices, rows, kept, choice)
+                probability, mixture_probability, held = _violation(constrained, system, k + d + 1, bound, penalty)
+                parts["violation"].append(probability)
+                parts["violation_mixture"].append(mixture_probability)
+                if held is not None:
+                    parts["held"].append(held)
             here = rule.at_depth(d)
             if here.updates:
                 prediction = filters.predict_measurement(predicted, k + d + 1)
@@ -177,9 +207,6 @@ def plan_trees(tree: BeliefTree, ukf: UKF, rule: MeasurementRule, k: int, aggreg
         moments = [b.moments() if isinstance(b, GaussianMixture) else b for b in beliefs]
         mean = torch.cat([b.mean for b in moments], dim=1)
         cov = torch.cat([b.cov for b in moments], dim=1)
-        violation = None
-        if system.state_constraints is not None:
-            violation = torch.cat([_violation(b, system, k + d, bound) for d, b in enumerate(beliefs)], dim=1)
     trees = []
     for b in range(batch):
         trees.append(PlanTree(
@@ -187,9 +214,11 @@ def plan_trees(tree: BeliefTree, ukf: UKF, rule: MeasurementRule, k: int, aggreg
             branch_weight=joined["branch_weight"][b], path_probability=joined["path"][b], weights=weights[b],
             means=means[b], covs=covs[b], mean=mean[b], cov=cov[b], control=joined["control"][b],
             stage_cost=joined["stage"][b], penalty=joined["penalty"][b] if "penalty" in joined else None,
-            value=joined["value"][b], violation=None if violation is None else violation[b], valid=valid[b],
+            value=joined["value"][b], violation=joined["violation"][b] if "violation" in joined else None,
+            violation_mixture=joined["violation_mixture"][b] if "violation_mixture" in joined else None,
+            held=joined["held"][b] if "held" in joined else None, valid=valid[b],
             candidate_costs=candidate_costs[b].detach().clone(), candidate_names=tuple(candidate_names),
-            chosen=int(chosen[b])))
+            chosen=int(chosen[b]), failed=bool(failed[b]) if failed is not None else False))
     return trees
 
 
@@ -223,9 +252,18 @@ def _components(beliefs: list) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     return tuple(torch.cat(parts, dim=1) for parts in (weights, means, covs, valid))
 
 
-def _violation(belief, system, k: int, bound: str) -> Tensor:
-    """P(violation | component) [B, V, K] of beliefs [B, V] at step k; NaN for an unused component."""
+def _violation(belief, system, k: int, bound: str, penalty) -> tuple[Tensor, Tensor, Tensor | None]:
+    """P(violation | component) [B, V, K] (NaN for an unused component), P(violation) [B, V] of beliefs [B, V] at
+    step k, and the components a per-hypothesis ``penalty`` holds [B, V, K] (None if it holds none one by one)."""
     A, b = system.state_constraints.at(k)
     mixture = belief if isinstance(belief, GaussianMixture) else GaussianMixture.from_gaussian(belief)
     probability = component_violation_log_probabilities(mixture, A, b, bound).exp()
-    return torch.where(mixture.log_weights == -math.inf, torch.full_like(probability, math.nan), probability)
+    probability = torch.where(mixture.log_weights == -math.inf, torch.full_like(probability, math.nan), probability)
+    total = violation_probability(belief, A, b, bound)
+    held = None
+    if penalty is not None and penalty.per_hypothesis(belief):
+        weights = torch.softmax(belief.log_weights, -1)
+        held = weights > penalty.hypothesis_floor
+        if penalty.root_held is not None:
+            held = held | penalty.root_held[:, None, :]
+    return probability, total, held

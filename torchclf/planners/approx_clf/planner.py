@@ -521,8 +521,7 @@ class ApproxCLF(Planner):
                 tree = expand_tree(self.ukf, s.measurement_rule, belief, s.horizon, controls=chosen, start_step=k,
                                    aggregation=s.aggregation, stage_penalty=penalty)
             trees = tuple(plan_trees(tree, self.ukf, s.measurement_rule, k, s.aggregation, ranked, best,
-                                     CANDIDATE_KINDS[:K], controls=chosen,
-                                     bound=s.chance.bound if s.chance is not None else "union"))
+                                     CANDIDATE_KINDS[:K], controls=chosen, penalty=penalty, failed=failed))
         return PlanResult(input=self.system.clip_input(u), status=status, iterations=result.iterations[pick],
                           expected_cost=final_cost[pick], history=history, history_gamma=gammas, violation=violation,
                           trees=trees)
