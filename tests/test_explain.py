@@ -86,6 +86,15 @@ def test_explain_refuses_bad_requests_before_writing_anything(results, tmp_path,
     assert "planned steps 0..4" in refused("--method", "ApproxCLF", "--seed", "2", "--run", "0", "--steps", "3:9")
     assert "--steps: expected a:b" in refused("--method", "ApproxCLF", "--seed", "2", "--run", "0", "--steps", "x")
     assert "builds no belief tree" in refused("--method", "LQG", "--seed", "2", "--run", "0")
+    (tmp_path / "nowhere").symlink_to(tmp_path / "missing")
+    assert cli.main(["explain", str(results), "--method", "ApproxCLF", "--seed", "2", "--run", "0",
+                     "--out", str(tmp_path / "nowhere")]) == 2
+    assert "a link" in capsys.readouterr().err and not (tmp_path / "missing").exists()
+    (tmp_path / "afile").write_text("mine")
+    for out in (tmp_path / "afile", tmp_path / "afile" / "below"):
+        assert cli.main(["explain", str(results), "--method", "ApproxCLF", "--seed", "2", "--run", "0",
+                         "--out", str(out)]) == 2
+        assert capsys.readouterr().err and (tmp_path / "afile").read_text() == "mine"
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "keep.txt").write_text("mine")
     assert cli.main(["explain", str(results), "--method", "ApproxCLF", "--seed", "2", "--run", "0",
@@ -154,3 +163,27 @@ def test_audit_explains_each_stop_by_default_and_links_it(tmp_path, capsys):
                      "--no-explain"]) == 0
     assert "(not written (audit --no-explain))" in capsys.readouterr().out
     assert {p: p.read_bytes() for p in (tmp_path / "b").rglob("*") if p.is_file()} == before  # only read
+
+
+def test_audit_keeps_its_report_when_an_explanation_fails_and_leaves_other_windows_alone(tmp_path, capsys,
+                                                                                      monkeypatch):
+    from torchclf.runs import explain
+
+    (tmp_path / "s.toml").write_text(STOPPING)
+    assert cli.main(["run", str(tmp_path / "s.toml"), "--out", str(tmp_path / "a"), "--workers", "1"]) == 0
+    assert cli.main(["explain", str(tmp_path / "a"), "--method", "DiscreteCLF", "--seed", "5", "--run", "7",
+                     "--steps", "0:2"]) == 0
+    other = tmp_path / "a" / "explain" / "DiscreteCLF-seed-5-run-7"
+    kept = {p: p.read_bytes() for p in other.iterdir()}
+
+    def broken(*args, **kwargs):  # a figure that cannot be drawn, after the others were
+        raise RuntimeError("no figure today")
+
+    monkeypatch.setattr(explain, "plan_figure", broken)
+    capsys.readouterr()
+    assert cli.main(["audit", str(tmp_path / "a"), "--method", "DiscreteCLF", "--particles", "500"]) == 0
+    report = capsys.readouterr().out
+    assert "not written: RuntimeError: no figure today" in report and "## Safety stops" in report
+    assert "holds another window of steps" in report
+    assert {p: p.read_bytes() for p in other.iterdir()} == kept
+    assert sorted(p.name for p in (tmp_path / "a" / "explain").iterdir()) == [other.name]  # nothing half-written

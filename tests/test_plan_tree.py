@@ -223,8 +223,29 @@ def test_the_trees_violation_is_what_the_chance_constraint_saw(prediction):
     largest = torch.where(reach, tree.violation, torch.full_like(tree.violation, -1.0)).amax(0)
     assert torch.allclose(largest, result.violation[0], rtol=1e-12, atol=1e-15)
     assert tree.penalty is not None and bool((tree.penalty[tree.depth < 3] >= 0).all())
-    assert tree.held.shape == (tree.nodes, 2) and bool(tree.held[0].all())  # both roots' weights exceed 0.1
-    assert torch.equal(tree.held[tree.depth < 3], tree.weights[tree.depth < 3] > 0.1) if prediction == "tree" else True
+    assert tree.held.shape == (tree.nodes, 2)
+    inner = tree.depth < 3
+    if prediction == "tree":  # the prediction keeps the node's weights
+        assert torch.equal(tree.held[inner], tree.weights[inner] > 0.1)
+    else:  # open-loop and per-hypothesis beliefs keep the root's weights (0.8, 0.2)
+        assert bool(tree.held[inner].all())
+    assert not tree.held[~inner].any()
+    assert torch.allclose(tree.violation_mixture[inner], (tree.violation[inner] * (
+        tree.weights[inner] if prediction == "tree" else tree.weights[:1])).sum(-1), rtol=1e-9, atol=1e-15)
+
+
+@pytest.mark.parametrize("floor_at", ["node", "root"])
+def test_a_hypothesis_below_the_floor_is_released_and_the_root_holds_it_with_floor_at_root(floor_at):
+    system = tc.systems.tunnel(crash_limit=5.0)
+    chance = tc.ChanceConstraint(epsilon=0.05, method="penalty", hypothesis_floor=0.1, floor_at=floor_at)
+    planner = ApproxCLF(system, ApproxCLFSettings(horizon=3, chance=chance), components=2)
+    light = GaussianMixture(torch.tensor([[0.95, 0.05]], **F64).log(), mirror_pair(system).means,
+                            mirror_pair(system).covs)
+    tree = planner.plan(light, 0, keep_tree=True).trees[0]
+    inner = tree.depth < 3
+    assert tree.held[0].tolist() == [True, False]  # the 5% hypothesis is below the floor at the root
+    assert torch.equal(tree.held[inner, 1], tree.weights[inner, 1] > 0.1) if floor_at == "node" else \
+        bool(tree.held[inner, 0].all())
 
 
 @pytest.mark.parametrize("planner, belief", [

@@ -237,6 +237,7 @@ def audit_markdown(folder: Path, method: str, particles: int = 100_000, explain:
              "|---|---|---|---|---|---|"]
     stops, pooled, started_unsafe, event, explainable = [], [], 0, None, False
     unexplained: dict[int, str | None] = {}  # seed: why its stops could not be explained (None: they were)
+    to_explain: list[tuple[SeedAudit, list[dict]]] = []
     files, foreign = own_files(folder, method, seed_files(folder, method))
     seeds = set(seed_files(folder, method))
     foreign += [f"{path} (not a seed file)" for path in sorted((Path(folder) / "methods" / slug(method)).iterdir())
@@ -258,8 +259,10 @@ def audit_markdown(folder: Path, method: str, particles: int = 100_000, explain:
         stops.extend(rows)
         explainable = audit.keeps_trees
         if explain and explainable and rows:
-            unexplained[audit.seed] = _explain_stops(folder, method, audit, rows)
+            to_explain.append((audit, rows))
         started_unsafe += int((audit.result.stop_step == 0).sum())
+    for audit, rows in to_explain:  # only once every seed has been read and audited
+        unexplained[audit.seed] = _explain_stops(folder, method, audit, rows)
     everything = torch.cat(pooled)
     lines.append(f"| all | {everything.numel()} | {_share(everything)} | | {_largest(everything)} | |")
     if foreign:  # listed apart, never pooled
@@ -289,9 +292,10 @@ def audit_markdown(folder: Path, method: str, particles: int = 100_000, explain:
                   "figure and a note, and an animation), in the folder named here:", ""]
         for seed, run, stop in sorted({(row["seed"], row["run"], row["stop"]) for row in stops}):
             out = explain_folder(folder, method, seed, run)
-            written = (out / f"step-{stop - 1:03d}.md").exists()
             why = unexplained.get(seed)
-            state = "written" if written else f"not written: {why}" if why else "not written (audit --no-explain)"
+            state = ("written" if (out / f"step-{stop - 1:03d}.md").exists() else
+                     "holds another window of steps (torchclf explain --steps); left as it is" if _holds_files(out) else
+                     f"not written: {why}" if why else "not written (audit --no-explain)")
             lines.append(f"- seed {seed}, run {run}, stop at step {stop}: [{out}]({out}/step-{stop - 1:03d}.md) "
                          f"({state}); `torchclf explain {shlex.quote(str(folder))} --method {shlex.quote(method)} "
                          f"--seed {seed} --run {run}`")
@@ -310,12 +314,21 @@ def _explain_stops(folder: Path, method: str, audit: SeedAudit, rows: list[dict]
 
     runs = sorted({row["run"] for row in rows})
     outs = {run: explain_folder(folder, method, audit.seed, run) for run in runs}
-    todo = {run: None for run, out in outs.items() if not (out.exists() and any(out.iterdir()))}
+    todo = {run: None for run, out in outs.items() if not _holds_files(out)}
     if not todo:
         return None
     try:
         explain_seed(folder, method, audit.seed, todo, {run: outs[run] for run in todo},
                      reference=(audit.reference, audit.event))
-    except (ConfigError, ResultsError) as error:
-        return str(error)
+    except KeyboardInterrupt:
+        raise
+    except Exception as error:  # the audit's report stands without the explanation; say why in it
+        return f"{type(error).__name__}: {error}"
     return None
+
+
+def _holds_files(folder: Path) -> bool:
+    try:
+        return folder.is_dir() and any(folder.iterdir())
+    except OSError:
+        return False

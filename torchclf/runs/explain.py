@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -114,10 +116,13 @@ def explain_seed(folder: Path, method: str, seed: int, windows: dict, outs: dict
             raise ConfigError(f"--steps {a}:{b}: run {run} of seed {seed} planned steps 0..{planned - 1}"
                               + (" (it stopped at step 0)" if planned == 0 else ""))
         out = Path(outs[run])
-        if out.is_symlink() and not out.exists():
-            raise ConfigError(f"{out}: a link to nothing; explain writes only into a new or empty folder")
+        if out.is_symlink():
+            raise ConfigError(f"{out}: a link; explain writes only into a new or empty folder")
         if out.exists() and (not out.is_dir() or any(out.iterdir())):
             raise ConfigError(f"{out}: exists and is not an empty folder; explain writes only into a new or empty one")
+        above = next(parent for parent in out.absolute().parents if parent.exists())
+        if not above.is_dir():
+            raise ConfigError(f"{out}: {above} is a file, not a folder")
         chosen[run] = (a, b, out)
     system = config.make_system()
     planner = entry.build(system.model)
@@ -134,20 +139,27 @@ def explain_seed(folder: Path, method: str, seed: int, windows: dict, outs: dict
         reference = (audit.reference, audit.event)
     explained = {}
     for run, (a, b, out) in chosen.items():
-        out.mkdir(parents=True, exist_ok=True)
-        figures, notes = [], []
-        for k in range(a, b):
-            tree = again.trees[k][run]
-            title = f"{method}, seed {seed}, run {run}: the plan at step {k} (expected cost {tree.expected_cost:.3f})"
-            figure = out / f"step-{k:03d}.png"
-            plan_figure(tree, system, figure, title=title)
-            figures.append(figure)
-            note = out / f"step-{k:03d}.md"
-            note.write_text(step_markdown(tree, system, recorded, run, k, method, seed, reference))
-            notes.append(note)
-        animation = video = None
-        if animate:
-            animation, video = write_animation(again, recorded, system, run, range(a, b), out)
+        # written into a new folder beside ``out`` and renamed at the end: a cut-off explanation leaves no half folder
+        out.parent.mkdir(parents=True, exist_ok=True)
+        partial = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+        try:
+            for k in range(a, b):
+                tree = again.trees[k][run]
+                title = (f"{method}, seed {seed}, run {run}: the plan at step {k} (expected cost "
+                         f"{tree.expected_cost:.3f})")
+                plan_figure(tree, system, partial / f"step-{k:03d}.png", title=title)
+                (partial / f"step-{k:03d}.md").write_text(step_markdown(tree, system, recorded, run, k, method, seed,
+                                                                        reference))
+            written = write_animation(again, recorded, system, run, range(a, b), partial) if animate else (None, None)
+            if out.is_dir():
+                out.rmdir()  # empty (checked above); a file put there since makes this fail, and nothing is lost
+            partial.rename(out)
+        except BaseException:
+            shutil.rmtree(partial, ignore_errors=True)
+            raise
+        figures = [out / f"step-{k:03d}.png" for k in range(a, b)]
+        notes = [out / f"step-{k:03d}.md" for k in range(a, b)]
+        animation, video = (None if path is None else out / path.name for path in written)
         explained[run] = Explained(list(range(a, b)), figures, notes, animation, video, again)
     return explained
 
@@ -178,13 +190,14 @@ def step_markdown(tree, system, recorded: SimulationResult, run: int, k: int, me
               f"{', '.join(f'{v:.4g}' for v in u)}",
               f"- expected cost of the plan: {tree.expected_cost:.4f} ({tree.nodes} nodes, horizon {tree.horizon})",
               f"- winning candidate: '{tree.candidate_names[tree.chosen]}' of {len(tree.candidate_costs)}"
-              + (" (every candidate failed: the plan applied its LQG start's first input instead)" if tree.failed
-                 else "")]
+              + (" (the plan failed numerically: the robot got the planner's fallback input, not this tree's root "
+                 "control)" if tree.failed else "")]
     lines += ["", "| candidate | expected cost |", "|---|---|"]
     lines += [f"| {name}{' (chosen)' if i == tree.chosen else ''} | {float(cost):.4f} |"
               for i, (name, cost) in enumerate(zip(tree.candidate_names, tree.candidate_costs))]
     lines += ["", "## The belief planned on and its hypotheses", "",
-              "| hypothesis | weight | mean | P(violation) now | largest P(violation) over the plan |", "|---|---|---|---|---|"]
+              "| hypothesis | weight | mean | P(violation) after this input | largest P(violation) over the plan |",
+              "|---|---|---|---|---|"]
     weights = tree.weights[0]
     for c in range(weights.shape[0]):
         if float(weights[c]) <= 0:
@@ -198,8 +211,8 @@ def step_markdown(tree, system, recorded: SimulationResult, run: int, k: int, me
         mean = ", ".join(f"{v:.3g}" for v in tree.means[0, c].tolist())
         lines.append(f"| {c}{held} | {float(weights[c]):.4f} | {mean} | {now} | {largest} |")
     lines += ["", "P(violation) is that of the belief a node's control leads to (the next step's prediction, or the "
-              "belief the chance constraint is evaluated on); 'now' is the root's, the largest over every node the "
-              "plan can reach." + (" Held: the chance constraint holds that hypothesis on its own." if tree.held
+              "belief the chance constraint is evaluated on, whose components are the root's); 'after this input' is "
+              "the root's, at step k + 1, the largest over every node the plan can reach." + (" Held: the chance constraint holds that hypothesis on its own." if tree.held
                                    is not None else "")]
     if reference is not None:
         probability, event = reference

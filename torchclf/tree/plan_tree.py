@@ -72,8 +72,9 @@ class PlanTree:
     violation_mixture: Tensor | None
     """[V] P(violation) of that whole belief (what a chance constraint without ``hypothesis_floor`` bounds)."""
     held: Tensor | None
-    """[V, K] bool: the components a per-hypothesis chance constraint holds there (heavier than its floor at the
-    node, or with floor_at = "root" at the root); None without such a constraint."""
+    """[V, K] bool: the components a per-hypothesis chance constraint holds at the belief a node's control leads to
+    (heavier than its floor there, or with floor_at = "root" at the root); False at the leaves, which have no
+    control; None without such a constraint."""
     valid: Tensor
     """[V] bool: the node's belief stayed positive definite."""
     candidate_costs: Tensor
@@ -84,8 +85,9 @@ class PlanTree:
     chosen: int
     """The index of the candidate whose controls the tree holds."""
     failed: bool = False
-    """True where no candidate evaluated to finite numbers: the plan then applied its LQG start's first input, not
-    this tree's root control."""
+    """True where the plan failed numerically (no candidate evaluated to finite numbers, or the tree search's tree
+    lost positive definiteness): its status is ``NUMERICAL_FAILURE`` and the robot got the planner's fallback input,
+    not this tree's root control."""
 
     @property
     def nodes(self) -> int:
