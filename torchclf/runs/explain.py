@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..report.figures import _figure, plan_figure
+from ..report.figures import _decorate, _figure, plan_figure
 from ..sim.closed_loop import SimulationResult, simulate
 from ..sim.replay import HalfSpace
 from .audit import audit_seed, own_files, seed_files
@@ -268,14 +268,8 @@ def write_animation(again: SimulationResult, recorded: SimulationResult, system,
 def _draw_frame(ax, tree, system, true_x: np.ndarray, k: int, i: int, last: int, run: int) -> None:
     ax.clear()
     scenario = system.scenario
-    if scenario is not None and scenario.walls:
-        low, high = scenario.walls
-        span = 0.15 * (high - low)
-        ax.axhspan(high, high + span, color="0.6")
-        ax.axhspan(low - span, low, color="0.6")
-    if scenario is not None and scenario.safety_limits:
-        for value in scenario.safety_limits:
-            ax.axhline(value, color="k", ls="--", lw=0.8)
+    _decorate(ax, {} if scenario is None else {"walls": scenario.walls, "safety_limits": scenario.safety_limits,
+                                               "state_label": scenario.state_label}, line="--")
     steps = tree.step + tree.depth.numpy()
     parent = tree.parent.numpy()
     path_p = tree.path_probability.numpy()
@@ -294,11 +288,9 @@ def _draw_frame(ax, tree, system, true_x: np.ndarray, k: int, i: int, last: int,
     ax.plot(np.arange(k + 1), true_x[:k + 1], "k-", lw=1.5, label="true state")
     ax.plot(k, true_x[k], "k*", ms=10)
     ax.set_xlim(-0.5, last + 0.5)
-    if scenario is not None and scenario.walls:
-        ax.set_ylim(scenario.walls[0] - 0.15 * (scenario.walls[1] - scenario.walls[0]),
-                    scenario.walls[1] + 0.15 * (scenario.walls[1] - scenario.walls[0]))
     ax.set_xlabel("time step k")
-    ax.set_ylabel(scenario.state_label if scenario is not None else f"x_{i}")
+    if scenario is None:
+        ax.set_ylabel(f"x_{i}")
     ax.set_title(f"run {run}, step {k}: the true state, the belief and the planned tree (expected cost "
                  f"{tree.expected_cost:.3f})", fontsize=9)
     ax.legend(fontsize=7, loc="upper left")
