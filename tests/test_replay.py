@@ -167,6 +167,10 @@ def test_audit_compares_the_recorded_beliefs_with_a_particle_filter_and_lists_th
     rows = stop_rows(audit)
     stopped = {run for run in range(12) if audit.result.stop_step[run] > 0}
     assert stopped and {row["run"] for row in rows} == stopped
+    classes = report.split("### Each stop classified")[1].split("| seed |")[0]  # every stopped run, once
+    counts = [int(line.split("|")[2]) for line in classes.splitlines() if line.startswith("| ") and "class |" not in line
+              and "---" not in line]
+    assert len(counts) == 5 and sum(counts) == len(stopped)
     for row in rows:  # the filter's weight on the true side, from the records
         p = float(audit.recorded[row["run"], row["k"]])
         assert row["filter_true_side"] == pytest.approx(p if row["state"][0] > 0 else 1 - p, abs=1e-12)
@@ -300,3 +304,25 @@ def test_audit_pools_only_the_folders_own_simulation_files_and_lists_the_others(
         path.unlink()
     assert cli.main(["audit", str(tmp_path / "a"), "--method", "LQG-GM", "--particles", "100"]) == 2
     assert "none of the simulation files of LQG-GM" in capsys.readouterr().err
+
+
+def test_each_stop_is_classified_at_the_last_step_before_its_point_of_no_return():
+    from torchclf.runs.audit import STOP_CLASSES, classified_stops, classify_stop
+
+    def rows(reference, filter_, no_return_from=3, stop=6, run=0):
+        return [{"seed": 1, "run": run, "stop": stop, "k": k, "no_return_from": no_return_from,
+                 "reference_true_side": reference if k == (no_return_from or stop) - 1 else 0.5,
+                 "filter_true_side": filter_ if k == (no_return_from or stop) - 1 else 0.5} for k in range(stop)]
+
+    cases = {(0.05, 0.0): "irreducible", (0.5, 0.9): "avoidable, filter", (0.5, 0.45): "avoidable, planner",
+             (0.95, 0.99): "avoidable, planner (side known)", (0.15, 0.12): "unclassified",
+             (0.99, 0.3): "avoidable, filter", (0.1, 0.9): "irreducible"}
+    for (reference, filter_), kind in cases.items():
+        found = classify_stop(rows(reference, filter_))
+        assert found["class"] == kind and found["k"] == 2, (reference, filter_, found)
+        assert classify_stop(rows(reference, filter_, no_return_from=None))["k"] == 5  # none found: before the stop
+    assert classify_stop(rows(0.05, 0.0, no_return_from=0))["k"] == 0  # lost from its first step
+    assert classify_stop(rows(math.nan, 0.5))["class"] == "unclassified"
+    both = classified_stops(rows(0.05, 0.0, run=3) + rows(0.5, 0.45, run=4))
+    assert [(c["run"], c["class"]) for c in both] == [(3, "irreducible"), (4, "avoidable, planner")]
+    assert set(cases.values()) <= set(STOP_CLASSES)

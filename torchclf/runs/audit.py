@@ -192,6 +192,52 @@ def stop_rows(audit: SeedAudit, before: int = 10) -> list[dict]:
     return rows
 
 
+STOP_CLASSES = ("irreducible", "avoidable, filter", "avoidable, planner", "avoidable, planner (side known)",
+                "unclassified")
+"""The classes of ``classify_stop``, in the order they are tested."""
+
+
+def classify_stop(rows: list[dict]) -> dict:
+    """The class of one stopped run from its ``stop_rows`` (one run's rows), judged at the decisive step: the last
+    step before its point of no return (the step before the stop where none was found; step 0 where the run was lost
+    from its start). With r the reference's P(true side) and f the filter's there:
+
+    - "irreducible": r <= 0.1, the exact posterior at least 0.9 on the wrong side;
+    - "avoidable, filter": |f - r| > 0.1, the filter off the exact posterior;
+    - "avoidable, planner": 0.2 <= r <= 0.8, the posterior undecided while the state went where no input saves it;
+    - "avoidable, planner (side known)": r > 0.8, the exact posterior and the filter both on the true side;
+    - "unclassified": 0.1 < r < 0.2 (between the classes), or no reference at that step.
+
+    Returns {"seed", "run", "stop", "k", "reference", "filter", "class"}."""
+    first = rows[0]["no_return_from"]
+    by_step = {row["k"]: row for row in rows}
+    k = max(first - 1, 0) if first is not None else rows[0]["stop"] - 1
+    row = by_step.get(k, rows[-1])
+    r, f = row["reference_true_side"], row["filter_true_side"]
+    if not (math.isfinite(r) and math.isfinite(f)):
+        kind = "unclassified"
+    elif r <= 0.1:
+        kind = "irreducible"
+    elif abs(f - r) > 0.1:
+        kind = "avoidable, filter"
+    elif 0.2 <= r <= 0.8:
+        kind = "avoidable, planner"
+    elif r > 0.8:
+        kind = "avoidable, planner (side known)"
+    else:
+        kind = "unclassified"
+    return {"seed": row["seed"], "run": row["run"], "stop": row["stop"], "k": row["k"], "reference": r, "filter": f,
+            "class": kind}
+
+
+def classified_stops(stops: list[dict]) -> list[dict]:
+    """``classify_stop`` of every stopped run among ``stop_rows`` (of any seeds), in their order."""
+    runs: dict[tuple, list[dict]] = {}
+    for row in stops:
+        runs.setdefault((row["seed"], row["run"]), []).append(row)
+    return [classify_stop(rows) for rows in runs.values()]
+
+
 def _planned_true_side(audit: SeedAudit, run: int, k: int, side: bool) -> float | None:
     """The largest planned P(violation | component) at step k of a run among the planned-on belief's components on
     the true state's side of the event (NaN if none lies there). A plan on one Gaussian (a Gaussian estimator's) reports
@@ -286,6 +332,19 @@ def audit_markdown(folder: Path, method: str, particles: int = 100_000, explain:
             lines.append(f"| {row['seed']} | {row['run']} | {row['stop']} | {row['k']} | "
                          f"{', '.join(f'{v:.2f}' for v in row['state'])} | {row['reference_true_side']:.3f} | "
                          f"{row['filter_true_side']:.3f} | {planned} | {'no return' if row['lost'] else ''} |")
+    if stops:
+        classes = classified_stops(stops)
+        counts = {kind: sum(1 for c in classes if c["class"] == kind) for kind in STOP_CLASSES}
+        lines += ["", "### Each stop classified", "",
+                  "At the decisive step (the last before the point of no return; the step before the stop where none "
+                  "was found), with r the reference's P(true side) and f the filter's: irreducible where r <= 0.1; "
+                  "avoidable by the filter where |f - r| > 0.1; by the planner where 0.2 <= r <= 0.8, or with the side "
+                  "known where r > 0.8; unclassified between (0.1 < r < 0.2).", "",
+                  "| class | stops |", "|---|---|"] + [f"| {kind} | {count} |" for kind, count in counts.items()] + [
+                  "", "| seed | run | stop | decisive step | reference P(true side) | filter P(true side) | class |",
+                  "|---|---|---|---|---|---|---|"] + [
+                  f"| {c['seed']} | {c['run']} | {c['stop']} | {c['k']} | {c['reference']:.3f} | {c['filter']:.3f} | "
+                  f"{c['class']} |" for c in classes]
     if stops and explainable:
         lines += ["", "### What the planner anticipated before each stop", "",
                   "The 10 plans before each stop, replanned bit for bit by `torchclf explain` (each plan's tree as a "
