@@ -38,6 +38,7 @@ nav:
       - The unknown gain: results/unknown_gain.md
       - Peers (MPPI, NMPC): results/peers.md
       - The quick job: results/quick_job.md
+      - The confirmatory study: results/confirmatory.md
   - Examples: examples.md
   - API reference:
       - reference/index.md
