@@ -17,6 +17,27 @@ GH3_NODES = np.array([-np.sqrt(3.0), 0.0, np.sqrt(3.0)])
 GH3_WEIGHTS = np.array([1.0, 4.0, 1.0]) / 6.0
 
 
+def breadth_first(root: dict, horizon: int, start: int, control_of, expand, terminal) -> list[dict]:
+    """A tree by recursion, breadth first: ``root`` (a dict of the root's fields), then per node of depth d < N
+    ``expand(node, u, k) -> (stage cost, [(branch weight, measurement, fields of the child)])`` with u =
+    ``control_of(index)`` at step k = start + d, and ``terminal(node)`` the leaves' cost. Each node gets depth,
+    parent, w, path, y and stage."""
+    nodes = [dict(depth=0, parent=-1, y=math.nan, w=1.0, path=1.0, **root)]
+    frontier = [0]
+    for depth in range(horizon):
+        next_frontier = []
+        for index in frontier:
+            node = nodes[index]
+            node["stage"], children = expand(node, control_of(index), start + depth)
+            for weight, y, fields in children:
+                next_frontier.append(len(nodes))
+                nodes.append(dict(depth=depth + 1, parent=index, y=y, w=weight, path=node["path"] * weight, **fields))
+        frontier = next_frontier
+    for index in frontier:
+        nodes[index]["stage"] = terminal(nodes[index])
+    return nodes
+
+
 def filterpy_nodes(system, mean, cov, horizon, start, points, control_of):
     """The tree by recursion, one filterpy UKF per node (tc.UKF's default sigma points): a list, breadth first, of
     dicts with the node's depth, parent, measurement, branch weight, path probability, mean, cov and stage cost;
@@ -27,34 +48,26 @@ def filterpy_nodes(system, mean, cov, horizon, start, points, control_of):
                 system.cost.terminal_weight.numpy())
     f = lambda x, u, k: system.dynamics(torch.as_tensor(x, **F64), torch.as_tensor(u, **F64), k).numpy()  # noqa: E731
     h = lambda x, k: system.measure(torch.as_tensor(x, **F64), k).numpy()  # noqa: E731
-    nodes = [dict(depth=0, parent=-1, y=math.nan, w=1.0, path=1.0, mean=mean, cov=cov)]
-    frontier = [0]
-    for depth in range(horizon):
-        k = start + depth
-        next_frontier = []
-        for index in frontier:
-            node = nodes[index]
-            u = control_of(index)
-            node["stage"] = node["mean"] @ Q @ node["mean"] + np.trace(Q @ node["cov"]) + u @ R @ u
-            ukf = UnscentedKalmanFilter(dim_x=n, dim_z=1, dt=1.0, points=MerweScaledSigmaPoints(n, 0.5, 2.0, 3.0 - n),
-                                        fx=lambda x, dt, u, k: f(x, u, k), hx=lambda x, k: h(x, k))
-            ukf.x, ukf.P = node["mean"].copy(), node["cov"].copy()
-            ukf.Q, ukf.R = system.process_noise.numpy(), system.measurement_noise.numpy()
-            ukf.predict(u=u, k=k)
-            y_mean, S = unscented_transform(np.array([h(s, k + 1) for s in ukf.sigmas_f]), ukf.Wm, ukf.Wc, ukf.R)
-            branches = [(h(ukf.x, k + 1)[0], 1.0)] if points is None else \
-                [(y_mean[0] + np.sqrt(S[0, 0]) * offset, weight) for offset, weight in zip(*points)]
-            for y, weight in branches:
-                branch = copy.deepcopy(ukf)
-                branch.update(np.array([y]), k=k + 1)
-                next_frontier.append(len(nodes))
-                nodes.append(dict(depth=depth + 1, parent=index, y=y, w=weight, path=node["path"] * weight,
-                                  mean=branch.x.copy(), cov=branch.P.copy()))
-        frontier = next_frontier
-    for index in frontier:
-        node = nodes[index]
-        node["stage"] = node["mean"] @ QN @ node["mean"] + np.trace(QN @ node["cov"])
-    return nodes
+
+    def expand(node, u, k):
+        ukf = UnscentedKalmanFilter(dim_x=n, dim_z=1, dt=1.0, points=MerweScaledSigmaPoints(n, 0.5, 2.0, 3.0 - n),
+                                    fx=lambda x, dt, u, k: f(x, u, k), hx=lambda x, k: h(x, k))
+        ukf.x, ukf.P = node["mean"].copy(), node["cov"].copy()
+        ukf.Q, ukf.R = system.process_noise.numpy(), system.measurement_noise.numpy()
+        stage = node["mean"] @ Q @ node["mean"] + np.trace(Q @ node["cov"]) + u @ R @ u
+        ukf.predict(u=u, k=k)
+        y_mean, S = unscented_transform(np.array([h(s, k + 1) for s in ukf.sigmas_f]), ukf.Wm, ukf.Wc, ukf.R)
+        branches = [(h(ukf.x, k + 1)[0], 1.0)] if points is None else \
+            [(y_mean[0] + np.sqrt(S[0, 0]) * offset, weight) for offset, weight in zip(*points)]
+        children = []
+        for y, weight in branches:
+            branch = copy.deepcopy(ukf)
+            branch.update(np.array([y]), k=k + 1)
+            children.append((weight, y, dict(mean=branch.x.copy(), cov=branch.P.copy())))
+        return stage, children
+
+    return breadth_first(dict(mean=mean, cov=cov), horizon, start, control_of, expand,
+                         lambda node: node["mean"] @ QN @ node["mean"] + np.trace(QN @ node["cov"]))
 
 
 def values_by_recursion(tree):
@@ -106,36 +119,27 @@ def test_the_plans_tree_equals_a_filterpy_recursion_node_by_node(rule, horizon, 
 def hypotheses_nodes(ukf, weights, components, horizon, start, control_of):
     """Hypotheses() on a mixture by recursion: per node (weights, components), one UKF call per component and
     branch; branch j is measured at h(mean of predicted component j) with weight w_j."""
-    nodes = [dict(depth=0, parent=-1, w=1.0, path=1.0, weights=weights, components=components)]
-    frontier = [0]
-    for depth in range(horizon):
-        k = start + depth
-        next_frontier = []
-        for index in frontier:
-            node = nodes[index]
-            u = control_of(index)
-            node["stage"] = sum(w * float(ukf.expected_stage_cost(c, u, k)) for w, c in zip(node["weights"],
-                                                                                              node["components"]))
-            predicted = [ukf.predict(c, u, k) for c in node["components"]]
-            for w_branch, hypothesis in zip(node["weights"], predicted):
-                y = ukf.system.measure(hypothesis.mean, k + 1)
-                posts, logs = [], []
-                for w, c in zip(node["weights"], predicted):
-                    prediction = ukf.predict_measurement(c, k + 1)
-                    posts.append(ukf.correct(c, prediction, y))
-                    mvn = torch.distributions.MultivariateNormal(prediction.mean, prediction.cov)
-                    logs.append(math.log(w) + float(mvn.log_prob(y)))
-                top = max(logs)
-                new = [math.exp(v - top) for v in logs]
-                next_frontier.append(len(nodes))
-                nodes.append(dict(depth=depth + 1, parent=index, w=w_branch, path=node["path"] * w_branch, y=y,
-                                  weights=[v / sum(new) for v in new], components=posts))
-        frontier = next_frontier
-    for index in frontier:
-        node = nodes[index]
-        node["stage"] = sum(w * float(ukf.expected_terminal_cost(c)) for w, c in zip(node["weights"],
-                                                                                      node["components"]))
-    return nodes
+
+    def expand(node, u, k):
+        stage = sum(w * float(ukf.expected_stage_cost(c, u, k)) for w, c in zip(node["weights"], node["components"]))
+        predicted = [ukf.predict(c, u, k) for c in node["components"]]
+        children = []
+        for w_branch, hypothesis in zip(node["weights"], predicted):
+            y = ukf.system.measure(hypothesis.mean, k + 1)
+            posts, logs = [], []
+            for w, c in zip(node["weights"], predicted):
+                prediction = ukf.predict_measurement(c, k + 1)
+                posts.append(ukf.correct(c, prediction, y))
+                mvn = torch.distributions.MultivariateNormal(prediction.mean, prediction.cov)
+                logs.append(math.log(w) + float(mvn.log_prob(y)))
+            top = max(logs)
+            new = [math.exp(v - top) for v in logs]
+            children.append((w_branch, y, dict(weights=[v / sum(new) for v in new], components=posts)))
+        return stage, children
+
+    return breadth_first(dict(weights=weights, components=components), horizon, start, control_of, expand,
+                         lambda node: sum(w * float(ukf.expected_terminal_cost(c))
+                                          for w, c in zip(node["weights"], node["components"])))
 
 
 def test_a_mixtures_plan_tree_with_hypotheses_equals_a_per_component_recursion():

@@ -120,8 +120,8 @@ def plan_trees(tree: BeliefTree, ukf: UKF, rule: MeasurementRule, k: int, aggreg
     ``aggregation`` and the chance ``penalty`` from step k, with ``controls`` [B, N or T, m] or an ``input_set``
     [M, m]).
 
-    candidate_costs [B, C] and chosen [B] are the plan's candidates and its choice, ``failed`` [B] where no
-    candidate evaluated. P(violation) is evaluated under the state constraints of ``system`` (default
+    candidate_costs [B, C] and chosen [B] are the plan's candidates and its choice, ``failed`` [B] where the plan
+    failed numerically (``PlanTree.failed``). P(violation) is evaluated under the state constraints of ``system`` (default
     ``ukf.system``), combined over half-spaces by the penalty's bound (without one, Boole's "union")."""
     bound = "union" if penalty is None else penalty.bound
     system = system or ukf.system
