@@ -1,11 +1,14 @@
 """Scenario files: keys map onto the settings dataclasses; bad keys and values name the file and key."""
 
 
+import dataclasses
+
 import pytest
 
 import torchclf as tc
 from torchclf import Expected, FirstDepths, SigmaPoints
 from torchclf.runs.config import ConfigError, config_from_dict, load_config, parse_rule, rule_name
+from torchclf import GradientDescent
 from torchclf.planners import ApproxCLFSettings
 
 from helpers import CONFIGS
@@ -25,6 +28,18 @@ def test_paper_config_is_the_papers_setup():
     assert settings.horizon == 3 and [u[0] for u in settings.inputs] == [-0.2, -0.1, 0.0, 0.1, 0.2]
     kind, settings = config.planner_spec("ApproxCLF")
     assert isinstance(settings, ApproxCLFSettings) and settings.measurement_rule == tc.Expected()
+
+
+@pytest.mark.parametrize("row", ["ApproxCLF", "OLF", "ApproxCLF-GM"])
+def test_paper_config_newton_rows_differ_from_the_gradient_rows_only_in_the_optimizer(row):
+    config = load_config(CONFIGS / "tunnel.toml")
+    (kind, paper), (kind_newton, newton) = config.planner_spec(row), config.planner_spec(f"{row}-newton")
+    assert kind == kind_newton and isinstance(paper.optimizer, GradientDescent)
+    assert newton.optimizer == ApproxCLFSettings().optimizer  # the converged default, projected Newton
+    assert dataclasses.replace(newton, optimizer=paper.optimizer) == paper
+    assert config.filter_of(f"{row}-newton") == config.filter_of(row)
+    assert config.estimator_of(f"{row}-newton") == config.estimator_of(row)
+    assert f"{row}-newton" not in config.experiment.methods  # --paper runs the paper's rows only
 
 
 def test_keys_map_onto_settings_and_overrides_apply(tmp_path):
