@@ -19,19 +19,19 @@ from .tree.rules import Expected, FirstDepths, GaussHermite, Hypotheses, Measure
 from .optimizers.base import OptimizerResult
 from .optimizers.gradient import GradientDescent
 from .optimizers.newton import NewtonCG, ProjectedNewton
-from .planners import (OLF, LQG, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, LQGSettings, Oracle,
-                       PlanResult, PlanStatus, Planner)
+from .planners import (OLF, LQG, ApproxCLF, ApproxCLFSettings, DiscreteCLF, DiscreteCLFSettings, DualSetup, LQGSettings,
+                       Oracle, PlanResult, PlanStatus, Planner, mixture_dual)
 from .sim import Controller, SimulationResult, simulate
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "ApproxCLF", "ApproxCLFSettings", "BeliefTree", "ChanceConstraint", "Controller", "Cost", "DiscreteCLF", "DiscreteCLFSettings",
+    "ApproxCLF", "ApproxCLFSettings", "BeliefTree", "ChanceConstraint", "Controller", "Cost", "DiscreteCLF", "DiscreteCLFSettings", "DualSetup",
     "Expected", "Gaussian", "GaussHermite", "GaussianMixture", "GaussianSumSettings",
     "FirstDepths", "GaussianSumUKF", "GradientDescent", "Hypotheses", "LQG", "LQGSettings", "MeasurementPrediction",
     "MeasurementRule", "NewtonCG", "NoMeasurement", "OLF", "OptimizerResult", "Oracle", "ParticleBelief",
     "ParticleFilter", "ParticleSettings", "PlanResult", "PlanStatus", "Planner", "ProjectedNewton", "QuadraticCost",
     "ReferenceResults", "Scenario", "SigmaPoints", "SingleUKF", "SimulationResult", "StateConstraints", "System",
-    "UKF", "UnscentedSettings", "aggregate", "expand_tree", "make_estimator", "robust_cholesky", "simulate", "systems",
+    "UKF", "UnscentedSettings", "aggregate", "expand_tree", "make_estimator", "mixture_dual", "robust_cholesky", "simulate", "systems",
     "tree_control_count", "tree_nodes",
 ]
