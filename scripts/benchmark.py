@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """torchclf's main job: reproduce the paper's Table I and Figs. 3-5, compare measurement branching.
 
-    python scripts/benchmark.py                 # quick default: configs/tunnel_quick.toml (10 runs x 50 steps)
+    python scripts/benchmark.py                 # quick default: configs/tunnel_quick.toml (50 runs x 50 steps, seeds 0-2)
     python scripts/benchmark.py --paper         # configs/tunnel.toml: 50 x 50 on seed 0, all methods + branching
     python scripts/benchmark.py --paper --seeds 0 1 2   # the same on three seeds, pooled
     python scripts/benchmark.py --branching     # also run the branching sweep at the config's runs, steps, seeds

@@ -1,7 +1,7 @@
 """Run a scenario file from Python: load a TOML file, cut it down, run it into a temporary folder, print Table I.
 
 ``configs/tunnel_quick.toml`` is the main job's quick default (the paper's tunnel, seven methods). Here its
-[experiment] table is overridden, as ``torchclf run FILE --runs 4 --steps 10 --methods ...`` would do, so the
+[experiment] table is overridden, as ``torchclf run FILE --runs 4 --steps 10 --seed 0 --methods ...`` would do, so the
 example takes seconds. The result folder (``results.json`` and one sealed file per method and seed) lives in a
 temporary directory that is removed at the end. Run it: ``python docs/examples/scenario_file.py``.
 """
@@ -20,7 +20,7 @@ torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[2]               # the repository: docs/examples/ -> ../..
 
 config = load_config(ROOT / "configs" / "tunnel_quick.toml",
-                     overrides={"runs": 4, "steps": 10, "methods": ["ApproxCLF", "LQG", "Oracle"]})
+                     overrides={"runs": 4, "steps": 10, "seed": 0, "methods": ["ApproxCLF", "LQG", "Oracle"]})
 print(f"{config.source}: {config.experiment.runs} runs x {config.experiment.steps} steps, "
       f"seeds {list(config.experiment.seed_list)}, methods {list(config.experiment.methods)}")
 
