@@ -35,7 +35,7 @@ def test_paper_config_newton_rows_differ_from_the_gradient_rows_only_in_the_opti
     config = load_config(CONFIGS / "tunnel.toml")
     (kind, paper), (kind_newton, newton) = config.planner_spec(row), config.planner_spec(f"{row}-newton")
     assert kind == kind_newton and isinstance(paper.optimizer, GradientDescent)
-    assert newton.optimizer == ApproxCLFSettings().optimizer  # the converged default, projected Newton
+    assert newton.optimizer == ApproxCLFSettings().optimizer  # the default, projected Newton
     assert dataclasses.replace(newton, optimizer=paper.optimizer) == paper
     assert config.filter_of(f"{row}-newton") == config.filter_of(row)
     assert config.estimator_of(f"{row}-newton") == config.estimator_of(row)

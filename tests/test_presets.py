@@ -41,3 +41,12 @@ def test_mixture_dual_refuses_bad_input():
         tc.mixture_dual(system, unscented="isas")
     with pytest.raises(ValueError, match="horizon"):
         tc.mixture_dual(system, horizon=0)
+
+
+def test_mixture_dual_plans_on_the_scenarios_planning_model():
+    system = tc.systems.tunnel()
+    wrong_noise = tc.systems.tunnel(measurement_noise=2.0)  # a deliberately wrong model of the sensor
+    studied = system.replace(scenario=dataclasses.replace(system.scenario, planning_model=wrong_noise))
+    setup = tc.mixture_dual(studied)
+    assert setup.planner.system is wrong_noise and setup.estimator.system is wrong_noise
+    tc.Controller(studied, *setup)  # the controller accepts a planner and filter of the planning model
